@@ -1,0 +1,199 @@
+"""The ``mi-normalmap`` command line.
+
+Verbs::
+
+    mi-normalmap render SCENE.xml -o OUT.exr [--spp N] [--variant V] [-D name=value ...]
+    mi-normalmap compare A.exr B.exr [-o err.exr]
+    mi-normalmap tangents MESH -o OUT [--method mikktspace|average|per_face|mitsuba]
+    mi-normalmap textures OUTDIR [--size N] [--seed S]
+    mi-normalmap doctor
+
+A user's mistake (missing file, malformed XML, unknown plugin parameter, unreadable texture,
+bad option value) prints one line on stderr, ``mi-normalmap: error: ...``, and exits with
+status 2; never a traceback. Anything else is a bug and keeps its traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main", "build_parser"]
+
+EXIT_USAGE = 2
+
+
+class UserError(Exception):
+    """An error caused by the command's input; reported as one line, exit status 2."""
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
+def _parse_defines(items: list[str]) -> dict[str, str]:
+    params: dict[str, str] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise UserError(f"-D {item!r}: expected name=value (e.g. -D spp=64)")
+        params[name.strip()] = value
+    return params
+
+
+def _activate(variant: str | None) -> str:
+    from . import plugins, variant as _variant
+
+    try:
+        name = _variant.set_variant(variant)
+    except (ValueError, RuntimeError) as exc:
+        raise UserError(f"--variant: {_one_line(exc)}") from exc
+    plugins.register()
+    return name
+
+
+# --------------------------------------------------------------------------------------
+# verbs
+# --------------------------------------------------------------------------------------
+def _cmd_render(args: argparse.Namespace) -> int:
+    scene = Path(args.scene)
+    if not scene.is_file():
+        raise UserError(f"scene file not found: {scene}")
+    out = Path(args.output)
+    if out.suffix.lower() != ".exr":
+        raise UserError(f"-o {out}: the output must be an .exr file (a .png preview is written beside it)")
+    if args.spp is not None and args.spp < 1:
+        raise UserError(f"--spp {args.spp}: must be a positive integer")
+    params = _parse_defines(args.define)
+    variant = _activate(args.variant)
+    from . import render
+
+    result = render.render_to_files(scene, out, spp=args.spp, seed=args.seed, params=params,
+                                    exposure=args.exposure, passes=args.passes,
+                                    progress=not args.quiet)
+    print(f"{result.exr_path}  ({result.width}x{result.height}, {result.spp} spp, {variant}, "
+          f"{result.render_time_s:.2f} s); preview {result.png_path}")
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from . import exr
+
+    a, _ = exr.read_exr(args.a)
+    b, _ = exr.read_exr(args.b)
+    res = exr.compare(a, b)
+    print(f"rmse {res.rmse:.6g}  rel_rmse {res.rel_rmse:.6g}  max_abs {res.max_abs:.6g}  "
+          f"psnr {res.psnr:.2f} dB  ({res.n_pixels} pixels; reference = {args.b})")
+    if args.output:
+        paths = exr.write_error_map(args.output, a, b)
+        print("error map: " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+def _cmd_tangents(args: argparse.Namespace) -> int:
+    from . import meshes
+
+    meshes.compute_tangents_file(args.mesh, args.output, method=args.method,
+                                 flip_v=args.flip_v)
+    print(f"{args.output}: {args.method} tangents for {args.mesh}")
+    return 0
+
+
+def _cmd_textures(args: argparse.Namespace) -> int:
+    from . import maps
+
+    paths = maps.write_demo_textures(args.outdir, size=args.size, seed=args.seed)
+    for p in paths:
+        print(p)
+    return 0
+
+
+def _cmd_doctor(args: argparse.Namespace) -> int:
+    from .variant import _main
+
+    return _main(["--check"])
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line on stderr (exit 2), like every other error."""
+
+    def error(self, message: str):  # noqa: D102 - argparse API
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {_one_line(message)} (see --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (exposed for the docs and the tests)."""
+    p = _Parser(prog="mi-normalmap",
+                description="Tangent-space normal mapping for Mitsuba 3: render, compare, "
+                            "compute tangents, make textures.")
+    sub = p.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    r = sub.add_parser("render", help="render a scene XML to EXR + PNG preview")
+    r.add_argument("scene", help="Mitsuba scene XML (our plugins are registered)")
+    r.add_argument("-o", "--output", required=True, help="output .exr (preview: same stem .png)")
+    r.add_argument("--spp", type=int, default=None, help="samples per pixel (default: the scene's)")
+    r.add_argument("--variant", default=None,
+                   help="Mitsuba variant (default: cuda_ad_rgb > llvm_ad_rgb > scalar_rgb, "
+                        "or $MI_NORMALMAP_VARIANT)")
+    r.add_argument("-D", dest="define", action="append", default=[], metavar="name=value",
+                   help="set a scene parameter ($name in the XML); repeatable")
+    r.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
+    r.add_argument("--passes", type=int, default=None,
+                   help="split the samples into this many passes (progress per pass)")
+    r.add_argument("--exposure", type=float, default=0.0, help="preview exposure in stops")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=_cmd_render)
+
+    c = sub.add_parser("compare", help="compare two EXR images (B is the reference)")
+    c.add_argument("a")
+    c.add_argument("b")
+    c.add_argument("-o", "--output", default=None, help="write an error map (EXR + PNG)")
+    c.set_defaults(func=_cmd_compare)
+
+    try:
+        from .meshes import TANGENTS_HELP
+    except Exception:  # pragma: no cover - the meshes module is optional for --help
+        TANGENTS_HELP = "compute per-corner tangent frames for a mesh"
+    t = sub.add_parser("tangents", help="compute tangents for a mesh (.obj, .ply, .npz)",
+                       description=TANGENTS_HELP,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    t.add_argument("mesh", help="input mesh: .obj, .ply or .npz")
+    t.add_argument("-o", "--output", required=True, help="output mesh: .ply or .npz")
+    t.add_argument("--method", default="mikktspace",
+                   choices=["mikktspace", "average", "per_face", "mitsuba"])
+    t.add_argument("--flip-v", dest="flip_v", action=argparse.BooleanOptionalAction,
+                   default=None, help="flip v (v -> 1-v) on reading; default: as Mitsuba "
+                                      "loads the format (OBJ: flipped, PLY/npz: not)")
+    t.set_defaults(func=_cmd_tangents)
+
+    x = sub.add_parser("textures", help="write the procedural brick-wall textures")
+    x.add_argument("outdir")
+    x.add_argument("--size", type=int, default=512)
+    x.add_argument("--seed", type=int, default=1)
+    x.set_defaults(func=_cmd_textures)
+
+    d = sub.add_parser("doctor", help="report the Dr.Jit backends (LLVM, CUDA) that work here")
+    d.set_defaults(func=_cmd_doctor)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``mi-normalmap`` console script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UserError as exc:
+        message = _one_line(exc)
+    except FileNotFoundError as exc:
+        message = f"file not found: {exc.filename}" if exc.filename else _one_line(exc)
+    except (ValueError, OSError) as exc:
+        # Our modules raise ValueError (SceneError included) for bad input, naming it.
+        message = _one_line(exc)
+    print(f"mi-normalmap: error: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,129 @@
+"""Variant selection and the LLVM probe (mi_normalmap.variant).
+
+The broken-LLVM case is reproduced for real where Debian's libLLVM 15 is installed: Dr.Jit
+honours ``DRJIT_LIBLLVM_PATH``, so a child process pointed at libLLVM 15 aborts exactly as
+on a stock Debian 12 machine. The probe must report it, and never take this process down.
+"""
+from __future__ import annotations
+
+import glob
+import subprocess
+import sys
+import warnings
+
+import pytest
+
+from mi_normalmap import variant as V
+
+LLVM15 = sorted(glob.glob("/usr/lib/*/libLLVM-15.so*") + glob.glob("/usr/lib/libLLVM-15.so*"))
+
+
+def _probe_in_child(env_extra: dict[str, str], code: str) -> subprocess.CompletedProcess:
+    import os
+
+    env = dict(os.environ, **env_extra)
+    env.pop("MI_NORMALMAP_VARIANT", None)
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env, timeout=300)
+
+
+def test_probe_reports_working_llvm_here():
+    """This machine's set-up (make setup) installs a working libLLVM: the probe says so."""
+    status = V.probe_backends()
+    if not status.llvm_ok:
+        pytest.skip(status.message)
+    assert status.llvm_version is not None and status.llvm_version[0] >= 16
+    assert status.message == ""
+
+
+@pytest.mark.skipif(not LLVM15, reason="libLLVM 15 is not installed here")
+def test_broken_llvm_is_detected_without_crashing():
+    """With libLLVM 15 Dr.Jit aborts on dr.minimum: the probe survives, names version and fix,
+    set_variant('llvm_ad_rgb') raises RuntimeError, auto-selection falls back with a warning."""
+    code = (
+        "import warnings, mi_normalmap as mn\n"
+        "s = mn.probe_backends()\n"
+        "print('OK' if not s.llvm_ok else 'MISSED'); print(s.message)\n"
+        "try:\n    mn.set_variant('llvm_ad_rgb'); print('NO-RAISE')\n"
+        "except RuntimeError as e:\n    print('RAISED', e)\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always'); print('AUTO', mn.set_variant(), len(w))\n"
+    )
+    proc = _probe_in_child({"DRJIT_LIBLLVM_PATH": LLVM15[0]}, code)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0] == "OK"
+    assert "libLLVM 15" in lines[1] and "libllvm19" in lines[1]
+    assert lines[2].startswith("RAISED") and "libllvm19" in lines[2]
+    assert lines[3].startswith("AUTO scalar_rgb") and not lines[3].endswith(" 0")
+
+
+def test_missing_llvm_is_reported():
+    """No libLLVM at all (a bad DRJIT_LIBLLVM_PATH): reported with the install command."""
+    code = "import mi_normalmap as mn; s = mn.probe_backends(); print(s.llvm_ok, s.llvm_version); print(s.message)"
+    proc = _probe_in_child({"DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so"}, code)
+    assert proc.returncode == 0, proc.stderr
+    first, message = proc.stdout.splitlines()[:2]
+    assert first == "False None"
+    assert "no usable libLLVM" in message and V.LLVM_FIX in message
+
+
+def test_unknown_variant_is_rejected_with_choices():
+    """A misspelt variant names itself and the available ones."""
+    with pytest.raises(ValueError, match=r"unknown Mitsuba variant 'llvm_rgb'.*scalar_rgb"):
+        V.set_variant("llvm_rgb")
+
+
+def test_environment_override(monkeypatch):
+    """$MI_NORMALMAP_VARIANT wins over automatic selection and is validated like a name."""
+    import mitsuba as mi
+
+    before = mi.variant()
+    monkeypatch.setenv(V.ENV_VAR, "scalar_rgb")
+    assert V.set_variant() == "scalar_rgb" and mi.variant() == "scalar_rgb"
+    monkeypatch.setenv(V.ENV_VAR, "bogus")
+    with pytest.raises(ValueError, match=r"\$MI_NORMALMAP_VARIANT: unknown Mitsuba variant 'bogus'"):
+        V.set_variant()
+    if before:
+        mi.set_variant(before)
+
+
+def test_auto_selection_prefers_fastest_working_backend():
+    """Without a name: cuda if it works, else llvm if it works, else scalar (with a warning)."""
+    import mitsuba as mi
+
+    before = mi.variant()
+    status = V.probe_backends()
+    expected = "cuda_ad_rgb" if status.cuda_ok else "llvm_ad_rgb" if status.llvm_ok else "scalar_rgb"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        import os
+        saved = os.environ.pop(V.ENV_VAR, None)
+        try:
+            assert V.set_variant() == expected
+        finally:
+            if saved is not None:
+                os.environ[V.ENV_VAR] = saved
+    assert any(issubclass(w.category, RuntimeWarning) for w in caught) == (expected == "scalar_rgb")
+    if before:
+        mi.set_variant(before)
+
+
+def test_import_has_no_side_effects():
+    """Importing the package sets no variant and registers nothing."""
+    proc = _probe_in_child({}, "import mitsuba as mi, mi_normalmap, mi_normalmap.plugins as p; "
+                               "print(mi.variant(), sorted(p.registered_variants()))")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "None []"
+
+
+def test_register_needs_a_variant_and_is_idempotent():
+    """register() without a variant raises; with one it registers once per variant."""
+    code = ("import mi_normalmap as mn\n"
+            "try:\n    mn.register(); print('NO-RAISE')\n"
+            "except RuntimeError as e:\n    print('RAISED')\n"
+            "mn.set_variant('scalar_rgb'); a = mn.register(); b = mn.register()\n"
+            "import mi_normalmap.plugins as p; print(a == b, sorted(p.registered_variants()))\n")
+    proc = _probe_in_child({}, code)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines() == ["RAISED", "True ['scalar_rgb']"]
