@@ -72,7 +72,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
     result = render.render_to_files(scene, out, spp=args.spp, seed=args.seed, params=params,
                                     exposure=args.exposure, passes=args.passes,
                                     progress=not args.quiet)
-    print(f"{result.exr_path}  ({result.width}x{result.height}, {result.spp} spp, {variant}, "
+    height, width = result.image.shape[:2]
+    print(f"{result.exr_path}  ({width}x{height}, {result.spp} spp, {variant}, "
           f"{result.render_time_s:.2f} s); preview {result.png_path}")
     return 0
 
@@ -83,8 +84,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     a, _ = exr.read_exr(args.a)
     b, _ = exr.read_exr(args.b)
     res = exr.compare(a, b)
-    print(f"rmse {res.rmse:.6g}  rel_rmse {res.rel_rmse:.6g}  max_abs {res.max_abs:.6g}  "
-          f"psnr {res.psnr:.2f} dB  ({res.n_pixels} pixels; reference = {args.b})")
+    print(f"{res.summary()}  (reference: {args.b})")
     if args.output:
         paths = exr.write_error_map(args.output, a, b)
         print("error map: " + ", ".join(str(p) for p in paths))

@@ -1,0 +1,362 @@
+"""Load scenes with one-line errors, render them in passes, write EXR + PNG.
+
+Everything here works in the *active* Mitsuba variant (``scalar_rgb``, ``llvm_ad_rgb``,
+``cuda_ad_rgb``, ...); this module never calls ``mi.set_variant`` and never registers
+plugins (see :func:`mi_normalmap.set_variant` and :func:`mi_normalmap.register`).
+
+Passes
+------
+``render(scene, spp, passes=k)`` renders ``k`` images of ``spp // k`` samples per pixel each,
+pass ``i`` with seed ``seed * k + i``, and returns their mean, each pass weighted equally.
+With a **box** reconstruction filter (radius 0.5, as in the chapter's scenes) every sample
+lands in exactly one pixel with weight 1, so a pixel's value is the mean of its samples and
+the mean of ``k`` passes is distributed exactly like one render of ``spp`` samples. With a
+wider filter (Mitsuba's default ``gaussian``) each pass is a weighted-ratio estimate
+``sum(w f) / sum(w)``; the mean of the passes converges to the same image, but differs from
+a single render by an O(1 / (spp / k)) ratio-estimator term.
+"""
+from __future__ import annotations
+
+import math
+import os
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from .exr import write_exr, write_png_preview
+
+__all__ = [
+    "MAX_SAMPLES_PER_PASS",
+    "RenderResult",
+    "SceneError",
+    "SceneNotFoundError",
+    "load_scene",
+    "render",
+    "render_to_files",
+]
+
+#: Automatic pass splitting (``passes=None``) keeps ``width * height * spp_per_pass`` at or
+#: below this many samples per launch (bounds the memory of a JIT wavefront).
+MAX_SAMPLES_PER_PASS = 2 ** 24
+
+_SEED_LIMIT = 2 ** 32  # Mitsuba seeds are UInt32
+_PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+# ---------------------------------------------------------------------------------------
+# Errors
+# ---------------------------------------------------------------------------------------
+class SceneError(ValueError):
+    """A scene could not be loaded; ``str()`` is one line naming the file and the problem.
+
+    Attributes:
+        path: the scene file given to :func:`load_scene`.
+        detail: Mitsuba's original (multi-line) message, or ``None``.
+    """
+
+    def __init__(self, message: str, path=None, detail: str | None = None):
+        super().__init__(message)
+        self.message = message
+        self.path = None if path is None else str(path)
+        self.detail = detail
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class SceneNotFoundError(SceneError, FileNotFoundError):
+    """The scene file itself does not exist (also a :class:`FileNotFoundError`)."""
+
+    def __init__(self, message: str, path):
+        super().__init__(message, path)
+        self.errno = 2  # ENOENT
+        self.strerror = "No such file or directory"
+        self.filename = str(path)
+
+
+# Mitsuba prefixes messages with "[parser.cpp:444] " and nested ones with "[FileStream] ".
+_TAG = re.compile(r"\[[A-Za-z_][\w.]*(?::\d+)?\]\s*")
+_LOCATED = [
+    # While loading F (line L, col C): msg / Error while loading F (...): msg / At F (...): msg
+    re.compile(r'^(?:Error while loading|While loading|At)\s+"?(?P<file>.+?)"?\s+'
+               r"\(line (?P<line>\d+), col (?P<col>\d+)\):\s*(?P<msg>.*)$"),
+    # Parsing of XML file "F" failed: msg (line L, col C)
+    re.compile(r'^Parsing of XML file "(?P<file>.+?)" failed:\s*(?P<msg>.*?)\s*'
+               r"\(line (?P<line>\d+), col (?P<col>\d+)\)$"),
+    # "F": file does not exist!
+    re.compile(r'^"(?P<file>.+?)":\s*(?P<msg>file does not exist!?)$'),
+]
+
+
+def _one_line(message: str, path) -> str:
+    """Condense a Mitsuba load error into ``FILE[:LINE:COL]: problem`` on one line."""
+    text = _TAG.sub("", message)
+    head, tb_marker, tail = text.partition("Traceback (most recent call last):")
+    if tb_marker:  # a Python plugin raised: keep its final "Type: message" line
+        tail_lines = [ln.strip() for ln in tail.splitlines() if ln.strip()]
+        text = head.rstrip() + " " + (tail_lines[-1] if tail_lines else "")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if not lines:
+        return f"{path}: could not be loaded"
+    text = " ".join([lines[0]] + ["; ".join(ln.lstrip("- ").strip() for ln in lines[1:])])
+    text = text.strip()
+    for pattern in _LOCATED:
+        m = pattern.match(text)
+        if m:
+            where = m["file"]
+            if m.groupdict().get("line"):
+                where += f":{m['line']}:{m['col']}"
+            return f"{where}: {m['msg']}"
+    return f"{path}: {text}"
+
+
+# ---------------------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------------------
+def _require_variant(func: str):
+    import mitsuba as mi
+
+    if mi.variant() is None:
+        raise RuntimeError(f"{func}: no Mitsuba variant is active; call "
+                           "mi_normalmap.set_variant() first")
+    return mi
+
+
+def _param_strings(params: Mapping | None) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for name, value in (params or {}).items():
+        if not isinstance(name, str) or not _PARAM_NAME.match(name):
+            raise ValueError(f"load_scene: parameter name {name!r} is not a valid XML "
+                             "$parameter name (letters, digits, '_'; not starting with a digit)")
+        if isinstance(value, bool):
+            value = "true" if value else "false"
+        elif not isinstance(value, (str, int, float)):
+            raise TypeError(f"load_scene: parameter {name}={value!r} has type "
+                            f"{type(value).__name__}; accepted: str, int, float, bool")
+        out[name] = str(value)
+    return out
+
+
+def load_scene(path, params: Mapping[str, str] | None = None):
+    """Load a Mitsuba XML scene in the active variant, substituting ``$name`` parameters.
+
+    Args:
+        path: the XML file.
+        params: ``{name: value}`` for the XML's ``$name`` references (the CLI's
+            ``-D name=value``); values are passed to ``mi.load_file`` as strings (bools as
+            ``true``/``false``), overriding ``<default name=... value=.../>``.
+
+    Returns:
+        The ``mi.Scene``.
+
+    Raises:
+        SceneNotFoundError: ``path`` does not exist (a :class:`FileNotFoundError`).
+        SceneError: Mitsuba refused the scene (malformed XML, unknown plugin or property,
+            undefined or unused ``$parameter``, unreadable texture, an error raised by a
+            plugin, ...); ``str()`` is one line, ``FILE:LINE:COL: problem`` where Mitsuba
+            gives a location.
+        ValueError / TypeError: a parameter name or value is malformed.
+        RuntimeError: no Mitsuba variant is active.
+    """
+    mi = _require_variant("load_scene")
+    kwargs = _param_strings(params)
+    p = Path(path)
+    if not p.exists():
+        raise SceneNotFoundError(f"{path}: scene file does not exist", path)
+    if not p.is_file():
+        raise SceneError(f"{path}: not a file", path)
+    try:
+        return mi.load_file(str(p), **kwargs)
+    except RuntimeError as exc:
+        raise SceneError(_one_line(str(exc), path), path, str(exc)) from None
+
+
+def _as_scene(scene, params):
+    """Accept ``mi.Scene``, a scene dict, or an XML path; return ``(mi.Scene, label)``."""
+    import mitsuba as mi
+
+    if isinstance(scene, mi.Scene):
+        if params:
+            raise ValueError("render: params apply to an XML file; got an already loaded "
+                             "mi.Scene with params")
+        return scene, "<mi.Scene>"
+    if isinstance(scene, dict):
+        if params:
+            raise ValueError("render: params apply to an XML file; got a scene dict with params")
+        try:
+            return mi.load_dict(scene), "<dict>"
+        except RuntimeError as exc:
+            raise SceneError(_one_line(str(exc), "<dict>"), None, str(exc)) from None
+    if isinstance(scene, (str, os.PathLike)):
+        return load_scene(scene, params), str(scene)
+    raise TypeError(f"render: scene must be an mi.Scene, a scene dict or a path to an XML "
+                    f"file; got {type(scene).__name__}")
+
+
+# ---------------------------------------------------------------------------------------
+# Rendering
+# ---------------------------------------------------------------------------------------
+def _positive_int(value, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"render: {name} must be a positive int; got {value!r}")
+    return int(value)
+
+
+def _auto_passes(spp: int, n_pixels: int) -> int:
+    """Smallest divisor ``k`` of ``spp`` with ``n_pixels * spp / k <= MAX_SAMPLES_PER_PASS``."""
+    for k in range(1, spp + 1):
+        if spp % k == 0 and n_pixels * (spp // k) <= MAX_SAMPLES_PER_PASS:
+            return k
+    return spp
+
+
+def _show_progress(progress: bool) -> bool:
+    isatty = getattr(sys.stderr, "isatty", None)
+    return bool(progress) and callable(isatty) and bool(isatty())
+
+
+def _render_passes(scene, spp, seed, passes, progress, sensor):
+    """Render, returning ``(image float32 (H, W, C), spp, passes, seconds)``."""
+    import drjit as dr
+    import mitsuba as mi
+    from tqdm import tqdm
+
+    sensors = scene.sensors()
+    if not isinstance(sensor, int) or not 0 <= sensor < len(sensors):
+        raise ValueError(f"render: sensor={sensor!r} is not an index of the scene's "
+                         f"{len(sensors)} sensor(s)")
+    if spp is None:
+        spp = int(sensors[sensor].sampler().sample_count())
+    spp = _positive_int(spp, "spp")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"render: seed must be a non-negative int; got {seed!r}")
+    size = sensors[sensor].film().crop_size()
+    if passes is None:
+        passes = _auto_passes(spp, int(size[0]) * int(size[1]))
+    passes = _positive_int(passes, "passes")
+    if spp % passes:
+        raise ValueError(f"render: spp={spp} is not divisible by passes={passes}; each pass "
+                         "renders spp // passes samples per pixel with equal weight")
+    if (int(seed) + 1) * passes > _SEED_LIMIT:
+        raise ValueError(f"render: seed={seed} with passes={passes} exceeds Mitsuba's 32-bit "
+                         f"seeds (need (seed + 1) * passes <= 2**32)")
+    per_pass = spp // passes
+    total = None
+    dr.sync_thread()
+    start = time.perf_counter()
+    bar = tqdm(total=passes, unit="pass", desc=f"render {spp} spp", file=sys.stderr,
+               disable=not _show_progress(progress), leave=False)
+    try:
+        for i in range(passes):
+            img = mi.render(scene, sensor=sensor, spp=per_pass, seed=int(seed) * passes + i)
+            arr = np.array(img, dtype=np.float32)
+            total = arr if passes == 1 else (arr.astype(np.float64) if total is None
+                                             else total + arr)
+            bar.update(1)
+    finally:
+        bar.close()
+    dr.sync_thread()
+    seconds = time.perf_counter() - start
+    image = total if passes == 1 else (total / passes).astype(np.float32)
+    return image, spp, passes, seconds
+
+
+def render(scene, spp: int | None = None, seed: int = 0, passes: int | None = None,
+           progress: bool = True, *, params: Mapping[str, str] | None = None,
+           sensor: int = 0) -> np.ndarray:
+    """Render a scene in the active variant; optionally as several equally weighted passes.
+
+    Args:
+        scene: an ``mi.Scene``, a scene dict (``mi.load_dict``) or an XML path
+            (:func:`load_scene` with ``params``).
+        spp: total samples per pixel; ``None`` uses the scene's sampler ``sample_count``.
+        seed: non-negative int; pass ``i`` of ``k`` uses Mitsuba seed ``seed * k + i``.
+        passes: number of passes ``k`` (must divide ``spp``); ``None`` picks the fewest that
+            keep each launch within :data:`MAX_SAMPLES_PER_PASS` samples. See the module
+            docstring for when a multi-pass mean equals a single render.
+        progress: show a tqdm bar over passes on stderr (only when stderr is a terminal).
+        params: XML ``$name`` parameters, only with a path.
+        sensor: index of the sensor to render.
+
+    Returns:
+        float32 (H, W, C) linear image (C from the film: 3 for ``rgb``, 4 for ``rgba``);
+        with one pass, exactly ``mi.render(scene, spp=spp, seed=seed)``.
+    """
+    _require_variant("render")
+    loaded, _ = _as_scene(scene, params)
+    return _render_passes(loaded, spp, seed, passes, progress, sensor)[0]
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """What :func:`render_to_files` produced.
+
+    Attributes:
+        image: float32 (H, W, C) linear render.
+        exr_path, png_path: files written.
+        spp, seed, passes: as rendered (``spp`` is the total per pixel).
+        render_time_s: wall time of the passes (``dr.sync_thread()`` before and after).
+        variant: the Mitsuba variant used.
+        metadata: the header attributes written to the EXR.
+    """
+
+    image: np.ndarray = field(repr=False)
+    exr_path: Path
+    png_path: Path
+    spp: int
+    seed: int
+    passes: int
+    render_time_s: float
+    variant: str
+    metadata: dict = field(repr=False)
+
+
+def render_to_files(scene_or_path, out_exr, spp: int | None = None, seed: int = 0,
+                    params: Mapping[str, str] | None = None, exposure: float = 0.0, *,
+                    passes: int | None = None, progress: bool = True,
+                    sensor: int = 0) -> RenderResult:
+    """Render (see :func:`render`) and write ``out_exr`` plus its PNG preview (same stem).
+
+    The EXR (float32, atomic write) carries the metadata ``scene`` (path, ``<dict>`` or
+    ``<mi.Scene>``), ``params`` (``name=value;...``, only when given), ``spp``, ``seed``,
+    ``passes``, ``variant``, ``render_time_s``, ``mitsuba_version``, ``drjit_version``.
+    The PNG is :func:`mi_normalmap.exr.write_png_preview` with ``exposure`` (stops).
+    Missing parent directories of ``out_exr`` are created.
+
+    Raises:
+        ValueError: ``out_exr`` does not end in ``.exr``; the film has a channel count other
+            than 1, 3 or 4 (AOVs: use :func:`render` and ``write_exr(channels=...)``);
+            plus everything :func:`render` raises.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    _require_variant("render_to_files")
+    out_exr = Path(out_exr)
+    if out_exr.suffix.lower() != ".exr":
+        raise ValueError(f"render_to_files: out_exr={str(out_exr)!r} must end in .exr")
+    if not math.isfinite(exposure):
+        raise ValueError(f"render_to_files: exposure must be finite; got {exposure!r}")
+    scene, label = _as_scene(scene_or_path, params)
+    image, spp, passes, seconds = _render_passes(scene, spp, seed, passes, progress, sensor)
+    if image.shape[2] not in (1, 3, 4):
+        raise ValueError(f"render_to_files: the render has {image.shape[2]} channels (AOVs?); "
+                         "only 1, 3 or 4 are written here; use render() and write_exr(channels=)")
+    metadata = {
+        "scene": label, "spp": spp, "seed": int(seed), "passes": passes,
+        "variant": mi.variant(), "render_time_s": float(seconds),
+        "mitsuba_version": mi.__version__, "drjit_version": dr.__version__,
+    }
+    if params:
+        metadata["params"] = ";".join(f"{k}={v}" for k, v in _param_strings(params).items())
+    out_exr.parent.mkdir(parents=True, exist_ok=True)
+    write_exr(out_exr, image, metadata=metadata)
+    png = write_png_preview(out_exr.with_suffix(".png"), image, exposure=exposure)
+    return RenderResult(image=image, exr_path=out_exr, png_path=png, spp=spp, seed=int(seed),
+                        passes=passes, render_time_s=float(seconds), variant=mi.variant(),
+                        metadata=metadata)
