@@ -103,8 +103,8 @@ def _cmd_tangents(args: argparse.Namespace) -> int:
 def _cmd_textures(args: argparse.Namespace) -> int:
     from . import maps
 
-    paths = maps.write_demo_textures(args.outdir, size=args.size, seed=args.seed)
-    for p in paths:
+    written = maps.write_texture_set(args.outdir, size=args.size, seed=args.seed)
+    for p in (written.diffuse, written.normal_opengl, written.normal_directx, written.height):
         print(p)
     return 0
 
@@ -170,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     x = sub.add_parser("textures", help="write the procedural brick-wall textures")
     x.add_argument("outdir")
     x.add_argument("--size", type=int, default=512)
-    x.add_argument("--seed", type=int, default=1)
+    x.add_argument("--seed", type=int, default=0)
     x.set_defaults(func=_cmd_textures)
 
     d = sub.add_parser("doctor", help="report the Dr.Jit backends (LLVM, CUDA) that work here")

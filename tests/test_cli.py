@@ -1,0 +1,141 @@
+"""The ``mi-normalmap`` command line: verbs work, user mistakes are one line + exit 2."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mi_normalmap import cli, exr
+
+SCENE = """<scene version="3.0.0">
+    <default name="spp" value="4"/>
+    <default name="res" value="24"/>
+    <integrator type="direct"/>
+    <sensor type="perspective">
+        <float name="fov" value="40"/>
+        <transform name="to_world"><lookat origin="0,0,3" target="0,0,0" up="0,1,0"/></transform>
+        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+        <film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$res"/>
+            <rfilter type="box"/><string name="pixel_format" value="rgb"/></film>
+    </sensor>
+    <shape type="rectangle">
+        <bsdf type="blinnphong">{extra}</bsdf>
+    </shape>
+    <emitter type="point"><point name="position" x="0.5" y="0.5" z="2"/>
+        <rgb name="intensity" value="5"/></emitter>
+</scene>
+"""
+
+
+@pytest.fixture
+def scene_file(tmp_path: Path) -> Path:
+    p = tmp_path / "quad.xml"
+    p.write_text(SCENE.format(extra=""))
+    return p
+
+
+def _run(argv, capsys):
+    code = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _assert_user_error(code, err, *needles):
+    assert code == cli.EXIT_USAGE
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("mi-normalmap")
+    assert "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+
+
+def test_render_writes_exr_with_metadata_and_preview(scene_file, tmp_path, capsys):
+    """render: EXR at the requested resolution (-D res=...), spp recorded, PNG beside it."""
+    out = tmp_path / "o" / "quad.exr"
+    code, stdout, err = _run(["render", scene_file, "-o", out, "--spp", 2, "-D", "res=16",
+                              "--variant", "scalar_rgb", "-q"], capsys)
+    assert code == 0, err
+    image, meta = exr.read_exr(out)
+    assert image.shape == (16, 16, 3) and np.isfinite(image).all() and image.max() > 0
+    assert meta["spp"] == 2 and meta["variant"] == "scalar_rgb"
+    assert out.with_suffix(".png").is_file()
+    assert str(out) in stdout
+
+
+def test_compare_prints_metrics_and_writes_error_map(tmp_path, capsys):
+    """compare: metrics against the second image; -o writes EXR + PNG error maps."""
+    a = np.full((8, 8, 3), 1.0, np.float32)
+    b = np.full((8, 8, 3), 1.0, np.float32)
+    a[0, 0] = 2.0
+    exr.write_exr(tmp_path / "a.exr", a)
+    exr.write_exr(tmp_path / "b.exr", b)
+    code, stdout, err = _run(["compare", tmp_path / "a.exr", tmp_path / "b.exr",
+                              "-o", tmp_path / "err.exr"], capsys)
+    assert code == 0, err
+    assert "max_abs=1" in stdout and "rmse=" in stdout
+    assert (tmp_path / "err.exr").is_file() and (tmp_path / "err.png").is_file()
+
+
+@pytest.mark.parametrize("case", ["missing", "malformed", "unknown_param", "bad_texture",
+                                  "bad_define", "bad_variant", "bad_output", "bad_spp"])
+def test_render_user_mistakes_are_one_line(case, scene_file, tmp_path, capsys):
+    """Each kind of user mistake: one line on stderr naming the problem, exit status 2."""
+    out = tmp_path / "x.exr"
+    args = ["render", scene_file, "-o", out, "--variant", "scalar_rgb", "-q"]
+    needles: tuple[str, ...] = ()
+    if case == "missing":
+        args[1] = tmp_path / "nope.xml"
+        needles = ("nope.xml",)
+    elif case == "malformed":
+        scene_file.write_text("<scene version='3.0.0'><shape type='rectangle'></scene>")
+        needles = ("quad.xml",)
+    elif case == "unknown_param":
+        scene_file.write_text(SCENE.format(extra='<float name="exponant" value="3"/>'))
+        needles = ("exponant",)
+    elif case == "bad_texture":
+        (tmp_path / "broken.png").write_bytes(b"not a png")
+        scene_file.write_text(SCENE.format(
+            extra='<texture type="bitmap" name="diffuse_reflectance">'
+                  f'<string name="filename" value="{tmp_path / "broken.png"}"/></texture>'))
+        needles = ("broken.png",)
+    elif case == "bad_define":
+        args += ["-D", "res"]
+        needles = ("-D", "name=value")
+    elif case == "bad_variant":
+        args[args.index("scalar_rgb")] = "gpu_fast"
+        needles = ("gpu_fast",)
+    elif case == "bad_output":
+        args[3] = tmp_path / "x.png"
+        needles = ("x.png", ".exr")
+    elif case == "bad_spp":
+        args += ["--spp", "0"]
+        needles = ("--spp",)
+    code, _, err = _run(args, capsys)
+    _assert_user_error(code, err, *needles)
+    assert not out.exists()
+
+
+def test_compare_missing_file(tmp_path, capsys):
+    """compare with a missing input names the file."""
+    code, _, err = _run(["compare", tmp_path / "a.exr", tmp_path / "b.exr"], capsys)
+    _assert_user_error(code, err, "a.exr")
+
+
+def test_usage_error_is_one_line(capsys):
+    """argparse usage errors are one line too (not usage + error)."""
+    with pytest.raises(SystemExit) as info:
+        cli.main(["render"])
+    assert info.value.code == cli.EXIT_USAGE
+    _assert_user_error(cli.EXIT_USAGE, capsys.readouterr().err, "required")
+
+
+def test_console_script_exit_status(tmp_path):
+    """The installed entry point itself: exit 2, one stderr line, no traceback."""
+    proc = subprocess.run([sys.executable, "-m", "mi_normalmap.cli", "render",
+                           str(tmp_path / "missing.xml"), "-o", str(tmp_path / "o.exr")],
+                          capture_output=True, text=True, timeout=120)
+    _assert_user_error(proc.returncode, proc.stderr, "missing.xml")
