@@ -41,7 +41,7 @@ TOL = SimpleNamespace(
     # are exp(-x), x up to ~700 at p = 1000, with x * eps relative error in float32.
     blinnphong_tail=1e-12,
     # chi-square goodness of fit of sample() vs pdf(): 1 % level (Sidak-corrected over the
-    # cases); 1e6 samples on mitsuba.chi2's 201 x 402 spherical grid (Mitsuba's own setting).
+    # cases); 1e6 samples on mitsuba.chi2's SphericalDomain histogram with res=201.
     chi2_significance=0.01,
     chi2_samples=1_000_000,
     # sample weight * pdf vs eval: a division and a multiplication in float32 (a few ulps).
@@ -81,6 +81,23 @@ TOL = SimpleNamespace(
     # meshes: angle between a vector and its float32-normalised copy: a few ulps of 1
     # (~1e-7 rad = 6e-6 deg), x15 margin.
     f32_angle_deg=1e-4,
+    # meshes: tangents computed on v and on 1 - v: float32 1 - v moves uv differences of ~0.1
+    # by ~1 ulp of 1 (6e-8), turning tangents by ~1e-6 rad = 6e-5 deg; x15 margin.
+    uv_flip_angle_deg=1e-3,
+    # tangents: |t| - 1 and t.n after the two-pass float32 Gram-Schmidt: a few ulps of 1.
+    frame_ortho=2e-6,
+    # mikktspace vs the real MikkTSpace (npm mikktspace 1.1.1): issue-specified 0.05 degree
+    # (measured <= 4e-5 degree on every fixture: float32 rounding and summation order).
+    mikk_angle_deg=0.05,
+    # the same float32 math in two implementations (Dr.Jit atomics vs numpy bincount):
+    # measured <= 1e-5 degree, except where average's sum partly cancels (mirrored seam,
+    # measured 1.6e-3 degree): the summation-order difference is amplified by 1/|sum|.
+    impl_angle_deg=1e-2,
+    # our mitsuba_frame vs Mitsuba's own si.sh_frame: issue-specified 1e-5.
+    sh_frame=1e-5,
+    # AD vs central differences of float32 tangents (step ~1e-4 per coordinate): measured
+    # <= 4e-4 relative on the bumpy mesh (truncation from near-folded UV triangles).
+    tangent_grad_rel=2e-2,
     # --- exr/render (issue 2) ---------------------------------------------------------
     # compare()'s metrics are float64 means over <= 1e4 O(1) values: ~1e-14 relative error.
     f64_metric=1e-12,

@@ -1,0 +1,278 @@
+"""Render speed of the Python ``blinnphong`` BSDF against Mitsuba's C++ ``diffuse``.
+
+Usage::
+
+    .venv/bin/python benchmarks/render_speed.py [--rounds 9] [--spp 64] [--res 512]
+                                                [--keep-disk-cache]
+
+The scene: a normal-mapped ``rectangle`` facing a perspective camera, lit by one point light,
+rendered by the ``direct`` integrator into a box-filtered ``hdrfilm`` in ``llvm_ad_rgb``. The
+normal map is a sine bump field made in this script (tangent space, ``raw=True``).
+
+What is printed (one table):
+
+1. median render time of ``normalmap(blinnphong)`` and ``normalmap(diffuse)``, and their ratio
+   (target <= 1.10x);
+2. the normal-map overhead: ``normalmap(blinnphong)`` over bare ``blinnphong`` (and, for
+   comparison, ``normalmap(diffuse)`` over bare ``diffuse``);
+3. the first render of each configuration (tracing + kernel compilation). By default each
+   configuration gets an empty, temporary Dr.Jit kernel cache (``DRJIT_CACHE_DIR``) so that
+   this is a cold compile; ``--keep-disk-cache`` uses the user's cache instead;
+4. kernels compiled by a re-render after changing each BSDF parameter through
+   ``mi.traverse`` (expected 0), counted with ``dr.JitFlag.KernelHistory``: a launched JIT
+   kernel that was neither in the in-memory nor in the on-disk cache was compiled.
+
+Each configuration runs in its own worker process (Mitsuba dispatches BSDF calls over every
+BSDF instance alive in a process, so scenes loaded side by side would share one kernel). The
+parent interleaves the timed renders (one of each configuration per round, one process busy
+at a time) so that drift of a shared machine affects all configurations alike; each time is
+``mi.render`` + ``dr.eval`` + ``dr.sync_thread()``; the median over the rounds is reported,
+and each ratio both as the ratio of medians and as the median of per-round ratios (the two
+renders of a round run back to back, so the latter is less sensitive to a shared machine).
+
+With a point light the BSDF-sampled ray can never reach an emitter, so Dr.Jit removes the
+BSDF-sampling branch from the kernel as dead code: these timings measure ``eval_pdf`` (the
+light-sampling path) and the ``normalmap`` wrapper, not ``sample``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rounds", type=int, default=9,
+                    help="timed renders per configuration (default 9, at least 5)")
+    ap.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
+    ap.add_argument("--res", type=int, default=512, help="film width = height (default 512)")
+    ap.add_argument("--keep-disk-cache", action="store_true",
+                    help="use the user's Dr.Jit kernel cache (first render is then not cold)")
+    ap.add_argument("--worker", choices=CONFIGURATIONS, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.rounds < 5:
+        ap.error(f"--rounds={args.rounds}: need at least 5 for a median")
+    return args
+
+
+def bump_normal_map(np, size: int = 256, bumps: int = 8, amplitude: float = 0.04):
+    """Tangent-space normal map of ``h(u, v) = a sin(2 pi k u) sin(2 pi k v)`` (size, size, 3).
+
+    float32 RGB in [0, 1] (``n * 0.5 + 0.5``); row 0 is v = 0 (Mitsuba's bitmap convention), so
+    +G is +v. The bumps are on a unit (u, v) square: ``n = normalize(-dh/du, -dh/dv, 1)``.
+    """
+    t = (np.arange(size) + 0.5) / size
+    u, v = np.meshgrid(t, t, indexing="xy")  # u along columns, v along rows
+    w = 2 * np.pi * bumps
+    dh_du = amplitude * w * np.cos(w * u) * np.sin(w * v)
+    dh_dv = amplitude * w * np.sin(w * u) * np.cos(w * v)
+    n = np.stack([-dh_du, -dh_dv, np.ones_like(u)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return (n * 0.5 + 0.5).astype(np.float32)
+
+
+def scene_dict(mi, bsdf: dict, normal_map, res: int) -> dict:
+    """The benchmark scene with ``bsdf`` on the rectangle."""
+    T = mi.ScalarTransform4f
+    return {
+        "type": "scene",
+        "integrator": {"type": "direct"},
+        "sensor": {
+            "type": "perspective",
+            "fov": 40.0,
+            "to_world": T().look_at(origin=[0, -1.0, 3.0], target=[0, 0, 0], up=[0, 1, 0]),
+            "sampler": {"type": "independent"},
+            "film": {"type": "hdrfilm", "width": res, "height": res,
+                     "pixel_format": "rgb", "rfilter": {"type": "box"}},
+        },
+        "wall": {"type": "rectangle", "to_world": T().scale([1.6, 1.6, 1.0]), "bsdf": bsdf},
+        "light": {"type": "point", "position": [0.8, 0.6, 1.5],
+                  "intensity": {"type": "uniform", "value": 6.0}},
+    }
+
+
+#: The benchmarked configurations, in table order.
+CONFIGURATIONS = ("normalmap(blinnphong)", "normalmap(diffuse)", "blinnphong", "diffuse")
+
+
+def configurations(mi, normal_map) -> dict[str, dict]:
+    """name (one of :data:`CONFIGURATIONS`) -> BSDF dict of the rectangle."""
+    def wrapped(inner):
+        return {"type": "normalmap",
+                "normalmap": {"type": "bitmap", "bitmap": mi.Bitmap(normal_map), "raw": True},
+                "bsdf": inner}
+
+    blinnphong = {"type": "blinnphong",
+                  "diffuse_reflectance": {"type": "rgb", "value": [0.6, 0.35, 0.25]},
+                  "specular_reflectance": 0.2, "exponent": 48.0}
+    diffuse = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.6, 0.35, 0.25]}}
+    return {
+        "normalmap(blinnphong)": wrapped(blinnphong),
+        "normalmap(diffuse)": wrapped(diffuse),
+        "blinnphong": blinnphong,
+        "diffuse": diffuse,
+    }
+
+
+def render_once(mi, dr, scene, spp: int, seed: int) -> float:
+    """Seconds for one render, synchronised before and after."""
+    dr.sync_thread()
+    t0 = time.perf_counter()
+    img = mi.render(scene, spp=spp, seed=seed)
+    dr.eval(img)
+    dr.sync_thread()
+    return time.perf_counter() - t0
+
+
+def compiled_kernels(dr, history) -> dict[str, int]:
+    """Count the JIT kernels of a kernel history: compiled, loaded from disk, in-memory hits."""
+    jit = [h for h in history if h.get("type") == dr.KernelType.JIT]
+    return {
+        "compiled": sum(1 for h in jit if not h.get("cache_hit") and not h.get("cache_disk")),
+        "disk": sum(1 for h in jit if not h.get("cache_hit") and h.get("cache_disk")),
+        "hits": sum(1 for h in jit if h.get("cache_hit")),
+    }
+
+
+def _worker(name: str, res: int, spp: int) -> int:
+    """Serve one configuration over stdin/stdout (one JSON line per command).
+
+    Each configuration lives in its own process: Mitsuba dispatches BSDF calls over every BSDF
+    instance alive in the process, so scenes loaded side by side would share one kernel and
+    hide both the compile time and the single-instance fast path.
+    Commands: ``first`` (first render, with kernel counts), ``render SEED``, ``update``
+    (change each BSDF parameter via ``mi.traverse``, re-render, count kernels), ``quit``.
+    """
+    import drjit as dr
+    import mitsuba as mi
+    import numpy as np
+
+    import mi_normalmap
+
+    mi_normalmap.set_variant("llvm_ad_rgb")
+    mi_normalmap.register()
+    normal_map = bump_normal_map(np)
+    scene = mi.load_dict(scene_dict(mi, configurations(mi, normal_map)[name], normal_map, res))
+
+    def counted_render(seed):
+        dr.kernel_history_clear()
+        with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+            seconds = render_once(mi, dr, scene, spp, seed)
+            return seconds, compiled_kernels(dr, dr.kernel_history())
+
+    for line in sys.stdin:
+        cmd, *rest = line.split()
+        if cmd == "first":
+            seconds, counts = counted_render(0)
+            reply = {"seconds": seconds, **counts}
+        elif cmd == "render":
+            reply = {"seconds": render_once(mi, dr, scene, spp, int(rest[0]))}
+        elif cmd == "update":
+            params = mi.traverse(scene)
+            keys = [k for k in params.keys() if k.startswith("wall.bsdf.")
+                    and not k.startswith("wall.bsdf.normalmap.")]
+            reply = {}
+            for key in keys:
+                params[key] = params[key] * 0.9
+                params.update()
+                reply[key.removeprefix("wall.bsdf.")] = counted_render(12345)[1]
+        elif cmd == "quit":
+            return 0
+        else:
+            raise ValueError(f"worker: unknown command {cmd!r}")
+        print(json.dumps(reply), flush=True)
+    return 0
+
+
+class _Worker:
+    """A child process running :func:`_worker` for one configuration."""
+
+    def __init__(self, name: str, args, env):
+        cmd = [sys.executable, os.path.abspath(__file__), "--worker", name,
+               "--res", str(args.res), "--spp", str(args.spp)]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     text=True, env=env)
+
+    def ask(self, command: str) -> dict:
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"benchmark worker died (exit code {self.proc.wait()})")
+        return json.loads(line)
+
+    def close(self):
+        self.proc.stdin.write("quit\n")
+        self.proc.stdin.close()
+        self.proc.wait()
+
+
+def main(argv=None) -> int:
+    args = _parse(argv)
+    if args.worker:
+        return _worker(args.worker, args.res, args.spp)
+    load_before = os.getloadavg()[0]
+    names = list(CONFIGURATIONS)
+    workers = {}
+    for name in names:
+        env = dict(os.environ)
+        if not args.keep_disk_cache:  # one empty cache per worker: every first render is cold
+            env["DRJIT_CACHE_DIR"] = tempfile.mkdtemp(prefix="drjit-cache-")
+        workers[name] = _Worker(name, args, env)
+    try:
+        first = {name: workers[name].ask("first") for name in names}
+        times = {name: [] for name in names}
+        for r in range(args.rounds):
+            for name in names:
+                times[name].append(workers[name].ask(f"render {r + 1}")["seconds"])
+        updates = {name: workers[name].ask("update")
+                   for name in ("normalmap(blinnphong)", "normalmap(diffuse)")}
+    finally:
+        for w in workers.values():
+            w.close()
+    med = {name: statistics.median(ts) for name, ts in times.items()}
+
+    cache = "user's" if args.keep_disk_cache else "empty temporary"
+    print(f"llvm_ad_rgb, {args.res}x{args.res}, {args.spp} spp, direct integrator, box filter; "
+          f"median of {args.rounds} interleaved renders, one process per configuration; "
+          f"Dr.Jit disk cache: {cache}")
+    print(f"{os.cpu_count()} CPU threads; 1-minute load average {load_before:.1f} before the "
+          f"run, {os.getloadavg()[0]:.1f} after")
+    print(f"{'configuration':<24}{'median [s]':>11}{'min [s]':>9}{'max [s]':>9}"
+          f"{'first render [s]':>18}{'kernels compiled':>18}")
+    for name in names:
+        ts = times[name]
+        print(f"{name:<24}{med[name]:>11.3f}{min(ts):>9.3f}{max(ts):>9.3f}"
+              f"{first[name]['seconds']:>18.2f}{first[name]['compiled']:>18d}")
+    print()
+    def ratio(a, b):
+        """(ratio of the medians, median of the per-round ratios) of configurations a, b."""
+        paired = statistics.median(x / y for x, y in zip(times[a], times[b]))
+        return med[a] / med[b], paired
+
+    print(f"{'ratio':<46}{'of medians':>11}{'per-round median':>18}")
+    for label, a, b, note in [
+        ("normalmap(blinnphong) / normalmap(diffuse)", "normalmap(blinnphong)",
+         "normalmap(diffuse)", "  (target <= 1.10x)"),
+        ("normal-map overhead: normalmap(bp) / bp", "normalmap(blinnphong)", "blinnphong", ""),
+        ("  for comparison: normalmap(diffuse) / diffuse", "normalmap(diffuse)", "diffuse", ""),
+    ]:
+        of_medians, paired = ratio(a, b)
+        print(f"{label:<46}{of_medians:>10.3f}x{paired:>17.3f}x{note}")
+    print()
+    print("re-render after scaling one parameter by 0.9 via mi.traverse "
+          "(JIT kernels compiled / from disk cache / in-memory hits; expected 0 compiled):")
+    for name, per_key in updates.items():
+        for key, c in per_key.items():
+            print(f"  {name:<24}{key:<40}{c['compiled']:>3d} / {c['disk']:d} / {c['hits']:d}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
