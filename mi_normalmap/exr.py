@@ -55,10 +55,12 @@ import numpy as np
 __all__ = [
     "COMPRESSIONS",
     "ComparisonResult",
+    "atomic_write",
     "compare",
     "error_map",
     "read_exr",
     "side_by_side",
+    "srgb_decode",
     "srgb_encode",
     "to_srgb8",
     "write_error_map",
@@ -84,7 +86,7 @@ _INT32 = (-(2 ** 31), 2 ** 31 - 1)
 # ---------------------------------------------------------------------------------------
 # Atomic file writing
 # ---------------------------------------------------------------------------------------
-def _atomic_write(path: Path, write: Callable[[object], None]) -> Path:
+def atomic_write(path, write: Callable[[object], None]) -> Path:
     """Call ``write(fileobj)`` on a fresh temporary file beside ``path``, then rename it.
 
     The temporary file is created with ``O_EXCL`` and mode ``0o666`` filtered by the umask
@@ -223,7 +225,7 @@ def write_exr(path, image, metadata: Mapping[str, str | int | float] | None = No
     pixels = {name: np.ascontiguousarray(arr[:, :, i], dtype=np.float32)
               for i, name in enumerate(names)}
     exr = OpenEXR.File(header, pixels)
-    return _atomic_write(Path(path), exr.write)
+    return atomic_write(Path(path), exr.write)
 
 
 @contextlib.contextmanager
@@ -349,6 +351,18 @@ def srgb_encode(linear) -> np.ndarray:
                         1.055 * np.power(np.maximum(x, 0.0031308), 1.0 / 2.4) - 0.055)
 
 
+def srgb_decode(encoded) -> np.ndarray:
+    """The inverse sRGB transfer function (IEC 61966-2-1), elementwise, float64.
+
+    ``c / 12.92`` for ``c <= 0.04045``, else ``((c + 0.055) / 1.055) ** 2.4``: what Mitsuba
+    applies per texel when it loads an 8-bit sRGB file with ``raw=false``. No clamping.
+    """
+    c = np.asarray(encoded, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.where(c <= 0.04045, c / 12.92,
+                        ((np.maximum(c, 0.04045) + 0.055) / 1.055) ** 2.4)
+
+
 def _quantise(unit: np.ndarray) -> np.ndarray:
     """[0, 1] floats (NaN allowed) -> uint8, rounding to nearest; NaN -> 0."""
     unit = np.nan_to_num(unit, nan=0.0)
@@ -390,7 +404,7 @@ def write_png(path, image8) -> Path:
         raise ValueError(f"write_png: image8 must have shape (H, W), (H, W, 3) or (H, W, 4); "
                          f"got {arr.shape}")
     picture = Image.fromarray(np.ascontiguousarray(arr))
-    return _atomic_write(Path(path), lambda f: picture.save(f, format="PNG"))
+    return atomic_write(Path(path), lambda f: picture.save(f, format="PNG"))
 
 
 def write_png_preview(path, image, exposure: float = 0.0) -> Path:

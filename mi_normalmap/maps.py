@@ -34,15 +34,14 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .encoding import CONVENTIONS, encode_normals
+from .exr import atomic_write, srgb_decode, srgb_encode
 
 __all__ = [
     "WRAP_MODES",
@@ -229,11 +228,6 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
     return x * x * (3.0 - 2.0 * x)
 
 
-def _srgb_to_linear(c) -> np.ndarray:
-    c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
 #: Palette (sRGB) the per-brick colours are drawn between, and the mortar colour.
 _BRICK_SRGB = np.array([[0.62, 0.26, 0.17], [0.48, 0.22, 0.16], [0.70, 0.36, 0.24]])
 _MORTAR_SRGB = np.array([0.64, 0.62, 0.58])
@@ -315,8 +309,8 @@ def brick_wall(size: int = 512, *, brick: tuple[int, int] = (64, 32), mortar: fl
     n_bricks = n_courses * n_columns
     mix = rng_colour.dirichlet(np.ones(len(_BRICK_SRGB)), size=n_bricks)    # (B, 3) weights
     brightness = np.exp(colour_variation * rng_colour.standard_normal(n_bricks))
-    brick_lin = _srgb_to_linear(mix @ _BRICK_SRGB) * brightness[:, None]   # (B, 3)
-    mortar_lin = _srgb_to_linear(_MORTAR_SRGB)
+    brick_lin = srgb_decode(mix @ _BRICK_SRGB) * brightness[:, None]   # (B, 3)
+    mortar_lin = srgb_decode(_MORTAR_SRGB)
     face = profile[..., None]
     diffuse = face * brick_lin[ids] + (1.0 - face) * mortar_lin
     diffuse *= (1.0 + 0.15 * grain)[..., None]
@@ -331,9 +325,8 @@ def brick_wall(size: int = 512, *, brick: tuple[int, int] = (64, 32), mortar: fl
 # Writing textures
 # ---------------------------------------------------------------------------------------
 def linear_to_srgb(c) -> np.ndarray:
-    """The sRGB transfer function (IEC 61966-2-1) applied to linear values in ``[0, 1]``."""
-    c = np.clip(np.asarray(c, dtype=np.float64), 0.0, 1.0)
-    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1.0 / 2.4) - 0.055)
+    """The sRGB transfer function (IEC 61966-2-1) applied to linear values clamped to ``[0, 1]``."""
+    return srgb_encode(np.clip(np.asarray(c, dtype=np.float64), 0.0, 1.0))
 
 
 def _check_directory(func: str, path) -> Path:
@@ -345,18 +338,8 @@ def _check_directory(func: str, path) -> Path:
 
 
 def _atomic_save(path: Path, image) -> Path:
-    """Save a Pillow image as PNG at ``path`` via a temporary file in the same directory."""
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    # os.open with mode 0o666 honours the umask (tempfile.mkstemp would force 0o600).
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            image.save(f, format="PNG")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    """Save a Pillow image as PNG at ``path`` atomically (:func:`mi_normalmap.exr.atomic_write`)."""
+    return atomic_write(path, lambda f: image.save(f, format="PNG"))
 
 
 def _check_unit(func: str, name: str, x: np.ndarray) -> np.ndarray:

@@ -73,6 +73,8 @@ from typing import Union
 
 import numpy as np
 
+from .exr import srgb_decode as srgb_to_linear
+
 __all__ = [
     "blinnphong_f",
     "blinnphong_eval",
@@ -208,16 +210,6 @@ def _unit_interval_rgb(owner: str, name: str, value):
 # ---------------------------------------------------------------------------------------
 # Textures
 # ---------------------------------------------------------------------------------------
-def srgb_to_linear(c) -> np.ndarray:
-    """The sRGB transfer function's inverse (IEC 61966-2-1), elementwise, float64.
-
-    ``c / 12.92`` for ``c <= 0.04045``, else ``((c + 0.055) / 1.055) ** 2.4``: what Mitsuba
-    applies per texel when it loads an 8-bit sRGB file with ``raw=false``.
-    """
-    c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((np.maximum(c, 0.04045) + 0.055) / 1.055) ** 2.4)
-
-
 def _wrap(index: np.ndarray, size: int, mode: str) -> np.ndarray:
     """Resolve integer texel indices outside ``[0, size)`` like Dr.Jit's ``Texture``."""
     if mode == "repeat":
