@@ -17,6 +17,9 @@
     <default name="spp" value="64"/>
     <default name="width" value="512"/>
     <default name="height" value="512"/>
+    <!-- The map must be DirectX-convention here (see above); try the OpenGL one to see the
+         failure: -D normal_map=textures/brick_normal_opengl.png -->
+    <default name="normal_map" value="textures/brick_normal_directx.png"/>
 
     <integrator type="direct"/>
 
@@ -50,7 +53,7 @@
     <shape type="rectangle" id="quad">
         <bsdf type="normalmap">
             <texture name="normalmap" type="bitmap">
-                <string name="filename" value="textures/brick_normal_directx.png"/>
+                <string name="filename" value="$normal_map"/>
                 <boolean name="raw" value="true"/>
                 <string name="filter_type" value="bilinear"/>
                 <string name="wrap_mode" value="repeat"/>
