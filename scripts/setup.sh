@@ -26,5 +26,12 @@ if [ ! -x "$VENV/bin/python" ]; then
         "$PYTHON" -m venv "$VENV"
     fi
 fi
-"$VENV/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip
-"$VENV/bin/python" -m pip install -q --disable-pip-version-check -e '.[dev]'
+# pip's and setuptools' chatter goes to a log; it is shown only when the install fails.
+log="$VENV/setup.log"
+echo "mi-normalmap setup: installing into $VENV (log: $log)"
+if ! { "$VENV/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip &&
+       "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e '.[dev]'; } >"$log" 2>&1; then
+    cat "$log" >&2
+    echo "mi-normalmap setup: pip install failed (see above)" >&2
+    exit 1
+fi
