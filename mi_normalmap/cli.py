@@ -187,7 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         message = _one_line(exc)
     except FileNotFoundError as exc:
-        message = f"file not found: {exc.filename}" if exc.filename else _one_line(exc)
+        if exc.filename and exc.strerror:  # e.g. "No such file or directory: x.obj"
+            message = f"{exc.strerror}: {exc.filename}"
+        else:
+            message = _one_line(exc)
     except (ValueError, OSError) as exc:
         # Our modules raise ValueError (SceneError included) for bad input, naming it.
         message = _one_line(exc)

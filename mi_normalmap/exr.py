@@ -41,6 +41,7 @@ An alpha channel is passed through linearly (clamped), never tonemapped.
 from __future__ import annotations
 
 import contextlib
+import errno
 import math
 import os
 import secrets
@@ -96,8 +97,8 @@ def atomic_write(path, write: Callable[[object], None]) -> Path:
     path = Path(path)
     directory = path.parent
     if not directory.is_dir():
-        raise FileNotFoundError(f"cannot write {str(path)!r}: directory {str(directory)!r} "
-                                "does not exist")
+        raise FileNotFoundError(errno.ENOENT, f"output directory does not exist (writing {path})",
+                                str(directory))
     tmp = directory / f".{path.name}.{secrets.token_hex(6)}.tmp"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:

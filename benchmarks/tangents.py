@@ -1,0 +1,559 @@
+"""Speed and accuracy of the tangent methods of ``mi_normalmap.tangents``, charted.
+
+Usage::
+
+    .venv/bin/python benchmarks/tangents.py            # full run (1M-triangle torus, 8..1024)
+    .venv/bin/python benchmarks/tangents.py --quick    # small run (seconds), output to a tmp dir
+    .venv/bin/python benchmarks/tangents.py --out DIR --repeats 9
+    .venv/bin/python benchmarks/tangents.py --replot   # redraw the PNG from the CSV
+
+What is measured and printed (two tables), and written as ``tangents_speed_accuracy.csv`` +
+``tangents_speed_accuracy.png`` into ``--out`` (default ``docs/img``; ``--quick``: a
+temporary directory unless ``--out`` is given):
+
+1. **Speed** on a torus of ``1000 x 500`` quads = 1,000,000 triangles (``--quick``:
+   ``100 x 50``), in ``llvm_ad_rgb``, for every method of ``tangents.METHODS``:
+
+   * *prep*: ``TangentTopology.build`` (numpy: welding, orientation, MikkTSpace groups),
+     median of the repeats; it is cached per mesh (``topology=``) and only ``mikktspace``
+     uses it, so it is reported apart;
+   * *first call*: the first ``corner_tangents(..., topology=topo)`` of the method with an
+     empty, temporary Dr.Jit kernel cache (``DRJIT_CACHE_DIR``): tracing + LLVM compilation;
+   * *warm*: median of ``--repeats`` calls after ``WARMUP`` = 3 warm-up calls (some kernels
+     are compiled again on the 2nd and 3rd call); numpy in, numpy out, so each includes the
+     host/device transfers and a synchronisation;
+   * *device*: the same computation through ``corner_tangents_dr`` on inputs already held in
+     Dr.Jit arrays (``validate=False``, as in an optimisation loop), evaluated and
+     synchronised: the kernels without the numpy conversions and input checks;
+   * triangles per second (from *warm*), speed-up over the numpy baseline, and *peak memory*:
+     how much the peak resident set size of a fresh child process grows over two end-to-end
+     calls (topology built inside the call) after it has loaded the torus. The peak is
+     ``VmHWM`` from ``/proc/self/status``, not ``getrusage(RUSAGE_SELF).ru_maxrss``, which on
+     Linux a child inherits from its (here much bigger) parent across fork + exec; on systems
+     without ``/proc`` the latter is the fallback. For the numpy baseline also the peak of
+     Python-traced allocations over one end-to-end call (``tracemalloc``, which sees numpy's
+     buffers);
+   * the numpy baseline, ``corner_tangents(..., method="mikktspace", backend="numpy")`` (the
+     straightforward numpy implementation of the same MikkTSpace result in
+     ``mi_normalmap._tangents_numpy``) with the same cached topology, median of
+     ``max(3, repeats // 3)`` calls, and its agreement with the Dr.Jit ``mikktspace`` (max
+     angle, identical ``w``);
+   * ``meshes.split_vertices`` on the ``mikktspace`` result (what writing a PLY or building a
+     ``mi.Mesh`` with tangents costs on top).
+
+   Targets (issue 3): ``mikktspace`` warm <= 60 ms and >= 20x faster than numpy.
+
+2. **Accuracy** against the analytic tangent ``normalize(dp/du)`` of a UV sphere
+   (``n`` segments around, ``n / 2`` rings; poles as one vertex per segment with
+   ``u = (i + 1/2) / n``, the fan triangles of Blender's UV sphere) and a torus (``n`` x ``n/2``
+   quads, R = 1, r = 0.35), ``n`` = 8 ... 1024 (``--quick``: 8 ... 64). Both meshes carry their
+   analytic unit normals (as an exported asset would) and duplicate the vertices on the UV
+   seam (u = 0 / 1; torus also v = 0 / 1). Per method: angular error (degrees) of every
+   corner's tangent, mean and max, for interior corners, seam corners (on a seam vertex) and
+   pole corners (sphere pole vertices, error against the limit of dp/du along the corner's
+   meridian), the fraction of corners whose sign ``w`` differs from the analytic
+   ``sign(dot(cross(n, dp/du), dp/dv))``, and the time of one end-to-end ``corner_tangents``
+   call (topology included; median of 5 after 3 warm-up calls, ``--quick``: 3).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+FULL_TORUS = (1000, 500)
+QUICK_TORUS = (100, 50)
+FULL_SEGMENTS = (8, 16, 32, 64, 128, 256, 512, 1024)
+QUICK_SEGMENTS = (8, 16, 32, 64)
+#: Untimed calls before the timed ones (the first one is also timed, as "first call"): the
+#: kernels of some methods are compiled again on the 2nd and 3rd call with a mesh.
+WARMUP = 3
+CSV_FIELDS = ["section", "mesh", "segments", "triangles", "method", "time_ms", "device_ms",
+              "first_call_ms",
+              "prep_ms", "triangles_per_s", "speedup_vs_numpy", "peak_mem_mb", "mem_kind",
+              "err_mean_deg", "err_max_deg", "interior_mean_deg", "interior_max_deg",
+              "seam_mean_deg", "seam_max_deg", "pole_mean_deg", "pole_max_deg", "w_wrong_frac"]
+
+
+# ---------------------------------------------------------------------------------------
+# Meshes with analytic tangents
+# ---------------------------------------------------------------------------------------
+def _outward(faces: np.ndarray, positions: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Faces re-wound so that their geometric normal agrees with the analytic normal."""
+    p = positions[faces].astype(np.float64)
+    ng = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    flip = np.einsum("ij,ij->i", ng, normals[faces].mean(axis=1)) < 0
+    faces = faces.copy()
+    faces[flip] = faces[flip][:, [0, 2, 1]]
+    return faces
+
+
+def _rows(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Grids of x, y, z -> (N, 3) rows."""
+    return np.stack([x, y, z], -1).reshape(-1, 3)
+
+
+def _quads(idx: np.ndarray) -> np.ndarray:
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    return np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+
+
+def torus(n_major: int, n_minor: int, R: float = 1.0, r: float = 0.35) -> dict:
+    """Torus with seam-duplicated vertices, analytic normals, tangents and signs.
+
+    Returns a dict of numpy arrays: ``positions`` (V, 3), ``uvs`` (V, 2) (u = phi / 2pi,
+    v = theta / 2pi), ``faces`` (F, 3), ``normals`` (V, 3) and per vertex ``tangent`` (V, 3)
+    = normalize(dp/du), ``w`` (V,) = sign(dot(cross(n, dp/du), dp/dv)), ``seam`` (V,) bool,
+    ``pole`` (V,) bool (all False).
+    """
+    phi = 2 * np.pi * np.arange(n_major + 1) / n_major
+    theta = 2 * np.pi * np.arange(n_minor + 1) / n_minor
+    th, ph = np.meshgrid(theta, phi, indexing="ij")                     # (n_minor+1, n_major+1)
+    ring = R + r * np.cos(th)
+    pos = _rows(ring * np.cos(ph), ring * np.sin(ph), r * np.sin(th))
+    nrm = _rows(np.cos(th) * np.cos(ph), np.cos(th) * np.sin(ph), np.sin(th))
+    dpdu = _rows(-np.sin(ph), np.cos(ph), np.zeros_like(ph))
+    dpdv = _rows(-np.sin(th) * np.cos(ph), -np.sin(th) * np.sin(ph), np.cos(th))
+    uvs = np.stack([ph / (2 * np.pi), th / (2 * np.pi)], -1).reshape(-1, 2)
+    idx = np.arange(pos.shape[0]).reshape(n_minor + 1, n_major + 1)
+    faces = _outward(_quads(idx), pos, nrm)
+    seam = np.zeros(idx.shape, bool)
+    seam[:, [0, -1]] = True
+    seam[[0, -1], :] = True
+    w = np.sign(np.einsum("ij,ij->i", np.cross(nrm, dpdu), dpdv))
+    return dict(positions=pos, uvs=uvs, faces=faces, normals=nrm, tangent=dpdu, w=w,
+                seam=seam.reshape(-1), pole=np.zeros(pos.shape[0], bool))
+
+
+def uv_sphere(n: int) -> dict:
+    """Unit UV sphere: ``n`` segments around, ``n // 2`` rings, Mitsuba's ``sphere`` UVs.
+
+    u = phi / 2pi, v = theta / pi (theta from +z, so v = 0 is the north pole and the top row of
+    an image); pole vertices are one per segment at u = (i + 1/2) / n. Same keys as
+    :func:`torus`; ``tangent`` at a pole vertex is the limit of normalize(dp/du) along its
+    meridian.
+    """
+    m = max(n // 2, 2)
+    theta = np.pi * np.arange(m + 1) / m
+    phi_grid = 2 * np.pi * np.arange(n + 1) / n
+    th, ph = np.meshgrid(theta, phi_grid, indexing="ij")                # (m+1, n+1)
+    ph = ph.copy()
+    ph[[0, -1], :-1] += np.pi / n                                       # pole: mid-segment
+    pos = _rows(np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th))
+    pos[np.abs(pos) < 1e-15] = 0.0
+    nrm = pos.copy()
+    nrm[:n + 1] = [0, 0, 1]
+    nrm[-(n + 1):] = [0, 0, -1]
+    dpdu = _rows(-np.sin(ph), np.cos(ph), np.zeros_like(ph))
+    dpdv = _rows(np.cos(th) * np.cos(ph), np.cos(th) * np.sin(ph), -np.sin(th))
+    uvs = np.stack([ph / (2 * np.pi), th / np.pi], -1).reshape(-1, 2)
+    idx = np.arange(pos.shape[0]).reshape(m + 1, n + 1)
+    quads = _quads(idx[1:-1])
+    i = np.arange(n)
+    top = np.stack([idx[0, i], idx[1, i], idx[1, i + 1]], 1)
+    bottom = np.stack([idx[-1, i], idx[-2, i + 1], idx[-2, i]], 1)
+    faces = _outward(np.concatenate([top, quads, bottom]), pos, nrm)
+    seam = np.zeros(idx.shape, bool)
+    seam[:, [0, -1]] = True
+    pole = np.zeros(idx.shape, bool)
+    pole[[0, -1], :] = True
+    # At the poles dp/dv = (+-cos phi, +-sin phi, 0), n = +-z: the sign is that of the rest.
+    w = np.sign(np.einsum("ij,ij->i", np.cross(nrm, dpdu), dpdv))
+    used = np.zeros(pos.shape[0], bool)
+    used[faces.reshape(-1)] = True
+    keep = np.flatnonzero(used)                     # drops the unused u = 1 pole copies
+    remap = np.full(pos.shape[0], -1)
+    remap[keep] = np.arange(keep.size)
+    return dict(positions=pos[keep], uvs=uvs[keep], faces=remap[faces], normals=nrm[keep],
+                tangent=dpdu[keep], w=w[keep], seam=(seam.reshape(-1) & ~pole.reshape(-1))[keep],
+                pole=pole.reshape(-1)[keep])
+
+
+def as_inputs(mesh: dict) -> tuple:
+    """(positions, uvs, faces, normals) as the float32 / uint32 arrays a file would hold."""
+    return (mesh["positions"].astype(np.float32), mesh["uvs"].astype(np.float32),
+            mesh["faces"].astype(np.uint32), mesh["normals"].astype(np.float32))
+
+
+# ---------------------------------------------------------------------------------------
+# Measurements
+# ---------------------------------------------------------------------------------------
+def _time(fn, repeats: int) -> tuple[float, object]:
+    """Median wall time (s) of ``repeats`` calls of ``fn`` and the last result."""
+    times, out = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle in degrees between rows of ``a`` and ``b`` (stable for tiny angles)."""
+    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    return np.degrees(2 * np.arcsin(np.clip(np.linalg.norm(a - b, axis=-1) / 2, 0, 1)))
+
+
+def accuracy(mesh: dict, corner: np.ndarray) -> dict:
+    """Error statistics of (F, 3, 4) corner frames against the analytic ones of ``mesh``."""
+    v = mesh["faces"].reshape(-1)
+    err = angle_deg(corner[..., :3].reshape(-1, 3).astype(np.float64), mesh["tangent"][v])
+    w_wrong = corner[..., 3].reshape(-1) != mesh["w"][v]
+    groups = {"interior": ~(mesh["seam"][v] | mesh["pole"][v]), "seam": mesh["seam"][v],
+              "pole": mesh["pole"][v]}
+    out = {"err_mean_deg": float(err.mean()), "err_max_deg": float(err.max()),
+           "w_wrong_frac": float(w_wrong.mean())}
+    for name, mask in groups.items():
+        out[f"{name}_mean_deg"] = float(err[mask].mean()) if mask.any() else float("nan")
+        out[f"{name}_max_deg"] = float(err[mask].max()) if mask.any() else float("nan")
+    return out
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident set size of this process in MB.
+
+    ``VmHWM`` of ``/proc/self/status`` where it exists (Linux): it belongs to the process's
+    own address space. ``getrusage(RUSAGE_SELF).ru_maxrss`` is the fallback, but on Linux it
+    survives ``fork`` + ``exec``, so a child of a big parent would report the parent's peak.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _child_rss(inputs_path: Path, method: str) -> float:
+    """Peak-RSS increase (MB) of a fresh process over two end-to-end calls of ``method``.
+
+    The child loads the torus from ``inputs_path``, reads its peak RSS (:func:`_peak_rss_mb`),
+    calls ``corner_tangents`` twice (``method == "numpy"``: the numpy baseline of
+    ``mikktspace``; topology built inside the call) and reports how much the peak grew.
+    """
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--_memory-child", method,
+           "--_inputs", str(inputs_path)]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT)
+    return json.loads(res.stdout.strip().splitlines()[-1])["delta_mb"]
+
+
+def _memory_child(method: str, inputs_path: str) -> None:
+    import mi_normalmap
+    from mi_normalmap import tangents
+
+    mi_normalmap.set_variant("llvm_ad_rgb")
+    with np.load(inputs_path) as z:
+        inputs = tuple(z[k] for k in ("positions", "uvs", "faces", "normals"))
+    kwargs = (dict(method="mikktspace", backend="numpy") if method == "numpy"
+              else dict(method=method))
+    before = _peak_rss_mb()
+    for _ in range(2):
+        tangents.corner_tangents(*inputs, **kwargs)
+    print(json.dumps({"delta_mb": _peak_rss_mb() - before}))
+
+
+def _device_inputs(inputs) -> tuple:
+    """The torus as Dr.Jit LLVM arrays (Array3f positions / normals, Array2f uvs, UInt32)."""
+    import drjit as dr
+    from drjit.llvm.ad import Array2f, Array3f, UInt32
+
+    positions, uvs, faces, normals = inputs
+    out = (Array3f(positions.T), Array2f(uvs.T), UInt32(faces.reshape(-1)), Array3f(normals.T))
+    dr.eval(out)
+    return out
+
+
+def _device_time(tangents, dev_inputs, kwargs: dict, repeats: int) -> float:
+    """Median time (s) of ``corner_tangents_dr`` on inputs already in Dr.Jit arrays, with
+    ``validate=False`` (an optimisation loop's call), evaluated and synchronised."""
+    import drjit as dr
+
+    def call():
+        out = tangents.corner_tangents_dr(*dev_inputs, validate=False, **kwargs)
+        dr.eval(out)
+        dr.sync_thread()
+        return out
+
+    for _ in range(WARMUP):
+        call()
+    return _time(call, repeats)[0]
+
+
+def speed(args: argparse.Namespace) -> list[dict]:
+    """Section 1: the big torus (see the module docstring)."""
+    import drjit as dr  # noqa: F401  (imported after DRJIT_CACHE_DIR is set)
+
+    from mi_normalmap import meshes, tangents
+
+    nu, nv = args.torus
+    mesh = torus(nu, nv)
+    inputs = as_inputs(mesh)
+    tris = inputs[2].shape[0]
+    prep, topo = _time(lambda: tangents.TangentTopology.build(*inputs), max(1, args.repeats // 3))
+    inputs_path = Path(tempfile.mkdtemp(prefix="tangents_bench_")) / "torus.npz"
+    np.savez(inputs_path, **dict(zip(("positions", "uvs", "faces", "normals"), inputs)))
+    dev_inputs = _device_inputs(inputs)
+    rows, results = [], {}
+    for method in tangents.METHODS:
+        kwargs = dict(method=method, topology=topo if method == "mikktspace" else None)
+        call = lambda: tangents.corner_tangents(*inputs, **kwargs)  # noqa: E731
+        first, _ = _time(call, 1)
+        for _ in range(WARMUP - 1):
+            call()
+        warm, results[method] = _time(call, args.repeats)
+        device = _device_time(tangents, dev_inputs, kwargs, args.repeats)
+        rows.append(dict(section="speed", mesh="torus", segments=nu, triangles=tris,
+                         method=method, time_ms=1e3 * warm, device_ms=1e3 * device,
+                         first_call_ms=1e3 * first,
+                         prep_ms=1e3 * prep if method == "mikktspace" else 0.0,
+                         triangles_per_s=tris / warm, peak_mem_mb=_child_rss(inputs_path, method),
+                         mem_kind="peak RSS (VmHWM)", **accuracy(mesh, results[method])))
+    numpy_call = lambda: tangents.corner_tangents(*inputs, method="mikktspace",  # noqa: E731
+                                                  topology=topo, backend="numpy")
+    np_time, np_out = _time(numpy_call, max(3, args.repeats // 3))
+    tracemalloc.start()
+    tangents.corner_tangents(*inputs, method="mikktspace", backend="numpy")
+    np_peak = tracemalloc.get_traced_memory()[1] / 2**20
+    tracemalloc.stop()
+    np_rss = _child_rss(inputs_path, "numpy")
+    rows.append(dict(section="speed", mesh="torus", segments=nu, triangles=tris, method="numpy",
+                     time_ms=1e3 * np_time, first_call_ms=float("nan"), prep_ms=1e3 * prep,
+                     triangles_per_s=tris / np_time, peak_mem_mb=np_rss,
+                     mem_kind=f"peak RSS (VmHWM); tracemalloc {np_peak:.0f} MB",
+                     **accuracy(mesh, np_out)))
+    for row in rows:
+        row["speedup_vs_numpy"] = np_time / (row["time_ms"] / 1e3)
+    mk = results["mikktspace"]
+    agree_deg = float(angle_deg(mk[..., :3].reshape(-1, 3).astype(np.float64),
+                                np_out[..., :3].reshape(-1, 3).astype(np.float64)).max())
+    same_w = bool(np.array_equal(mk[..., 3], np_out[..., 3]))
+    positions, uvs, faces, normals = inputs
+    tri_mesh = meshes.TriMesh(positions, faces, uvs, normals)
+    split_time, split = _time(lambda: meshes.split_vertices(tri_mesh, mk),
+                              max(1, args.repeats // 3))
+    _print_speed(rows, prep, agree_deg, same_w, split_time, split[0].vertex_count, inputs)
+    return rows
+
+
+def _print_speed(rows, prep, agree_deg, same_w, split_time, split_vertices, inputs):
+    tris = inputs[2].shape[0]
+    print(f"\n== Speed: torus, {tris:,} triangles, {inputs[0].shape[0]:,} vertices, llvm_ad_rgb ==")
+    print(f"topology (TangentTopology.build, numpy, cached per mesh): {1e3 * prep:.0f} ms")
+    head = (f"{'method':<11} {'warm ms':>9} {'device ms':>10} {'first ms':>9} {'Mtri/s':>8} "
+            f"{'vs numpy':>9}  peak memory")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        first = "" if r["method"] == "numpy" else f"{r['first_call_ms']:.0f}"
+        device = "" if r["method"] == "numpy" else f"{r['device_ms']:.1f}"
+        print(f"{r['method']:<11} {r['time_ms']:>9.1f} {device:>10} {first:>9} "
+              f"{r['triangles_per_s'] / 1e6:>8.1f} {r['speedup_vs_numpy']:>8.1f}x  "
+              f"{r['peak_mem_mb']:.0f} MB ({r['mem_kind']})")
+    print("warm: corner_tangents, numpy in/out; device: corner_tangents_dr on Dr.Jit arrays "
+          "(validate=False); first: first call, cold kernel cache")
+    mk = next(r for r in rows if r["method"] == "mikktspace")
+    print(f"mikktspace vs numpy baseline: max angle {agree_deg:.2e} deg, identical w: {same_w}")
+    print(f"targets: mikktspace <= 60 ms: {'PASS' if mk['time_ms'] <= 60 else 'FAIL'} "
+          f"({mk['time_ms']:.1f} ms); >= 20x numpy: "
+          f"{'PASS' if mk['speedup_vs_numpy'] >= 20 else 'FAIL'} ({mk['speedup_vs_numpy']:.0f}x)")
+    print(f"split_vertices on the mikktspace result: {split_time:.2f} s "
+          f"({inputs[0].shape[0]:,} -> {split_vertices:,} vertices)")
+
+
+def accuracy_sweep(args: argparse.Namespace) -> list[dict]:
+    """Section 2: UV sphere and torus against their analytic tangents."""
+    from mi_normalmap import tangents
+
+    rows = []
+    for name, build in (("sphere", uv_sphere), ("torus", lambda n: torus(n, max(n // 2, 2)))):
+        for n in args.segments:
+            mesh = build(n)
+            inputs = as_inputs(mesh)
+            for method in tangents.METHODS:
+                call = lambda: tangents.corner_tangents(*inputs, method=method)  # noqa: E731
+                for _ in range(WARMUP):
+                    call()
+                t, corner = _time(call, 3 if args.quick else 5)
+                rows.append(dict(section="accuracy", mesh=name, segments=n,
+                                 triangles=inputs[2].shape[0], method=method, time_ms=1e3 * t,
+                                 **accuracy(mesh, corner)))
+    _print_accuracy(rows)
+    return rows
+
+
+def _print_accuracy(rows):
+    print("\n== Accuracy vs analytic normalize(dp/du): angular error in degrees "
+          "(all / interior / seam / pole corners); w: fraction of wrong signs ==")
+    head = (f"{'mesh':<7}{'n':>5} {'tris':>8} {'method':<11}{'ms':>8} {'mean':>8} {'max':>8} "
+            f"{'int max':>8} {'seam mean':>10} {'seam max':>9} {'pole mean':>10} {'pole max':>9} "
+            f"{'w wrong':>8}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        print(f"{r['mesh']:<7}{r['segments']:>5} {r['triangles']:>8} {r['method']:<11}"
+              f"{r['time_ms']:>8.1f} {r['err_mean_deg']:>8.3f} {r['err_max_deg']:>8.3f} "
+              f"{r['interior_max_deg']:>8.3f} {r['seam_mean_deg']:>10.3f} "
+              f"{r['seam_max_deg']:>9.3f} {r['pole_mean_deg']:>10.3f} {r['pole_max_deg']:>9.3f} "
+              f"{r['w_wrong_frac']:>8.3f}")
+
+
+# ---------------------------------------------------------------------------------------
+# Output
+# ---------------------------------------------------------------------------------------
+def write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS, restval="")
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def read_csv(path: Path) -> list[dict]:
+    def parse(v):
+        try:
+            return float(v)
+        except ValueError:
+            return v
+    with open(path, newline="") as f:
+        return [{k: parse(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    """The chart, drawn from ``rows`` as read back from the CSV (so it is reproducible)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    speed_rows = [r for r in rows if r["section"] == "speed"]
+    acc = [r for r in rows if r["section"] == "accuracy"]
+    methods = list(dict.fromkeys(r["method"] for r in acc))
+    colors = dict(zip(methods + ["numpy"], plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    fig, axes = plt.subplots(2, 2, figsize=(12, 9))
+
+    ax = axes[0, 0]
+    names = [r["method"] for r in speed_rows]
+    x = np.arange(len(names))
+    warm = ax.bar(x - 0.2, [r["time_ms"] for r in speed_rows], 0.4,
+                  color=[colors.get(n, "gray") for n in names], label="numpy in/out")
+    device = [r["device_ms"] if isinstance(r["device_ms"], float) else np.nan for r in speed_rows]
+    ax.bar(x + 0.2, device, 0.4, color=[colors.get(n, "gray") for n in names], alpha=0.45,
+           hatch="//", label="Dr.Jit in/out (corner_tangents_dr)")
+    for b, r in zip(warm, speed_rows):
+        ax.annotate(f"{r['time_ms']:.0f} ms\n{r['speedup_vs_numpy']:.0f}x",
+                    (b.get_x() + b.get_width() / 2, b.get_height()), ha="center", va="bottom",
+                    fontsize=8)
+    ax.axhline(60, color="k", ls=":", lw=1, label="target 60 ms")
+    ax.set_xticks(x, names)
+    ax.set_yscale("log")
+    ax.set_ylim(top=4 * max(r["time_ms"] for r in speed_rows))     # room for the labels
+    ax.set_ylabel("time per call (ms, warm median, log)")
+    tris = int(speed_rows[0]["triangles"]) if speed_rows else 0
+    ax.set_title(f"Speed: torus, {tris:,} triangles, llvm_ad_rgb (labels: x faster than numpy)",
+                 fontsize=10)
+    ax.legend(loc="upper left", fontsize=8)
+
+    for ax, mesh in ((axes[0, 1], "sphere"), (axes[1, 0], "torus")):
+        for m in methods:
+            rs = sorted((r for r in acc if r["mesh"] == mesh and r["method"] == m),
+                        key=lambda r: r["segments"])
+            t = [r["time_ms"] for r in rs]
+            mean = [max(r["interior_mean_deg"], 1e-6) for r in rs]
+            ax.plot(t, mean, "o-", color=colors[m], label=f"{m} mean")
+            ax.plot(t, [max(r["interior_max_deg"], 1e-6) for r in rs], "s--", color=colors[m],
+                    alpha=0.6, label=f"{m} max")
+            for r, y in list(zip(rs, mean))[:: max(1, len(rs) // 4)]:
+                ax.annotate(str(int(r["segments"])), (r["time_ms"], y), fontsize=7,
+                            xytext=(2, 2), textcoords="offset points")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("time per corner_tangents call (ms, end to end, log)")
+        ax.set_ylabel("interior-corner error vs analytic dp/du (deg, log)")
+        ax.set_title(f"Accuracy: UV {mesh}, interior corners (labels: segments)")
+        ax.legend(fontsize=7, ncol=2)
+
+    ax = axes[1, 1]
+    for mesh, marker in (("sphere", "o"), ("torus", "^")):
+        for m in methods:
+            rs = sorted((r for r in acc if r["mesh"] == mesh and r["method"] == m),
+                        key=lambda r: r["segments"])
+            n = [r["segments"] for r in rs]
+            ax.plot(n, [max(r["seam_max_deg"], 1e-6) for r in rs], marker + "-",
+                    color=colors[m], label=f"{mesh} seam, {m}")
+            if mesh == "sphere":
+                ax.plot(n, [max(r["pole_max_deg"], 1e-6) for r in rs], marker + ":",
+                        color=colors[m], alpha=0.6, label=f"sphere pole, {m}")
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ax.set_xlabel("segments")
+    ax.set_ylabel("max angular error (deg, log)")
+    ax.set_title("Seam and pole corners (max error)")
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="small meshes, few repeats")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="output directory (default docs/img; --quick: a temporary directory)")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="timed calls per method after warm-up (default 15; --quick 5)")
+    ap.add_argument("--replot", action="store_true",
+                    help="only redraw the PNG from the CSV already in --out (no measurements)")
+    ap.add_argument("--_memory-child", dest="memory_child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--_inputs", dest="inputs", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    args.repeats = args.repeats or (5 if args.quick else 15)
+    if args.repeats < 3:
+        ap.error(f"--repeats={args.repeats}: need at least 3 for a median")
+    args.torus = QUICK_TORUS if args.quick else FULL_TORUS
+    args.segments = QUICK_SEGMENTS if args.quick else FULL_SEGMENTS
+    return args
+
+
+def main(argv=None) -> int:
+    args = _parse(argv)
+    if args.memory_child is not None:
+        _memory_child(args.memory_child, args.inputs)
+        return 0
+    out = args.out or (Path(tempfile.mkdtemp(prefix="tangents_bench_")) if args.quick
+                       else ROOT / "docs" / "img")
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path, png_path = out / "tangents_speed_accuracy.csv", out / "tangents_speed_accuracy.png"
+    if args.replot:
+        plot(read_csv(csv_path), png_path)
+        print(f"wrote {png_path}")
+        return 0
+    # A cold kernel cache, so that "first call" is tracing + compilation (before drjit loads).
+    os.environ["DRJIT_CACHE_DIR"] = tempfile.mkdtemp(prefix="drjit_cache_")
+    import mi_normalmap
+
+    mi_normalmap.set_variant("llvm_ad_rgb")
+    rows = speed(args) + accuracy_sweep(args)
+    write_csv(csv_path, rows)
+    plot(read_csv(csv_path), png_path)
+    print(f"\nwrote {csv_path}\nwrote {png_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
