@@ -252,19 +252,21 @@ def main(argv=None) -> int:
               f"{first[name]['seconds']:>18.2f}{first[name]['compiled']:>18d}")
     print()
     def ratio(a, b):
-        """(ratio of the medians, median of the per-round ratios) of configurations a, b."""
+        """(ratio of the medians, median of the per-round ratios, ratio of the minima)."""
         paired = statistics.median(x / y for x, y in zip(times[a], times[b]))
-        return med[a] / med[b], paired
+        return med[a] / med[b], paired, min(times[a]) / min(times[b])
 
-    print(f"{'ratio':<46}{'of medians':>11}{'per-round median':>18}")
+    # The minimum is the least disturbed render of each configuration: on a shared machine
+    # its ratio is the most repeatable estimate of the intrinsic cost ratio.
+    print(f"{'ratio':<46}{'of medians':>11}{'per-round median':>18}{'of minima':>11}")
     for label, a, b, note in [
         ("normalmap(blinnphong) / normalmap(diffuse)", "normalmap(blinnphong)",
          "normalmap(diffuse)", "  (target <= 1.10x)"),
         ("normal-map overhead: normalmap(bp) / bp", "normalmap(blinnphong)", "blinnphong", ""),
         ("  for comparison: normalmap(diffuse) / diffuse", "normalmap(diffuse)", "diffuse", ""),
     ]:
-        of_medians, paired = ratio(a, b)
-        print(f"{label:<46}{of_medians:>10.3f}x{paired:>17.3f}x{note}")
+        of_medians, paired, of_minima = ratio(a, b)
+        print(f"{label:<46}{of_medians:>10.3f}x{paired:>17.3f}x{of_minima:>10.3f}x{note}")
     print()
     print("re-render after scaling one parameter by 0.9 via mi.traverse "
           "(JIT kernels compiled / from disk cache / in-memory hits; expected 0 compiled):")
