@@ -188,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         message = _one_line(exc)
     except FileNotFoundError as exc:
         if exc.filename and exc.strerror:  # e.g. "No such file or directory: x.obj"
-            message = f"{exc.strerror}: {exc.filename}"
+            name = str(exc.filename)
+            message = exc.strerror if name in exc.strerror else f"{exc.strerror}: {name}"
         else:
             message = _one_line(exc)
     except (ValueError, OSError) as exc:
