@@ -139,3 +139,33 @@ def test_console_script_exit_status(tmp_path):
                            str(tmp_path / "missing.xml"), "-o", str(tmp_path / "o.exr")],
                           capture_output=True, text=True, timeout=120)
     _assert_user_error(proc.returncode, proc.stderr, "missing.xml")
+
+
+QUAD_OBJ = """v 0 0 0
+v 1 0 0
+v 1 1 0
+v 0 1 0
+vt 0 0
+vt 1 0
+vt 1 1
+vt 0 1
+f 1/1 2/2 3/3 4/4
+"""
+
+
+def test_tangents_verb_writes_npz_and_rejects_obj_output(tmp_path, capsys):
+    """tangents: an OBJ quad gets unit tangents along +u; OBJ output (no place for tangents)
+    and a missing input are one-line errors naming the path."""
+    src = tmp_path / "quad.obj"
+    src.write_text(QUAD_OBJ)
+    code, _, err = _run(["tangents", src, "-o", tmp_path / "quad.npz"], capsys)
+    assert code == 0, err
+    tangents = np.load(tmp_path / "quad.npz")["tangents"]
+    assert tangents.shape == (2, 3, 4)
+    np.testing.assert_allclose(tangents[..., :3], np.broadcast_to([1, 0, 0], (2, 3, 3)), atol=1e-6)
+    # Mitsuba flips an OBJ's v on load (so do we, by default): the bitangent runs along -y.
+    assert (tangents[..., 3] == -1).all()
+    code, _, err = _run(["tangents", src, "-o", tmp_path / "out.obj"], capsys)
+    _assert_user_error(code, err, "out.obj")
+    code, _, err = _run(["tangents", tmp_path / "none.obj", "-o", tmp_path / "o.npz"], capsys)
+    _assert_user_error(code, err, "none.obj")
