@@ -98,6 +98,91 @@ TOL = SimpleNamespace(
     # AD vs central differences of float32 tangents (step ~1e-4 per coordinate): measured
     # <= 4e-4 relative on the bumpy mesh (truncation from near-folded UV triangles).
     tangent_grad_rel=2e-2,
+    # --- tangentnormalmap (issue 4) ---------------------------------------------------
+    # perturb's float32 frame/decode math vs float64 numpy on unit vectors: a handful of
+    # float32 operations (normalise, one Gram-Schmidt), a few ulps of 1 (measured <= 5e-7).
+    perturb_f32=2e-6,
+    # tangentnormalmap vs the built-in normalmap (and vs itself with another convention or an
+    # equivalent texture), same seed: issue-specified max abs pixel difference.
+    tnm_identity=1e-4,
+    # "renders differently" (the check that an identity test could fail): a max abs pixel
+    # difference 20x the identity tolerance, which float32 rounding cannot produce (the
+    # identities measure <= 1e-6); the smallest such difference measured here is 9e-3.
+    tnm_different=2e-3,
+    # central differences of a prb render (same samples via seed_grad, direct light from a
+    # point light only) w.r.t. strength (step 1e-2) and along a random direction of all
+    # texels (step 1e-3: at 1e-2 a flip_invalid_normals decision changes somewhere and the
+    # difference is off by 3x; from 3e-3 to 3e-4 it is stable). AD agrees to <= 2e-4
+    # relative (measured); the threshold, relative to the derivative, leaves 10x.
+    tnm_fd_step=1e-2,
+    tnm_fd_step_texel=1e-3,
+    tnm_fd_gradient=2e-3,
+    # sample weight * pdf vs eval and bs.pdf vs pdf: the same float32 quantities computed
+    # along two code paths (sample vs eval of the nested roughplastic), a few ulps.
+    tnm_sample_consistency=1e-5,
+    # --- chapter scenes (issue 4) -----------------------------------------------------
+    # brickwall_tangent.xml vs brickwall.xml, same seed, max abs pixel difference:
+    # issue-specified identity bound. Measured 6.3e-5 (64 px, 16 spp): float32 rounding gives
+    # <= 1e-5; the rest is the one texel where the shipped DirectX map's green code is not
+    # 255 minus the OpenGL one (a rounding tie at g = 0.5).
+    chapter_identity=1e-4,
+    # a wrong scene judged against the right one's reference: measured / predicted noise
+    # must be far outside demo.NOISE_RATIO (the world-space ground measures 7.9 at 16 spp).
+    chapter_wrong_ratio=4.0,
+    # mean shading normal of the ground (BSDF probe at every 4th texel centre), degrees from
+    # the expected axis: +y for tangent space, +z for the world-space mistake. The map's own
+    # mean normal is within 0.003 degrees of +z; the probe measures 0.015 for both.
+    ground_mean_normal_deg=0.5,
+    # mirrored.xml seen by a camera mirrored about x = 0 (same seed: the mirror-image rays):
+    # relative RMSE to the unmirrored view. A symmetric shading: float32 rounding of the
+    # mirrored rays (measured 2.3e-6); the built-in's inverted half: measured 0.12.
+    mirror_symmetric=1e-4,
+    mirror_broken=0.05,
+    # shading-normal jump across mesh edges (probe on both sides at a relative distance eps
+    # from the edge): per-face p95 / MikkTSpace p95 at eps = 1e-5 (measured 62 torus, 141
+    # sphere); MikkTSpace's jump shrinks like eps (p95 ratio between eps and 10 eps measured
+    # 0.099 and 0.102), the per-face jump does not (measured 0.94-1.0).
+    seam_eps=1e-5,
+    seam_ratio=20.0,
+    seam_continuous=(0.05, 0.2),
+    seam_discontinuous=0.5,
+    # --- models (issue 4) -------------------------------------------------------------
+    # load_obj vs Mitsuba's obj plugin + built-in normalmap on a flat quad: the plugin's
+    # identity (a), issue-specified max abs pixel difference (measured 6e-8).
+    models_vs_builtin=1e-4,
+    # XML (PLY meshes) vs load_obj's in-memory meshes at equal seed, max abs pixel
+    # difference: the issue's identity threshold. Only the normals differ: Mitsuba's ply
+    # loader renormalises them (1 ulp; measured 2.0e-5 on the barrel, peak 1.3).
+    models_round_trip=1e-4,
+    # noise-free render of the mirror-symmetric barrel vs its mirror image, max abs relative
+    # to the peak: mirrored triangles round differently in float32 (measured 1.9e-6).
+    mirror_symmetry=1e-5,
+    # ... the same with the built-in normalmap, RMS asymmetry / RMS image: "visibly wrong"
+    # (measured 0.53; a 5% change is plain to see).
+    mirror_builtin_visible=0.05,
+    # RMS change of the noise-free barrel when its tangents turn 90 degrees about the
+    # normals / RMS image (measured 0.27): the plugin reads the attributes.
+    attribute_effect=0.05,
+    # bake: central-difference step (float64) for the height field's gradient, and the
+    # agreement, relative to the largest gradient: truncation (step^2 / 6) |d3h| ~ 1e-7.
+    bake_fd_step=1e-5,
+    bake_fd_gradient=1e-6,
+    # error ratio when the grid or texel spacing halves: 4 for second order (measured 3.94
+    # for height_to_normal, 4.02 / 4.00 for the ray-cast normals / heights); first order is 2.
+    second_order=(3.5, 4.5),
+    # height_to_normal (R = 256) vs the analytic map, interior texels (measured 0.285 deg).
+    bake_max_deg_h2n=0.35,
+    # ray-cast bake on 320 cells vs the analytic map, R = 48 (measured 0.179 deg).
+    bake_max_deg_320=0.25,
+    # Mitsuba's interpolated shading normal (float32) vs numpy's (float64): float32
+    # normalisation, ~1e-7 rad (measured 6.1e-6 deg in scalar_rgb and llvm_ad_rgb), x15.
+    bake_interp_deg=1e-4,
+    # comparison renders (noise-free, 48 px, reference 256 cells, map 128^2): fair view, map
+    # error / reference normals on flat geometry (measured 1.06: 8-bit map, bilinear texels),
+    bake_floor_ratio=1.15,
+    # ... map error / bare quad error (measured 0.082), grazing view the same (measured 0.80).
+    bake_fair_gain=0.15,
+    bake_grazing_loss=0.5,
     # --- exr/render (issue 2) ---------------------------------------------------------
     # compare()'s metrics are float64 means over <= 1e4 O(1) values: ~1e-14 relative error.
     f64_metric=1e-12,

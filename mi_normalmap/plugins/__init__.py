@@ -4,11 +4,13 @@ Nothing is registered on import. Call :func:`register` (re-exported as
 ``mi_normalmap.register``) after choosing a variant; it registers every plugin below for the
 *active* variant and is idempotent (a second call for the same variant does nothing).
 
-===================  ==========================================  ===================
-XML type             module                                      kind
-===================  ==========================================  ===================
-``blinnphong``       :mod:`mi_normalmap.plugins.blinnphong`      BSDF
-===================  ==========================================  ===================
+========================  ================================================  ====================
+XML type                  module                                            kind
+========================  ================================================  ====================
+``blinnphong``            :mod:`mi_normalmap.plugins.blinnphong`            BSDF
+``tangentnormalmap``      :mod:`mi_normalmap.plugins.tangentnormalmap`      BSDF (wraps a BSDF)
+``worldspacenormalmap``   :mod:`mi_normalmap.plugins.worldspacenormalmap`   BSDF (teaching aid)
+========================  ================================================  ====================
 """
 from __future__ import annotations
 
@@ -19,6 +21,8 @@ __all__ = ["PLUGINS", "register", "registered_variants"]
 #: XML type -> module name (inside this package). Each module provides ``plugin_class()``.
 PLUGINS: dict[str, str] = {
     "blinnphong": "blinnphong",
+    "tangentnormalmap": "tangentnormalmap",
+    "worldspacenormalmap": "worldspacenormalmap",  # the chapter's mistake (teaching aid)
 }
 
 _done: set[str] = set()

@@ -1,0 +1,230 @@
+"""Render speed of the Python ``tangentnormalmap`` against Mitsuba's C++ ``normalmap``.
+
+Usage::
+
+    .venv/bin/python benchmarks/normalmap_speed.py [--rounds 9] [--spp 32] [--res 256]
+                                                   [--grid 64]
+
+Two surfaces, each filling most of a perspective view, lit by a point light and a constant
+environment (so that both light sampling, ``eval_pdf``, and BSDF sampling, ``sample``, run),
+rendered by the ``direct`` integrator in ``llvm_ad_rgb``; the nested BSDF is ``roughplastic``
+in every configuration and the normal map a 256 x 256 bump field made here (raw):
+
+* ``rectangle``: Mitsuba's analytic rectangle;
+* ``mesh``: a curved ``--grid`` x ``--grid`` quad mesh (2 grid^2 triangles) with non-affine UVs
+  and MikkTSpace ``vertex_tangent`` / ``vertex_tsign`` (``mi_normalmap.meshes.to_mitsuba``).
+
+Configurations: the built-in ``normalmap`` on both; ``tangentnormalmap(tangents="face")`` on
+both (per-face frames, the built-in's work plus the handedness); ``tangentnormalmap`` with
+``tangents="auto"`` on the mesh (reads and orthogonalises the tangent attributes).
+
+The printed table has each configuration's median render time and the ratios to the built-in
+on the same surface, as the ratio of medians, the median of per-round ratios and the ratio of
+minima, with the targets: per-face frames within 1.2x, tangent attributes within 1.4x.
+
+Method (as ``benchmarks/render_speed.py``): each configuration runs in its own worker process
+(Mitsuba dispatches BSDF calls over every BSDF instance alive in a process, so scenes loaded
+side by side would share one kernel); the first render of each (tracing and compiling) is not
+timed; the parent then interleaves the timed renders, one configuration at a time, round after
+round, so that the drift of a shared machine affects all alike. A render is timed as
+``mi.render`` + ``dr.eval`` + ``dr.sync_thread()``. All configurations use the same seeds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+#: name -> (surface, BSDF kind, tangents option); table order.
+CONFIGURATIONS = {
+    "normalmap, rectangle": ("rectangle", "normalmap", None),
+    "tangentnormalmap face, rectangle": ("rectangle", "tangentnormalmap", "face"),
+    "normalmap, mesh": ("mesh", "normalmap", None),
+    "tangentnormalmap face, mesh": ("mesh", "tangentnormalmap", "face"),
+    "tangentnormalmap auto, mesh": ("mesh", "tangentnormalmap", "auto"),
+}
+
+#: (configuration, baseline, target ratio)
+RATIOS = [
+    ("tangentnormalmap face, rectangle", "normalmap, rectangle", 1.2),
+    ("tangentnormalmap face, mesh", "normalmap, mesh", 1.2),
+    ("tangentnormalmap auto, mesh", "normalmap, mesh", 1.4),
+]
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rounds", type=int, default=9,
+                    help="timed renders per configuration (default 9, at least 5)")
+    ap.add_argument("--spp", type=int, default=32, help="samples per pixel (default 32)")
+    ap.add_argument("--res", type=int, default=256, help="film width = height (default 256)")
+    ap.add_argument("--grid", type=int, default=64,
+                    help="quads per side of the mesh (default 64)")
+    ap.add_argument("--worker", choices=list(CONFIGURATIONS), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.rounds < 5:
+        ap.error(f"--rounds={args.rounds}: need at least 5 for a median")
+    if args.grid < 1:
+        ap.error(f"--grid={args.grid}: need at least 1")
+    return args
+
+
+def bump_map(np, size: int = 256, bumps: int = 6):
+    """(size, size, 3) float32 raw OpenGL normal map of a sine bump field (encoding module)."""
+    from mi_normalmap import encoding, maps
+
+    t = np.arange(size) / size * 2 * np.pi * bumps
+    v, u = np.meshgrid(t, t, indexing="ij")
+    height = np.sin(u) * np.sin(v)
+    return encoding.encode_normals(maps.height_to_normal(height, strength=size / 40.0))
+
+
+def bent_mesh(mi, np, grid: int):
+    """A curved grid mesh over [-1.6, 1.6]^2 with non-affine UVs and MikkTSpace tangents."""
+    from mi_normalmap import meshes, tangents
+
+    xs, ys = np.meshgrid(np.linspace(-1.6, 1.6, grid + 1), np.linspace(-1.6, 1.6, grid + 1))
+    x, y = xs.ravel(), ys.ravel()
+    a, b = (x + 1.6) / 3.2, (1.6 - y) / 3.2
+    uv = np.stack([a + 0.1 * np.sin(np.pi * b), b + 0.1 * np.sin(np.pi * a)], 1)
+    positions = np.stack([x, y, 0.15 * (x * x + y * y)], 1)
+    i, j = np.meshgrid(np.arange(grid), np.arange(grid))
+    p = (j * (grid + 1) + i).ravel()
+    faces = np.concatenate([np.stack([p, p + 1, p + grid + 2], 1),
+                            np.stack([p, p + grid + 2, p + grid + 1], 1)])
+    mesh = meshes.TriMesh(positions, faces, uv)
+    corner = tangents.corner_tangents(mesh.positions, mesh.uvs, mesh.faces, method="mikktspace")
+    split, t, w = meshes.split_vertices(mesh, corner)
+    return meshes.to_mitsuba(split, t, w, name="bent")
+
+
+def scene_dict(mi, np, name: str, res: int, grid: int) -> dict:
+    """The scene of configuration ``name``."""
+    surface, kind, tangent_mode = CONFIGURATIONS[name]
+    T = mi.ScalarTransform4f
+    bsdf = {"type": kind,
+            "normalmap": {"type": "bitmap", "bitmap": mi.Bitmap(bump_map(np)), "raw": True},
+            "bsdf": {"type": "roughplastic", "alpha": 0.2,
+                     "diffuse_reflectance": {"type": "rgb", "value": [0.6, 0.35, 0.25]}}}
+    if tangent_mode is not None:
+        bsdf["tangents"] = tangent_mode
+    if surface == "rectangle":
+        shape = {"type": "rectangle", "to_world": T().scale([1.6, 1.6, 1.0]), "bsdf": bsdf}
+    else:
+        shape = bent_mesh(mi, np, grid)
+        shape.set_bsdf(mi.load_dict(bsdf))
+    return {
+        "type": "scene",
+        "integrator": {"type": "direct"},
+        "sensor": {"type": "perspective", "fov": 40.0,
+                   "to_world": T().look_at(origin=[0, -1.0, 3.0], target=[0, 0, 0],
+                                           up=[0, 1, 0]),
+                   "sampler": {"type": "independent"},
+                   "film": {"type": "hdrfilm", "width": res, "height": res,
+                            "pixel_format": "rgb", "rfilter": {"type": "box"}}},
+        "surface": shape,
+        "light": {"type": "point", "position": [0.8, 0.6, 1.5],
+                  "intensity": {"type": "uniform", "value": 6.0}},
+        "sky": {"type": "constant", "radiance": {"type": "uniform", "value": 0.3}},
+    }
+
+
+def render_once(mi, dr, scene, spp: int, seed: int) -> float:
+    """Seconds for one render, synchronised before and after."""
+    dr.sync_thread()
+    t0 = time.perf_counter()
+    img = mi.render(scene, spp=spp, seed=seed)
+    dr.eval(img)
+    dr.sync_thread()
+    return time.perf_counter() - t0
+
+
+def _worker(name: str, res: int, spp: int, grid: int) -> int:
+    """Serve one configuration over stdin/stdout: ``first``, ``render SEED``, ``quit``."""
+    import drjit as dr
+    import mitsuba as mi
+    import numpy as np
+
+    import mi_normalmap
+
+    mi_normalmap.set_variant("llvm_ad_rgb")
+    mi_normalmap.register()
+    scene = mi.load_dict(scene_dict(mi, np, name, res, grid))
+    for line in sys.stdin:
+        cmd, *rest = line.split()
+        if cmd == "quit":
+            return 0
+        seed = 0 if cmd == "first" else int(rest[0])
+        print(json.dumps({"seconds": render_once(mi, dr, scene, spp, seed)}), flush=True)
+    return 0
+
+
+class _Worker:
+    """A child process running :func:`_worker` for one configuration."""
+
+    def __init__(self, name: str, args):
+        cmd = [sys.executable, os.path.abspath(__file__), "--worker", name, "--res",
+               str(args.res), "--spp", str(args.spp), "--grid", str(args.grid)]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     text=True)
+
+    def ask(self, command: str) -> float:
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"benchmark worker died (exit code {self.proc.wait()})")
+        return json.loads(line)["seconds"]
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.stdin.write("quit\n")
+            self.proc.stdin.close()
+        self.proc.wait()
+
+
+def main(argv=None) -> int:
+    args = _parse(argv)
+    if args.worker:
+        return _worker(args.worker, args.res, args.spp, args.grid)
+    load_before = os.getloadavg()[0]
+    names = list(CONFIGURATIONS)
+    workers = {name: _Worker(name, args) for name in names}
+    try:
+        first = {name: workers[name].ask("first") for name in names}
+        times = {name: [] for name in names}
+        for r in range(args.rounds):
+            for name in names:
+                times[name].append(workers[name].ask(f"render {r + 1}"))
+    finally:
+        for w in workers.values():
+            w.close()
+    med = {name: statistics.median(ts) for name, ts in times.items()}
+
+    print(f"llvm_ad_rgb, {args.res}x{args.res}, {args.spp} spp, direct integrator, point light "
+          f"+ constant environment, nested roughplastic; mesh: {2 * args.grid ** 2} triangles; "
+          f"median of {args.rounds} interleaved renders, one process per configuration")
+    print(f"{os.cpu_count()} CPU threads; 1-minute load average {load_before:.1f} before the "
+          f"run, {os.getloadavg()[0]:.1f} after")
+    print(f"{'configuration':<36}{'median [s]':>11}{'min [s]':>9}{'max [s]':>9}"
+          f"{'first render [s]':>18}")
+    for name in names:
+        ts = times[name]
+        print(f"{name:<36}{med[name]:>11.3f}{min(ts):>9.3f}{max(ts):>9.3f}{first[name]:>18.2f}")
+    print()
+    print(f"{'ratio':<58}{'of medians':>11}{'per-round':>11}{'of minima':>11}{'target':>8}")
+    for a, b, target in RATIOS:
+        of_medians = med[a] / med[b]
+        paired = statistics.median(x / y for x, y in zip(times[a], times[b]))
+        of_minima = min(times[a]) / min(times[b])
+        print(f"{a + ' / ' + b:<58}{of_medians:>10.3f}x{paired:>10.3f}x{of_minima:>10.3f}x"
+              f"{'<= ' + format(target, '.1f'):>8}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
