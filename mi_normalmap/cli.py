@@ -3,6 +3,7 @@
 Verbs::
 
     mi-normalmap render SCENE.xml -o OUT.exr [--spp N] [--variant V] [-D name=value ...]
+    mi-normalmap sweep SCENE.xml -o OUT_DIR --param NAME --values 0:360:12 [--spp N]
     mi-normalmap compare A.exr B.exr [-o err.exr]
     mi-normalmap tangents MESH -o OUT [--method mikktspace|average|per_face|mitsuba]
     mi-normalmap textures OUTDIR [--size N] [--seed S]
@@ -78,6 +79,25 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    scene = Path(args.scene)
+    if not scene.is_file():
+        raise UserError(f"scene file not found: {scene}")
+    if args.spp is not None and args.spp < 1:
+        raise UserError(f"--spp {args.spp}: must be a positive integer")
+    from . import batch
+
+    values = batch.parse_values(args.values)
+    params = _parse_defines(args.define)
+    _activate(args.variant)
+    report = batch.sweep(scene, args.output, args.param, values, spp=args.spp, seed=args.seed,
+                         params=params, force=args.force, keep_going=args.keep_going,
+                         progress=not args.quiet)
+    counts = ", ".join(f"{report.count(s)} {s}" for s in batch.STATUSES)
+    print(f"{args.output}: {len(report.results)} jobs ({counts}); summary {report.summary_csv}")
+    return 0 if report.ok else 1
+
+
 def _cmd_compare(args: argparse.Namespace) -> int:
     from . import exr
 
@@ -144,6 +164,25 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--exposure", type=float, default=0.0, help="preview exposure in stops")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_render)
+
+    w = sub.add_parser("sweep", help="render a scene once per value of a parameter (resumable)",
+                       description="Render SCENE once per value of its $PARAM into OUT_DIR "
+                                   "(NAME_0000.exr, ...) with a summary.csv; outputs that are "
+                                   "already complete are kept, so a killed sweep resumes.")
+    w.add_argument("scene", help="Mitsuba scene XML with a $PARAM parameter")
+    w.add_argument("-o", "--output", required=True, help="output folder")
+    w.add_argument("--param", required=True, help="the scene parameter to sweep (e.g. angle)")
+    w.add_argument("--values", required=True,
+                   help='"a,b,c" or "start:stop:count" (stop excluded), e.g. 0:360:12')
+    w.add_argument("--spp", type=int, default=None)
+    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--variant", default=None)
+    w.add_argument("-D", dest="define", action="append", default=[], metavar="name=value")
+    w.add_argument("--force", action="store_true", help="re-render complete outputs too")
+    w.add_argument("--keep-going", dest="keep_going", action="store_true",
+                   help="record a failing job and continue")
+    w.add_argument("-q", "--quiet", action="store_true")
+    w.set_defaults(func=_cmd_sweep)
 
     c = sub.add_parser("compare", help="compare two EXR images (B is the reference)")
     c.add_argument("a")

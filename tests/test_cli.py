@@ -169,3 +169,19 @@ def test_tangents_verb_writes_npz_and_rejects_obj_output(tmp_path, capsys):
     _assert_user_error(code, err, "out.obj")
     code, _, err = _run(["tangents", tmp_path / "none.obj", "-o", tmp_path / "o.npz"], capsys)
     _assert_user_error(code, err, "none.obj")
+
+
+def test_sweep_verb_renders_each_value_and_resumes(scene_file, tmp_path, capsys):
+    """sweep: one EXR per value of $res, a summary; a second run keeps complete outputs;
+    malformed --values is a one-line error."""
+    out = tmp_path / "sweep"
+    args = ["sweep", scene_file, "-o", out, "--param", "res", "--values", "8,12",
+            "--spp", 1, "--variant", "scalar_rgb", "-q"]
+    code, stdout, err = _run(args, capsys)
+    assert code == 0, err
+    assert "2 rendered" in stdout and (out / "summary.csv").is_file()
+    assert [exr.read_exr(out / f"quad_{k:04d}.exr")[0].shape[0] for k in (0, 1)] == [8, 12]
+    code, stdout, err = _run(args, capsys)
+    assert code == 0 and "0 rendered, 2 skipped" in stdout, (stdout, err)
+    code, _, err = _run(args[:7] + ["1:x:2"] + args[8:], capsys)
+    _assert_user_error(code, err, "1:x:2")
