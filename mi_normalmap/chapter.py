@@ -398,7 +398,7 @@ class FrameAgreement:
         frame, angle: frame index and angle (degrees).
         output: the frame's EXR.
         agreement: :class:`mi_normalmap.measure.Agreement` over the fully covered pixels.
-        agrees: the ratio lies in :data:`mi_normalmap.demo.NOISE_RATIO`.
+        agrees: the ratio lies in :data:`mi_normalmap.measure.NOISE_RATIO`.
     """
 
     frame: int
@@ -434,7 +434,7 @@ def rotating_sweep(out_dir, frames: int = 12, *, width: int = 64, height: int = 
     Returns:
         One :class:`FrameAgreement` per frame, in order.
     """
-    from . import batch, demo, exr, measure, reference
+    from . import batch, exr, measure, reference
 
     out = Path(out_dir)
     angles = frame_angles(frames)
@@ -448,7 +448,7 @@ def rotating_sweep(out_dir, frames: int = 12, *, width: int = 64, height: int = 
         ref, var = reference.render(desc, samples_per_axis=ref_samples, return_variance=True)
         result = measure.noise_ratio(image, ref, var, spp, reference.pixel_coverage(desc))
         rows.append(FrameAgreement(k, float(angle), job.output, result,
-                                   result.agrees(demo.NOISE_RATIO)))
+                                   result.agrees(measure.NOISE_RATIO)))
     batch.write_csv(out / "rotating_report.csv", REPORT_COLUMNS, [
         (r.frame, f"{r.angle:g}", str(r.output), r.agreement.n_pixels,
          f"{r.agreement.rel_rmse:.6g}", f"{r.agreement.predicted:.6g}",

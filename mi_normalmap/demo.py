@@ -18,12 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["main", "NOISE_RATIO"]
-
-#: Accepted range of measured / predicted relative RMSE. The measured RMSE over >= 4096
-#: pixels is precise to a few percent; the prediction uses the k x k midpoint samples of the
-#: reference, whose variance estimate is slightly low for small k: hence the asymmetric band.
-NOISE_RATIO = (0.85, 1.25)
+__all__ = ["main"]
 
 
 def _ensure_textures(folder: Path) -> None:
@@ -46,9 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variant", default=None, help="Mitsuba variant (default: automatic)")
     args = ap.parse_args(argv)
 
-    import numpy as np
-
-    from . import exr, plugins, reference, render, scenes, variant
+    from . import exr, measure, plugins, reference, render, scenes, variant
 
     name = variant.set_variant(args.variant)
     plugins.register()
@@ -87,11 +80,11 @@ def main(argv: list[str] | None = None) -> int:
     # The render's only randomness is the sample position in each pixel (point light, direct
     # integrator), so its expected error is the pixel-area variance over spp: an unbiased
     # render lands at ratio ~1; a wrong convention or a biased plugin lands far above it.
-    predicted = float(np.sqrt(var[covered].mean() / args.spp) / np.sqrt(np.mean(ref[covered] ** 2)))
-    ratio = result.rel_rmse / predicted
-    ok = NOISE_RATIO[0] <= ratio <= NOISE_RATIO[1]
-    print(f"  Monte Carlo noise predicted by the reference: rel_rmse {predicted:.4g}; "
-          f"measured/predicted = {ratio:.3f} -> {'agrees (pure noise)' if ok else 'DISAGREES'}")
+    agreement = measure.noise_ratio(wall.image, ref, var, args.spp, mask=covered)
+    ok = agreement.agrees(measure.NOISE_RATIO)
+    print(f"  Monte Carlo noise predicted by the reference: rel_rmse {agreement.predicted:.4g}; "
+          f"measured/predicted = {agreement.ratio:.3f} -> "
+          f"{'agrees (pure noise)' if ok else 'DISAGREES'}")
     print(f"pictures: {out / 'brickwall_side_by_side.png'}, {out / 'brickwall_error.png'}")
     return 0 if ok else 1
 

@@ -9,7 +9,7 @@ with ``return_variance=True``) knows the radiance variance over each pixel's are
 expected squared error of a render with ``spp`` samples is ``variance / spp``. The ratio of
 the measured relative RMSE to that prediction is ~1 for a render that differs from the
 reference by noise alone, and far above 1 for a wrong frame or convention. The accepted band
-is :data:`mi_normalmap.demo.NOISE_RATIO`.
+is :data:`NOISE_RATIO`.
 
 Comparing two renders of the same expected image (:func:`pair_noise_ratio`) works the same way
 without a reference: the RMSE of their difference is compared with that of two independent
@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "NOISE_RATIO",
     "PROBE_DIRECTIONS",
     "Agreement",
     "noise_ratio",
@@ -57,6 +58,13 @@ PROBE_DIRECTIONS = 64
 #: Largest relative residual of the linear fit of :func:`shading_normals` (float32 evals:
 #: ~1e-6; a shadowing term or a glossy lobe leaves >= 1e-2).
 _FIT_RESIDUAL = 1e-4
+
+
+#: Accepted range of measured / predicted relative RMSE (:meth:`Agreement.agrees`). The
+#: measured RMSE over >= 4096 pixels is precise to a few percent; the prediction uses the
+#: k x k midpoint samples of the reference, whose variance estimate is slightly low for small
+#: k: hence the asymmetric band.
+NOISE_RATIO = (0.85, 1.25)
 
 
 # ---------------------------------------------------------------------------------------

@@ -127,7 +127,7 @@ TOL = SimpleNamespace(
     # 255 minus the OpenGL one (a rounding tie at g = 0.5).
     chapter_identity=1e-4,
     # a wrong scene judged against the right one's reference: measured / predicted noise
-    # must be far outside demo.NOISE_RATIO (the world-space ground measures 7.9 at 16 spp).
+    # must be far outside measure.NOISE_RATIO (the world-space ground measures 7.9 at 16 spp).
     chapter_wrong_ratio=4.0,
     # mean shading normal of the ground (BSDF probe at every 4th texel centre), degrees from
     # the expected axis: +y for tangent space, +z for the world-space mistake. The map's own

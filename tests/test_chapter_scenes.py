@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from conftest import TOL
-from mi_normalmap import chapter, chapter_meshes, demo, exr, measure, meshes, reference
+from mi_normalmap import chapter, chapter_meshes, exr, measure, meshes, reference
 
 RES = 64          # images judged against the reference (>= 1000 covered pixels)
 SPP = 16
@@ -141,7 +141,7 @@ def test_ground_agrees_with_the_reference(llvm, artifacts_dir):
     image = render(chapter.ground(width=RES, height=RES, spp=SPP))
     result = judge(image, "ground")
     assert result.n_pixels > 1000
-    assert result.agrees(demo.NOISE_RATIO), \
+    assert result.agrees(measure.NOISE_RATIO), \
         f"{result} {save_failure(artifacts_dir, 'ground', image, reference_image('ground')[1])}"
 
 
@@ -194,7 +194,7 @@ def test_rotating_frames_agree_with_the_reference(llvm, artifacts_dir, frame):
     result = judge(image, "rotating", angle)
     assert result.n_pixels > 500
     ref = reference_image("rotating", angle)[1]
-    assert result.agrees(demo.NOISE_RATIO), \
+    assert result.agrees(measure.NOISE_RATIO), \
         f"{angle} deg: {result} {save_failure(artifacts_dir, f'rotating_{frame}', image, ref)}"
 
 

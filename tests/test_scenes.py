@@ -245,22 +245,19 @@ def test_brickwall_demo_converges_to_the_reference(llvm, artifacts_dir):
     measured/predicted ratio far above 1 (checked by the last assertion)."""
     import mitsuba as mi
 
-    from mi_normalmap import demo, exr
+    from mi_normalmap import exr, measure
 
     desc = scenes.brickwall_description(width=64, height=64)
     reference, variance = R.render(desc, 16, return_variance=True)
     covered = R.pixel_coverage(desc)
-    rms = np.sqrt(np.mean(reference[covered] ** 2))
     scene = mi.load_file(str(scenes.BRICKWALL_XML), width=64, height=64)
-    low, high = demo.NOISE_RATIO
     for spp in (64, 256):
         image = np.array(mi.render(scene, spp=spp, seed=1), dtype=np.float64)
-        measured = exr.compare(image, reference, mask=covered).rel_rmse
-        predicted = np.sqrt(variance[covered].mean() / spp) / rms
-        if not low <= measured / predicted <= high:
+        result = measure.noise_ratio(image, reference, variance, spp, mask=covered)
+        if not result.agrees(measure.NOISE_RATIO):
             exr.write_error_map(artifacts_dir / f"brickwall-error-{spp}", image, reference)
-        assert low <= measured / predicted <= high, (spp, measured, predicted)
+        assert result.agrees(measure.NOISE_RATIO), (spp, result)
     flipped = dataclasses.replace(desc, normal_map=R.NormalMap(
         R.ImageTexture(desc.normal_map.texture.data[::-1])))
-    wrong = exr.compare(image, R.render(flipped, 4), mask=covered).rel_rmse
-    assert wrong / predicted > 2 * high, (wrong, predicted)
+    wrong = measure.noise_ratio(image, R.render(flipped, 4), variance, 256, mask=covered)
+    assert wrong.ratio > 2 * measure.NOISE_RATIO[1], wrong
