@@ -8,6 +8,7 @@ Typical use::
     mn.register()             # our plugins (blinnphong, ...) for that variant
     import mitsuba as mi
     scene = mi.load_file("scenes/brickwall.xml")
+    model = mi.load_dict(mn.load_obj("scenes/models/barrel.obj"))   # OBJ + MTL with normal maps
 """
 from __future__ import annotations
 
@@ -16,4 +17,13 @@ from .variant import probe_backends, set_variant
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "probe_backends", "register", "set_variant"]
+__all__ = ["__version__", "load_obj", "probe_backends", "register", "set_variant"]
+
+
+def __getattr__(name: str):
+    # Lazy re-exports: keep `import mi_normalmap` light (models pulls in meshes, tangents).
+    if name == "load_obj":
+        from .models import load_obj
+
+        return load_obj
+    raise AttributeError(f"module 'mi_normalmap' has no attribute {name!r}")

@@ -6,6 +6,7 @@ Verbs::
     mi-normalmap sweep SCENE.xml -o OUT_DIR --param NAME --values 0:360:12 [--spp N]
     mi-normalmap compare A.exr B.exr [-o err.exr]
     mi-normalmap tangents MESH -o OUT [--method mikktspace|average|per_face|mitsuba]
+    mi-normalmap convert MODEL.obj -o SCENE.xml [--mesh-dir DIR]
     mi-normalmap textures OUTDIR [--size N] [--seed S]
     mi-normalmap doctor
 
@@ -120,6 +121,29 @@ def _cmd_tangents(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_convert(args: argparse.Namespace) -> int:
+    import warnings
+
+    out = Path(args.output)
+    if out.suffix.lower() != ".xml":
+        raise UserError(f"-o {out}: the output must be a .xml scene file")
+    if args.spp < 1 or args.width < 1 or args.height < 1:
+        raise UserError(f"--spp/--width/--height must be positive; got {args.spp}, "
+                        f"{args.width}, {args.height}")
+    _activate(args.variant)
+    from . import models
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = models.write_scene_xml(args.model, out, split_objects=args.split_objects,
+                                        width=args.width, height=args.height, spp=args.spp,
+                                        mesh_dir=args.mesh_dir)
+    for w in caught:
+        print(f"mi-normalmap: warning: {_one_line(w.message)}", file=sys.stderr)
+    print(result.summary())
+    return 0
+
+
 def _cmd_textures(args: argparse.Namespace) -> int:
     from . import maps
 
@@ -205,6 +229,24 @@ def build_parser() -> argparse.ArgumentParser:
                    default=None, help="flip v (v -> 1-v) on reading; default: as Mitsuba "
                                       "loads the format (OBJ: flipped, PLY/npz: not)")
     t.set_defaults(func=_cmd_tangents)
+
+    v = sub.add_parser("convert", help="OBJ + MTL model (with normal maps) -> Mitsuba scene XML",
+                       description="Convert an OBJ + MTL model into a scene: one PLY per "
+                                   "material with MikkTSpace tangents, blinnphong inside "
+                                   "tangentnormalmap (OpenGL convention) where the MTL has a "
+                                   "normal map (map_Bump / bump / norm, -bm strength), a camera "
+                                   "framing the model and a point light. See docs/models.md.")
+    v.add_argument("model", help="input .obj (its mtllib is read from the OBJ's folder)")
+    v.add_argument("-o", "--output", required=True, help="output scene .xml")
+    v.add_argument("--mesh-dir", dest="mesh_dir", default=None,
+                   help="folder for the PLY meshes (default: the XML's folder)")
+    v.add_argument("--split-objects", dest="split_objects", action="store_true",
+                   help="one shape per OBJ o/g group and material (default: per material)")
+    v.add_argument("--width", type=int, default=256)
+    v.add_argument("--height", type=int, default=256)
+    v.add_argument("--spp", type=int, default=16)
+    v.add_argument("--variant", default=None)
+    v.set_defaults(func=_cmd_convert)
 
     x = sub.add_parser("textures", help="write the procedural brick-wall textures")
     x.add_argument("outdir")

@@ -185,3 +185,23 @@ def test_sweep_verb_renders_each_value_and_resumes(scene_file, tmp_path, capsys)
     assert code == 0 and "0 rendered, 2 skipped" in stdout, (stdout, err)
     code, _, err = _run(args[:7] + ["1:x:2"] + args[8:], capsys)
     _assert_user_error(code, err, "1:x:2")
+
+
+def test_convert_verb_writes_a_renderable_scene(tmp_path, capsys):
+    """convert: the shipped barrel (OBJ + MTL with normal maps) becomes an XML scene with one
+    PLY per material, which the render verb renders; a non-.xml output is refused."""
+    from mi_normalmap import scenes
+
+    obj = scenes.SCENES_DIR / "models" / "barrel.obj"
+    xml = tmp_path / "barrel.xml"
+    code, stdout, err = _run(["convert", obj, "-o", xml, "--width", 16, "--height", 16,
+                              "--spp", 1, "--variant", "llvm_ad_rgb"], capsys)
+    assert code == 0, err
+    assert "2 shape(s)" in stdout and len(list(tmp_path.glob("*.ply"))) == 2
+    code, _, err = _run(["render", xml, "-o", tmp_path / "b.exr", "--variant", "llvm_ad_rgb",
+                         "-q"], capsys)
+    assert code == 0, err
+    image, _ = exr.read_exr(tmp_path / "b.exr")
+    assert image.shape == (16, 16, 3) and np.isfinite(image).all() and image.max() > 0
+    code, _, err = _run(["convert", obj, "-o", tmp_path / "b.obj"], capsys)
+    _assert_user_error(code, err, "b.obj", ".xml")
