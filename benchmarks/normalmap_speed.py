@@ -22,7 +22,7 @@ The printed table has each configuration's median render time and the ratios to 
 on the same surface, as the ratio of medians, the median of per-round ratios and the ratio of
 minima, with the targets: per-face frames within 1.2x, tangent attributes within 1.4x.
 
-Method (as ``benchmarks/render_speed.py``): each configuration runs in its own worker process
+Method (``benchmarks/_harness.py``, shared with ``render_speed.py``): each configuration runs in its own worker process
 (Mitsuba dispatches BSDF calls over every BSDF instance alive in a process, so scenes loaded
 side by side would share one kernel); the first render of each (tracing and compiling) is not
 timed; the parent then interleaves the timed renders, one configuration at a time, round after
@@ -31,13 +31,12 @@ round, so that the drift of a shared machine affects all alike. A render is time
 """
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import statistics
-import subprocess
 import sys
-import time
+
+# The shared harness sits beside this script (already on sys.path when run as a script).
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _harness as harness
 
 #: name -> (surface, BSDF kind, tangents option); table order.
 CONFIGURATIONS = {
@@ -57,17 +56,10 @@ RATIOS = [
 
 
 def _parse(argv):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rounds", type=int, default=9,
-                    help="timed renders per configuration (default 9, at least 5)")
-    ap.add_argument("--spp", type=int, default=32, help="samples per pixel (default 32)")
-    ap.add_argument("--res", type=int, default=256, help="film width = height (default 256)")
+    ap = harness.parser(__doc__, CONFIGURATIONS, spp=32, res=256)
     ap.add_argument("--grid", type=int, default=64,
                     help="quads per side of the mesh (default 64)")
-    ap.add_argument("--worker", choices=list(CONFIGURATIONS), help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
-    if args.rounds < 5:
-        ap.error(f"--rounds={args.rounds}: need at least 5 for a median")
+    args = harness.parse(ap, argv)
     if args.grid < 1:
         ap.error(f"--grid={args.grid}: need at least 1")
     return args
@@ -133,58 +125,19 @@ def scene_dict(mi, np, name: str, res: int, grid: int) -> dict:
     }
 
 
-def render_once(mi, dr, scene, spp: int, seed: int) -> float:
-    """Seconds for one render, synchronised before and after."""
-    dr.sync_thread()
-    t0 = time.perf_counter()
-    img = mi.render(scene, spp=spp, seed=seed)
-    dr.eval(img)
-    dr.sync_thread()
-    return time.perf_counter() - t0
-
-
 def _worker(name: str, res: int, spp: int, grid: int) -> int:
-    """Serve one configuration over stdin/stdout: ``first``, ``render SEED``, ``quit``."""
-    import drjit as dr
-    import mitsuba as mi
+    """Serve one configuration (see :func:`_harness.serve`): ``first``, ``render SEED``,
+    ``quit``."""
     import numpy as np
 
-    import mi_normalmap
-
-    mi_normalmap.set_variant("llvm_ad_rgb")
-    mi_normalmap.register()
+    mi, dr = harness.start_mitsuba("llvm_ad_rgb")
     scene = mi.load_dict(scene_dict(mi, np, name, res, grid))
-    for line in sys.stdin:
-        cmd, *rest = line.split()
-        if cmd == "quit":
-            return 0
-        seed = 0 if cmd == "first" else int(rest[0])
-        print(json.dumps({"seconds": render_once(mi, dr, scene, spp, seed)}), flush=True)
-    return 0
 
+    def render(seed):
+        return {"seconds": harness.render_once(mi, dr, scene, spp, seed)}
 
-class _Worker:
-    """A child process running :func:`_worker` for one configuration."""
-
-    def __init__(self, name: str, args):
-        cmd = [sys.executable, os.path.abspath(__file__), "--worker", name, "--res",
-               str(args.res), "--spp", str(args.spp), "--grid", str(args.grid)]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     text=True)
-
-    def ask(self, command: str) -> float:
-        self.proc.stdin.write(command + "\n")
-        self.proc.stdin.flush()
-        line = self.proc.stdout.readline()
-        if not line:
-            raise RuntimeError(f"benchmark worker died (exit code {self.proc.wait()})")
-        return json.loads(line)["seconds"]
-
-    def close(self):
-        if self.proc.poll() is None:
-            self.proc.stdin.write("quit\n")
-            self.proc.stdin.close()
-        self.proc.wait()
+    return harness.serve({"first": lambda _: render(0),
+                          "render": lambda rest: render(int(rest[0]))})
 
 
 def main(argv=None) -> int:
@@ -193,34 +146,21 @@ def main(argv=None) -> int:
         return _worker(args.worker, args.res, args.spp, args.grid)
     load_before = os.getloadavg()[0]
     names = list(CONFIGURATIONS)
-    workers = {name: _Worker(name, args) for name in names}
-    try:
-        first = {name: workers[name].ask("first") for name in names}
-        times = {name: [] for name in names}
-        for r in range(args.rounds):
-            for name in names:
-                times[name].append(workers[name].ask(f"render {r + 1}"))
-    finally:
-        for w in workers.values():
-            w.close()
-    med = {name: statistics.median(ts) for name, ts in times.items()}
+    options = ["--res", str(args.res), "--spp", str(args.spp), "--grid", str(args.grid)]
+    with harness.workers(__file__, names, options) as started:
+        first, times = harness.interleaved(started, args.rounds)
 
     print(f"llvm_ad_rgb, {args.res}x{args.res}, {args.spp} spp, direct integrator, point light "
           f"+ constant environment, nested roughplastic; mesh: {2 * args.grid ** 2} triangles; "
           f"median of {args.rounds} interleaved renders, one process per configuration")
-    print(f"{os.cpu_count()} CPU threads; 1-minute load average {load_before:.1f} before the "
-          f"run, {os.getloadavg()[0]:.1f} after")
-    print(f"{'configuration':<36}{'median [s]':>11}{'min [s]':>9}{'max [s]':>9}"
-          f"{'first render [s]':>18}")
+    print(harness.machine_line(load_before))
+    print(harness.time_header(36))
     for name in names:
-        ts = times[name]
-        print(f"{name:<36}{med[name]:>11.3f}{min(ts):>9.3f}{max(ts):>9.3f}{first[name]:>18.2f}")
+        print(harness.time_row(name, times[name], first[name]["seconds"], 36))
     print()
     print(f"{'ratio':<58}{'of medians':>11}{'per-round':>11}{'of minima':>11}{'target':>8}")
     for a, b, target in RATIOS:
-        of_medians = med[a] / med[b]
-        paired = statistics.median(x / y for x, y in zip(times[a], times[b]))
-        of_minima = min(times[a]) / min(times[b])
+        of_medians, paired, of_minima = harness.ratio(times, a, b)
         print(f"{a + ' / ' + b:<58}{of_medians:>10.3f}x{paired:>10.3f}x{of_minima:>10.3f}x"
               f"{'<= ' + format(target, '.1f'):>8}")
     return 0

@@ -22,13 +22,15 @@ What is printed (one table):
    ``mi.traverse`` (expected 0), counted with ``dr.JitFlag.KernelHistory``: a launched JIT
    kernel that was neither in the in-memory nor in the on-disk cache was compiled.
 
-Each configuration runs in its own worker process (Mitsuba dispatches BSDF calls over every
-BSDF instance alive in a process, so scenes loaded side by side would share one kernel). The
+Method (``benchmarks/_harness.py``, shared with ``normalmap_speed.py``): each configuration
+runs in its own worker process (Mitsuba dispatches BSDF calls over every BSDF instance alive
+in a process, so scenes loaded side by side would share one kernel). The
 parent interleaves the timed renders (one of each configuration per round, one process busy
 at a time) so that drift of a shared machine affects all configurations alike; each time is
 ``mi.render`` + ``dr.eval`` + ``dr.sync_thread()``; the median over the rounds is reported,
-and each ratio both as the ratio of medians and as the median of per-round ratios (the two
-renders of a round run back to back, so the latter is less sensitive to a shared machine).
+and each ratio as the ratio of medians, as the median of per-round ratios (the two renders
+of a round run back to back, so it is less sensitive to a shared machine) and as the ratio of
+minima (the least disturbed render of each).
 
 With a point light the BSDF-sampled ray can never reach an emitter, so Dr.Jit removes the
 BSDF-sampling branch from the kernel as dead code: these timings measure ``eval_pdf`` (the
@@ -36,29 +38,20 @@ light-sampling path) and the ``normalmap`` wrapper, not ``sample``.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import statistics
-import subprocess
 import sys
 import tempfile
-import time
+
+# The shared harness sits beside this script (already on sys.path when run as a script).
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _harness as harness
 
 
 def _parse(argv):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rounds", type=int, default=9,
-                    help="timed renders per configuration (default 9, at least 5)")
-    ap.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
-    ap.add_argument("--res", type=int, default=512, help="film width = height (default 512)")
+    ap = harness.parser(__doc__, CONFIGURATIONS, spp=64, res=512)
     ap.add_argument("--keep-disk-cache", action="store_true",
                     help="use the user's Dr.Jit kernel cache (first render is then not cold)")
-    ap.add_argument("--worker", choices=CONFIGURATIONS, help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
-    if args.rounds < 5:
-        ap.error(f"--rounds={args.rounds}: need at least 5 for a median")
-    return args
+    return harness.parse(ap, argv)
 
 
 def bump_normal_map(np, size: int = 256, bumps: int = 8, amplitude: float = 0.04):
@@ -120,97 +113,43 @@ def configurations(mi, normal_map) -> dict[str, dict]:
     }
 
 
-def render_once(mi, dr, scene, spp: int, seed: int) -> float:
-    """Seconds for one render, synchronised before and after."""
-    dr.sync_thread()
-    t0 = time.perf_counter()
-    img = mi.render(scene, spp=spp, seed=seed)
-    dr.eval(img)
-    dr.sync_thread()
-    return time.perf_counter() - t0
-
-
-def compiled_kernels(dr, history) -> dict[str, int]:
-    """Count the JIT kernels of a kernel history: compiled, loaded from disk, in-memory hits."""
-    jit = [h for h in history if h.get("type") == dr.KernelType.JIT]
-    return {
-        "compiled": sum(1 for h in jit if not h.get("cache_hit") and not h.get("cache_disk")),
-        "disk": sum(1 for h in jit if not h.get("cache_hit") and h.get("cache_disk")),
-        "hits": sum(1 for h in jit if h.get("cache_hit")),
-    }
-
-
 def _worker(name: str, res: int, spp: int) -> int:
-    """Serve one configuration over stdin/stdout (one JSON line per command).
+    """Serve one configuration (see :func:`_harness.serve`), one JSON line per command.
 
-    Each configuration lives in its own process: Mitsuba dispatches BSDF calls over every BSDF
-    instance alive in the process, so scenes loaded side by side would share one kernel and
-    hide both the compile time and the single-instance fast path.
     Commands: ``first`` (first render, with kernel counts), ``render SEED``, ``update``
     (change each BSDF parameter via ``mi.traverse``, re-render, count kernels), ``quit``.
     """
-    import drjit as dr
-    import mitsuba as mi
     import numpy as np
 
-    import mi_normalmap
-
-    mi_normalmap.set_variant("llvm_ad_rgb")
-    mi_normalmap.register()
+    mi, dr = harness.start_mitsuba("llvm_ad_rgb")
     normal_map = bump_normal_map(np)
     scene = mi.load_dict(scene_dict(mi, configurations(mi, normal_map)[name], normal_map, res))
 
-    def counted_render(seed):
-        dr.kernel_history_clear()
-        with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
-            seconds = render_once(mi, dr, scene, spp, seed)
-            return seconds, compiled_kernels(dr, dr.kernel_history())
+    def first(_):
+        seconds, counts = harness.counted_render(mi, dr, scene, spp, 0)
+        return {"seconds": seconds, **counts}
 
-    for line in sys.stdin:
-        cmd, *rest = line.split()
-        if cmd == "first":
-            seconds, counts = counted_render(0)
-            reply = {"seconds": seconds, **counts}
-        elif cmd == "render":
-            reply = {"seconds": render_once(mi, dr, scene, spp, int(rest[0]))}
-        elif cmd == "update":
-            params = mi.traverse(scene)
-            keys = [k for k in params.keys() if k.startswith("wall.bsdf.")
-                    and not k.startswith("wall.bsdf.normalmap.")]
-            reply = {}
-            for key in keys:
-                params[key] = params[key] * 0.9
-                params.update()
-                reply[key.removeprefix("wall.bsdf.")] = counted_render(12345)[1]
-        elif cmd == "quit":
-            return 0
-        else:
-            raise ValueError(f"worker: unknown command {cmd!r}")
-        print(json.dumps(reply), flush=True)
-    return 0
+    def render(rest):
+        return {"seconds": harness.render_once(mi, dr, scene, spp, int(rest[0]))}
+
+    def update(_):
+        params = mi.traverse(scene)
+        keys = [k for k in params.keys() if k.startswith("wall.bsdf.")
+                and not k.startswith("wall.bsdf.normalmap.")]
+        reply = {}
+        for key in keys:
+            params[key] = params[key] * 0.9
+            params.update()
+            reply[key.removeprefix("wall.bsdf.")] = harness.counted_render(
+                mi, dr, scene, spp, 12345)[1]
+        return reply
+
+    return harness.serve({"first": first, "render": render, "update": update})
 
 
-class _Worker:
-    """A child process running :func:`_worker` for one configuration."""
-
-    def __init__(self, name: str, args, env):
-        cmd = [sys.executable, os.path.abspath(__file__), "--worker", name,
-               "--res", str(args.res), "--spp", str(args.spp)]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     text=True, env=env)
-
-    def ask(self, command: str) -> dict:
-        self.proc.stdin.write(command + "\n")
-        self.proc.stdin.flush()
-        line = self.proc.stdout.readline()
-        if not line:
-            raise RuntimeError(f"benchmark worker died (exit code {self.proc.wait()})")
-        return json.loads(line)
-
-    def close(self):
-        self.proc.stdin.write("quit\n")
-        self.proc.stdin.close()
-        self.proc.wait()
+def _cache_env(name: str) -> dict:
+    """The environment of worker ``name``: an empty Dr.Jit kernel cache (a cold first render)."""
+    return dict(os.environ, DRJIT_CACHE_DIR=tempfile.mkdtemp(prefix="drjit-cache-"))
 
 
 def main(argv=None) -> int:
@@ -219,45 +158,23 @@ def main(argv=None) -> int:
         return _worker(args.worker, args.res, args.spp)
     load_before = os.getloadavg()[0]
     names = list(CONFIGURATIONS)
-    workers = {}
-    for name in names:
-        env = dict(os.environ)
-        if not args.keep_disk_cache:  # one empty cache per worker: every first render is cold
-            env["DRJIT_CACHE_DIR"] = tempfile.mkdtemp(prefix="drjit-cache-")
-        workers[name] = _Worker(name, args, env)
-    try:
-        first = {name: workers[name].ask("first") for name in names}
-        times = {name: [] for name in names}
-        for r in range(args.rounds):
-            for name in names:
-                times[name].append(workers[name].ask(f"render {r + 1}")["seconds"])
-        updates = {name: workers[name].ask("update")
+    options = ["--res", str(args.res), "--spp", str(args.spp)]
+    with harness.workers(__file__, names, options,
+                         env=None if args.keep_disk_cache else _cache_env) as started:
+        first, times = harness.interleaved(started, args.rounds)
+        updates = {name: started[name].ask("update")
                    for name in ("normalmap(blinnphong)", "normalmap(diffuse)")}
-    finally:
-        for w in workers.values():
-            w.close()
-    med = {name: statistics.median(ts) for name, ts in times.items()}
 
     cache = "user's" if args.keep_disk_cache else "empty temporary"
     print(f"llvm_ad_rgb, {args.res}x{args.res}, {args.spp} spp, direct integrator, box filter; "
           f"median of {args.rounds} interleaved renders, one process per configuration; "
           f"Dr.Jit disk cache: {cache}")
-    print(f"{os.cpu_count()} CPU threads; 1-minute load average {load_before:.1f} before the "
-          f"run, {os.getloadavg()[0]:.1f} after")
-    print(f"{'configuration':<24}{'median [s]':>11}{'min [s]':>9}{'max [s]':>9}"
-          f"{'first render [s]':>18}{'kernels compiled':>18}")
+    print(harness.machine_line(load_before))
+    print(harness.time_header(24) + f"{'kernels compiled':>18}")
     for name in names:
-        ts = times[name]
-        print(f"{name:<24}{med[name]:>11.3f}{min(ts):>9.3f}{max(ts):>9.3f}"
-              f"{first[name]['seconds']:>18.2f}{first[name]['compiled']:>18d}")
+        print(harness.time_row(name, times[name], first[name]["seconds"], 24)
+              + f"{first[name]['compiled']:>18d}")
     print()
-    def ratio(a, b):
-        """(ratio of the medians, median of the per-round ratios, ratio of the minima)."""
-        paired = statistics.median(x / y for x, y in zip(times[a], times[b]))
-        return med[a] / med[b], paired, min(times[a]) / min(times[b])
-
-    # The minimum is the least disturbed render of each configuration: on a shared machine
-    # its ratio is the most repeatable estimate of the intrinsic cost ratio.
     print(f"{'ratio':<46}{'of medians':>11}{'per-round median':>18}{'of minima':>11}")
     for label, a, b, note in [
         ("normalmap(blinnphong) / normalmap(diffuse)", "normalmap(blinnphong)",
@@ -265,7 +182,7 @@ def main(argv=None) -> int:
         ("normal-map overhead: normalmap(bp) / bp", "normalmap(blinnphong)", "blinnphong", ""),
         ("  for comparison: normalmap(diffuse) / diffuse", "normalmap(diffuse)", "diffuse", ""),
     ]:
-        of_medians, paired, of_minima = ratio(a, b)
+        of_medians, paired, of_minima = harness.ratio(times, a, b)
         print(f"{label:<46}{of_medians:>10.3f}x{paired:>17.3f}x{of_minima:>10.3f}x{note}")
     print()
     print("re-render after scaling one parameter by 0.9 via mi.traverse "

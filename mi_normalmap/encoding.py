@@ -1,6 +1,7 @@
 """Tangent-space normal maps as data: unit vectors <-> RGB, green conventions, quantisation.
 
-Pure numpy; this module imports nothing else of the package and nothing of Mitsuba.
+Pure numpy; this module imports nothing else of the package (but its private argument checks,
+:mod:`._checks`) and nothing of Mitsuba.
 
 Spaces and conventions
 ----------------------
@@ -59,6 +60,8 @@ import sys
 
 import numpy as np
 
+from ._checks import Checks, first_index
+
 __all__ = [
     "CONVENTIONS",
     "BIT_DEPTHS",
@@ -98,37 +101,17 @@ def _to_numpy(x) -> np.ndarray:
     return np.asarray(x)
 
 
-def _fail(func: str, message: str) -> ValueError:
-    return ValueError(f"{_MODULE}.{func}(): {message}")
+_check = Checks(_MODULE)  # the shared argument checks, their messages naming this module
 
 
 def _check_convention(func: str, convention) -> str:
-    if convention not in CONVENTIONS:
-        raise _fail(func, f"convention must be one of {CONVENTIONS}; got {convention!r}")
-    return convention
+    return _check.one_of(func, "convention", convention, CONVENTIONS)
 
 
 def _check_bits(func: str, bits) -> int:
     if isinstance(bits, bool) or bits not in BIT_DEPTHS:
-        raise _fail(func, f"bits must be one of {tuple(BIT_DEPTHS)}; got {bits!r}")
+        raise _check.fail(func, f"bits must be one of {tuple(BIT_DEPTHS)}; got {bits!r}")
     return int(bits)
-
-
-def _check_scalar(func: str, name: str, value) -> float:
-    try:
-        if isinstance(value, (str, bytes)):
-            raise TypeError
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{_MODULE}.{func}(): {name} must be a real number; "
-                        f"got {value!r}") from None
-    if not math.isfinite(v):
-        raise _fail(func, f"{name} must be a finite real number; got {value!r}")
-    return v
-
-
-def _first_index(mask: np.ndarray) -> tuple[int, ...]:
-    return tuple(int(i) for i in np.argwhere(mask)[0])
 
 
 def _check_triples(func: str, name: str, x, *, unit_range: bool) -> np.ndarray:
@@ -137,25 +120,12 @@ def _check_triples(func: str, name: str, x, *, unit_range: bool) -> np.ndarray:
     if arr.dtype.kind in "iu" and unit_range:
         raise TypeError(f"{_MODULE}.{func}(): {name} has integer dtype {arr.dtype}; expected "
                         f"floats in [0, 1] (convert integer codes with dequantize(codes, bits))")
-    if arr.dtype.kind not in "iuf":
-        raise TypeError(f"{_MODULE}.{func}(): {name} must be a real-valued array; "
-                        f"got dtype {arr.dtype}")
+    _check.real_dtype(func, name, arr)
     if arr.ndim == 0 or arr.shape[-1] != 3:
-        raise _fail(func, f"{name} must have shape (..., 3) (three channels in the last "
-                          f"axis); got shape {arr.shape}")
-    arr = arr.astype(np.float64)
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        idx = _first_index(bad)
-        raise _fail(func, f"{name} must be finite; got {int(bad.sum())} non-finite value(s), "
-                          f"the first {arr[idx]} at index {idx}")
-    if unit_range:
-        out = (arr < 0.0) | (arr > 1.0)
-        if out.any():
-            idx = _first_index(out)
-            raise _fail(func, f"{name} must lie in [0, 1]; got {int(out.sum())} value(s) "
-                              f"outside, the first {arr[idx]} at index {idx}")
-    return arr
+        raise _check.fail(func, f"{name} must have shape (..., 3) (three channels in the last "
+                                 f"axis); got shape {arr.shape}")
+    arr = _check.finite(func, name, arr)
+    return _check.unit_interval(func, name, arr) if unit_range else arr
 
 
 def _normalize(func: str, name: str, v: np.ndarray, what: str) -> np.ndarray:
@@ -163,10 +133,10 @@ def _normalize(func: str, name: str, v: np.ndarray, what: str) -> np.ndarray:
     length = np.linalg.norm(v, axis=-1, keepdims=True)
     short = length[..., 0] < _MIN_LENGTH
     if short.any():
-        idx = _first_index(short)
-        raise _fail(func, f"{name} holds {int(short.sum())} zero-length {what} (length < "
-                          f"{_MIN_LENGTH:g}), the first {v[idx].tolist()} at index {idx}; "
-                          f"accepted: vectors with a direction")
+        idx = first_index(short)
+        raise _check.fail(func, f"{name} holds {int(short.sum())} zero-length {what} (length < "
+                                 f"{_MIN_LENGTH:g}), the first {v[idx].tolist()} at index {idx}; "
+                                 f"accepted: vectors with a direction")
     return v / length
 
 
@@ -223,7 +193,7 @@ def decode_normals(rgb, convention: str = "opengl", strength: float = 1.0) -> np
     """
     func = "decode_normals"
     _check_convention(func, convention)
-    s = _check_scalar(func, "strength", strength)
+    s = _check.real(func, "strength", strength)
     v = _check_triples(func, "rgb", rgb, unit_range=True) * 2.0 - 1.0
     if convention == "directx":
         v[..., 1] = -v[..., 1]
@@ -236,7 +206,7 @@ def _encoded_map(func: str, rgb) -> np.ndarray:
     arr = _to_numpy(rgb)
     if arr.dtype.kind == "u":
         if arr.ndim == 0 or arr.shape[-1] != 3:
-            raise _fail(func, f"rgb must have shape (..., 3); got shape {arr.shape}")
+            raise _check.fail(func, f"rgb must have shape (..., 3); got shape {arr.shape}")
         return arr.copy()
     return _check_triples(func, "rgb", arr, unit_range=True).astype(np.float32)
 
@@ -323,14 +293,14 @@ def dequantize(codes, bits: int) -> np.ndarray:
         raise TypeError(f"{_MODULE}.{func}(): codes must be an integer array; got dtype "
                         f"{arr.dtype}")
     if arr.ndim == 0 or arr.shape[-1] != 3:
-        raise _fail(func, f"codes must have shape (..., 3); got shape {arr.shape}")
+        raise _check.fail(func, f"codes must have shape (..., 3); got shape {arr.shape}")
     top = 2**bits - 1
     out = (arr < 0) | (arr > top)
     if out.any():
-        idx = _first_index(out)
-        raise _fail(func, f"codes must lie in [0, {top}] for bits={bits}; got "
-                          f"{int(out.sum())} code(s) outside, the first {arr[idx]} at "
-                          f"index {idx}")
+        idx = first_index(out)
+        raise _check.fail(func, f"codes must lie in [0, {top}] for bits={bits}; got "
+                                 f"{int(out.sum())} code(s) outside, the first {arr[idx]} at "
+                                 f"index {idx}")
     return (arr.astype(np.float64) / top).astype(np.float32)
 
 

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._checks import Checks
 from .encoding import CONVENTIONS, encode_normals
 from .exr import atomic_write, srgb_decode, srgb_encode
 
@@ -74,58 +75,26 @@ _MODULE = "mi_normalmap.maps"
 # ---------------------------------------------------------------------------------------
 # Input checking
 # ---------------------------------------------------------------------------------------
-def _fail(func: str, message: str) -> ValueError:
-    return ValueError(f"{_MODULE}.{func}(): {message}")
-
-
-def _real(func: str, name: str, value, *, low=None, low_open=False) -> float:
-    """``value`` as a finite float, optionally ``>= low`` (``> low`` if ``low_open``)."""
-    try:
-        if isinstance(value, (str, bytes)):
-            raise TypeError
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{_MODULE}.{func}(): {name} must be a real number; "
-                        f"got {value!r}") from None
-    if not math.isfinite(v):
-        raise _fail(func, f"{name} must be finite; got {value!r}")
-    if low is not None and (v <= low if low_open else v < low):
-        raise _fail(func, f"{name} must be {'>' if low_open else '>='} {low}; got {value!r}")
-    return v
+_check = Checks(_MODULE)  # the shared argument checks, their messages naming this module
 
 
 def _integer(func: str, name: str, value, *, low: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{_MODULE}.{func}(): {name} must be an integer; got {value!r}")
     if value < low:
-        raise _fail(func, f"{name} must be >= {low}; got {value!r}")
+        raise _check.fail(func, f"{name} must be >= {low}; got {value!r}")
     return int(value)
 
 
 def _image(func: str, name: str, x, shapes: tuple[str, ...]) -> np.ndarray:
     """``x`` as a finite float64 array of ndim 2 ('H, W') and/or 3 ('H, W, 3') in ``shapes``."""
-    arr = np.asarray(x)
-    if arr.dtype.kind not in "iuf":
-        raise TypeError(f"{_MODULE}.{func}(): {name} must be a real-valued array; got dtype "
-                        f"{arr.dtype}")
+    arr = _check.real_dtype(func, name, np.asarray(x))
     ok = ("H, W" in shapes and arr.ndim == 2) or \
          ("H, W, 3" in shapes and arr.ndim == 3 and arr.shape[2] == 3)
     if not ok:
         accepted = " or ".join(f"({s})" for s in shapes)
-        raise _fail(func, f"{name} must have shape {accepted}; got shape {arr.shape}")
-    arr = arr.astype(np.float64)
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise _fail(func, f"{name} must be finite; got {int(bad.sum())} non-finite value(s), "
-                          f"the first {arr[idx]} at index {idx}")
-    return arr
-
-
-def _choice(func: str, name: str, value, accepted: tuple[str, ...]) -> str:
-    if value not in accepted:
-        raise _fail(func, f"{name} must be one of {accepted}; got {value!r}")
-    return value
+        raise _check.fail(func, f"{name} must have shape {accepted}; got shape {arr.shape}")
+    return _check.finite(func, name, arr)
 
 
 # ---------------------------------------------------------------------------------------
@@ -167,12 +136,12 @@ def height_to_normal(height, strength: float = 1.0, wrap: str = "repeat",
     func = "height_to_normal"
     h = _image(func, "height", height, ("H, W",))
     if min(h.shape) < 3:
-        raise _fail(func, f"height must have at least 3 rows and 3 columns (central "
-                          f"differences); got shape {h.shape}")
-    s = _real(func, "strength", strength)
-    t = _real(func, "texel_size", texel_size, low=0.0, low_open=True)
-    _choice(func, "wrap", wrap, WRAP_MODES)
-    _choice(func, "convention", convention, CONVENTIONS)
+        raise _check.fail(func, f"height must have at least 3 rows and 3 columns (central "
+                                 f"differences); got shape {h.shape}")
+    s = _check.real(func, "strength", strength)
+    t = _check.real(func, "texel_size", texel_size, low=0.0, low_open=True)
+    _check.one_of(func, "wrap", wrap, WRAP_MODES)
+    _check.one_of(func, "convention", convention, CONVENTIONS)
 
     p = np.pad(h, 1, mode="wrap" if wrap == "repeat" else "edge")
     dh_dx = (p[1:-1, 2:] - p[1:-1, :-2]) / (2.0 * t)
@@ -271,16 +240,16 @@ def brick_wall(size: int = 512, *, brick: tuple[int, int] = (64, 32), mortar: fl
                         f"integers; got {brick!r}")
     bw = _integer(func, "brick[0] (width)", brick[0], low=1)
     bh = _integer(func, "brick[1] (height)", brick[1], low=1)
-    mortar = _real(func, "mortar", mortar, low=0.0)
+    mortar = _check.real(func, "mortar", mortar, low=0.0)
     if mortar >= min(bw, bh):
-        raise _fail(func, f"mortar must be smaller than the brick cell {bw}x{bh}; "
-                          f"got {mortar!r}")
-    bevel = _real(func, "bevel", bevel, low=0.0)
-    depth = _real(func, "depth", depth)
-    noise = _real(func, "noise", noise, low=0.0)
+        raise _check.fail(func, f"mortar must be smaller than the brick cell {bw}x{bh}; "
+                                 f"got {mortar!r}")
+    bevel = _check.real(func, "bevel", bevel, low=0.0)
+    depth = _check.real(func, "depth", depth)
+    noise = _check.real(func, "noise", noise, low=0.0)
     if noise >= 1.0:
-        raise _fail(func, f"noise must lie in [0, 1); got {noise!r}")
-    colour_variation = _real(func, "colour_variation", colour_variation, low=0.0)
+        raise _check.fail(func, f"noise must lie in [0, 1); got {noise!r}")
+    colour_variation = _check.real(func, "colour_variation", colour_variation, low=0.0)
 
     rng_noise, rng_colour = (np.random.default_rng(s)
                              for s in np.random.SeedSequence(seed).spawn(2))
@@ -342,15 +311,6 @@ def _atomic_save(path: Path, image) -> Path:
     return atomic_write(path, lambda f: image.save(f, format="PNG"))
 
 
-def _check_unit(func: str, name: str, x: np.ndarray) -> np.ndarray:
-    out = (x < 0.0) | (x > 1.0)
-    if out.any():
-        idx = tuple(int(i) for i in np.argwhere(out)[0])
-        raise _fail(func, f"{name} must lie in [0, 1]; got {int(out.sum())} value(s) outside, "
-                          f"the first {x[idx]} at index {idx}")
-    return x
-
-
 def write_png(path, rgb, srgb: bool) -> Path:
     """Write an (H, W, 3) or (H, W) image with values in ``[0, 1]`` as an 8-bit PNG, atomically.
 
@@ -378,7 +338,7 @@ def write_png(path, rgb, srgb: bool) -> Path:
 
     if not isinstance(srgb, (bool, np.bool_)):
         raise TypeError(f"{_MODULE}.{func}(): srgb must be True or False; got {srgb!r}")
-    arr = _check_unit(func, "rgb", _image(func, "rgb", rgb, ("H, W, 3", "H, W")))
+    arr = _check.unit_interval(func, "rgb", _image(func, "rgb", rgb, ("H, W, 3", "H, W")))
     path = _check_directory(func, path)
     values = linear_to_srgb(arr) if srgb else arr
     return _atomic_save(path, Image.fromarray(np.rint(values * 255).astype(np.uint8)))
@@ -401,7 +361,7 @@ def write_height_png(path, height) -> int:
     func = "write_height_png"
     from PIL import Image
 
-    arr = _check_unit(func, "height", _image(func, "height", height, ("H, W",)))
+    arr = _check.unit_interval(func, "height", _image(func, "height", height, ("H, W",)))
     path = _check_directory(func, path)
     try:
         image = Image.fromarray(np.rint(arr * 65535).astype(np.uint16))

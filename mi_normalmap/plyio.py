@@ -227,10 +227,44 @@ def _binary_fast(data: bytes, pos: int, el: PlyElement, endian: str):
     return columns, pos + dtype.itemsize * el.count
 
 
+def _negative_length(source: str, el: PlyElement, p: PlyProperty, n: int) -> _PlyError:
+    return _PlyError(f"{source}: negative list length {n} in element {el.name!r}, "
+                     f"property {p.name!r}")
+
+
+def _truncated(source: str, el: PlyElement) -> _PlyError:
+    return _PlyError(f"{source}: file ends inside element {el.name!r} "
+                     f"({el.count} records declared)")
+
+
+def _not_a_number(source: str, el: PlyElement) -> _PlyError:
+    return _PlyError(f"{source}: element {el.name!r} contains a token that is not a number")
+
+
+def _collectors(el: PlyElement) -> tuple[dict[str, list], dict[str, tuple[list, list]]]:
+    """Empty per-property lists for reading ``el`` record by record: ``(scalars, lists)``,
+    scalar property -> its values, list property -> (its lengths, its values back to back)."""
+    return ({p.name: [] for p in el.properties if not p.is_list},
+            {p.name: ([], []) for p in el.properties if p.is_list})
+
+
+def _collected_columns(el: PlyElement, scalars: dict, lists: dict) -> dict:
+    """The columns of ``el`` (property -> array of its dtype, or :class:`PlyList`) from the
+    filled :func:`_collectors`."""
+    columns = {}
+    for p in el.properties:
+        if p.is_list:
+            counts, values = lists[p.name]
+            columns[p.name] = PlyList(np.asarray(counts, np.int64),
+                                      np.asarray(values).astype(p.dtype))
+        else:
+            columns[p.name] = np.asarray(scalars[p.name]).astype(p.dtype)
+    return columns
+
+
 def _binary_slow(data: bytes, pos: int, el: PlyElement, endian: str, source: str):
     """Record by record (lists of varying length)."""
-    scalars = {p.name: [] for p in el.properties if not p.is_list}
-    lists = {p.name: ([], []) for p in el.properties if p.is_list}
+    scalars, lists = _collectors(el)
     try:
         for _ in range(el.count):
             for p in el.properties:
@@ -238,8 +272,7 @@ def _binary_slow(data: bytes, pos: int, el: PlyElement, endian: str, source: str
                     (n,) = struct.unpack_from(endian + _STRUCT_CHAR[p.count_dtype], data, pos)
                     pos += np.dtype(p.count_dtype).itemsize
                     if n < 0:
-                        raise _PlyError(f"{source}: negative list length {n} in element "
-                                        f"{el.name!r}, property {p.name!r}")
+                        raise _negative_length(source, el, p, n)
                     lists[p.name][0].append(n)
                     lists[p.name][1].extend(
                         struct.unpack_from(f"{endian}{n}{_STRUCT_CHAR[p.dtype]}", data, pos))
@@ -249,24 +282,15 @@ def _binary_slow(data: bytes, pos: int, el: PlyElement, endian: str, source: str
                         struct.unpack_from(endian + _STRUCT_CHAR[p.dtype], data, pos)[0])
                     pos += np.dtype(p.dtype).itemsize
     except struct.error:
-        raise _PlyError(f"{source}: file ends inside element {el.name!r} "
-                        f"({el.count} records declared)") from None
-    columns = {}
-    for p in el.properties:
-        if p.is_list:
-            counts, values = lists[p.name]
-            columns[p.name] = PlyList(np.asarray(counts, np.int64), np.asarray(values, p.dtype))
-        else:
-            columns[p.name] = np.asarray(scalars[p.name], p.dtype)
-    return columns, pos
+        raise _truncated(source, el) from None
+    return _collected_columns(el, scalars, lists), pos
 
 
 def _to_numbers(tokens: Sequence[bytes], source: str, el: PlyElement) -> np.ndarray:
     try:
         return np.array(tokens, dtype=np.bytes_).astype(np.float64)
     except ValueError:
-        raise _PlyError(f"{source}: element {el.name!r} contains a token that is not a "
-                        "number") from None
+        raise _not_a_number(source, el) from None
 
 
 def _ascii_element(tokens: list[bytes], pos: int, el: PlyElement, source: str):
@@ -282,8 +306,7 @@ def _ascii_element(tokens: list[bytes], pos: int, el: PlyElement, source: str):
                 break
             n = int(_to_numbers(tokens[off:off + 1], source, el)[0])
             if n < 0:
-                raise _PlyError(f"{source}: negative list length {n} in element "
-                                f"{el.name!r}, property {p.name!r}")
+                raise _negative_length(source, el, p, n)
             layout.append((p, n))
             off += 1 + max(n, 0)
         else:
@@ -309,16 +332,14 @@ def _ascii_element(tokens: list[bytes], pos: int, el: PlyElement, source: str):
         if uniform:
             return columns, end
     # Slow path: record by record.
-    scalars = {p.name: [] for p in el.properties if not p.is_list}
-    lists = {p.name: ([], []) for p in el.properties if p.is_list}
+    scalars, lists = _collectors(el)
     try:
         for _ in range(el.count):
             for p in el.properties:
                 if p.is_list:
                     n = int(float(tokens[pos]))
                     if n < 0:
-                        raise _PlyError(f"{source}: negative list length {n} in element "
-                                        f"{el.name!r}, property {p.name!r}")
+                        raise _negative_length(source, el, p, n)
                     if pos + 1 + n > len(tokens):
                         raise IndexError
                     lists[p.name][0].append(n)
@@ -328,22 +349,12 @@ def _ascii_element(tokens: list[bytes], pos: int, el: PlyElement, source: str):
                     scalars[p.name].append(float(tokens[pos]))
                     pos += 1
     except IndexError:
-        raise _PlyError(f"{source}: file ends inside element {el.name!r} "
-                        f"({el.count} records declared)") from None
+        raise _truncated(source, el) from None
     except ValueError as exc:
         if isinstance(exc, _PlyError):
             raise
-        raise _PlyError(f"{source}: element {el.name!r} contains a token that is not a "
-                        "number") from None
-    columns = {}
-    for p in el.properties:
-        if p.is_list:
-            counts, values = lists[p.name]
-            columns[p.name] = PlyList(np.asarray(counts, np.int64),
-                                      np.asarray(values).astype(p.dtype))
-        else:
-            columns[p.name] = np.asarray(scalars[p.name]).astype(p.dtype)
-    return columns, pos
+        raise _not_a_number(source, el) from None
+    return _collected_columns(el, scalars, lists), pos
 
 
 def read_ply_elements(path) -> tuple[PlyHeader, dict[str, dict[str, np.ndarray | PlyList]]]:

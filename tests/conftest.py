@@ -89,7 +89,7 @@ TOL = SimpleNamespace(
     # mikktspace vs the real MikkTSpace (npm mikktspace 1.1.1): issue-specified 0.05 degree
     # (measured <= 4e-5 degree on every fixture: float32 rounding and summation order).
     mikk_angle_deg=0.05,
-    # the same float32 math in two implementations (Dr.Jit atomics vs numpy bincount):
+    # the same float32 math in two implementations (Dr.Jit's float32 sums vs numpy bincount):
     # measured <= 1e-5 degree, except where average's sum partly cancels (mirrored seam,
     # measured 1.6e-3 degree): the summation-order difference is amplified by 1/|sum|.
     impl_angle_deg=1e-2,
@@ -279,3 +279,34 @@ def artifacts_dir(tmp_path_factory) -> "os.PathLike[str]":
         p.mkdir(parents=True, exist_ok=True)
         return p
     return tmp_path_factory.mktemp("artifacts")
+
+
+# ---------------------------------------------------------------------------------------
+# Helpers shared by test modules (``from conftest import ...``)
+# ---------------------------------------------------------------------------------------
+def traversed_arrays(params) -> dict:
+    """``mi.traverse`` values as float64 numpy arrays, by key (transforms as their 4x4
+    matrix, singleton axes squeezed): parameters of two scenes compare with numpy."""
+    import numpy as np
+
+    out = {}
+    for key in params.keys():
+        v = params[key]
+        v = v.matrix if "Transform" in type(v).__name__ else v
+        out[key] = np.squeeze(np.array(v)).astype(np.float64)
+    return out
+
+
+def assert_bsdf_outputs_finite(bsdf, si, wo, u) -> None:
+    """``eval``, ``pdf``, ``eval_pdf`` and ``sample`` of ``bsdf`` at ``si`` (towards ``wo``;
+    sample values ``u = (u0, u1, u2)``) are finite, and the values, pdfs and weight >= 0."""
+    import drjit as dr
+    import mitsuba as mi
+
+    ctx = mi.BSDFContext()
+    value, pdf = bsdf.eval_pdf(ctx, si, wo)
+    bs, weight = bsdf.sample(ctx, si, u[0], mi.Point2f(u[1], u[2]))
+    for x in (bsdf.eval(ctx, si, wo), bsdf.pdf(ctx, si, wo), value, pdf, weight, bs.pdf, bs.wo):
+        assert dr.all(dr.isfinite(x)), x
+    for x in (value, pdf, weight, bs.pdf):
+        assert dr.all(x >= 0), x

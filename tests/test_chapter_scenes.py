@@ -18,7 +18,7 @@ import functools
 import numpy as np
 import pytest
 
-from conftest import TOL
+from conftest import TOL, traversed_arrays
 from mi_normalmap import chapter, chapter_meshes, exr, measure, meshes, reference
 
 RES = 64          # images judged against the reference (>= 1000 covered pixels)
@@ -76,19 +76,6 @@ def test_every_chapter_xml_has_a_twin():
     assert all(path.is_file() for path in chapter.SCENE_FILES.values())
 
 
-def traversed(scene) -> dict[str, np.ndarray]:
-    """``mi.traverse`` values as float64 arrays (transforms as 4x4 matrices)."""
-    import mitsuba as mi
-
-    params = mi.traverse(scene)
-    out = {}
-    for key in params.keys():
-        v = params[key]
-        v = v.matrix if "Transform" in type(v).__name__ else v
-        out[key] = np.squeeze(np.array(v)).astype(np.float64)
-    return out
-
-
 @pytest.mark.parametrize("name", sorted(TWINS))
 def test_xml_renders_like_its_twin(llvm, tmp_path, name):
     """``mi-normalmap render`` renders the XML (small size, few spp); its image equals the
@@ -109,9 +96,9 @@ def test_xml_renders_like_its_twin(llvm, tmp_path, name):
     from_xml, _ = exr.read_exr(out)
     twin_dict = twin(**size, spp=4, seed=0)
     np.testing.assert_allclose(from_xml, render(twin_dict), rtol=0, atol=TOL.f32)
-    xml_params = traversed(render_mod.load_scene(chapter.SCENE_FILES[name],
-                                                 {**size, **defines}))
-    twin_params = traversed(mi.load_dict(twin_dict))
+    xml_params = traversed_arrays(mi.traverse(
+        render_mod.load_scene(chapter.SCENE_FILES[name], {**size, **defines})))
+    twin_params = traversed_arrays(mi.traverse(mi.load_dict(twin_dict)))
     assert xml_params.keys() == twin_params.keys()
     for key in xml_params:
         np.testing.assert_allclose(xml_params[key], twin_params[key], atol=TOL.f32,

@@ -399,7 +399,7 @@ BAD_INPUT = [
      r"convention must be one of \('opengl', 'directx'\); got 'gl'"),
     (maps.height_to_normal, (_H,), {"texel_size": 0.0}, ValueError, r"texel_size must be > 0"),
     (maps.height_to_normal, (_H,), {"strength": float("inf")}, ValueError,
-     r"strength must be finite; got inf"),
+     r"strength must be a finite real number; got inf"),
     (maps.height_to_normal, (_H,), {"strength": "1"}, TypeError, r"strength must be a real"),
     (maps.brick_wall, (2,), {}, ValueError, r"size must be >= 3; got 2"),
     (maps.brick_wall, (64.0,), {}, TypeError, r"size must be an integer; got 64\.0"),

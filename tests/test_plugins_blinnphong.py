@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import TOL, use_variant
+from conftest import TOL, assert_bsdf_outputs_finite, use_variant
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -430,16 +430,9 @@ def test_finite_for_any_direction(wi, wo, flip, p, u):
     wi = np.array(wi) if np.linalg.norm(wi) > 1e-6 else np.array([0.0, 0.0, 1.0])
     wo = -wi if flip else (np.array(wo) if np.linalg.norm(wo) > 1e-6 else np.array([0, 0, 1.0]))
     bsdf = mi.load_dict(_bsdf_dict(0.5, 0.5, p))
-    ctx = mi.BSDFContext()
     si = dr.zeros(mi.SurfaceInteraction3f)
     si.wi = dr.normalize(mi.Vector3f(wi))
-    wo = dr.normalize(mi.Vector3f(wo))
-    value, pdf = bsdf.eval_pdf(ctx, si, wo)
-    bs, weight = bsdf.sample(ctx, si, u[0], mi.Point2f(u[1], u[2]))
-    for x in (bsdf.eval(ctx, si, wo), bsdf.pdf(ctx, si, wo), value, pdf, weight, bs.pdf, bs.wo):
-        assert dr.all(dr.isfinite(x)), x
-    for x in (value, pdf, weight, bs.pdf):
-        assert dr.all(x >= 0), x
+    assert_bsdf_outputs_finite(bsdf, si, dr.normalize(mi.Vector3f(wo)), u)
 
 
 def test_gradients_finite_at_degenerate_directions(llvm):

@@ -20,7 +20,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import TOL, use_variant
+from conftest import TOL, assert_bsdf_outputs_finite, use_variant
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -751,14 +751,7 @@ def test_finite_for_any_input(texel, strength, wi, wo, normal, dp_dv, flip, shad
     si.dp_du = si.sh_frame.s
     si.dp_dv = mi.Vector3f(*dp_dv)
     si.wi = unit(wi)
-    wo = unit(wo)
-    ctx = mi.BSDFContext()
-    value, pdf = bsdf.eval_pdf(ctx, si, wo)
-    bs, weight = bsdf.sample(ctx, si, u[0], mi.Point2f(u[1], u[2]))
-    for x in (bsdf.eval(ctx, si, wo), bsdf.pdf(ctx, si, wo), value, pdf, weight, bs.pdf, bs.wo):
-        assert dr.all(dr.isfinite(x)), x
-    for x in (value, pdf, weight, bs.pdf):
-        assert dr.all(x >= 0), x
+    assert_bsdf_outputs_finite(bsdf, si, unit(wo), u)
 
 
 def test_sample_weight_pdf_and_eval_agree(variant):

@@ -12,7 +12,7 @@ import shutil
 import numpy as np
 import pytest
 
-from conftest import TOL
+from conftest import TOL, traversed_arrays
 from mi_normalmap import reference as R
 from mi_normalmap import scenes
 
@@ -43,16 +43,6 @@ def small_scene(material: str = "blinnphong", camera: str = "perspective",
     return R.QuadScene(quad, cam, R.PointLight([0.5, 1.0, 2.0], [2.0, 3.0, 4.0]), mat, nm)
 
 
-def values(params) -> dict[str, np.ndarray]:
-    """``mi.traverse`` values as float64 arrays (transforms as their 4x4 matrix)."""
-    out = {}
-    for key in params.keys():
-        v = params[key]
-        v = v.matrix if "Transform" in type(v).__name__ else v
-        out[key] = np.squeeze(np.array(v)).astype(np.float64)
-    return out
-
-
 def f32(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float32).astype(np.float64)
 
@@ -69,7 +59,7 @@ def test_scene_dict_carries_the_description(variant, material, camera, normal_ma
 
     desc = small_scene(material, camera, normal_map)
     scene = mi.load_dict(scenes.scene_dict(desc, spp=3, seed=2))
-    p = values(mi.traverse(scene))
+    p = traversed_arrays(mi.traverse(scene))
     np.testing.assert_allclose(p["quad.to_world"], desc.to_world, atol=TOL.f32)
     np.testing.assert_allclose(p["camera.to_world"], desc.camera.to_world, atol=TOL.f32)
     assert list(p["camera.film.size"]) == [desc.camera.width, desc.camera.height]
@@ -195,7 +185,7 @@ def test_brickwall_xml_is_the_description(llvm, brickwall_copy):
     from_xml = mi.load_file(str(xml), spp=4, width=40, height=24)
     desc = scenes.brickwall_description(textures, width=40, height=24)
     from_dict = mi.load_dict(scenes.scene_dict(desc, spp=4))
-    a, b = values(mi.traverse(from_xml)), values(mi.traverse(from_dict))
+    a, b = traversed_arrays(mi.traverse(from_xml)), traversed_arrays(mi.traverse(from_dict))
     assert sorted(a) == sorted(b)
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
