@@ -21,7 +21,7 @@ import re
 import numpy as np
 import pytest
 from conftest import TOL, assert_bsdf_outputs_finite, use_variant
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from mi_normalmap import encoding, maps, meshes, tangents
@@ -727,6 +727,11 @@ def _scalar_bsdf(mi, flip, shadow):
        wi=_direction, wo=_direction, normal=_direction, dp_dv=_direction,
        flip=st.booleans(), shadow=st.booleans(),
        u=st.tuples(_unit_float, _unit_float, _unit_float))
+# Found by hypothesis: a normal perpendicular to n (strength -1), dp_dv along n and a wi in the
+# perturbed tangent plane made the nested roughplastic return a NaN direction from sample().
+@example(texel=(0.5, 1.0, 0.5), strength=-1.0, wi=(0.0, 1.4e-45, 1.0), wo=(0.0, 0.0, 1.0),
+         normal=(0.0, 0.0, 1.0), dp_dv=(0.0, 0.0, 1.0), flip=False, shadow=False,
+         u=(0.0, 0.0, 0.0))
 def test_finite_for_any_input(texel, strength, wi, wo, normal, dp_dv, flip, shadow, u):
     """Property test (scalar_rgb): for any texel (constant texture), strength, frame, dp_dv
     and directions, eval/pdf/eval_pdf/sample are finite and values and pdfs >= 0."""

@@ -297,7 +297,9 @@ def _build(mi, dr):
             active = active & dr.any(mi.unpolarized_spectrum(weight) != 0.0)
             wo = local.to_world(bs.wo)
             active = active & (mi.Frame3f.cos_theta(bs.wo) * mi.Frame3f.cos_theta(wo) > 0.0)
-            bs.wo = wo
+            # A failed sample keeps a finite direction: the nested BSDF may return NaN for a wi
+            # lying in the perturbed tangent plane (e.g. roughplastic at cos_theta(wi') = 0).
+            bs.wo = dr.select(active, wo, mi.Vector3f(0.0, 0.0, 1.0))
             bs.pdf = dr.select(active, bs.pdf, 0.0)
             if self.m_use_shadowing_function:
                 weight = weight * perturb.shadowing_term(local.n, wo)
