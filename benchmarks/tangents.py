@@ -14,14 +14,21 @@ temporary directory unless ``--out`` is given):
 1. **Speed** on a torus of ``1000 x 500`` quads = 1,000,000 triangles (``--quick``:
    ``100 x 50``), in ``llvm_ad_rgb``, for every method of ``tangents.METHODS``:
 
-   * *prep*: ``TangentTopology.build`` (numpy: welding, orientation, MikkTSpace groups),
-     median of the repeats; it is cached per mesh (``topology=``) and only ``mikktspace``
-     uses it, so it is reported apart;
+   * *prep*: ``TangentTopology.build`` (numpy: welding, orientation, MikkTSpace groups) and
+     its ``sum_plan()`` (the gather tables of the Dr.Jit sums), median of the repeats; it is
+     cached per mesh (``topology=``) and only ``mikktspace`` uses it, so it is reported
+     apart;
    * *first call*: the first ``corner_tangents(..., topology=topo)`` of the method with an
-     empty, temporary Dr.Jit kernel cache (``DRJIT_CACHE_DIR``): tracing + LLVM compilation;
-   * *warm*: median of ``--repeats`` calls after ``WARMUP`` = 3 warm-up calls (some kernels
-     are compiled again on the 2nd and 3rd call); numpy in, numpy out, so each includes the
+     empty, temporary Dr.Jit kernel cache (``DRJIT_CACHE_DIR``): tracing + LLVM compilation,
+     and *compile*: the LLVM compilation time alone (``backend_time`` of Dr.Jit's kernel
+     history);
+   * *warm*: median of ``--repeats`` calls after ``WARMUP`` = 3 warm-up calls (which compile
+     nothing: a warm call launches only cached kernels, ``tests/test_tangents_kernels.py``);
+     numpy in, numpy out, so each includes the input checks on the host, the
      host/device transfers and a synchronisation;
+   * *kernels*: where a warm call's time goes, kernel by kernel (Dr.Jit's kernel history:
+     size, IR operation count, median execution time over the repeats), and the rest of the
+     call (host: input checks, tracing, launch, waiting);
    * *device*: the same computation through ``corner_tangents_dr`` on inputs already held in
      Dr.Jit arrays (``validate=False``, as in an optimisation loop), evaluated and
      synchronised: the kernels without the numpy conversions and input checks;
@@ -77,14 +84,14 @@ FULL_TORUS = (1000, 500)
 QUICK_TORUS = (100, 50)
 FULL_SEGMENTS = (8, 16, 32, 64, 128, 256, 512, 1024)
 QUICK_SEGMENTS = (8, 16, 32, 64)
-#: Untimed calls before the timed ones (the first one is also timed, as "first call"): the
-#: kernels of some methods are compiled again on the 2nd and 3rd call with a mesh.
+#: Untimed calls before the timed ones (the first one is also timed, as "first call").
 WARMUP = 3
 CSV_FIELDS = ["section", "mesh", "segments", "triangles", "method", "time_ms", "device_ms",
-              "first_call_ms",
+              "first_call_ms", "compile_ms", "kernel", "kernel_size", "kernel_ops",
               "prep_ms", "triangles_per_s", "speedup_vs_numpy", "peak_mem_mb", "mem_kind",
               "err_mean_deg", "err_max_deg", "interior_mean_deg", "interior_max_deg",
-              "seam_mean_deg", "seam_max_deg", "pole_mean_deg", "pole_max_deg", "w_wrong_frac"]
+              "seam_mean_deg", "seam_max_deg", "pole_mean_deg", "pole_max_deg", "w_wrong_frac",
+              "note"]
 
 
 # ---------------------------------------------------------------------------------------
@@ -295,6 +302,63 @@ def _device_time(tangents, dev_inputs, kwargs: dict, repeats: int) -> float:
     return _time(call, repeats)[0]
 
 
+def _kernels(fn):
+    """(result, JIT kernels ``fn`` launched: dicts of Dr.Jit's kernel history)."""
+    import drjit as dr
+
+    dr.sync_thread()
+    dr.kernel_history_clear()
+    with dr.scoped_set_flag(dr.JitFlag.KernelHistory):
+        out = fn()
+        dr.sync_thread()
+        hist = dr.kernel_history()
+    return out, [k for k in hist if k["type"] == dr.KernelType.JIT]
+
+
+#: What each kernel of a warm call (given normals) does, in launch order (docs/tangents.md).
+KERNEL_NAMES = {
+    "per_face": ["vertices: normals, input checks", "corners: face frame, GS, output"],
+    "mitsuba": ["vertices: normals, input checks", "corners: dp_du, GS, output"],
+    "average": ["vertices: normals, input checks", "faces: scatter-add dp/du, dp/dv",
+                "vertices: GS, sign", "corners: output rows"],
+    "mikktspace": ["faces: equal to the topology's?", "vertices: normals, input checks",
+                   "faces: projected, weighted tangents", "pairs: group sums (gathers), GS",
+                   "corners: output rows"],
+}
+
+
+def _kernel_label(method: str, i: int, n: int, size: int, V: int, F: int) -> str:
+    names = KERNEL_NAMES.get(method, [])
+    if len(names) == n:
+        return names[i]
+    return {V: "vertices", F: "faces", 3 * F: "corners"}.get(size, "groups/pairs")
+
+
+def kernel_profile(call, repeats: int, V: int, F: int, method: str) -> list[dict]:
+    """Rows of the kernels a warm ``call`` launches, median execution time per kernel over
+    ``repeats`` calls, and a last row with the rest (host checks, tracing, launches,
+    waiting): the median wall time of as many plain calls, interleaved with the recorded
+    ones (recording the history has a cost of its own), minus the kernels' medians."""
+    runs, walls = [], []
+    for _ in range(repeats):
+        runs.append(_kernels(call)[1])
+        t0 = time.perf_counter()
+        call()
+        walls.append(1e3 * (time.perf_counter() - t0))
+    n = min(len(r) for r in runs)
+    rows = []
+    for i in range(n):
+        k = runs[0][i]
+        rows.append(dict(section="kernels", mesh="torus", triangles=F, method=method,
+                         kernel=f"{i + 1}: {_kernel_label(method, i, n, k['size'], V, F)}",
+                         kernel_size=k["size"], kernel_ops=k["operation_count"],
+                         time_ms=statistics.median(r[i]["execution_time"] for r in runs)))
+    rest = statistics.median(walls) - sum(r["time_ms"] for r in rows)
+    rows.append(dict(section="kernels", mesh="torus", triangles=F, method=method,
+                     kernel="rest: host checks, tracing, launches, waiting", time_ms=rest))
+    return rows
+
+
 def speed(args: argparse.Namespace) -> list[dict]:
     """Section 1: the big torus (see the module docstring)."""
     import drjit as dr  # noqa: F401  (imported after DRJIT_CACHE_DIR is set)
@@ -305,22 +369,32 @@ def speed(args: argparse.Namespace) -> list[dict]:
     mesh = torus(nu, nv)
     inputs = as_inputs(mesh)
     tris = inputs[2].shape[0]
-    prep, topo = _time(lambda: tangents.TangentTopology.build(*inputs), max(1, args.repeats // 3))
+    def build():
+        topo = tangents.TangentTopology.build(*inputs)
+        topo.sum_plan()                   # the gather plan of the Dr.Jit sums (lazy otherwise)
+        return topo
+
+    prep, topo = _time(build, max(1, args.repeats // 3))
     inputs_path = Path(tempfile.mkdtemp(prefix="tangents_bench_")) / "torus.npz"
     np.savez(inputs_path, **dict(zip(("positions", "uvs", "faces", "normals"), inputs)))
     dev_inputs = _device_inputs(inputs)
-    rows, results = [], {}
+    rows, results, kernel_rows = [], {}, []
+    V = inputs[0].shape[0]
     for method in tangents.METHODS:
         kwargs = dict(method=method, topology=topo if method == "mikktspace" else None)
         call = lambda: tangents.corner_tangents(*inputs, **kwargs)  # noqa: E731
-        first, _ = _time(call, 1)
+        t0 = time.perf_counter()
+        _, launched = _kernels(call)
+        first = time.perf_counter() - t0
+        compile_ms = sum(k.get("backend_time", 0.0) for k in launched if not k["cache_hit"])
         for _ in range(WARMUP - 1):
             call()
         warm, results[method] = _time(call, args.repeats)
+        kernel_rows += kernel_profile(call, args.repeats, V, tris, method)
         device = _device_time(tangents, dev_inputs, kwargs, args.repeats)
         rows.append(dict(section="speed", mesh="torus", segments=nu, triangles=tris,
                          method=method, time_ms=1e3 * warm, device_ms=1e3 * device,
-                         first_call_ms=1e3 * first,
+                         first_call_ms=1e3 * first, compile_ms=compile_ms,
                          prep_ms=1e3 * prep if method == "mikktspace" else 0.0,
                          triangles_per_s=tris / warm, peak_mem_mb=_child_rss(inputs_path, method),
                          mem_kind="peak RSS (VmHWM)", **accuracy(mesh, results[method])))
@@ -348,25 +422,29 @@ def speed(args: argparse.Namespace) -> list[dict]:
     split_time, split = _time(lambda: meshes.split_vertices(tri_mesh, mk),
                               max(1, args.repeats // 3))
     _print_speed(rows, prep, agree_deg, same_w, split_time, split[0].vertex_count, inputs)
-    return rows
+    _print_kernels(kernel_rows)
+    return rows + kernel_rows
 
 
 def _print_speed(rows, prep, agree_deg, same_w, split_time, split_vertices, inputs):
     tris = inputs[2].shape[0]
     print(f"\n== Speed: torus, {tris:,} triangles, {inputs[0].shape[0]:,} vertices, llvm_ad_rgb ==")
-    print(f"topology (TangentTopology.build, numpy, cached per mesh): {1e3 * prep:.0f} ms")
-    head = (f"{'method':<11} {'warm ms':>9} {'device ms':>10} {'first ms':>9} {'Mtri/s':>8} "
-            f"{'vs numpy':>9}  peak memory")
+    print(f"topology (TangentTopology.build + sum_plan, numpy, cached per mesh): "
+          f"{1e3 * prep:.0f} ms")
+    head = (f"{'method':<11} {'warm ms':>9} {'device ms':>10} {'first ms':>9} "
+            f"{'compile':>8} {'Mtri/s':>8} {'vs numpy':>9}  peak memory")
     print(head)
     print("-" * len(head))
     for r in rows:
         first = "" if r["method"] == "numpy" else f"{r['first_call_ms']:.0f}"
         device = "" if r["method"] == "numpy" else f"{r['device_ms']:.1f}"
-        print(f"{r['method']:<11} {r['time_ms']:>9.1f} {device:>10} {first:>9} "
+        comp = "" if r["method"] == "numpy" else f"{r['compile_ms']:.0f}"
+        print(f"{r['method']:<11} {r['time_ms']:>9.1f} {device:>10} {first:>9} {comp:>8} "
               f"{r['triangles_per_s'] / 1e6:>8.1f} {r['speedup_vs_numpy']:>8.1f}x  "
               f"{r['peak_mem_mb']:.0f} MB ({r['mem_kind']})")
     print("warm: corner_tangents, numpy in/out; device: corner_tangents_dr on Dr.Jit arrays "
-          "(validate=False); first: first call, cold kernel cache")
+          "(validate=False); first: first call, cold kernel cache; compile: its LLVM "
+          "compilation (ms)")
     mk = next(r for r in rows if r["method"] == "mikktspace")
     print(f"mikktspace vs numpy baseline: max angle {agree_deg:.2e} deg, identical w: {same_w}")
     print(f"targets: mikktspace <= 60 ms: {'PASS' if mk['time_ms'] <= 60 else 'FAIL'} "
@@ -374,6 +452,17 @@ def _print_speed(rows, prep, agree_deg, same_w, split_time, split_vertices, inpu
           f"{'PASS' if mk['speedup_vs_numpy'] >= 20 else 'FAIL'} ({mk['speedup_vs_numpy']:.0f}x)")
     print(f"split_vertices on the mikktspace result: {split_time:.2f} s "
           f"({inputs[0].shape[0]:,} -> {split_vertices:,} vertices)")
+
+
+def _print_kernels(rows):
+    print("\n== Where a warm corner_tangents call's time goes (kernel history, median ms) ==")
+    head = f"{'method':<11} {'kernel':<48} {'size':>9} {'IR ops':>7} {'ms':>7}"
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        size = f"{r['kernel_size']:,}" if "kernel_size" in r else ""
+        ops = r.get("kernel_ops", "")
+        print(f"{r['method']:<11} {r['kernel']:<48} {size:>9} {ops:>7} {r['time_ms']:>7.1f}")
 
 
 def accuracy_sweep(args: argparse.Namespace) -> list[dict]:
@@ -445,7 +534,9 @@ def plot(rows: list[dict], path: Path) -> None:
     acc = [r for r in rows if r["section"] == "accuracy"]
     methods = list(dict.fromkeys(r["method"] for r in acc))
     colors = dict(zip(methods + ["numpy"], plt.rcParams["axes.prop_cycle"].by_key()["color"]))
-    fig, axes = plt.subplots(2, 2, figsize=(12, 9))
+    kernel_rows = [r for r in rows if r["section"] == "kernels"]
+    meta = [r for r in rows if r["section"] == "meta"]
+    fig, axes = plt.subplots(2, 3, figsize=(18, 9.5))
 
     ax = axes[0, 0]
     names = [r["method"] for r in speed_rows]
@@ -469,7 +560,9 @@ def plot(rows: list[dict], path: Path) -> None:
                  fontsize=10)
     ax.legend(loc="upper left", fontsize=8)
 
-    for ax, mesh in ((axes[0, 1], "sphere"), (axes[1, 0], "torus")):
+    _plot_kernels(axes[0, 1], kernel_rows, methods, plt)
+
+    for ax, mesh in ((axes[1, 0], "sphere"), (axes[1, 1], "torus")):
         for m in methods:
             rs = sorted((r for r in acc if r["mesh"] == mesh and r["method"] == m),
                         key=lambda r: r["segments"])
@@ -488,7 +581,7 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.set_title(f"Accuracy: UV {mesh}, interior corners (labels: segments)")
         ax.legend(fontsize=7, ncol=2)
 
-    ax = axes[1, 1]
+    ax = axes[0, 2]
     for mesh, marker in (("sphere", "o"), ("torus", "^")):
         for m in methods:
             rs = sorted((r for r in acc if r["mesh"] == mesh and r["method"] == m),
@@ -505,9 +598,52 @@ def plot(rows: list[dict], path: Path) -> None:
     ax.set_ylabel("max angular error (deg, log)")
     ax.set_title("Seam and pole corners (max error)")
     ax.legend(fontsize=6, ncol=2)
+    _plot_summary(axes[1, 2], speed_rows, meta)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _plot_kernels(ax, kernel_rows, methods, plt):
+    """Stacked horizontal bars: a warm call of each method, kernel by kernel, plus the rest."""
+    shades = plt.get_cmap("tab20c").colors
+    for y, m in enumerate(methods):
+        left = 0.0
+        rs = [r for r in kernel_rows if r["method"] == m]
+        for i, r in enumerate(rs):
+            rest = str(r["kernel"]).startswith("rest")
+            w = max(float(r["time_ms"]), 0.0)
+            ax.barh(y, w, left=left, color="lightgray" if rest else shades[i % 4],
+                    edgecolor="k", lw=0.5)
+            if w > 3:
+                label = "host" if rest else str(r["kernel"]).split(":")[1].strip()
+                ax.text(left + w / 2, y, f"{label}\n{w:.0f}", ha="center", va="center",
+                        fontsize=7)
+            left += w
+    ax.axvline(60, color="k", ls=":", lw=1, label="target 60 ms")
+    ax.set_yticks(range(len(methods)), methods)
+    ax.invert_yaxis()
+    ax.set_xlabel("ms per warm corner_tangents call (medians; host = wall - kernels)")
+    ax.set_title("Where the time goes: kernels (vertex / face / group-pair / corner) + host",
+                 fontsize=10)
+    ax.legend(loc="lower right", fontsize=8)
+
+
+def _plot_summary(ax, speed_rows, meta):
+    ax.axis("off")
+    tris = int(speed_rows[0]["triangles"]) if speed_rows else 0
+    lines = [f"Speed summary (torus, {tris:,} triangles, llvm_ad_rgb)", ""]
+    for r in speed_rows:
+        dev = "" if r["method"] == "numpy" else f", Dr.Jit in/out {r['device_ms']:.0f} ms"
+        lines.append(f"{r['method']:<11} {r['time_ms']:7.1f} ms numpy in/out{dev}, "
+                     f"{r['speedup_vs_numpy']:.0f}x numpy")
+    mk = next((r for r in speed_rows if r["method"] == "mikktspace"), None)
+    if mk is not None:
+        lines += ["", f"topology (cached per mesh): {mk['prep_ms']:.0f} ms",
+                  f"first call incl. compilation: {mk['first_call_ms']:.0f} ms "
+                  f"(LLVM {mk['compile_ms']:.0f} ms)"]
+    lines += [""] + [str(r["note"]) for r in meta]
+    ax.text(0, 1, "\n".join(lines), va="top", family="monospace", fontsize=8.5)
 
 
 def _parse(argv):
@@ -548,7 +684,12 @@ def main(argv=None) -> int:
     import mi_normalmap
 
     mi_normalmap.set_variant("llvm_ad_rgb")
-    rows = speed(args) + accuracy_sweep(args)
+    load = os.getloadavg()[0]
+    rows = speed(args)
+    rows.append(dict(section="meta", note=f"load average {load:.2f} before / "
+                     f"{os.getloadavg()[0]:.2f} after the speed runs, {os.cpu_count()} CPUs "
+                     f"(shared machine)"))
+    rows += accuracy_sweep(args)
     write_csv(csv_path, rows)
     plot(read_csv(csv_path), png_path)
     print(f"\nwrote {csv_path}\nwrote {png_path}")

@@ -36,6 +36,10 @@ group; such groups are summed whole here.
 The topology depends on faces, on which values are *equal* and on UV orientation, not on the
 values themselves otherwise: build it once and reuse it across calls and AD iterations while
 the mesh keeps its connectivity and UV layout.
+
+:meth:`TangentTopology.sum_plan` derives from it how the Dr.Jit kernels form the group sums
+without a scatter-reduction (fixed-width gather tables, :class:`SumPlan`) and which corners
+share a result (the (group, vertex, sign) pairs).
 """
 from __future__ import annotations
 
@@ -46,7 +50,7 @@ import numpy as np
 
 from ._tangents_numpy import FLT_MIN, vertex_normals
 
-__all__ = ["TangentTopology", "build_topology"]
+__all__ = ["SENTINEL", "SUM_WIDTH", "SumPlan", "TangentTopology", "build_topology", "sum_plan"]
 
 F32 = np.float32
 
@@ -73,7 +77,7 @@ class TangentTopology:
         corner_sign: (F, 3) float32 output sign ``w`` (``-1`` for default corners).
         n_groups: number of tangent spaces (groups).
         n_sequential: corners whose grouping needed the sequential replay (GWA neighbourhoods).
-        timings: seconds per build stage.
+        timings: seconds per build stage (and ``sum_plan`` once :meth:`sum_plan` ran).
     """
 
     n_vertices: int
@@ -91,6 +95,7 @@ class TangentTopology:
     n_sequential: int = 0
     timings: dict = field(default_factory=dict)
     _device: dict = field(default_factory=dict, repr=False)
+    _plan: "SumPlan | None" = field(default=None, repr=False)
 
     @classmethod
     def build(cls, positions, uvs, faces, normals=None) -> "TangentTopology":
@@ -112,6 +117,15 @@ class TangentTopology:
         if N is None:
             N = vertex_normals(P, Fc)
         return build_topology(P, UV, Fc, N)
+
+    def sum_plan(self) -> "SumPlan":
+        """The :class:`SumPlan` of this topology (built on first use, ~0.2-0.4 s at 1M faces,
+        recorded in ``timings["sum_plan"]``, then cached)."""
+        if self._plan is None:
+            t0 = time.perf_counter()
+            self._plan = sum_plan(self)
+            self.timings["sum_plan"] = time.perf_counter() - t0
+        return self._plan
 
     def summary(self) -> str:
         """One line: sizes, group count and build time."""
@@ -393,3 +407,109 @@ def build_topology(P, UV, F, N) -> TangentTopology:
         face_sign=np.where(orient_all, F32(1), F32(-1)),
         corner_group=corner_group, corner_out=corner_out, corner_sign=corner_sign,
         n_groups=len(group_orient), n_sequential=n_seq, timings=timings)
+
+
+# ---------------------------------------------------------------------------------------
+# How the per-call math forms the group sums (used by the Dr.Jit kernels)
+# ---------------------------------------------------------------------------------------
+#: Entries one summation step adds (the unrolled width of the Dr.Jit summation kernels).
+SUM_WIDTH = 8
+#: Marks an unused slot of a summation table (the kernels skip it: masked gather).
+SENTINEL = 0xFFFFFFFF
+
+
+@dataclass(eq=False)
+class SumPlan:
+    """The MikkTSpace group sums as fixed-width gathers, and the corners' output entries.
+
+    Summing by gathers instead of a scatter-reduction makes the sums deterministic (fixed
+    order: face order within a group) and ~2x cheaper on Dr.Jit's LLVM backend, whose
+    scatter-add resolves every distinct address of a 16-lane packet in turn.
+
+    Level 0's entries are the contributions of the contributing corners, code ``3 i + k``
+    for corner k of ``contrib_faces[i]``. Each table (``SUM_WIDTH``, n) lists per output row
+    the (at most ``SUM_WIDTH``) rows of the previous level it sums, padded with
+    :data:`SENTINEL`; groups with more contributions are summed in chunks over several
+    levels (one level for every mesh whose groups have at most ``SUM_WIDTH`` contributing
+    corners). The last table has one column per *pair*.
+
+    A corner's tangent is ``GS(normalize(sum of its group), n of its vertex)`` with a sign
+    fixed by the topology, so corners with the same (group, vertex, sign) share it: these
+    triples are the pairs. Pairs ``0..n_groups`` are the groups themselves (``n_groups`` is
+    MikkTSpace's default frame, no contributions) with one of their corners' vertex and sign;
+    on a mesh whose groups sit at one vertex index each these are all of them.
+
+    Attributes:
+        tables: list of (SUM_WIDTH, n_l) uint32 tables, the last one per pair.
+        pair: (3F,) int64 pair of every corner (corner ``c = 3 f + k``).
+        pair_group: (P,) group of every pair (``n_groups`` = the default frame).
+        pair_vertex: (P,) vertex of every pair. pair_sign: (P,) float32 w of every pair.
+    """
+
+    tables: list
+    pair: np.ndarray
+    pair_group: np.ndarray
+    pair_vertex: np.ndarray
+    pair_sign: np.ndarray
+
+
+def _gather_tables(target: np.ndarray, n_targets: int, width: int = SUM_WIDTH) -> list:
+    """Tables that sum the entries with equal ``target`` in fixed-width gather steps.
+
+    Args:
+        target: (E,) int target row of every entry (``0 <= target < n_targets``).
+
+    Returns:
+        list of (width, n_l) uint32 tables; the last has ``n_targets`` columns, column t
+        listing (in entry order) what target t sums from the level before it.
+    """
+    target = np.asarray(target, np.int64)
+    tables = []
+    while True:
+        order = np.argsort(target, kind="stable")             # entries grouped, entry order
+        counts = np.bincount(target, minlength=n_targets)
+        start = np.cumsum(counts) - counts
+        rank = np.arange(len(target)) - start[target[order]]
+        if counts.max(initial=0) <= width:
+            table = np.full((width, n_targets), SENTINEL, np.uint32)
+            table[rank, target[order]] = order
+            tables.append(table)
+            return tables
+        n_chunks = np.maximum(1, -(-counts // width))
+        chunk = (np.cumsum(n_chunks) - n_chunks)[target[order]] + rank // width
+        table = np.full((width, int(n_chunks.sum())), SENTINEL, np.uint32)
+        table[rank % width, chunk] = order
+        tables.append(table)
+        target = np.repeat(np.arange(n_targets), n_chunks)   # the chunks are the next entries
+
+
+def _corner_pairs(topo: TangentTopology):
+    """(pair (3F,), pair_group, pair_vertex, pair_sign): see :class:`SumPlan`."""
+    G = topo.n_groups
+    out = topo.corner_out.reshape(-1).astype(np.int64)
+    out[out < 0] = G
+    vert = topo.faces.reshape(-1).astype(np.int64)
+    sign = topo.corner_sign.reshape(-1)
+    rep = np.zeros(G + 1, np.int64)
+    rep[out] = np.arange(len(out))                  # some corner of each group represents it
+    rep_v, rep_s = vert[rep], sign[rep]
+    pair = out.copy()
+    other = np.flatnonzero((vert != rep_v[out]) | (sign != rep_s[out]))
+    keys = np.stack([out[other], vert[other], (sign[other] > 0).astype(np.int64)], axis=1)
+    uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+    pair[other] = G + 1 + inv.reshape(-1)
+    return (pair, np.concatenate([np.arange(G + 1), uniq[:, 0]]),
+            np.concatenate([rep_v, uniq[:, 1]]),
+            np.concatenate([rep_s, np.where(uniq[:, 2] > 0, F32(1), F32(-1))]).astype(F32))
+
+
+def sum_plan(topo: TangentTopology) -> SumPlan:
+    """Build the :class:`SumPlan` of ``topo`` (numpy; ~0.2 s at 1M faces)."""
+    G = topo.n_groups
+    cg = topo.corner_group[topo.contrib_faces].reshape(-1).astype(np.int64)
+    cg[cg < 0] = G                     # (none in practice) a corner no group owns: unused row
+    tables = _gather_tables(cg, G + 1)
+    pair, pg, pv, ps = _corner_pairs(topo)
+    tables[-1] = np.ascontiguousarray(tables[-1][:, pg])
+    tables[-1][:, pg == G] = SENTINEL             # the default frame sums nothing
+    return SumPlan(tables=tables, pair=pair, pair_group=pg, pair_vertex=pv, pair_sign=ps)

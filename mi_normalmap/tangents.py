@@ -72,6 +72,20 @@ Backends
 when Dr.Jit has an LLVM backend, else ``"numpy"`` (the numpy baseline in
 :mod:`mi_normalmap._tangents_numpy`, numpy entry points only). Explicit values: ``"llvm"``,
 ``"cuda"``, ``"numpy"``. Importing this module does no work and never sets a variant.
+
+Kernels (JIT backends)
+----------------------
+A warm call launches a fixed, small set of fused kernels (docs/tangents.md, "Speed"): one
+that normalises the vertex normals, then ``per_face``/``mitsuba``: one over the corners;
+``average``: faces (scatter-add into the vertices), vertices (Gram-Schmidt, sign), corners
+(output); ``mikktspace``: contributing faces (each corner's projected, weighted tangent),
+pairs (group sums by gathers, :class:`~._tangent_topology.SumPlan`; Gram-Schmidt), corners
+(output). Nothing mesh-specific is compiled in: numpy buffers are handed over 64-byte
+aligned (:func:`_wrap`), outputs are written by nested scatters (no ``k * n`` offsets),
+counts are :func:`drjit.opaque`, and scatter-add targets of 65,536 entries or more are
+padded to a power of two (:func:`_accumulator`). A repeated call, or one with a mesh of
+other sizes (within the same octave above 65,536 vertices), compiles nothing
+(``tests/test_tangents_kernels.py``).
 """
 from __future__ import annotations
 
@@ -83,8 +97,9 @@ from types import SimpleNamespace
 import numpy as np
 
 from . import _tangents_numpy as _np
-from ._tangent_inputs import check_mesh
-from ._tangent_topology import TangentTopology, build_topology
+from ._tangent_inputs import (check_arrays, check_mesh, same_faces, unit_normals,
+                              zero_normal_message)
+from ._tangent_topology import SENTINEL, TangentTopology, build_topology
 
 __all__ = [
     "BACKENDS",
@@ -118,7 +133,8 @@ _GS_REL2 = float(_np.GS_REL) ** 2
 def _types(module_name: str) -> SimpleNamespace:
     m = importlib.import_module(module_name)
     return SimpleNamespace(name=module_name, Float=m.Float, UInt32=m.UInt32, Bool=m.Bool,
-                           Array2f=m.Array2f, Array3f=m.Array3f)
+                           Array2f=m.Array2f, Array3f=m.Array3f, Array4f=m.Array4f,
+                           ArrayXf=m.ArrayXf)
 
 
 def resolve_backend(backend: str | None = None, *arrays) -> str:
@@ -171,24 +187,90 @@ def _jit(backend: str, where: str) -> SimpleNamespace:
 # ---------------------------------------------------------------------------------------
 # Dr.Jit vector helpers (ty = types namespace; v = Array3f)
 # ---------------------------------------------------------------------------------------
-def _up(Type, arr):
-    """Upload a numpy array into Dr.Jit-owned memory.
+#: Byte alignment of the host buffers handed to Dr.Jit (see :func:`_wrap`).
+_ALIGN = 64
 
-    ``Type(ndarray)`` wraps the numpy buffer without copying; its alignment then varies from
-    call to call and is compiled into the kernel, so every call would recompile (measured:
-    60-200 ms each). ``dr.copy`` moves it into Dr.Jit's own (aligned) allocation.
+
+def _aligned(arr: np.ndarray, align: int = _ALIGN, *, copy: bool) -> np.ndarray:
+    """``arr`` C-contiguous at an ``align``-byte aligned address.
+
+    Returns ``arr`` itself when it already is and ``copy`` is False, else an aligned copy
+    (one ``memcpy``-like pass).
+    """
+    arr = np.ascontiguousarray(arr)
+    if not copy and arr.ctypes.data % align == 0:
+        return arr
+    buf = np.empty(arr.nbytes + align, np.uint8)
+    off = -buf.ctypes.data % align
+    out = buf[off:off + arr.nbytes].view(arr.dtype).reshape(arr.shape)
+    out[...] = arr
+    return out
+
+
+_NP_DTYPE = {"Float32": np.float32, "UInt32": np.uint32, "Bool": np.bool_}
+
+
+def _wrap(Type, arr, *, copy: bool = True, anywhere: bool = False):
+    """A flat Dr.Jit array (``Float``, ``UInt32`` or ``Bool``) holding numpy ``arr``.
+
+    On the LLVM backend ``Type(ndarray)`` does not copy: the array wraps the numpy buffer and
+    keeps a reference to it. Whether that buffer is 64-byte aligned is compiled into the
+    kernels that read it (Dr.Jit 1.5: aligned vector loads where a kernel reads it at its own
+    index; packet gathers of 2 or 4 consecutive floats, e.g. a UV pair, only from an aligned
+    buffer), so a buffer of the other kind would compile those kernels again (measured
+    60-200 ms each). Buffers are therefore always handed over 64-byte aligned; numpy's own
+    allocations usually are not (16 bytes), so that costs one copy (~0.1 ms per MB).
+
+    Args:
+        arr: numpy array of any shape (flattened, C order) and a dtype castable to Type's.
+        copy: always wrap a private copy, so that lazily evaluated results never see later
+            changes to the caller's array (False: wrap ``arr``'s own buffer when it is
+            aligned; only for results that are evaluated before the call returns).
+        anywhere: with ``copy=False``, wrap ``arr``'s buffer whatever its alignment: for
+            buffers that kernels only gather single values or 3 consecutive floats from
+            (faces, positions, normals; :func:`_read_anywhere`), which Dr.Jit compiles alike
+            at any alignment (no 3-float packets; checked by
+            ``tests/test_tangents_kernels.py`` with misaligned inputs).
     """
     import drjit as dr
 
-    src = Type(np.ascontiguousarray(arr))
-    x = dr.zeros(Type, dr.width(src))
-    dr.scatter(x, src, dr.arange(_index_type(Type), dr.width(src)))
-    dr.eval(x)
-    return x
+    dtype = _NP_DTYPE[dr.type_v(Type).name]
+    arr = np.asarray(arr).reshape(-1)
+    if arr.dtype != dtype:
+        arr, copy = arr.astype(dtype), False              # astype made a private copy
+    if copy or not anywhere:
+        arr = _aligned(arr, _ALIGN, copy=copy)
+    return Type(np.ascontiguousarray(arr))
 
 
-def _index_type(Type):
-    return importlib.import_module(Type.__module__).UInt32
+def _up(Type, arr):
+    """A Dr.Jit array of numpy ``arr``, private and aligned (see :func:`_wrap`).
+
+    ``Type`` is flat (``Float``, ``UInt32``, ``Bool``; ``arr`` of any shape, flattened) or
+    nested (``Array2f``/``Array3f``; ``arr`` (n, cols), one aligned buffer per column).
+    """
+    import drjit as dr
+
+    if dr.depth_v(Type) > 1:
+        arr = np.asarray(arr)
+        return Type(*[_wrap(dr.value_t(Type), arr[:, k]) for k in range(arr.shape[1])])
+    return _wrap(Type, arr)
+
+
+def _read_anywhere(ty, x):
+    """``x`` (flat or nested) re-read by gathers at ``arange ^ opaque(0)``, lazily.
+
+    Dr.Jit turns ``gather(x, arange(n))`` into a contiguous load, which compiles the
+    alignment of ``x``'s buffer into the kernel (see :func:`_wrap`); the opaque zero keeps
+    it a gather, so a caller's buffer of any alignment gives the same kernel (for inputs
+    that kernels would otherwise read at their own index: faces, nested normals).
+    """
+    import drjit as dr
+
+    i = dr.arange(ty.UInt32, dr.width(x)) ^ dr.opaque(ty.UInt32, 0)
+    if dr.depth_v(x) > 1:
+        return type(x)(*[dr.gather(type(c), c, i) for c in x])
+    return dr.gather(type(x), x, i)
 
 
 def _pow2_inv(ty, x):
@@ -227,6 +309,19 @@ def _normalize(ty, v):
     ok = m > _FLT_MIN
     u = v * _pow2_inv(ty, m)
     inv = 1.0 / dr.sqrt(dr.select(ok, dr.squared_norm(u), 1.0))
+    return dr.select(ok, u * inv, v), ok
+
+
+def _normalize_exact(ty, v):
+    """:func:`_normalize` with the numpy baseline's arithmetic (``x x + y y + z z`` without
+    fused multiply-adds): bit-identical to :func:`~._tangents_numpy.normalize`, so that
+    normals normalised on the device equal the ones :class:`TangentTopology` welded."""
+    import drjit as dr
+
+    m = _max3(v)
+    ok = m > _FLT_MIN
+    u = v * _pow2_inv(ty, m)
+    inv = 1.0 / dr.sqrt(dr.select(ok, _dot(u, u), 1.0))
     return dr.select(ok, u * inv, v), ok
 
 
@@ -274,16 +369,25 @@ def _gram_schmidt_dr(ty, t, n, w=None):
     return u, (b if w is None else w * b)
 
 
-#: Scatter targets at least this wide use Dr.Jit's default reduction (on LLVM: one private
-#: copy per thread, ~2x faster than atomics at 1M faces, but the target size is compiled into
-#: the kernel); smaller ones use plain atomics so that meshes of new sizes do not recompile.
+#: Scatter-add targets narrower than this use plain atomics (``ReduceMode.Direct``): the
+#: kernel does not depend on the target's width, so meshes of any size share it.
 _EXPAND_MIN = 1 << 16
 
 
-def _reduce_mode(width: int):
+def _accumulator(ty, n: int):
+    """A zero ``Array3f`` scatter-add target for ``n`` entries and the reduction mode for it.
+
+    Below :data:`_EXPAND_MIN` entries: width ``n``, atomics. From there on Dr.Jit's default
+    (on LLVM a private copy of the target per thread, reduced afterwards: ~1.2-1.7x faster
+    than atomics at 1M faces, measured), whose kernel has the target's width compiled in;
+    the target is padded to the next power of two, so that one kernel serves every mesh of
+    that octave (at most 2x the accumulator memory; 5% for the 1M-face torus).
+    """
     import drjit as dr
 
-    return dr.ReduceMode.Auto if width >= _EXPAND_MIN else dr.ReduceMode.Direct
+    if n < _EXPAND_MIN:
+        return dr.zeros(ty.Array3f, n), dr.ReduceMode.Direct
+    return dr.zeros(ty.Array3f, 1 << (n - 1).bit_length()), dr.ReduceMode.Auto
 
 
 def _sign(ty, x):
@@ -356,14 +460,83 @@ def _vertex_normals_dr(ty, P, fi, V):
     e0, _ = _normalize(ty, p[1] - p[0])
     e1, _ = _normalize(ty, p[2] - p[0])
     n, ok = _normalize(ty, _cross(ty, e0, e1))
-    acc = dr.zeros(ty.Array3f, V)
+    acc, mode = _accumulator(ty, V)
     for k in range(3):
         a, _ = _normalize(ty, p[(k + 1) % 3] - p[k])
         b, _ = _normalize(ty, p[(k + 2) % 3] - p[k])
-        dr.scatter_add(acc, n * _angle(ty, a, b, mikk=False), idx[k], ok, mode=_reduce_mode(V))
+        dr.scatter_add(acc, n * _angle(ty, a, b, mikk=False), idx[k], ok, mode=mode)
     dr.eval(acc)                              # a pending scatter target cannot be read lazily
+    if dr.width(acc) != V:                    # padded (see _accumulator)
+        acc = dr.gather(ty.Array3f, acc, dr.arange(ty.UInt32, V))
     nv, okv = _normalize(ty, acc)
-    return dr.select(okv, nv, ty.Array3f(1, 0, 0))
+    nv = dr.select(okv, nv, ty.Array3f(1, 0, 0))
+    dr.eval(nv)                               # one kernel (gathers would evaluate x, y, z apart)
+    return nv
+
+
+def _unit_normals_dr(ty, N, V: int, *, check: bool, also=None):
+    """Given vertex normals normalised on the device: ``(n, all_ok)``.
+
+    Args:
+        N: ``Array3f`` [V] or a flat ``Float`` [3V] (x0 y0 z0 x1 ...; only gathered from).
+        check: also launch the reduction ``all_ok`` (Bool [1]: every normal is finite and
+            non-zero, and ``also`` holds), else ``all_ok`` is None. It is not read here
+            (reading it synchronises): read it once the rest of the work is launched.
+        also: None or a lazy Bool [V] folded into ``all_ok`` (:func:`_finite_rows`).
+
+    Returns:
+        ``n``: ``Array3f`` [V], evaluated (one kernel, bit-identical to the numpy baseline's
+        normalisation).
+    """
+    import drjit as dr
+
+    if dr.depth_v(N) == 1:
+        N = dr.gather(ty.Array3f, N, dr.arange(ty.UInt32, V))
+    else:
+        N = _read_anywhere(ty, N)
+    n, ok = _normalize_exact(ty, N)
+    if not check:
+        dr.eval(n)
+        return n, None
+    ok &= dr.all(dr.isfinite(N))
+    if also is not None:
+        ok &= also
+    dr.eval(n, ok)                                  # one kernel
+    return n, dr.all(ok, axis=None)
+
+
+def _same_faces_dr(ty, F, fi):
+    """Bool [1], launched: the flat faces ``F`` [3F] equal ``fi`` [3F] (3-wide gathers, so
+    that ``F``'s alignment does not matter)."""
+    import drjit as dr
+
+    f = dr.arange(ty.UInt32, dr.width(fi) // 3)
+    eq = [dr.gather(ty.UInt32, F, 3 * f + k) == dr.gather(ty.UInt32, fi, 3 * f + k)
+          for k in range(3)]
+    return dr.all(eq[0] & eq[1] & eq[2], axis=None)
+
+
+def _finite_rows(ty, V: int, P, UV):
+    """Bool [V], lazy: vertex v's position (and UV) are finite. ``P``/``UV``: flat ``Float``
+    buffers [3V]/[2V] (or None), gathered from, so their alignment does not matter."""
+    import drjit as dr
+
+    v = dr.arange(ty.UInt32, V)
+    ok = dr.all(dr.isfinite(dr.gather(ty.Array3f, P, v)))
+    if UV is not None:
+        ok &= dr.all(dr.isfinite(dr.gather(ty.Array2f, UV, v)))
+    return ok
+
+
+def _require_nonzero(all_ok, where: str, host=None) -> None:
+    """Raise the zero-normal ValueError unless ``all_ok`` (see :func:`_unit_normals_dr`);
+    ``host``: the (V, 3) numpy normals, to name the first bad row in the message."""
+    if all_ok is None or bool(all_ok[0]):
+        return
+    if host is not None:
+        raise ValueError(zero_normal_message(host, where))
+    raise ValueError(f"{where}: normals has a zero-length normal; expected non-zero vertex "
+                     "normals (or normals=None)")
 
 
 def _uv_frame_dr(ty, p, q):
@@ -437,102 +610,153 @@ def _corner_faces(ty, fi):
     return [dr.gather(ty.UInt32, fi, f3 + k) for k in range(3)]
 
 
-def _tangents_mikktspace_dr(ty, P, UV, fi, N, dev):
+def _gather_sum(ty, rows, table):
+    """Row sums by a :class:`SumPlan` table: ``sum_j rows[table[j]]`` (Array3f, lazy).
+
+    ``rows``: flat ``Float`` buffer of x y z rows; ``table``: ``SUM_WIDTH`` UInt32 arrays,
+    :data:`SENTINEL` slots skipped (masked gathers)."""
     import drjit as dr
 
-    fc = dev["contrib"]
-    acc = dr.zeros(ty.Array3f, dev["n_groups"] + 1)
-    if dr.width(fc) == 0:                       # no contributing face: all defaults
-        return dr.gather(ty.Array3f, acc, dev["out"]) + ty.Array3f(1, 0, 0), dev["sign"]
-    idx = [dr.gather(ty.UInt32, fi, fc * 3 + k) for k in range(3)]
-    p = [dr.gather(ty.Array3f, P, i) for i in idx]
-    if UV is None:
-        vos = p[1] - p[0]
-    else:
-        q = [dr.gather(ty.Array2f, UV, i) for i in idx]
-        t21, t31 = q[1] - q[0], q[2] - q[0]
-        vos = t31.y * (p[1] - p[0]) - t21.y * (p[2] - p[0])
-    vos, _ = _normalize(ty, vos)
-    vos = vos * dev["fsign"]
-    for k in range(3):
-        n = dr.gather(ty.Array3f, N, idx[k])
-        t, _ = _normalize(ty, vos - dr.dot(n, vos) * n)
-        v1 = p[(k + 2) % 3] - p[k]
-        v2 = p[(k + 1) % 3] - p[k]
-        v1, _ = _normalize(ty, v1 - dr.dot(n, v1) * n)
-        v2, _ = _normalize(ty, v2 - dr.dot(n, v2) * n)
-        dr.scatter_add(acc, t * _angle(ty, v1, v2, mikk=True), dev["cgroup"][k],
-                       mode=_reduce_mode(dev["n_groups"]))
-    t = dr.gather(ty.Array3f, acc, dev["out"])
-    t, _ = _normalize(ty, t)
-    t = dr.select(dev["has"], t, ty.Array3f(1, 0, 0))
-    return t, dev["sign"]
+    total = None
+    for idx in table:
+        v = dr.gather(ty.Array3f, rows, idx, idx != SENTINEL)
+        total = v if total is None else total + v
+    return total
+
+
+def _rows(ty, v):
+    """``Array3f`` ``v`` evaluated into a flat interleaved buffer (x y z per row)."""
+    import drjit as dr
+
+    buf = dr.empty(ty.Float, 3 * dr.width(v))
+    dr.scatter(buf, v, dr.arange(ty.UInt32, dr.width(v)))
+    dr.eval(buf)
+    return buf
+
+
+def _tangents_mikktspace_dr(ty, P, UV, N, dev):
+    """MikkTSpace: one kernel over the contributing faces writes each corner's projected,
+    angle-weighted tangent; the group sums are gathers by the topology's :class:`SumPlan`
+    (deterministic; no scatter-reduction), fused into the kernel over its pairs (the
+    result's entries). Faces come from the topology."""
+    import drjit as dr
+
+    fc, fi, G = dev["contrib"], dev["fi"], dev["n_groups"]
+    g = dev["pair_group"]
+    nc = dr.width(fc)
+    if nc:
+        idx = [dr.gather(ty.UInt32, fi, fc * 3 + k) for k in range(3)]
+        p = [dr.gather(ty.Array3f, P, i) for i in idx]
+        if UV is None:
+            vos = p[1] - p[0]
+        else:
+            q = [dr.gather(ty.Array2f, UV, i) for i in idx]
+            t21, t31 = q[1] - q[0], q[2] - q[0]
+            vos = t31.y * (p[1] - p[0]) - t21.y * (p[2] - p[0])
+        vos, _ = _normalize(ty, vos)
+        vos = vos * dev["fsign"]
+        contrib = []
+        for k in range(3):
+            n = dr.gather(ty.Array3f, N, idx[k])
+            t, _ = _normalize(ty, vos - dr.dot(n, vos) * n)
+            v1 = p[(k + 2) % 3] - p[k]
+            v2 = p[(k + 1) % 3] - p[k]
+            v1, _ = _normalize(ty, v1 - dr.dot(n, v1) * n)
+            v2, _ = _normalize(ty, v2 - dr.dot(n, v2) * n)
+            c = t * _angle(ty, v1, v2, mikk=True)
+            contrib += [c.x, c.y, c.z]
+        # one nested scatter: rows[3 (3 i + k) + xyz], i.e. row 3 i + k = corner k of face i
+        rows = dr.empty(ty.Float, 9 * nc)
+        dr.scatter(rows, ty.ArrayXf(contrib), dr.arange(ty.UInt32, nc))
+        dr.eval(rows)
+        for table in dev["tables"][:-1]:      # chunked levels (groups of > SUM_WIDTH corners)
+            rows = _rows(ty, _gather_sum(ty, rows, table))
+        s = _gather_sum(ty, rows, dev["tables"][-1])
+    else:                                     # no contributing face: all defaults
+        s = dr.zeros(ty.Array3f, dr.width(g))
+    t, _ = _normalize(ty, s)
+    # G opaque, so that the kernel does not depend on the mesh
+    t = dr.select(g != dr.opaque(ty.UInt32, G), t, ty.Array3f(1, 0, 0))
+    return t, dev["pair_sign"], dr.gather(ty.Array3f, N, dev["pair_vertex"]), dev["pair"]
 
 
 def _tangents_average_dr(ty, P, UV, fi, N):
+    """Average: one kernel over the faces scatter-adds angle-weighted dp_du, dp_dv into the
+    vertices; entries of the result are the vertices (every corner of a vertex agrees)."""
     import drjit as dr
 
-    V = dr.width(P)
+    V = dr.width(N)                           # P may be a flat [3V] buffer
     nf = dr.width(fi) // 3
     idx = _face_vertices(ty, fi, nf)
     p = [dr.gather(ty.Array3f, P, i) for i in idx]
     q = None if UV is None else [dr.gather(ty.Array2f, UV, i) for i in idx]
     t, b, det = _uv_frame_dr(ty, p, q)
     valid = det != 0
-    acc_t = dr.zeros(ty.Array3f, V)
-    acc_b = dr.zeros(ty.Array3f, V)
+    acc_t, mode = _accumulator(ty, V)
+    acc_b, _ = _accumulator(ty, V)
     for k in range(3):
         e1, o1 = _normalize(ty, p[(k + 1) % 3] - p[k])
         e2, o2 = _normalize(ty, p[(k + 2) % 3] - p[k])
         wgt = _angle(ty, e1, e2, mikk=False)
         act = valid & o1 & o2
-        dr.scatter_add(acc_t, t * wgt, idx[k], act, mode=_reduce_mode(V))
-        dr.scatter_add(acc_b, b * wgt, idx[k], act, mode=_reduce_mode(V))
-    n_c = dr.gather(ty.Array3f, N, fi)
-    tc = dr.gather(ty.Array3f, acc_t, fi)
-    bc = dr.gather(ty.Array3f, acc_b, fi)
-    return tc, _sign(ty, _dot(_cross(ty, n_c, tc), bc))
+        dr.scatter_add(acc_t, t * wgt, idx[k], act, mode=mode)
+        dr.scatter_add(acc_b, b * wgt, idx[k], act, mode=mode)
+    if dr.width(acc_t) != V:                  # padded (see _accumulator)
+        v = dr.arange(ty.UInt32, V)
+        acc_t, acc_b = dr.gather(ty.Array3f, acc_t, v), dr.gather(ty.Array3f, acc_b, v)
+    return acc_t, _sign(ty, _dot(_cross(ty, N, acc_t), acc_b)), N, _read_anywhere(ty, fi)
 
 
 def _tangents_dr(ty, P, UV, fi, N, method, dev=None):
-    """Un-orthogonalised corner tangents (Array3f [3F]) and signs (Float [3F])."""
+    """Un-orthogonalised tangents per *entry*: ``(t, w, n, index)``.
+
+    ``t`` (Array3f), ``w`` (Float) and the normal ``n`` (Array3f) to orthogonalise against,
+    all of one width; corner c takes entry ``index[c]`` (UInt32 [3F]), or entry c when
+    ``index`` is None. Entries are corners (``per_face``, ``mitsuba``), vertices
+    (``average``) or (group, vertex) pairs (``mikktspace``): where many corners share an
+    entry its Gram-Schmidt is done once, bit-identical to doing it per corner.
+    """
     import drjit as dr
 
     if method == "mikktspace":
-        return _tangents_mikktspace_dr(ty, P, UV, fi, N, dev)
+        return _tangents_mikktspace_dr(ty, P, UV, N, dev)
     if method == "average":
         return _tangents_average_dr(ty, P, UV, fi, N)
     # per_face / mitsuba: the face quantities are recomputed per corner (one kernel)
     idx = _corner_faces(ty, fi)
     p = [dr.gather(ty.Array3f, P, i) for i in idx]
     q = None if UV is None else [dr.gather(ty.Array2f, UV, i) for i in idx]
+    n_c = dr.gather(ty.Array3f, N, _read_anywhere(ty, fi))
     if method == "per_face":
         t, _, _, w = _per_face_from(ty, p, q)
-        return t, w
+        return t, w, n_c, None
     du, dv = _mitsuba_dp_dr(ty, p, q)
-    n_c = dr.gather(ty.Array3f, N, fi)
     s, _ = _gram_schmidt_dr(ty, du, n_c)
-    return s, _sign(ty, _dot(_cross(ty, n_c, s), dv))
+    return s, _sign(ty, _dot(_cross(ty, n_c, s), dv)), n_c, None
 
 
 def _device_topology(ty, topo: TangentTopology) -> dict:
-    """Upload (once per backend) the index buffers the MikkTSpace kernels need."""
+    """The index buffers the MikkTSpace kernels need, uploaded once per backend.
+
+    Keys: ``fi`` [3F] faces, ``contrib`` [Fc] contributing faces, ``fsign`` [Fc] their UV
+    orientation, and from the topology's :class:`SumPlan`: ``tables`` (per level a list of
+    ``SUM_WIDTH`` UInt32 arrays), ``pair`` [3F], ``pair_group``, ``pair_vertex``,
+    ``pair_sign``; ``n_groups``. All are private, aligned copies (:func:`_up`).
+    """
     dev = topo._device.get(ty.name)
     if dev is None:
         fc = topo.contrib_faces
-        G = topo.n_groups
-        out = topo.corner_out.reshape(-1)
-        cg = topo.corner_group[fc]
+        plan = topo.sum_plan()
         dev = {
-            "fi": _up(ty.UInt32, topo.faces.reshape(-1).astype(np.uint32)),
-            "contrib": _up(ty.UInt32, fc.astype(np.uint32)),
+            "fi": _up(ty.UInt32, topo.faces.view(np.uint32)),
+            "contrib": _up(ty.UInt32, fc.view(np.uint32)),
             "fsign": _up(ty.Float, topo.face_sign[fc]),
-            "cgroup": [_up(ty.UInt32, cg[:, k].astype(np.uint32))
-                       for k in range(3)],
-            "out": _up(ty.UInt32, np.where(out < 0, G, out).astype(np.uint32)),
-            "has": _up(ty.Bool, out >= 0),
-            "sign": _up(ty.Float, topo.corner_sign.reshape(-1)),
-            "n_groups": G,
+            "tables": [[_up(ty.UInt32, row) for row in table] for table in plan.tables],
+            "pair": _up(ty.UInt32, plan.pair),
+            "pair_group": _up(ty.UInt32, plan.pair_group),
+            "pair_vertex": _up(ty.UInt32, plan.pair_vertex),
+            "pair_sign": _up(ty.Float, plan.pair_sign),
+            "n_groups": topo.n_groups,
         }
         topo._device[ty.name] = dev
     return dev
@@ -573,13 +797,13 @@ def _as_vec_dr(ty, x, cols: int, name: str, where: str):
     from ._tangent_inputs import to_numpy
 
     arr = to_numpy(x, cols, name, where).astype(np.float32)
-    return _up(Vec, arr.T)
+    return _up(Vec, arr)
 
 
-def _check_finite_dr(x, name, where):
+def _check_finite_dr(ty, x, name, where):
     import drjit as dr
 
-    if not dr.all(dr.isfinite(dr.detach(x)), axis=None):
+    if not dr.all(dr.isfinite(_read_anywhere(ty, dr.detach(x))), axis=None):
         raise ValueError(f"{where}: {name} contains NaN or Inf; expected finite values")
 
 
@@ -606,7 +830,7 @@ def _faces_dr(ty, faces, V, where, validate):
     if Fa.size and (Fa.min() < 0 or Fa.max() >= V):
         raise ValueError(f"{where}: faces has an index outside [0, {V - 1}]; expected "
                          "0 <= index < V")
-    return _up(ty.UInt32, Fa.reshape(-1).astype(np.uint32))
+    return _up(ty.UInt32, Fa)
 
 
 # ---------------------------------------------------------------------------------------
@@ -626,10 +850,26 @@ def _check_method(method, topology, where):
 
 
 def _check_topology(topology, F, V, where):
-    if topology.n_vertices != V or not np.array_equal(topology.faces, F):
-        raise ValueError(f"{where}: topology was built for V={topology.n_vertices}, "
-                         f"F={topology.n_faces} with other faces than the given mesh "
-                         f"(V={V}, F={len(F)}); rebuild it with TangentTopology.build")
+    """``topology`` was built for this mesh: V vertices and the faces ``F`` (F, 3) ints."""
+    if not (topology.n_vertices == V and same_faces(F, topology.faces)):
+        _topology_mismatch(topology, len(F), V, where)
+
+
+def _topology_mismatch(topology, nF, V, where):
+    raise ValueError(f"{where}: topology was built for V={topology.n_vertices}, "
+                     f"F={topology.n_faces} with other faces than the given mesh "
+                     f"(V={V}, F={nF}); rebuild it with TangentTopology.build")
+
+
+def _check_topology_dr(ty, topology, fi, V, where):
+    """:func:`_check_topology` for Dr.Jit faces ``fi`` [3F]: compared on the device."""
+    import drjit as dr
+
+    nF = dr.width(fi) // 3
+    if topology.n_vertices != V or topology.n_faces != nF:
+        _topology_mismatch(topology, nF, V, where)
+    if nF and not bool(_same_faces_dr(ty, fi, _device_topology(ty, topology)["fi"])[0]):
+        _topology_mismatch(topology, nF, V, where)
 
 
 def vertex_normals(positions, faces, *, backend: str | None = None) -> np.ndarray:
@@ -642,13 +882,13 @@ def vertex_normals(positions, faces, *, backend: str | None = None) -> np.ndarra
     Raises:
         ValueError: invalid mesh (see :func:`corner_tangents`).
     """
-    P, _, F, _ = check_mesh(positions, None, faces, None, where="vertex_normals")
+    P, _, F, _ = check_arrays(positions, None, faces, None, where="vertex_normals")
     be = resolve_backend(backend, positions, faces)
     if be == "numpy" or len(F) == 0:
-        return _np.vertex_normals(P, F)
+        return _np.vertex_normals(P, F.astype(np.int64))
     ty = _jit(be, "vertex_normals")
-    fi = _up(ty.UInt32, F.reshape(-1).astype(np.uint32))
-    n = _vertex_normals_dr(ty, _up(ty.Array3f, P.T), fi, len(P))
+    n = _vertex_normals_dr(ty, _wrap(ty.Float, P, copy=False, anywhere=True),
+                           _wrap(ty.UInt32, F, copy=False, anywhere=True), len(P))
     return np.ascontiguousarray(np.asarray(n).T, np.float32)
 
 
@@ -661,16 +901,44 @@ def per_face(positions, uvs, faces, *, backend: str | None = None):
         float32. Where ``det == 0`` (or the tangent vanishes) ``T, B = coordinate_system(N)``;
         zero-area faces have ``N = (0, 0, 1)``. ``uvs=None``: ``T ~ p1 - p0``, ``B ~ p2 - p0``.
     """
-    P, UV, F, _ = check_mesh(positions, uvs, faces, None, where="per_face")
+    P, UV, F, _ = check_arrays(positions, uvs, faces, None, where="per_face")
     be = resolve_backend(backend, positions, uvs, faces)
     if be == "numpy" or len(F) == 0:
-        return _np.per_face(P, UV, F)
+        return _np.per_face(P, UV, F.astype(np.int64))
     ty = _jit(be, "per_face")
-    UVd = None if UV is None else _up(ty.Array2f, UV.T)
-    t, b, n, w = _per_face_dr(ty, _up(ty.Array3f, P.T), UVd,
-                              _up(ty.UInt32, F.reshape(-1).astype(np.uint32)))
+    view = lambda T, a: _wrap(T, a, copy=False)  # noqa: E731
+    t, b, n, w = _per_face_dr(ty, view(ty.Float, P), None if UV is None else view(ty.Float, UV),
+                              view(ty.UInt32, F))
     as_np = lambda v: np.ascontiguousarray(np.asarray(v).T, np.float32)  # noqa: E731
     return as_np(t), as_np(b), as_np(n), np.asarray(w, np.float32)
+
+
+def _corners_to_numpy(ty, t, w, index) -> np.ndarray:
+    """(F, 3, 4) float32 from per-entry tangents ``t`` (``Array3f``), signs ``w`` and the
+    corners' entries ``index`` (UInt32 [3F], None: one entry per corner).
+
+    Entries are evaluated into an interleaved (x y z w) buffer, then one kernel gathers the
+    corners' rows (4-float packets) into the output, in its final layout; nested scatters
+    have no literal size in the kernel, unlike ``np.asarray(Array3f)``, whose offsets
+    ``k * 3F`` are compiled in. The numpy result is a view of that buffer (no host copy on
+    LLVM).
+    """
+    import drjit as dr
+
+    def interleaved(v4, n):
+        buf = dr.empty(ty.Float, 4 * n)
+        # one nested scatter (buf[4i + k]): four flat scatters into one target would be
+        # four kernels, each recomputing the tangent
+        dr.scatter(buf, v4, dr.arange(ty.UInt32, n))
+        dr.eval(buf)
+        return buf
+
+    rows = ty.Array4f(t.x, t.y, t.z, w)
+    if index is not None:
+        table = interleaved(rows, dr.width(w))
+        rows = dr.gather(ty.Array4f, table, index)
+    out = interleaved(rows, dr.width(rows))
+    return np.asarray(out).reshape(-1, 3, 4)
 
 
 def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspace", *,
@@ -696,48 +964,109 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
     Returns:
         (F, 3, 4) float32: ``[f, k, :3]`` the unit tangent at corner k of face f (orthogonal
         to the corner's normal), ``[f, k, 3]`` the sign ``w`` in {-1, +1}; the bitangent is
-        ``w * cross(n, t)``.
+        ``w * cross(n, t)``. On the LLVM backend the array is a view of Dr.Jit's output buffer
+        (owned by the array; writable).
 
     Raises:
         ValueError: wrong dtype or shape (the message names the parameter, what it got and
             what is accepted), NaN or Inf (or values beyond float32), a negative or
             out-of-range face index, a zero-length normal, an unknown method or backend, a
             topology of another mesh.
+
+    Cost on the JIT backends: on the host one ``isfinite`` pass per array, a min/max of the
+    faces, for ``"mikktspace"`` a comparison with the topology's faces, and copies only of
+    inputs that are not float32 / 32-bit ints or (UVs, faces) not 64-byte aligned; the
+    normals are normalised and checked on the device; the kernels read the numpy buffers
+    in place and write the result in its final layout (docs/tangents.md, "Speed").
     """
+    import drjit as dr
+
     where = "corner_tangents"
     _check_method(method, topology, where)
-    P, UV, F, N = check_mesh(positions, uvs, faces, normals, where=where)
     be = resolve_backend(backend, positions, uvs, faces, normals)
+    if be == "numpy":
+        P, UV, F, N = check_mesh(positions, uvs, faces, normals, where=where)
+        if len(F) == 0:
+            return np.zeros((0, 3, 4), np.float32)
+        N = N if N is not None else _np.vertex_normals(P, F)
+        if method == "mikktspace":
+            topology = _topology_for(topology, P, UV, F, N, where)
+        return _np.corner_tangents(P, UV, F, N, method, topology)
+    # isfinite on the device (deferred: read at the end) unless a topology is built here;
+    # with a topology also the faces: the kernels index with the topology's, and checked
+    # against it on the device they are in range iff they equal it
+    on_device = method != "mikktspace" or topology is not None
+    reuse = method == "mikktspace" and topology is not None
+    P, UV, F, N = check_arrays(positions, uvs, faces, normals, where=where,
+                               finite=not on_device, face_range=not reuse)
     if len(F) == 0:
         return np.zeros((0, 3, 4), np.float32)
+    V = len(P)
+    if reuse and (topology.n_vertices != V or topology.faces.shape != F.shape):
+        check_arrays(positions, uvs, faces, normals, where=where)     # range errors first
+        _topology_mismatch(topology, len(F), V, where)
+    ty = _jit(be, where)
+    # The caller's buffers are used in place where aligned: all is evaluated before return.
+    view = lambda T, a, anywhere=False: _wrap(T, a, copy=False, anywhere=anywhere)  # noqa: E731
+    Pd = view(ty.Float, P, anywhere=True)
+    UVd = None if UV is None else view(ty.Float, UV)
+    finite = _finite_rows(ty, V, Pd, UVd) if on_device else None
     if method == "mikktspace":
         if topology is None:
-            topology = build_topology(P, UV, F, N if N is not None else _np.vertex_normals(P, F))
-        else:
-            _check_topology(topology, F, len(P), where)
-    if be == "numpy":
-        return _np.corner_tangents(P, UV, F, N if N is not None else _np.vertex_normals(P, F),
-                                   method, topology)
-    ty = _jit(be, where)
-    Pd = _up(ty.Array3f, P.T)
-    UVd = None if UV is None else _up(ty.Array2f, UV.T)
-    fi = _up(ty.UInt32, F.reshape(-1).astype(np.uint32))
-    Nd = _vertex_normals_dr(ty, Pd, fi, len(P)) if N is None else _up(ty.Array3f, N.T)
-    t, w = _corner_tangents_dr(ty, Pd, UVd, fi, Nd, method, topology)
-    out = np.empty((len(F) * 3, 4), np.float32)
-    out[:, :3] = np.asarray(t).T
-    out[:, 3] = np.asarray(w)
-    return out.reshape(len(F), 3, 4)
+            Nh = unit_normals(N, where) if N is not None else _np.vertex_normals(P, F)
+            topology = build_topology(P, UV, F, Nh)
+        fi = _device_topology(ty, topology)["fi"]
+        if reuse:
+            same = _same_faces_dr(ty, view(ty.UInt32, F, anywhere=True), fi)
+            finite = finite & same                        # (same: Bool [1], broadcast)
+    else:
+        fi = view(ty.UInt32, F, anywhere=True)             # only gathered from
+    if N is None:
+        Nd = _vertex_normals_dr(ty, Pd, fi, V)
+        all_ok = None if finite is None else dr.all(finite, axis=None)
+    else:
+        Nd, all_ok = _unit_normals_dr(ty, view(ty.Float, N, anywhere=True), V, check=True,
+                                      also=finite)
+    out = _corners_to_numpy(ty, *_corner_tangents_dr(ty, Pd, UVd, fi, Nd, method, topology))
+    # The checks are read last (no synchronisation midway): NaN/Inf input reaches the kernels
+    # harmlessly (the indices were checked on the host) and raises here.
+    if all_ok is not None and not bool(all_ok[0]):
+        check_arrays(positions, uvs, faces, normals, where=where)   # NaN/Inf, range: raises,
+        if reuse:                                                   # naming the row
+            _check_topology(topology, F, V, where)
+        _require_nonzero(all_ok, where, host=N)                     # else: a zero normal
+    return out
+
+
+def _topology_for(topology, P, UV, F, N, where):
+    if topology is None:
+        return build_topology(P, UV, F, N)
+    _check_topology(topology, F, len(P), where)
+    return topology
 
 
 def _corner_tangents_dr(ty, P, UV, fi, N, method, topology):
+    """Orthogonalised tangents and signs per entry and the corners' entries (see
+    :func:`_tangents_dr`): ``(t, w, index)``.
+
+    ``N``: evaluated unit normals ``Array3f`` [V]. ``P``/``UV``: ``Array3f``/``Array2f`` or
+    flat ``Float`` buffers (only gathered from). Nothing is evaluated here except the
+    scatter targets of ``"average"`` and ``"mikktspace"``.
+    """
     dev = _device_topology(ty, topology) if method == "mikktspace" else None
-    t, w = _tangents_dr(ty, P, UV, fi, N, method, dev)
+    t, w, n, index = _tangents_dr(ty, P, UV, fi, N, method, dev)
+    t, _ = _gram_schmidt_dr(ty, t, n)
+    return t, w, index
+
+
+def _per_corner(ty, t, w, index):
+    """Entries ``(t, w)`` expanded to corners (lazy gathers from the evaluated entries)."""
     import drjit as dr
 
-    n_c = dr.gather(ty.Array3f, N, fi)
-    t, _ = _gram_schmidt_dr(ty, t, n_c)
-    return t, w
+    if index is None:
+        return t, w
+    dr.eval(t, w)                    # one kernel (a gather would evaluate x, y, z, w apart)
+    return dr.gather(ty.Array3f, t, index), dr.gather(ty.Float, w, index)
 
 
 def corner_tangents_dr(positions, uvs, faces, normals=None, method: str = "mikktspace", *,
@@ -755,13 +1084,14 @@ def corner_tangents_dr(positions, uvs, faces, normals=None, method: str = "mikkt
         method, backend: as :func:`corner_tangents`.
         topology: required to be reused in a loop for ``"mikktspace"`` (built from the
             detached values when None, which costs a numpy pass per call).
-        validate: check finiteness and index ranges (one small reduction per array); pass
-            False inside an optimisation loop once the inputs are known to be valid.
+        validate: check finiteness, index ranges, zero normals and that ``topology``'s faces
+            are ``faces`` (a few reductions on the device); pass False inside an optimisation
+            loop once the inputs are known to be valid (then only sizes are checked).
 
     Returns:
-        ``(tangent, sign)``: ``Array3f`` and ``Float`` of width 3F, corner ``c = 3 f + k``.
-        Gradients flow from ``tangent`` to ``positions``, ``uvs`` and ``normals``; ``sign``
-        is piecewise constant.
+        ``(tangent, sign)``: ``Array3f`` and ``Float`` of width 3F, corner ``c = 3 f + k``,
+        unevaluated. Gradients flow from ``tangent`` to ``positions``, ``uvs`` and
+        ``normals``; ``sign`` is piecewise constant.
 
     Raises:
         ValueError: as :func:`corner_tangents` (finiteness only when ``validate``).
@@ -780,9 +1110,9 @@ def corner_tangents_dr(positions, uvs, faces, normals=None, method: str = "mikkt
                          "expected one UV per vertex")
     fi = _faces_dr(ty, faces, V, where, validate)
     if validate:
-        _check_finite_dr(P, "positions", where)
+        _check_finite_dr(ty, P, "positions", where)
         if UV is not None:
-            _check_finite_dr(UV, "uvs", where)
+            _check_finite_dr(ty, UV, "uvs", where)
     if normals is None:
         N = _vertex_normals_dr(ty, P, fi, V)
     else:
@@ -790,11 +1120,9 @@ def corner_tangents_dr(positions, uvs, faces, normals=None, method: str = "mikkt
         if dr.width(N) != V:
             raise ValueError(f"{where}: normals has {dr.width(N)} rows but positions has {V}")
         if validate:
-            _check_finite_dr(N, "normals", where)
-        N, ok = _normalize(ty, N)
-        if validate and not dr.all(ok, axis=None):
-            raise ValueError(f"{where}: normals has a zero-length normal; expected non-zero "
-                             "vertex normals (or normals=None)")
+            _check_finite_dr(ty, N, "normals", where)
+        N, all_ok = _unit_normals_dr(ty, N, V, check=validate)
+        _require_nonzero(all_ok, where)
     if dr.width(fi) == 0:
         return dr.zeros(ty.Array3f, 0), dr.zeros(ty.Float, 0)
     if method == "mikktspace":
@@ -803,11 +1131,10 @@ def corner_tangents_dr(positions, uvs, faces, normals=None, method: str = "mikkt
             topology = TangentTopology.build(host(P), host(UV), np.asarray(fi).reshape(-1, 3),
                                              None if normals is None else host(N))
         elif validate:
-            F = np.asarray(fi).reshape(-1, 3)
-            _check_topology(topology, F, V, where)
+            _check_topology_dr(ty, topology, fi, V, where)
         elif topology.n_vertices != V or 3 * topology.n_faces != dr.width(fi):
-            _check_topology(topology, np.asarray(fi).reshape(-1, 3), V, where)
-    return _corner_tangents_dr(ty, P, UV, fi, N, method, topology)
+            _topology_mismatch(topology, dr.width(fi) // 3, V, where)
+    return _per_corner(ty, *_corner_tangents_dr(ty, P, UV, fi, N, method, topology))
 
 
 # ---------------------------------------------------------------------------------------
@@ -885,18 +1212,18 @@ def mitsuba_frame(positions, uvs, faces, normals, face_index, bary, *, to_world=
     ty = _jit(be, where)
     import drjit as dr
 
-    Pd = _up(ty.Array3f, P.T)
-    fi = _up(ty.UInt32, F.reshape(-1).astype(np.uint32))
-    fq = _up(ty.UInt32, fidx.astype(np.uint32))
+    Pd = _up(ty.Array3f, P)
+    fi = _up(ty.UInt32, F)
+    fq = _up(ty.UInt32, fidx)
     idx = [dr.gather(ty.UInt32, fi, fq * 3 + k) for k in range(3)]
     p = [dr.gather(ty.Array3f, Pd, i) for i in idx]
-    q = None if UV is None else [dr.gather(ty.Array2f, _up(ty.Array2f, UV.T), i) for i in idx]
+    q = None if UV is None else [dr.gather(ty.Array2f, _up(ty.Array2f, UV), i) for i in idx]
     du, _ = _mitsuba_dp_dr(ty, p, q)
     n_geo = _face_normal_dr(ty, p)
     if face_normals:
         n = n_geo
     else:
-        Nd = _vertex_normals_dr(ty, Pd, fi, len(P)) if N is None else _up(ty.Array3f, N.T)
+        Nd = _vertex_normals_dr(ty, Pd, fi, len(P)) if N is None else _up(ty.Array3f, N)
         b1, b2 = _up(ty.Float, b[:, 0]), _up(ty.Float, b[:, 1])
         nn = [dr.gather(ty.Array3f, Nd, i) for i in idx]
         n = dr.fma(nn[2], b2, dr.fma(nn[1], b1, nn[0] * (1.0 - b1 - b2)))
@@ -964,6 +1291,6 @@ def mitsuba_shape_frame(shape: str, uv, *, to_world=None, flip_normals: bool = F
         s, t = _np.gram_schmidt(du, n)
         return s, t, n
     ty = _jit(be, where)
-    nd = _up(ty.Array3f, n.T)
-    s, t = _gram_schmidt_dr(ty, _up(ty.Array3f, du.T), nd)
+    nd = _up(ty.Array3f, n)
+    s, t = _gram_schmidt_dr(ty, _up(ty.Array3f, du), nd)
     return _frame_out(ty, s, t, nd)

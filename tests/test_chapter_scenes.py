@@ -286,20 +286,24 @@ def test_mikktspace_tangents_leave_no_seams(llvm, name):
 # The shipped meshes
 # ---------------------------------------------------------------------------------------
 def test_shipped_meshes_are_current(tmp_path):
-    """scenes/meshes/*.ply are exactly what the generation command writes now (positions,
-    faces, UVs, normals, tangents, signs)."""
+    """scenes/meshes/*.ply are what the generation command writes now: positions, faces, UVs
+    and signs exactly; normals and tangents to float32 rounding (TOL.f32: they are sums whose
+    last bit depends on the CPU's FMA use)."""
     written = chapter_meshes.write_chapter_meshes(tmp_path)
     assert [p.name for p in written] == list(chapter_meshes.MESH_FILES)
     for path in written:
         fresh, fresh_attr = meshes.read_ply(path, return_attributes=True)
         shipped, shipped_attr = meshes.read_ply(chapter.MESHES_DIR / path.name,
                                                 return_attributes=True)
-        for field in ("positions", "faces", "uvs", "normals"):
+        for field in ("positions", "faces", "uvs"):
             np.testing.assert_array_equal(getattr(shipped, field), getattr(fresh, field),
                                           err_msg=f"{path.name}: {field}")
+        np.testing.assert_allclose(shipped.normals, fresh.normals, atol=TOL.f32,
+                                   err_msg=f"{path.name}: normals")
         assert shipped_attr.keys() == fresh_attr.keys() == {"vertex_tangent", "vertex_tsign"}
-        for key in fresh_attr:
-            np.testing.assert_array_equal(shipped_attr[key], fresh_attr[key])
+        np.testing.assert_array_equal(shipped_attr["vertex_tsign"], fresh_attr["vertex_tsign"])
+        np.testing.assert_allclose(shipped_attr["vertex_tangent"], fresh_attr["vertex_tangent"],
+                                   atol=TOL.f32, err_msg=f"{path.name}: vertex_tangent")
 
 
 def uv_handedness(mesh) -> np.ndarray:

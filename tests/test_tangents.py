@@ -351,15 +351,18 @@ def random_meshes(draw):
 @given(random_meshes())
 def test_stability_random_meshes(mesh):
     """Property: on random meshes (duplicates, degenerate and non-manifold faces, zero-area
-    UVs, no UVs, random normals) every method on every backend returns valid frames.
+    UVs, no UVs, random normals) every method on every backend returns valid frames,
+    orthogonal to the normals that backend uses.
 
     (The backends are not compared here: on degenerate faces the sign of a zero triple
-    product depends on last-ulp differences between Dr.Jit's and numpy's libm.)"""
+    product depends on last-ulp differences between Dr.Jit's and numpy's libm, and where
+    the generated vertex normal is a sum that cancels (faces of opposite winding on
+    collinear points), Dr.Jit's float32 sum and numpy's float64 one differ.)"""
     P, UV, F, N = mesh
-    n = (tnp.normalize(N.astype(np.float32))[0] if N is not None
-         else tnp.vertex_normals(P.astype(np.float32), F))
-    for method in T.METHODS:
-        for backend in BACKENDS:
+    for backend in BACKENDS:
+        n = (tnp.normalize(N.astype(np.float32))[0] if N is not None
+             else T.vertex_normals(P, F, backend=backend))
+        for method in T.METHODS:
             out = T.corner_tangents(P, UV, F, N, method, backend=backend)
             assert_valid_frames(out, corner_normals(n, F))
 
@@ -387,10 +390,15 @@ def _bad(**changes):
     (_bad(normals=np.zeros((4, 3))), r"normals\[0\].*zero length"),
     (_bad(positions=np.array([["a", "b", "c"]] * 4)), "positions has dtype"),
 ])
-def test_invalid_input_raises_value_error(args, match):
-    """Invalid meshes raise ValueError naming the parameter, the value and what is accepted."""
+@pytest.mark.parametrize("backend,method", [("numpy", "mikktspace"),
+                                            pytest.param("llvm", "mikktspace", marks=needs_llvm),
+                                            pytest.param("llvm", "per_face", marks=needs_llvm)])
+def test_invalid_input_raises_value_error(args, match, backend, method):
+    """Invalid meshes raise ValueError naming the parameter, the value and what is accepted,
+    on every path (llvm ``per_face`` checks NaN/Inf and zero normals on the device, after
+    the kernels: the same messages)."""
     with pytest.raises(ValueError, match=match):
-        T.corner_tangents(**args, backend="numpy")
+        T.corner_tangents(**args, method=method, backend=backend)
 
 
 def test_invalid_method_and_backend():
