@@ -46,6 +46,7 @@ __all__ = [
     "read_ply",
     "split_vertices",
     "to_mitsuba",
+    "transform_mesh",
     "write_npz",
     "write_obj",
     "write_ply",
@@ -143,6 +144,59 @@ class TriMesh:
         extras = [n for n in ("uvs", "normals") if getattr(self, n) is not None]
         return (f"TriMesh({self.vertex_count} vertices, {self.face_count} faces"
                 f"{', ' + ', '.join(extras) if extras else ''})")
+
+
+def transform_mesh(mesh: TriMesh, matrix, tangents=None, tsign=None):
+    """Bake an affine ``to_world`` into a mesh, its vertex tangents and their signs.
+
+    Mitsuba's mesh loaders apply a shape's ``to_world`` to positions and normals but never to
+    attributes, and a loaded mesh keeps no transform, so a mesh that carries
+    ``vertex_tangent`` / ``vertex_tsign`` must be given in world space: transform it here and
+    load it with an identity ``to_world`` (e.g. through :func:`to_mitsuba` or
+    :func:`write_ply`).
+
+    Args:
+        mesh: the mesh in object space.
+        matrix: (4, 4) affine object-to-world matrix (last row ``0 0 0 1``), invertible.
+        tangents: (V, 3) vertex tangents (object space) or ``None``.
+        tsign: (V,) signs in {-1, +1} or ``None``.
+
+    Returns:
+        ``(mesh', tangents', tsign')``: positions ``M p``; normals by the inverse transpose,
+        normalised; tangents by the linear part ``L`` (tangents are surface directions),
+        normalised; signs times ``sign(det L)``: a mirroring transform flips the handedness of
+        ``(t, b, n)``, and ``b = w cross(n, t)`` must keep pointing along ``+dp/dv``.
+
+    Raises:
+        ValueError: ``matrix`` is not a finite invertible affine 4x4; bad tangent/sign shapes.
+    """
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (4, 4) or not np.isfinite(m).all() or not np.allclose(m[3], [0, 0, 0, 1]):
+        raise ValueError(f"transform_mesh: matrix must be a finite affine (4, 4) array with last "
+                         f"row 0 0 0 1; got shape {m.shape}")
+    linear = m[:3, :3]
+    det = float(np.linalg.det(linear))
+    if not np.isfinite(det) or abs(det) < 1e-30:
+        raise ValueError(f"transform_mesh: matrix is singular (det of its linear part = {det:g})")
+
+    def unit(v):
+        n = np.linalg.norm(v, axis=1, keepdims=True)
+        return (v / np.where(n > 0, n, 1.0)).astype(np.float32)
+
+    positions = (mesh.positions.astype(np.float64) @ linear.T + m[:3, 3]).astype(np.float32)
+    normals = None
+    if mesh.normals is not None:
+        normals = unit(mesh.normals.astype(np.float64) @ np.linalg.inv(linear))
+    out = TriMesh(positions, mesh.faces, mesh.uvs, normals)
+    nv = mesh.vertex_count
+    t_out = s_out = None
+    if tangents is not None:
+        t = _vertex_attribute("vertex_tangent", tangents, 3, nv, "transform_mesh")
+        t_out = unit(t.astype(np.float64) @ linear.T)
+    if tsign is not None:
+        w = _vertex_attribute("vertex_tsign", tsign, 1, nv, "transform_mesh")
+        s_out = (w.reshape(-1) * np.float32(np.sign(det))).astype(np.float32)
+    return out, t_out, s_out
 
 
 # ---------------------------------------------------------------------------------------

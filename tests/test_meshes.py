@@ -884,3 +884,45 @@ def test_tangents_file_rejects_bad_arguments(tmp_path, src, dst, method, error, 
     with pytest.raises(error, match=match):
         meshes.compute_tangents_file(tmp_path / src, tmp_path / dst, method)
     assert not (tmp_path / dst).exists()
+
+
+@pytest.mark.parametrize("kind", ["rotate-scale", "mirror", "shear"])
+def test_transform_mesh_keeps_tangent_frames_attached_to_the_surface(kind):
+    """transform_mesh bakes a to_world the way Mitsuba's loaders treat positions and normals
+    (affine / inverse transpose) and extends it to tangents: t' is along L t (a surface
+    direction), n' stays orthogonal to the transformed surface, and the bitangent
+    w' cross(n', t') still points along +dp/dv, i.e. w flips exactly for a mirroring L."""
+    rng = np.random.default_rng(3)
+    mesh = heightfield(5, 4, bump=0.0)          # planar: tangents along +u, bitangent +v
+    t = np.tile([1.0, 0.0, 0.0], (mesh.vertex_count, 1))
+    w = np.where(rng.random(mesh.vertex_count) < 0.5, -1.0, 1.0)
+    b = w[:, None] * np.cross(mesh.normals, t)          # the bitangent each sign encodes
+    angle = 0.7
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                    [0, 0, 1]])
+    linear = {"rotate-scale": rot @ np.diag([2.0, 0.5, 3.0]),
+              "mirror": rot @ np.diag([-1.0, 1.0, 1.0]),
+              "shear": np.array([[1.0, 0.6, 0.2], [0.0, 1.0, 0.3], [0.0, 0.0, 1.5]])}[kind]
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = linear, [0.3, -2.0, 5.0]
+    moved, t2, w2 = meshes.transform_mesh(mesh, m, t, w)
+    np.testing.assert_allclose(moved.positions, mesh.positions @ linear.T + m[:3, 3], atol=1e-5)
+    lt = t @ linear.T
+    np.testing.assert_allclose(t2, lt / np.linalg.norm(lt, axis=1, keepdims=True), atol=TOL.f32)
+    edges = (moved.positions[mesh.faces[:, 1]] - moved.positions[mesh.faces[:, 0]])
+    assert np.abs(np.einsum("ij,ij->i", moved.normals[mesh.faces[:, 0]], edges)).max() < 1e-5
+    assert np.abs(np.linalg.norm(moved.normals, axis=1) - 1).max() < TOL.f32
+    b2 = w2[:, None] * np.cross(moved.normals, t2)
+    assert (np.einsum("ij,ij->i", b2, b @ linear.T) > 0).all()
+    assert (w2 == w * np.sign(np.linalg.det(linear))).all()
+
+
+def test_transform_mesh_rejects_bad_matrices():
+    """A singular, non-affine or wrongly shaped matrix is refused by name."""
+    mesh = heightfield()
+    with pytest.raises(ValueError, match="singular"):
+        meshes.transform_mesh(mesh, np.diag([1.0, 0.0, 1.0, 1.0]))
+    with pytest.raises(ValueError, match="affine"):
+        meshes.transform_mesh(mesh, np.ones((4, 4)))
+    with pytest.raises(ValueError, match=r"shape \(3, 3\)"):
+        meshes.transform_mesh(mesh, np.eye(3))

@@ -64,9 +64,10 @@ world space: Mitsuba's mesh loaders bake ``to_world`` into positions and normals
 transform attributes, and a mesh keeps no ``to_world`` to apply afterwards. Meshes built by
 ``mi_normalmap.meshes.to_mitsuba`` (identity ``to_world``) are consistent. A PLY carrying
 tangents that is loaded with a ``to_world`` other than a translation needs its tangents
-transformed too: write the file already in place, or after loading set
-``params["<shape>.vertex_tangent"]`` to ``M @ t`` per vertex (``M`` the linear part of
-``to_world``) through ``mi.traverse``.
+transformed too: bake the transform with ``mi_normalmap.meshes.transform_mesh`` (positions,
+normals, tangents, and the sign flip of a mirroring transform) and write or build the mesh
+in place, or after loading set ``params["<shape>.vertex_tangent"]`` to ``M @ t`` per vertex
+(``M`` the linear part of ``to_world``) through ``mi.traverse``.
 
 With ``tangents="face"`` and the right convention this plugin renders exactly like the
 built-in: where ``h = -1`` (``sphere``; OBJ files authored v-up, which Mitsuba flips) an
