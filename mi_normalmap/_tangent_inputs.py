@@ -118,18 +118,17 @@ def check_arrays(positions, uvs, faces, normals, *, where: str, finite: bool = T
     P = _finite_f32(to_numpy(positions, 3, "positions", where), "positions", where, finite)
     V = len(P)
     F = _faces_u32(to_numpy(faces, 3, "faces", where), V, where, face_range)
-    UV = None
-    if uvs is not None:
-        UV = _finite_f32(to_numpy(uvs, 2, "uvs", where), "uvs", where, finite)
-        if len(UV) != V:
-            raise ValueError(f"{where}: uvs has {len(UV)} rows but positions has {V}; "
-                             "expected one UV per vertex")
-    N = None
-    if normals is not None:
-        N = _finite_f32(to_numpy(normals, 3, "normals", where), "normals", where, finite)
-        if len(N) != V:
-            raise ValueError(f"{where}: normals has {len(N)} rows but positions has {V}; "
-                             "expected one normal per vertex")
+    def per_vertex(value, cols: int, name: str, what: str):
+        if value is None:
+            return None
+        arr = _finite_f32(to_numpy(value, cols, name, where), name, where, finite)
+        if len(arr) != V:
+            raise ValueError(f"{where}: {name} has {len(arr)} rows but positions has {V}; "
+                             f"expected one {what} per vertex")
+        return arr
+
+    UV = per_vertex(uvs, 2, "uvs", "UV")
+    N = per_vertex(normals, 3, "normals", "normal")
     return P, UV, F, N
 
 
