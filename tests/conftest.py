@@ -33,6 +33,9 @@ TOL = SimpleNamespace(
     # A linear value stored in an 8-bit sRGB PNG: half a code (1/510) times the largest slope
     # of the sRGB decoding curve (2.275 at 1.0) is 4.46e-3.
     maps_srgb8=4.5e-3,
+    # decode after a green flip vs decode with the other convention: float32 rounding of
+    # 1 - g and of 2 g - 1 (a few ulps of 1, absolute), divided by |2 rgb - 1| on renormalising.
+    encoding_flip_abs=8 * 2.0 ** -24,
     # --- plugins (issue 2) ------------------------------------------------------------
     # blinnphong eval (float32) vs reference.blinnphong_eval (float64), relative: issue-
     # specified; measured max 1.4e-7 (p = 32) and 4.4e-6 (p = 200, on the lobe's peak).

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -83,12 +83,17 @@ def test_directions_of_the_channels():
 
 @_hyp
 @given(rgb=arrays(np.float64, (16, 3), elements=st.floats(0.0, 1.0, width=32)))
+@example(rgb=np.full((16, 3), np.float32(0.49331573), dtype=np.float64))
 def test_conventions_differ_by_a_green_flip(rgb):
     """decode(rgb, "directx") == decode(flip_green(rgb), "opengl"); flip_green is an
     involution and convert_convention flips exactly when the conventions differ."""
     assume(np.all(np.linalg.norm(rgb * 2 - 1, axis=-1) > 1e-2))
-    np.testing.assert_allclose(enc.decode_normals(rgb, "directx"),
-                               enc.decode_normals(enc.flip_green(rgb), "opengl"), atol=TOL.f32)
+    # float32 rounding of 1 - g and 2 g - 1 (absolute, ~ulp) is amplified by 1 / |2 rgb - 1|
+    # when decode renormalises; found by hypothesis at |2 rgb - 1| = 0.023 (error 1.7e-6).
+    length = np.linalg.norm(rgb * 2 - 1, axis=-1, keepdims=True)
+    err = np.abs(enc.decode_normals(rgb, "directx")
+                 - enc.decode_normals(enc.flip_green(rgb), "opengl"))
+    assert (err <= TOL.encoding_flip_abs / length).all(), err.max()
     np.testing.assert_allclose(enc.flip_green(enc.flip_green(rgb)), rgb, atol=TOL.f32)
     np.testing.assert_array_equal(enc.convert_convention(rgb, "opengl", "directx"),
                                   enc.flip_green(rgb))
