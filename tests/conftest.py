@@ -10,8 +10,16 @@ import os
 from types import SimpleNamespace
 
 import pytest
+from hypothesis import settings
 
 from mi_normalmap.variant import probe_backends
+
+# CI (CI=true, as .ci/run is invoked) runs hypothesis derandomized: the same examples every
+# run, so a submission cannot turn red by chance; local runs keep exploring new examples, and
+# what they find is pinned with @example.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 # ---------------------------------------------------------------------------------------
 # Named tolerances
