@@ -137,6 +137,18 @@ def _types(module_name: str) -> SimpleNamespace:
                            ArrayXf=m.ArrayXf)
 
 
+def _llvm_works() -> bool:
+    """Whether Dr.Jit's LLVM backend runs here without aborting the process.
+
+    ``dr.has_backend`` is not enough: with Debian 12's libLLVM 15 the backend loads and then
+    aborts on the first ``dr.minimum``. :func:`mi_normalmap.variant.probe_backends` tries it in
+    a child process (once per process, cached); it is the one place that knows.
+    """
+    from .variant import probe_backends
+
+    return probe_backends().llvm_ok
+
+
 def resolve_backend(backend: str | None = None, *arrays) -> str:
     """The backend a call will use: ``"llvm"``, ``"cuda"`` or ``"numpy"`` (see module doc).
 
@@ -165,10 +177,14 @@ def resolve_backend(backend: str | None = None, *arrays) -> str:
         variant = mi.variant() if mi is not None else None
         if variant and variant.startswith(("llvm_", "cuda_")):
             backend = variant.split("_", 1)[0]
-        elif dr.has_backend(dr.JitBackend.LLVM):
+        elif _llvm_works():
             backend = "llvm"
         else:
             backend = "numpy"
+    elif backend == "llvm" and found is None and not _llvm_works():
+        from .variant import probe_backends
+
+        raise ValueError(f"backend='llvm': {probe_backends().message}")
     if backend != "numpy":
         jb = dr.JitBackend.LLVM if backend == "llvm" else dr.JitBackend.CUDA
         if not dr.has_backend(jb):

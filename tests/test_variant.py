@@ -127,3 +127,24 @@ def test_register_needs_a_variant_and_is_idempotent():
     proc = _probe_in_child({}, code)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.splitlines() == ["RAISED", "True ['scalar_rgb']"]
+
+
+@pytest.mark.skipif(not LLVM15, reason="libLLVM 15 is not installed here")
+def test_tangents_never_touch_a_broken_llvm():
+    """With libLLVM 15 and no variant set, tangent code picks the numpy backend (it would
+    otherwise abort on dr.minimum), and an explicit backend='llvm' is a ValueError naming
+    the fix."""
+    code = (
+        "import numpy as np\n"
+        "from mi_normalmap import tangents as T\n"
+        "p = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)\n"
+        "uv = p[:, :2].copy(); f = np.array([[0, 1, 2]])\n"
+        "print(T.resolve_backend(None), T.corner_tangents(p, uv, f)[0, 0].tolist())\n"
+        "try:\n    T.corner_tangents(p, uv, f, backend='llvm'); print('NO-RAISE')\n"
+        "except ValueError as e:\n    print('RAISED', e)\n"
+    )
+    proc = _probe_in_child({"DRJIT_LIBLLVM_PATH": LLVM15[0]}, code)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0] == "numpy [1.0, 0.0, 0.0, 1.0]"
+    assert lines[1].startswith("RAISED backend='llvm'") and "libllvm19" in lines[1]
