@@ -50,7 +50,9 @@ def _activate(variant: str | None) -> str:
     try:
         name = _variant.set_variant(variant)
     except (ValueError, RuntimeError) as exc:
-        raise UserError(f"--variant: {_one_line(exc)}") from exc
+        # set_variant names its source: "variant..." (our --variant) or "$MI_NORMALMAP_VARIANT".
+        message = _one_line(exc)
+        raise UserError("--" + message if message.startswith("variant") else message) from exc
     plugins.register()
     return name
 
