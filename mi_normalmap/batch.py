@@ -36,14 +36,14 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
-import secrets
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
+
+from .exr import atomic_write
 
 __all__ = [
     "SUMMARY_COLUMNS",
@@ -202,18 +202,8 @@ def write_csv(path, columns: Sequence[str], rows) -> Path:
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(columns)
     writer.writerows(rows)
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-    try:
-        with open(tmp, "w", newline="", encoding="utf-8") as f:
-            f.write(buffer.getvalue())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    data = buffer.getvalue().encode("utf-8")
+    return atomic_write(path, lambda f: f.write(data))
 
 
 def _summary_rows(jobs: Sequence[Job], results: Sequence[JobResult | None]) -> list[list]:

@@ -86,7 +86,8 @@ def green_sign(convention: str) -> float:
                      f"{CONVENTIONS}; got {convention!r}")
 
 
-def uv_axis_signs(to_uv) -> tuple[float, float]:
+def uv_axis_signs(to_uv, where: str = "mi_normalmap.perturb.uv_axis_signs(): to_uv") \
+        -> tuple[float, float]:
     """How a texture's ``to_uv`` transform orients the texture on the surface.
 
     A texture reads the image at ``uv' = A uv + b`` (``to_uv``, 3 x 3 affine in homogeneous
@@ -99,6 +100,7 @@ def uv_axis_signs(to_uv) -> tuple[float, float]:
     Args:
         to_uv: (3, 3) array-like (numpy, ``mi.ScalarAffineTransform3f.matrix``), the affine
             matrix with the linear part ``A`` in the upper-left 2 x 2 block.
+        where: how error messages name the matrix (a plugin passes its property).
 
     Returns:
         ``(sign_u, sign_v)``: ``sign(A[0, 0])`` and ``sign(A[1, 1])`` as floats (+-1.0).
@@ -109,16 +111,15 @@ def uv_axis_signs(to_uv) -> tuple[float, float]:
     """
     import numpy as np
 
-    where = "mi_normalmap.perturb.uv_axis_signs()"
     m = np.asarray(to_uv, dtype=np.float64)
     if m.shape != (3, 3) or not np.all(np.isfinite(m)):
-        raise ValueError(f"{where}: to_uv must be a finite 3 x 3 affine matrix; got "
+        raise ValueError(f"{where} must be a finite 3 x 3 affine matrix; got "
                          f"{m.tolist() if m.size <= 16 else m.shape}")
     a = m[:2, :2]
     scale = float(np.max(np.abs(a)))
     if scale == 0.0 or abs(a[0, 1]) > 1e-6 * scale or abs(a[1, 0]) > 1e-6 * scale \
             or a[0, 0] == 0.0 or a[1, 1] == 0.0:
-        raise ValueError(f"{where}: to_uv has the linear part {a.tolist()}, a rotation, "
+        raise ValueError(f"{where} has the linear part {a.tolist()}, a rotation, "
                          f"shear or collapse of the texture; accepted: translations and "
                          f"(possibly negative) scales of u and v, i.e. a diagonal linear part")
     return (1.0 if a[0, 0] > 0.0 else -1.0), (1.0 if a[1, 1] > 0.0 else -1.0)

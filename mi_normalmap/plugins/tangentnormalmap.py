@@ -211,11 +211,7 @@ def _texture_axis_signs(mi, texture) -> tuple[float, float]:
     params = mi.traverse(texture)
     if "to_uv" not in params:
         return 1.0, 1.0
-    try:
-        return perturb.uv_axis_signs(params["to_uv"].matrix)
-    except ValueError as e:
-        detail = str(e).split(": ", 1)[1]
-        raise ValueError(f"{XML_TYPE}: normalmap.{detail}") from None
+    return perturb.uv_axis_signs(params["to_uv"].matrix, where=f"{XML_TYPE}: normalmap.to_uv")
 
 
 def _build(mi, dr):

@@ -134,7 +134,8 @@ def _build(mi, dr):
             bs, weight = self.m_nested.sample(ctx, psi, sample1, sample2, active)
             wo = si.to_local(psi.to_world(bs.wo))
             active = active & (mi.Frame3f.cos_theta(wo) * mi.Frame3f.cos_theta(bs.wo) > 0)
-            bs.wo = wo
+            # A failed sample keeps a finite direction (a zero texel gives a NaN frame).
+            bs.wo = dr.select(active, wo, mi.Vector3f(0.0, 0.0, 1.0))
             bs.pdf = dr.select(active, bs.pdf, 0.0)
             return bs, dr.select(active, weight, 0.0)
 
