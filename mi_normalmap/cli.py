@@ -216,10 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", default=None, help="write an error map (EXR + PNG)")
     c.set_defaults(func=_cmd_compare)
 
-    try:
-        from .meshes import TANGENTS_HELP
-    except Exception:  # pragma: no cover - the meshes module is optional for --help
-        TANGENTS_HELP = "compute per-corner tangent frames for a mesh"
+    from .meshes import TANGENTS_HELP
     t = sub.add_parser("tangents", help="compute tangents for a mesh (.obj, .ply, .npz)",
                        description=TANGENTS_HELP,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
