@@ -326,13 +326,10 @@ def bake_raycast(highpoly: TriMesh, resolution: int, *, samples_per_axis: int = 
         RuntimeError: no variant is active.
         ValueError: ``highpoly`` has no normals, or a bad resolution, sample count or margin.
     """
-    import mitsuba as mi
-
     from .meshes import to_mitsuba
+    from .variant import require_variant
 
-    if mi.variant() is None:
-        raise RuntimeError(f"{_MODULE}.bake_raycast(): no Mitsuba variant is active; call "
-                           "mi_normalmap.set_variant() first")
+    mi = require_variant(f"{_MODULE}.bake_raycast()")
     if not isinstance(highpoly, TriMesh) or highpoly.normals is None:
         raise ValueError(f"{_MODULE}.bake_raycast(): highpoly must be a TriMesh with normals "
                          f"(the baked normal is its interpolated shading normal); got "

@@ -402,11 +402,9 @@ def to_mitsuba(mesh: TriMesh, tangents=None, tsign=None, name: str = "mesh", *,
         ValueError: an attribute has the wrong shape, a non-finite value or a sign other
             than +-1, or ``face_normals=True`` for a mesh that has normals.
     """
-    import mitsuba as mi
+    from .variant import require_variant
 
-    if mi.variant() is None:
-        raise RuntimeError("to_mitsuba: no Mitsuba variant is active; call "
-                           "mi_normalmap.set_variant() first")
+    mi = require_variant("to_mitsuba")
     if not isinstance(mesh, TriMesh):
         raise TypeError(f"to_mitsuba: mesh must be a TriMesh, got {type(mesh).__name__}")
     if face_normals and mesh.normals is not None:

@@ -429,11 +429,9 @@ def scene_dict(model: Model, *, view: View | None = None, framing: bool = True,
         RuntimeError: no variant is active.
         ValueError: a film/sampler setting is not a positive integer (seed: ``>= 0``).
     """
-    import mitsuba as mi
+    from .variant import require_variant
 
-    if mi.variant() is None:
-        raise RuntimeError("scene_dict: no Mitsuba variant is active; call "
-                           "mi_normalmap.set_variant() and mi_normalmap.register() first")
+    mi = require_variant("scene_dict", then=" and mi_normalmap.register()")
     _check_film(width, height, spp, seed)
     out: dict = {"type": "scene"}
     if framing:

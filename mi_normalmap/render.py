@@ -119,12 +119,9 @@ def _one_line(message: str, path) -> str:
 # Loading
 # ---------------------------------------------------------------------------------------
 def _require_variant(func: str):
-    import mitsuba as mi
+    from .variant import require_variant
 
-    if mi.variant() is None:
-        raise RuntimeError(f"{func}: no Mitsuba variant is active; call "
-                           "mi_normalmap.set_variant() first")
-    return mi
+    return require_variant(func)
 
 
 def _param_strings(params: Mapping | None) -> dict[str, str]:

@@ -33,6 +33,7 @@ __all__ = [
     "probe_backends",
     "set_variant",
     "current_variant",
+    "require_variant",
 ]
 
 #: Shell command that repairs the broken-LLVM case on Debian 12.
@@ -129,6 +130,22 @@ def current_variant() -> str | None:
     import mitsuba as mi
 
     return mi.variant()
+
+
+def require_variant(func: str, then: str = ""):
+    """The ``mitsuba`` module, once a variant is active; else a RuntimeError naming ``func``.
+
+    Args:
+        func: the caller as users know it (e.g. ``"to_mitsuba"``), first in the message.
+        then: what else to call first, appended to the advice (e.g. ``" and
+            mi_normalmap.register()"``).
+    """
+    import mitsuba as mi
+
+    if mi.variant() is None:
+        raise RuntimeError(f"{func}: no Mitsuba variant is active; call "
+                           f"mi_normalmap.set_variant(){then} first")
+    return mi
 
 
 def set_variant(name: str | None = None) -> str:

@@ -148,3 +148,24 @@ def test_tangents_never_touch_a_broken_llvm():
     lines = proc.stdout.splitlines()
     assert lines[0] == "numpy [1.0, 0.0, 0.0, 1.0]"
     assert lines[1].startswith("RAISED backend='llvm'") and "libllvm19" in lines[1]
+
+
+def test_functions_that_need_a_variant_say_so_by_name():
+    """Without an active variant, every entry point that builds Mitsuba objects raises one
+    RuntimeError naming itself and the call that fixes it."""
+    code = (
+        "import numpy as np\n"
+        "from mi_normalmap import meshes, render, plugins\n"
+        "m = meshes.TriMesh(np.eye(3, dtype=np.float32), np.array([[0, 1, 2]]))\n"
+        "for call in (lambda: meshes.to_mitsuba(m), lambda: render.render({}),\n"
+        "             lambda: plugins.register()):\n"
+        "    try:\n        call(); print('NO-RAISE')\n"
+        "    except RuntimeError as e:\n        print(e)\n"
+    )
+    proc = _probe_in_child({}, code)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert len(lines) == 3
+    for line, name in zip(lines, ("to_mitsuba", "render", "mi_normalmap.register()")):
+        assert line.startswith(name) and "no Mitsuba variant is active" in line, line
+        assert "mi_normalmap.set_variant()" in line

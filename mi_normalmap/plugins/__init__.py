@@ -39,12 +39,10 @@ def register() -> list[str]:
     Raises:
         RuntimeError: no Mitsuba variant is active (call ``mi_normalmap.set_variant()``).
     """
-    import mitsuba as mi
+    from ..variant import require_variant
 
+    mi = require_variant("mi_normalmap.register()")
     variant = mi.variant()
-    if variant is None:
-        raise RuntimeError("mi_normalmap.register(): no Mitsuba variant is active; "
-                           "call mi_normalmap.set_variant() first")
     if variant not in _done:
         for xml_type, module in PLUGINS.items():
             mod = importlib.import_module(f"{__name__}.{module}")

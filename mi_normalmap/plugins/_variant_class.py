@@ -16,11 +16,11 @@ def per_variant(build: Callable) -> Callable[[], type]:
 
     def plugin_class() -> type:
         import drjit as dr
-        import mitsuba as mi
 
+        from ..variant import require_variant
+
+        mi = require_variant(f"{build.__module__}.plugin_class()")
         variant = mi.variant()
-        if variant is None:
-            raise RuntimeError("no Mitsuba variant is active; call mi_normalmap.set_variant()")
         if variant not in cache:
             cache[variant] = build(mi, dr)
         return cache[variant]
