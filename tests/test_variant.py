@@ -18,13 +18,17 @@ from mi_normalmap import variant as V
 LLVM15 = sorted(glob.glob("/usr/lib/*/libLLVM-15.so*") + glob.glob("/usr/lib/libLLVM-15.so*"))
 
 
-def _probe_in_child(env_extra: dict[str, str], code: str) -> subprocess.CompletedProcess:
+def _lines_in_child(env_extra: dict[str, str], code: str) -> list[str]:
+    """Run ``code`` in a fresh Python (``env_extra`` added, no $MI_NORMALMAP_VARIANT); it must
+    exit 0 (a Dr.Jit abort would not); return its stdout lines."""
     import os
 
     env = dict(os.environ, **env_extra)
     env.pop("MI_NORMALMAP_VARIANT", None)
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.splitlines()
 
 
 def test_probe_reports_working_llvm_here():
@@ -49,9 +53,7 @@ def test_broken_llvm_is_detected_without_crashing():
         "with warnings.catch_warnings(record=True) as w:\n"
         "    warnings.simplefilter('always'); print('AUTO', mn.set_variant(), len(w))\n"
     )
-    proc = _probe_in_child({"DRJIT_LIBLLVM_PATH": LLVM15[0]}, code)
-    assert proc.returncode == 0, proc.stderr
-    lines = proc.stdout.splitlines()
+    lines = _lines_in_child({"DRJIT_LIBLLVM_PATH": LLVM15[0]}, code)
     assert lines[0] == "OK"
     assert "libLLVM 15" in lines[1] and "libllvm19" in lines[1]
     assert lines[2].startswith("RAISED") and "libllvm19" in lines[2]
@@ -61,9 +63,7 @@ def test_broken_llvm_is_detected_without_crashing():
 def test_missing_llvm_is_reported():
     """No libLLVM at all (a bad DRJIT_LIBLLVM_PATH): reported with the install command."""
     code = "import mi_normalmap as mn; s = mn.probe_backends(); print(s.llvm_ok, s.llvm_version); print(s.message)"
-    proc = _probe_in_child({"DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so"}, code)
-    assert proc.returncode == 0, proc.stderr
-    first, message = proc.stdout.splitlines()[:2]
+    first, message = _lines_in_child({"DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM.so"}, code)[:2]
     assert first == "False None"
     assert "no usable libLLVM" in message and V.LLVM_FIX in message
 
@@ -111,10 +111,9 @@ def test_auto_selection_prefers_fastest_working_backend():
 
 def test_import_has_no_side_effects():
     """Importing the package sets no variant and registers nothing."""
-    proc = _probe_in_child({}, "import mitsuba as mi, mi_normalmap, mi_normalmap.plugins as p; "
-                               "print(mi.variant(), sorted(p.registered_variants()))")
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == "None []"
+    lines = _lines_in_child({}, "import mitsuba as mi, mi_normalmap, mi_normalmap.plugins as p; "
+                                "print(mi.variant(), sorted(p.registered_variants()))")
+    assert lines == ["None []"]
 
 
 def test_register_needs_a_variant_and_is_idempotent():
@@ -124,9 +123,7 @@ def test_register_needs_a_variant_and_is_idempotent():
             "except RuntimeError as e:\n    print('RAISED')\n"
             "mn.set_variant('scalar_rgb'); a = mn.register(); b = mn.register()\n"
             "import mi_normalmap.plugins as p; print(a == b, sorted(p.registered_variants()))\n")
-    proc = _probe_in_child({}, code)
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.splitlines() == ["RAISED", "True ['scalar_rgb']"]
+    assert _lines_in_child({}, code) == ["RAISED", "True ['scalar_rgb']"]
 
 
 @pytest.mark.skipif(not LLVM15, reason="libLLVM 15 is not installed here")
@@ -143,9 +140,7 @@ def test_tangents_never_touch_a_broken_llvm():
         "try:\n    T.corner_tangents(p, uv, f, backend='llvm'); print('NO-RAISE')\n"
         "except ValueError as e:\n    print('RAISED', e)\n"
     )
-    proc = _probe_in_child({"DRJIT_LIBLLVM_PATH": LLVM15[0]}, code)
-    assert proc.returncode == 0, proc.stderr
-    lines = proc.stdout.splitlines()
+    lines = _lines_in_child({"DRJIT_LIBLLVM_PATH": LLVM15[0]}, code)
     assert lines[0] == "numpy [1.0, 0.0, 0.0, 1.0]"
     assert lines[1].startswith("RAISED backend='llvm'") and "libllvm19" in lines[1]
 
@@ -162,9 +157,7 @@ def test_functions_that_need_a_variant_say_so_by_name():
         "    try:\n        call(); print('NO-RAISE')\n"
         "    except RuntimeError as e:\n        print(e)\n"
     )
-    proc = _probe_in_child({}, code)
-    assert proc.returncode == 0, proc.stderr
-    lines = proc.stdout.splitlines()
+    lines = _lines_in_child({}, code)
     assert len(lines) == 3
     for line, name in zip(lines, ("to_mitsuba", "render", "mi_normalmap.register()")):
         assert line.startswith(name) and "no Mitsuba variant is active" in line, line
