@@ -5,10 +5,11 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
+MI := $(VENV)/bin/mi-normalmap
 STAMP := $(VENV)/.mi-normalmap-installed
 OUT ?= out
 
-.PHONY: setup demo test test-slow bench textures clean
+.PHONY: setup demo test test-slow bench textures meshes pictures clean
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh "$(PYTHON)" "$(VENV)"
@@ -19,7 +20,7 @@ setup: $(STAMP)
 	bash scripts/ensure_llvm.sh "$(PY)"
 
 demo: setup
-	$(PY) -m mi_normalmap.demo --out "$(OUT)"
+	$(MI) demo --out "$(OUT)"
 
 test: setup
 	$(PY) -m pytest -q -m "not slow"
@@ -32,7 +33,15 @@ bench: setup
 	$(PY) benchmarks/tangents.py
 
 textures: setup
-	$(PY) -m mi_normalmap.maps scenes/textures
+	$(MI) textures scenes/textures
+
+meshes: setup
+	$(MI) meshes scenes/meshes
+	$(MI) sample-model scenes/models
+
+pictures: setup
+	$(PY) tools/make_pictures.py docs/img
+	$(PY) tools/make_plugin_docs.py
 
 clean:
 	rm -rf "$(OUT)" .pytest_cache .hypothesis

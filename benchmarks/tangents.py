@@ -23,7 +23,7 @@ temporary directory unless ``--out`` is given):
      and *compile*: the LLVM compilation time alone (``backend_time`` of Dr.Jit's kernel
      history);
    * *warm*: median of ``--repeats`` calls after ``WARMUP`` = 3 warm-up calls (which compile
-     nothing: a warm call launches only cached kernels, ``tests/test_tangents_kernels.py``);
+     nothing: a warm call launches only cached kernels, ``tests/tangents/test_kernels.py``);
      numpy in, numpy out, so each includes the input checks on the host, the
      host/device transfers and a synchronisation;
    * *kernels*: where a warm call's time goes, kernel by kernel (Dr.Jit's kernel history:
@@ -42,13 +42,13 @@ temporary directory unless ``--out`` is given):
      buffers);
    * the numpy baseline, ``corner_tangents(..., method="mikktspace", backend="numpy")`` (the
      straightforward numpy implementation of the same MikkTSpace result in
-     ``mi_normalmap._tangents_numpy``) with the same cached topology, median of
+     ``mi_normalmap.tangents.numpy_baseline``) with the same cached topology, median of
      ``max(3, repeats // 3)`` calls, and its agreement with the Dr.Jit ``mikktspace`` (max
      angle, identical ``w``);
    * ``meshes.split_vertices`` on the ``mikktspace`` result (what writing a PLY or building a
      ``mi.Mesh`` with tangents costs on top).
 
-   Targets (issue 3): ``mikktspace`` warm <= 60 ms and >= 20x faster than numpy.
+   Targets: ``mikktspace`` warm <= 60 ms and >= 20x faster than numpy.
 
 2. **Accuracy** against the analytic tangent ``normalize(dp/du)`` of a UV sphere
    (``n`` segments around, ``n / 2`` rings; poles as one vertex per segment with

@@ -21,9 +21,9 @@ __all__ = ["__version__", "load_obj", "probe_backends", "register", "set_variant
 
 
 def __getattr__(name: str):
-    # Lazy re-exports: keep `import mi_normalmap` light (models pulls in meshes, tangents).
+    # Lazy re-exports: keep `import mi_normalmap` light (assets pull in meshes, tangents).
     if name == "load_obj":
-        from .models import load_obj
+        from .assets import load_obj
 
         return load_obj
     raise AttributeError(f"module 'mi_normalmap' has no attribute {name!r}")

@@ -19,7 +19,7 @@ from ``+z`` with ``+y`` up. Texel ``(row r, column c)`` of an ``R x R`` map has 
 ``x = 2 u - 1``, ``y = 1 - 2 v`` (:func:`texel_centres`).
 
 On the quad, the tangent ``T = +x`` (along ``+u``), ``N = +z``, and the image's top row is ``+y``:
-baked normals are returned in the tangent frame of :mod:`mi_normalmap.encoding` (``+y``
+baked normals are returned in the tangent frame of :mod:`mi_normalmap.textures.encoding` (``+y``
 towards the top row, the OpenGL frame), which on this quad is simply ``(n . x, n . y, n . z)``
 of the surface normal. ``encoding.encode_normals(n, convention)`` makes the map of either
 convention. In Mitsuba's UVs this quad has ``dp/du = +x`` and ``dp/dv = -y``: UV handedness
@@ -45,7 +45,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .meshes import TriMesh
+from .meshes import TriMesh, to_mitsuba
+from .variant import require_variant
 
 __all__ = [
     "MATERIAL",
@@ -326,8 +327,6 @@ def bake_raycast(highpoly: TriMesh, resolution: int, *, samples_per_axis: int = 
         RuntimeError: no variant is active.
         ValueError: ``highpoly`` has no normals, or a bad resolution, sample count or margin.
     """
-    from .meshes import to_mitsuba
-    from .variant import require_variant
 
     mi = require_variant(f"{_MODULE}.bake_raycast()")
     if not isinstance(highpoly, TriMesh) or highpoly.normals is None:
@@ -443,7 +442,6 @@ def comparison_scene(mesh: TriMesh, view: ComparisonView, *, normal_map=None,
     """
     import mitsuba as mi
 
-    from .meshes import to_mitsuba
 
     bsdf = dict(MATERIAL)
     if normal_map is not None:

@@ -11,7 +11,7 @@ loss) can leave one behind, hidden (``.NAME.<hex>.tmp``) and ignored by the resu
 Resuming
 --------
 Run the same batch again: a job whose output is *complete* is skipped. Complete means: the
-file is a readable OpenEXR (:func:`mi_normalmap.exr.read_exr`) whose metadata says it was
+file is a readable OpenEXR (:func:`mi_normalmap.io.exr.read_exr`) whose metadata says it was
 rendered from the same job: ``scene`` (the absolute path of the XML), ``params``
 (``name=value;...``), ``spp`` (when the job fixes it) and ``seed``. A file that is truncated,
 not an EXR, or from another job (e.g. rendered with other spp) is rendered again and replaced.
@@ -43,7 +43,9 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from .exr import atomic_write
+from ._util import atomic_write, one_line
+from .images import write_png_preview
+from .io.exr import read_exr
 
 __all__ = [
     "SUMMARY_COLUMNS",
@@ -163,7 +165,6 @@ class BatchReport:
 # ---------------------------------------------------------------------------------------
 def _read_metadata(path: Path) -> dict | None:
     """The EXR metadata of ``path``, or ``None`` if it is missing or not a readable EXR."""
-    from .exr import read_exr
 
     if not path.is_file():
         return None
@@ -222,16 +223,10 @@ def _summary_rows(jobs: Sequence[Job], results: Sequence[JobResult | None]) -> l
 # ---------------------------------------------------------------------------------------
 # Running
 # ---------------------------------------------------------------------------------------
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-
-
 def _skip(job: Job, meta: Mapping) -> JobResult:
     """A complete output: remake a missing preview, report the earlier render."""
     png = job.output.with_suffix(".png")
     if not png.is_file():
-        from .exr import read_exr, write_png_preview
 
         write_png_preview(png, read_exr(job.output)[0])
     seconds = meta.get("render_time_s")
@@ -312,7 +307,7 @@ def run_batch(jobs: Sequence[Job], *, summary_csv=None, force: bool = False,
                     results[i] = JobResult(job, "rendered", spp=int(done.spp),
                                            render_time_s=float(done.render_time_s))
                 except Exception as exc:
-                    results[i] = JobResult(job, "failed", error=_one_line(exc))
+                    results[i] = JobResult(job, "failed", error=one_line(exc, with_type=True))
                     if not keep_going:
                         write_summary()
                         raise

@@ -8,7 +8,10 @@ Verbs::
     mi-normalmap tangents MESH -o OUT [--method mikktspace|average|per_face|mitsuba]
     mi-normalmap convert MODEL.obj -o SCENE.xml [--mesh-dir DIR]
     mi-normalmap textures OUTDIR [--size N] [--seed S]
-    mi-normalmap doctor
+    mi-normalmap meshes OUTDIR              # the chapter's PLY meshes (MikkTSpace tangents)
+    mi-normalmap sample-model OUTDIR        # the sample barrel (OBJ + MTL + textures)
+    mi-normalmap demo [--out DIR]           # the brick wall against the analytic reference
+    mi-normalmap doctor [--check]
 
 A user's mistake (missing file, malformed XML, unknown plugin parameter, unreadable texture,
 bad option value) prints one line on stderr, ``mi-normalmap: error: ...``, and exits with
@@ -20,6 +23,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from ._util import one_line as _one_line
+
 __all__ = ["main", "build_parser"]
 
 EXIT_USAGE = 2
@@ -27,11 +32,6 @@ EXIT_USAGE = 2
 
 class UserError(Exception):
     """An error caused by the command's input; reported as one line, exit status 2."""
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text or type(exc).__name__
 
 
 def _parse_defines(items: list[str]) -> dict[str, str]:
@@ -42,6 +42,25 @@ def _parse_defines(items: list[str]) -> dict[str, str]:
             raise UserError(f"-D {item!r}: expected name=value (e.g. -D spp=64)")
         params[name.strip()] = value
     return params
+
+
+def _scene_file(name: str) -> Path:
+    """The scene file ``name``; failing that, the shipped scene of that name (``brickwall`` or
+    ``brickwall.xml``, from :func:`mi_normalmap._util.shipped_scenes_dir`), so that an installed
+    package renders its scenes from any directory."""
+    from ._util import shipped_scenes_dir
+
+    path = Path(name)
+    if path.is_file():
+        return path
+    shipped = shipped_scenes_dir()
+    candidate = shipped / (path.name if path.suffix.lower() == ".xml" else f"{path.name}.xml")
+    if path.parent == Path(".") and candidate.is_file():
+        return candidate
+    if path.is_dir():
+        raise UserError(f"{path}: is a directory, not a scene file")
+    names = ", ".join(sorted(p.stem for p in shipped.glob("*.xml")))
+    raise UserError(f"scene file not found: {path} (shipped scenes: {names})")
 
 
 def _activate(variant: str | None) -> str:
@@ -61,9 +80,7 @@ def _activate(variant: str | None) -> str:
 # verbs
 # --------------------------------------------------------------------------------------
 def _cmd_render(args: argparse.Namespace) -> int:
-    scene = Path(args.scene)
-    if not scene.is_file():
-        raise UserError(f"scene file not found: {scene}")
+    scene = _scene_file(args.scene)
     out = Path(args.output)
     if out.suffix.lower() != ".exr":
         raise UserError(f"-o {out}: the output must be an .exr file (a .png preview is written beside it)")
@@ -83,9 +100,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    scene = Path(args.scene)
-    if not scene.is_file():
-        raise UserError(f"scene file not found: {scene}")
+    scene = _scene_file(args.scene)
     if args.spp is not None and args.spp < 1:
         raise UserError(f"--spp {args.spp}: must be a positive integer")
     from . import batch
@@ -102,14 +117,15 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from . import exr
+    from . import images
+    from .io.exr import read_exr
 
-    a, _ = exr.read_exr(args.a)
-    b, _ = exr.read_exr(args.b)
-    res = exr.compare(a, b)
+    a, _ = read_exr(args.a)
+    b, _ = read_exr(args.b)
+    res = images.compare(a, b)
     print(f"{res.summary()}  (reference: {args.b})")
     if args.output:
-        paths = exr.write_error_map(args.output, a, b)
+        paths = images.write_error_map(args.output, a, b)
         print("error map: " + ", ".join(str(p) for p in paths))
     return 0
 
@@ -133,7 +149,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         raise UserError(f"--spp/--width/--height must be positive; got {args.spp}, "
                         f"{args.width}, {args.height}")
     _activate(args.variant)
-    from . import models
+    from .assets import obj as models
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -147,18 +163,58 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_textures(args: argparse.Namespace) -> int:
-    from . import maps
+    from .textures import write_texture_set
 
-    written = maps.write_texture_set(args.outdir, size=args.size, seed=args.seed)
+    written = write_texture_set(args.outdir, size=args.size, seed=args.seed)
     for p in (written.diffuse, written.normal_opengl, written.normal_directx, written.height):
-        print(p)
+        print(f"{p}  ({p.stat().st_size / 1024:.0f} KiB)")
+    print(f"height map: {written.height_bits}-bit grayscale")
     return 0
 
 
-def _cmd_doctor(args: argparse.Namespace) -> int:
-    from .variant import _main
+def _cmd_meshes(args: argparse.Namespace) -> int:
+    from .scenes.meshes import write_chapter_meshes
 
-    return _main(["--check"])
+    for path in write_chapter_meshes(args.outdir):
+        print(path)
+    return 0
+
+
+def _cmd_sample_model(args: argparse.Namespace) -> int:
+    from .scenes.barrel import write_sample
+
+    for path in write_sample(args.outdir).all_paths():
+        print(path)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    for name, value in (("--spp", args.spp), ("--res", args.res), ("--ref-samples", args.ref_samples)):
+        if value < 1:
+            raise UserError(f"{name} {value}: must be a positive integer")
+    _activate(args.variant)
+    from .scenes.demo import run_demo
+
+    return 0 if run_demo(args.out, spp=args.spp, res=args.res, ref_samples=args.ref_samples) else 1
+
+
+def _cmd_doctor(args: argparse.Namespace) -> int:
+    from .variant import probe_backends
+
+    status = probe_backends()
+    ver = ".".join(map(str, status.llvm_version)) if status.llvm_version else "none"
+    print(f"libLLVM: {ver}; llvm backend: {'ok' if status.llvm_ok else 'BROKEN'}; "
+          f"cuda: {'ok' if status.cuda_ok else 'unavailable'}")
+    if not status.llvm_ok:
+        print(status.message, file=sys.stderr)
+        return 1 if args.check else 0
+    return 0
+
+
+def _tangent_methods() -> tuple[str, ...]:
+    from .tangents import METHODS
+
+    return METHODS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -176,7 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="verb", required=True, metavar="VERB")
 
     r = sub.add_parser("render", help="render a scene XML to EXR + PNG preview")
-    r.add_argument("scene", help="Mitsuba scene XML (our plugins are registered)")
+    r.add_argument("scene", help="Mitsuba scene XML (our plugins are registered), or the name "
+                                 "of a shipped scene (e.g. brickwall)")
     r.add_argument("-o", "--output", required=True, help="output .exr (preview: same stem .png)")
     r.add_argument("--spp", type=int, default=None, help="samples per pixel (default: the scene's)")
     r.add_argument("--variant", default=None,
@@ -216,14 +273,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", default=None, help="write an error map (EXR + PNG)")
     c.set_defaults(func=_cmd_compare)
 
-    from .meshes import TANGENTS_HELP
+    from .meshes.files import TANGENTS_HELP
     t = sub.add_parser("tangents", help="compute tangents for a mesh (.obj, .ply, .npz)",
                        description=TANGENTS_HELP,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     t.add_argument("mesh", help="input mesh: .obj, .ply or .npz")
     t.add_argument("-o", "--output", required=True, help="output mesh: .ply or .npz")
-    t.add_argument("--method", default="mikktspace",
-                   choices=["mikktspace", "average", "per_face", "mitsuba"])
+    t.add_argument("--method", default="mikktspace", choices=_tangent_methods())
     t.add_argument("--flip-v", dest="flip_v", action=argparse.BooleanOptionalAction,
                    default=None, help="flip v (v -> 1-v) on reading; default: as Mitsuba "
                                       "loads the format (OBJ: flipped, PLY/npz: not)")
@@ -253,7 +309,27 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--seed", type=int, default=0)
     x.set_defaults(func=_cmd_textures)
 
+    m = sub.add_parser("meshes", help="write the chapter's PLY meshes (MikkTSpace tangents)")
+    m.add_argument("outdir", help="output folder (scenes/meshes for the shipped ones)")
+    m.set_defaults(func=_cmd_meshes)
+
+    s = sub.add_parser("sample-model", help="write the sample barrel (OBJ + MTL + textures)")
+    s.add_argument("outdir", help="output folder (scenes/models for the shipped one)")
+    s.set_defaults(func=_cmd_sample_model)
+
+    e = sub.add_parser("demo", help="render the brick wall and judge it against the analytic "
+                                    "reference (exit 1 if it disagrees)")
+    e.add_argument("--out", default="out", help="output folder (default: out)")
+    e.add_argument("--spp", type=int, default=256, help="samples per pixel (default 256)")
+    e.add_argument("--res", type=int, default=256, help="image width and height (default 256)")
+    e.add_argument("--ref-samples", dest="ref_samples", type=int, default=8,
+                   help="reference supersampling per pixel axis (default 8)")
+    e.add_argument("--variant", default=None, help="Mitsuba variant (default: automatic)")
+    e.set_defaults(func=_cmd_demo)
+
     d = sub.add_parser("doctor", help="report the Dr.Jit backends (LLVM, CUDA) that work here")
+    d.add_argument("--check", action="store_true",
+                   help="exit 1 when the LLVM backend does not work (for set-up scripts)")
     d.set_defaults(func=_cmd_doctor)
     return p
 

@@ -28,7 +28,9 @@ from typing import Mapping
 
 import numpy as np
 
-from .exr import write_exr, write_png_preview
+from .images import write_png_preview
+from .io.exr import write_exr
+from .variant import require_variant
 
 __all__ = [
     "MAX_SAMPLES_PER_PASS",
@@ -93,7 +95,7 @@ _LOCATED = [
 ]
 
 
-def _one_line(message: str, path) -> str:
+def _condense_mitsuba_error(message: str, path) -> str:
     """Condense a Mitsuba load error into ``FILE[:LINE:COL]: problem`` on one line."""
     text = _TAG.sub("", message)
     head, tb_marker, tail = text.partition("Traceback (most recent call last):")
@@ -118,10 +120,6 @@ def _one_line(message: str, path) -> str:
 # ---------------------------------------------------------------------------------------
 # Loading
 # ---------------------------------------------------------------------------------------
-def _require_variant(func: str):
-    from .variant import require_variant
-
-    return require_variant(func)
 
 
 def _param_strings(params: Mapping | None) -> dict[str, str]:
@@ -160,7 +158,7 @@ def load_scene(path, params: Mapping[str, str] | None = None):
         ValueError / TypeError: a parameter name or value is malformed.
         RuntimeError: no Mitsuba variant is active.
     """
-    mi = _require_variant("load_scene")
+    mi = require_variant("load_scene")
     kwargs = _param_strings(params)
     p = Path(path)
     if not p.exists():
@@ -170,7 +168,7 @@ def load_scene(path, params: Mapping[str, str] | None = None):
     try:
         return mi.load_file(str(p), **kwargs)
     except RuntimeError as exc:
-        raise SceneError(_one_line(str(exc), path), path, str(exc)) from None
+        raise SceneError(_condense_mitsuba_error(str(exc), path), path, str(exc)) from None
 
 
 def _as_scene(scene, params):
@@ -188,7 +186,7 @@ def _as_scene(scene, params):
         try:
             return mi.load_dict(scene), "<dict>"
         except RuntimeError as exc:
-            raise SceneError(_one_line(str(exc), "<dict>"), None, str(exc)) from None
+            raise SceneError(_condense_mitsuba_error(str(exc), "<dict>"), None, str(exc)) from None
     if isinstance(scene, (str, os.PathLike)):
         return load_scene(scene, params), str(scene)
     raise TypeError(f"render: scene must be an mi.Scene, a scene dict or a path to an XML "
@@ -284,7 +282,7 @@ def render(scene, spp: int | None = None, seed: int = 0, passes: int | None = No
         float32 (H, W, C) linear image (C from the film: 3 for ``rgb``, 4 for ``rgba``);
         with one pass, exactly ``mi.render(scene, spp=spp, seed=seed)``.
     """
-    _require_variant("render")
+    require_variant("render")
     loaded, _ = _as_scene(scene, params)
     return _render_passes(loaded, spp, seed, passes, progress, sensor)[0]
 
@@ -322,7 +320,7 @@ def render_to_files(scene_or_path, out_exr, spp: int | None = None, seed: int = 
     The EXR (float32, atomic write) carries the metadata ``scene`` (path, ``<dict>`` or
     ``<mi.Scene>``), ``params`` (``name=value;...``, only when given), ``spp``, ``seed``,
     ``passes``, ``variant``, ``render_time_s``, ``mitsuba_version``, ``drjit_version``.
-    The PNG is :func:`mi_normalmap.exr.write_png_preview` with ``exposure`` (stops).
+    The PNG is :func:`mi_normalmap.images.write_png_preview` with ``exposure`` (stops).
     Missing parent directories of ``out_exr`` are created.
 
     Raises:
@@ -333,7 +331,7 @@ def render_to_files(scene_or_path, out_exr, spp: int | None = None, seed: int = 
     import drjit as dr
     import mitsuba as mi
 
-    _require_variant("render_to_files")
+    require_variant("render_to_files")
     out_exr = Path(out_exr)
     if out_exr.suffix.lower() != ".exr":
         raise ValueError(f"render_to_files: out_exr={str(out_exr)!r} must end in .exr")

@@ -193,20 +193,3 @@ def set_variant(name: str | None = None) -> str:
     if mi.variant() != name:
         mi.set_variant(name)
     return name
-
-
-def _main(argv: list[str] | None = None) -> int:
-    """``python -m mi_normalmap.variant [--check]``: print the diagnosis; exit 1 if LLVM is broken."""
-    argv = sys.argv[1:] if argv is None else argv
-    status = probe_backends()
-    ver = ".".join(map(str, status.llvm_version)) if status.llvm_version else "none"
-    print(f"libLLVM: {ver}; llvm backend: {'ok' if status.llvm_ok else 'BROKEN'}; "
-          f"cuda: {'ok' if status.cuda_ok else 'unavailable'}")
-    if not status.llvm_ok:
-        print(status.message, file=sys.stderr)
-        return 1 if "--check" in argv else 0
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(_main())

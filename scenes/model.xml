@@ -1,6 +1,6 @@
 <?xml version="1.0" encoding="utf-8"?>
 <!--
-    barrel.obj converted by mi_normalmap.models.write_scene_xml
+    barrel.obj converted by mi_normalmap.assets.obj.write_scene_xml
     (`mi-normalmap convert`): meshes with MikkTSpace tangents in the PLY files,
     our blinnphong inside tangentnormalmap (OpenGL-convention normal maps).
     Register our plugins before loading (mi_normalmap.register()).

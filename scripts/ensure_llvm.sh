@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Make sure Dr.Jit's LLVM backend works (it aborts the process with Debian 12's libLLVM 15).
-# The diagnosis comes from mi_normalmap.variant.probe_backends, which tests in a child process.
+# The diagnosis comes from `mi-normalmap doctor --check` (mi_normalmap.variant.probe_backends,
+# which tests in a child process).
 # As root the fix (libllvm19) is installed; otherwise the command to run is printed.
 set -uo pipefail
 PY=${1:-.venv/bin/python}
-check() { "$PY" -c 'import sys; from mi_normalmap.variant import _main; sys.exit(_main(["--check"]))'; }
+check() { "$PY" -m mi_normalmap.cli doctor --check; }
 check && exit 0
 if [ "$(id -u)" != 0 ]; then
     echo "mi-normalmap setup: run as root: apt-get update && apt-get install -y libllvm19" >&2

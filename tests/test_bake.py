@@ -5,10 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mi_normalmap import bake, encoding, maps
+from mi_normalmap import bake
+
+from mi_normalmap.textures import encoding
+
+from mi_normalmap import textures as maps
 from mi_normalmap.bake import HeightField
 
-from conftest import TOL
+from tests.support import TOL
 
 FIELD = HeightField.bumps()
 
@@ -19,7 +23,7 @@ def angles_deg(a, b) -> np.ndarray:
 
 def noise_free(scene: dict) -> dict:
     """One jitter-free stratified sample per pixel: with a point light and ``direct`` the
-    render is deterministic (see tests/test_models.py)."""
+    render is deterministic (see tests/assets/test_obj.py)."""
     scene["camera"]["sampler"] = {"type": "stratified", "sample_count": 1, "jitter": False}
     return scene
 

@@ -17,7 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mi_normalmap import batch, exr
+from mi_normalmap import batch
+
+
+from mi_normalmap.io import exr
 
 SCENE = """\
 <scene version="3.0.0">

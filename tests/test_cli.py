@@ -8,7 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mi_normalmap import cli, exr
+from mi_normalmap import cli
+
+
+from mi_normalmap.io import exr
 
 SCENE = """<scene version="3.0.0">
     <default name="spp" value="4"/>
@@ -190,7 +193,7 @@ def test_sweep_verb_renders_each_value_and_resumes(scene_file, tmp_path, capsys)
 def test_convert_verb_writes_a_renderable_scene(tmp_path, capsys):
     """convert: the shipped barrel (OBJ + MTL with normal maps) becomes an XML scene with one
     PLY per material, which the render verb renders; a non-.xml output is refused."""
-    from mi_normalmap import scenes
+    from mi_normalmap.scenes import brickwall as scenes
 
     obj = scenes.SCENES_DIR / "models" / "barrel.obj"
     xml = tmp_path / "barrel.xml"

@@ -10,12 +10,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mi_normalmap import meshes, objio, plyio
+from mi_normalmap import meshes
+
+from mi_normalmap.io import obj as objio
+
+from mi_normalmap.io import ply as plyio
 from mi_normalmap.meshes import (ANGLE_TOL_DEG, TriMesh, read_mesh, read_npz, read_obj,
                                  read_ply, split_vertices, to_mitsuba, write_npz, write_obj,
                                  write_ply)
 
-from conftest import TOL
+from tests.support import TOL
 
 RNG = np.random.default_rng(7)
 
@@ -561,7 +565,7 @@ def test_read_ply_rejects_malformed_files(tmp_path, data, match):
 def test_atomic_write_leaves_nothing_behind_on_failure(tmp_path):
     """A write that fails half-way leaves the existing file untouched and no temporary file;
     a missing output directory raises FileNotFoundError."""
-    from mi_normalmap._meshio import atomic_write
+    from mi_normalmap._util import atomic_write
 
     target = tmp_path / "m.ply"
     target.write_bytes(b"old")
@@ -870,10 +874,10 @@ def test_tangents_file_ply_to_npz_keeps_the_mesh(tmp_path):
 
 
 @pytest.mark.parametrize("src, dst, method, error, match", [
-    ("m.ply", "out.obj", "mikktspace", ValueError, r"-o .*out\.obj: OBJ cannot store tangents; write \.ply"),
-    ("m.ply", "out.stl", "mikktspace", ValueError, r"-o .*out\.stl: unknown mesh format '\.stl' \(accepted: \.ply, \.npz\)"),
+    ("m.ply", "out.obj", "mikktspace", ValueError, r".*out\.obj: OBJ cannot store tangents; write \.ply"),
+    ("m.ply", "out.stl", "mikktspace", ValueError, r"output .*out\.stl: unknown mesh format '\.stl' \(accepted: \.ply, \.npz\)"),
     ("m.txt", "out.ply", "mikktspace", ValueError, r"mesh .*m\.txt: unknown mesh format '\.txt' \(accepted: \.obj, \.ply, \.npz\)"),
-    ("m.ply", "out.ply", "bogus", ValueError, r"--method 'bogus': unknown tangent method \(accepted: per_face, mitsuba, average, mikktspace\)"),
+    ("m.ply", "out.ply", "bogus", ValueError, r"method 'bogus': unknown tangent method \(accepted: per_face, mitsuba, average, mikktspace\)"),
     ("missing.ply", "out.ply", "mikktspace", FileNotFoundError, r"missing\.ply"),
 ])
 def test_tangents_file_rejects_bad_arguments(tmp_path, src, dst, method, error, match):

@@ -10,11 +10,12 @@ import pytest
 from PIL import Image
 
 from mi_normalmap import render as R
-from mi_normalmap.exr import read_exr, to_srgb8
+from mi_normalmap.images import to_srgb8
+from mi_normalmap.io.exr import read_exr
 from mi_normalmap.render import (SceneError, SceneNotFoundError, load_scene, render,
                                  render_to_files)
 
-from conftest import TOL
+from tests.support import TOL
 
 
 def _scene_dict(width: int = 32, spp: int = 4) -> dict:

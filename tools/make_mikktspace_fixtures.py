@@ -13,7 +13,7 @@ Usage (Node.js >= 18 and npm on PATH)::
 Each fixture holds ``positions`` (V, 3), ``uvs`` (V, 2), ``faces`` (F, 3), ``normals`` (V, 3)
 (Mitsuba-style generated normals, passed to the reference as they are) and ``tangents``
 (F, 3, 4): the reference's xyz + w per corner. The meshes are generated here from fixed seeds,
-so the fixtures are reproducible; ``tests/test_tangents.py`` compares our ``mikktspace`` method
+so the fixtures are reproducible; ``tests/tangents/test_api.py`` compares our ``mikktspace`` method
 with them.
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mi_normalmap._tangents_numpy import vertex_normals  # noqa: E402
+from mi_normalmap.tangents.numpy_baseline import vertex_normals  # noqa: E402
 
 PACKAGE = "mikktspace@1.1.1"
 SCRIPT = Path(__file__).with_name("mikktspace_reference.js")

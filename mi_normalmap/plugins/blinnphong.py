@@ -75,7 +75,7 @@ Python dictionary (``mi.load_dict``)::
         "exponent": 64.0,
     }
 
-The math lives in :mod:`mi_normalmap.shading`; this class only reads properties, evaluates
+The math lives in :mod:`mi_normalmap.plugins.shading`; this class only reads properties, evaluates
 textures and calls it. Tested in ``scalar_rgb`` and ``llvm_ad_rgb``; written for any variant
 (``cuda_*``, ``*_mono``, ``*_spectral`` load and render it too).
 """
@@ -84,7 +84,7 @@ from __future__ import annotations
 import math
 import warnings
 
-from .. import shading
+from . import shading
 from ._variant_class import per_variant
 
 __all__ = ["plugin_class", "XML_TYPE"]

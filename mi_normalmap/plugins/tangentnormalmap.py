@@ -130,7 +130,7 @@ Python dictionary (``mi.load_dict``)::
         "bsdf": {"type": "diffuse"},
     }
 
-The math lives in :mod:`mi_normalmap.perturb`; this class reads properties, evaluates the
+The math lives in :mod:`mi_normalmap.plugins.perturb`; this class reads properties, evaluates the
 texture and the mesh attributes, and calls it. Tested in ``scalar_rgb`` and ``llvm_ad_rgb``;
 written for any RGB or spectral variant (not polarised ones).
 """
@@ -138,7 +138,7 @@ from __future__ import annotations
 
 import math
 
-from .. import perturb
+from . import perturb
 from ._variant_class import per_variant
 
 __all__ = ["plugin_class", "XML_TYPE", "TANGENT_MODES"]

@@ -2,7 +2,7 @@
 
 **Do not use this plugin for rendering.** It exists so that the failure LearnOpenGL's
 "Normal Mapping" chapter describes can be rendered and measured (``scenes/ground_worldspace.xml``,
-``tests/test_chapter_scenes.py``): a normal map's decoded vectors used *as if they were
+``tests/scenes/test_chapter.py``): a normal map's decoded vectors used *as if they were
 world-space normals*. A tangent-space map stores vectors near ``(0, 0, 1)`` (its blue), so on a
 floor facing ``+y`` every perturbed normal ends up pointing near world ``+z``: sideways, towards
 the map's blue, instead of up. The right way is :mod:`mi_normalmap.plugins.tangentnormalmap`

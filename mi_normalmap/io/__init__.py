@@ -1,0 +1,20 @@
+"""File formats, one module each, arrays in and out; nothing here knows a Mitsuba scene.
+
+* :mod:`.exr`: ``read_exr`` / ``write_exr`` (float32 OpenEXR with typed metadata).
+* :mod:`.png`: ``read_png`` / ``write_png`` (8-bit, 16-bit grey codes).
+* :mod:`.ply`: ``read_ply_elements`` / ``write_ply_arrays``.
+* :mod:`.obj`: ``parse_obj`` / ``write_obj_arrays``; :mod:`.mtl`: ``parse_mtl``.
+
+:data:`READERS` / :data:`WRITERS` map a lower-case extension to the module's verb.
+Writes are atomic (:func:`mi_normalmap._util.atomic_write`). May import: ``_util``.
+"""
+from . import exr, mtl, obj, ply, png
+
+#: Extension -> reader (``read_*`` of the format's module).
+READERS = {".exr": exr.read_exr, ".png": png.read_png, ".ply": ply.read_ply_elements,
+           ".obj": obj.parse_obj, ".mtl": mtl.parse_mtl}
+#: Extension -> writer (``write_*`` of the format's module).
+WRITERS = {".exr": exr.write_exr, ".png": png.write_png, ".ply": ply.write_ply_arrays,
+           ".obj": obj.write_obj_arrays}
+
+__all__ = ["READERS", "WRITERS", "exr", "mtl", "obj", "ply", "png"]

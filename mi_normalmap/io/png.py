@@ -1,0 +1,84 @@
+"""PNG (and other Pillow-readable 8-bit) image files: integer codes in and out.
+
+The arrays are *codes*, not values: ``uint8`` (8-bit files) or ``uint16`` (16-bit grey), of
+shape ``(H, W)`` (grey), ``(H, W, 3)`` (RGB) or ``(H, W, 4)`` (RGBA), row 0 the top of the
+picture. What the codes mean (sRGB-encoded colour, raw normal-map data, linear height) is the
+caller's business: see :mod:`mi_normalmap.textures` and :mod:`mi_normalmap.images`.
+
+Writes are atomic (:func:`mi_normalmap._util.atomic_write`). Pillow reads a 16-bit *colour*
+PNG as 8-bit, silently dropping the low bits; :func:`read_png` refuses such files instead.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .._util import atomic_write
+
+__all__ = ["read_png", "write_png"]
+
+_MODES = {("uint8", 2): "L", ("uint8", 3): "RGB", ("uint8", 4): "RGBA", ("uint16", 2): "I;16"}
+
+
+def write_png(path, codes) -> Path:
+    """Write integer codes as a PNG file, atomically; returns the path.
+
+    Args:
+        path: destination; its directory must exist.
+        codes: ``uint8`` (H, W), (H, W, 3) or (H, W, 4), or ``uint16`` (H, W).
+
+    Raises:
+        TypeError: another dtype.
+        ValueError: another shape.
+        FileNotFoundError: the directory of ``path`` does not exist.
+    """
+    from PIL import Image
+
+    arr = np.asarray(codes)
+    if arr.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"write_png: codes must be uint8 or uint16 (see images.to_srgb8); "
+                        f"got dtype {arr.dtype}")
+    key = (arr.dtype.name, arr.ndim if arr.ndim == 2 else (arr.shape[2] if arr.ndim == 3 else 0))
+    if key not in _MODES:
+        raise ValueError(f"write_png: codes must have shape (H, W), (H, W, 3) or (H, W, 4) "
+                         f"(uint16: (H, W) only); got {arr.dtype} {arr.shape}")
+    picture = Image.fromarray(np.ascontiguousarray(arr))
+    if picture.mode != _MODES[key]:           # e.g. an old Pillow making "I" from uint16
+        picture = picture.convert(_MODES[key])
+    return atomic_write(Path(path), lambda f: picture.save(f, format="PNG"))
+
+
+def read_png(path) -> tuple[np.ndarray, int]:
+    """Read an image file's codes: ``(codes, bits)``.
+
+    Returns:
+        ``codes``: ``uint8`` (H, W), (H, W, 3) or (H, W, 4) for 8-bit files (palette images
+        are expanded to RGB/RGBA), ``uint16`` (H, W) for 16-bit grey; ``bits``: 8 or 16.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: Pillow cannot read the file, or it is a 16-bit colour image (which
+            Pillow would truncate to 8 bits).
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"read_png: {str(path)!r} does not exist")
+    try:
+        with Image.open(path) as im:
+            raw_modes = sorted({str(tile.args) for tile in im.tile})
+            if im.mode in ("I;16", "I;16B", "I"):
+                return np.asarray(im).astype(np.uint16), 16
+            if any("16" in m for m in raw_modes):
+                raise ValueError(f"{str(path)!r} is a 16-bit {im.mode} image (decoded as "
+                                 f"{', '.join(raw_modes)}), which Pillow truncates to 8 bits; "
+                                 f"accepted: 8-bit images, 16-bit grey")
+            if im.mode == "P":
+                im = im.convert("RGBA" if "transparency" in im.info else "RGB")
+            elif im.mode not in ("L", "RGB", "RGBA"):
+                im = im.convert("RGB")
+            return np.asarray(im, dtype=np.uint8), 8
+    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+        raise ValueError(f"{str(path)!r} is not a readable image ({exc})") from None

@@ -1,0 +1,410 @@
+"""TriMesh and what is done to it: transform, split by tangents, ``mi.Mesh`` with tangent attributes.
+
+The pieces, in the order data flows through them::
+
+    read_obj / read_ply / read_npz          ->  TriMesh (positions, faces, uvs, normals)
+    tangents.corner_tangents(...)           ->  (F, 3, 4) per-corner tangent + sign w
+    split_vertices(mesh, corner_tangents)   ->  TriMesh', (V', 3) tangents, (V',) tsign
+    to_mitsuba(...) / write_ply(...)        ->  mi.Mesh / PLY with vertex_tangent, vertex_tsign
+
+Conventions
+-----------
+* Spaces: every array is in the mesh's own (object) space. Mitsuba does **not** transform
+  mesh attributes by ``to_world``, so ``vertex_tangent`` stays in object space.
+* Tangent frame (glTF / MikkTSpace): ``bitangent = tsign * cross(normal, tangent)``, with
+  ``tsign`` in {-1, +1}; ``tsign`` is relative to the UVs *as Mitsuba holds them*.
+* UVs: v = 0 is the top row of an image texture (Mitsuba's ``bitmap``). Mitsuba's ``obj``
+  plugin flips v on load by default (``flip_tex_coords=true``: v -> 1 - v), its ``ply``
+  plugin does not. :func:`read_obj` returns the file's values unless ``flip_v=True``;
+  flipping v mirrors the UV layout, so it flips the sign ``w`` of every tangent.
+* Attribute names: Mitsuba 3.9.1 reads mesh attributes of dimension 1 and 3 only
+  (``eval_attribute_1`` / ``eval_attribute_3``); the tangent is the dim-3
+  ``vertex_tangent`` and its sign the dim-1 ``vertex_tsign``. Their PLY properties are
+  ``tangent_x``, ``tangent_y``, ``tangent_z`` and ``tsign_x``, which Mitsuba's PLY loader maps to
+  those names. Attributes are interpolated barycentrically and not normalised.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..tangents import coordinate_system, vertex_normals
+from ..variant import require_variant
+
+__all__ = ["ANGLE_TOL_DEG", "TriMesh", "split_vertices", "to_mitsuba", "transform_mesh"]
+
+#: Default angle (degrees) below which two corner tangents at one vertex count as equal in
+#: :func:`split_vertices`: far above float32 noise between two computations of the same
+#: tangent (~1e-5 deg), far below anything visible or measured (MikkTSpace parity: 0.05 deg).
+ANGLE_TOL_DEG = 0.01
+
+
+
+# ---------------------------------------------------------------------------------------
+# TriMesh
+# ---------------------------------------------------------------------------------------
+def _float_array(owner: str, name: str, value, cols: int, rows: int | None) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise TypeError(f"{owner}.{name}: expected a ({'V' if rows is None else rows}, {cols}) "
+                        f"array of numbers, got {type(value).__name__}") from None
+    want = f"({'V' if rows is None else rows}, {cols})"
+    if arr.ndim != 2 or arr.shape[1] != cols or (rows is not None and arr.shape[0] != rows):
+        raise ValueError(f"{owner}.{name}: expected shape {want}, got {arr.shape}")
+    finite = np.isfinite(arr).all(axis=1)
+    if not finite.all():
+        row = int(np.flatnonzero(~finite)[0])
+        raise ValueError(f"{owner}.{name}: row {row} is {arr[row].tolist()}; values must be "
+                         f"finite (no NaN or Inf)")
+    return np.ascontiguousarray(arr)
+
+
+@dataclass(frozen=True, eq=False)
+class TriMesh:
+    """A triangle mesh as numpy arrays, validated on construction.
+
+    Attributes:
+        positions: (V, 3) float32 vertex positions (object space), finite.
+        faces: (F, 3) uint32 vertex indices, ``F >= 1``, each in ``[0, V)``; counter-clockwise
+            winding seen from the front (Mitsuba's face normal ``cross(p1 - p0, p2 - p0)``).
+        uvs: (V, 2) float32 texture coordinates as Mitsuba holds them (v = 0 is the top row
+            of an image texture), or ``None``.
+        normals: (V, 3) float32 vertex normals, finite (unit length is not required: Mitsuba
+            normalises the interpolated normal), or ``None`` (then consumers compute
+            Mitsuba's angle-weighted vertex normals).
+
+    Any array-like input is converted (copied when its dtype or layout differs).
+
+    Raises:
+        TypeError: an input is not numeric (``faces``: not integer).
+        ValueError: a wrong shape, a non-finite value or an out-of-range index; the message
+            names the field, what was received and what is accepted.
+    """
+
+    positions: np.ndarray
+    faces: np.ndarray
+    uvs: np.ndarray | None = None
+    normals: np.ndarray | None = None
+
+    def __post_init__(self):
+        pos = _float_array("TriMesh", "positions", self.positions, 3, None)
+        nv = pos.shape[0]
+        faces = np.asarray(self.faces)
+        if faces.dtype.kind not in "iu":
+            raise TypeError(f"TriMesh.faces: expected an integer array, got dtype {faces.dtype}")
+        if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
+            raise ValueError(f"TriMesh.faces: expected shape (F, 3) with F >= 1, got "
+                             f"{faces.shape}")
+        bad = (faces < 0) | (faces >= nv)
+        if bad.any():
+            f, k = (int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"TriMesh.faces: faces[{f}, {k}] = {int(faces[f, k])} is out of "
+                             f"range for {nv} vertices (accepted: 0 <= index < {nv})")
+        object.__setattr__(self, "positions", pos)
+        object.__setattr__(self, "faces", np.ascontiguousarray(faces, dtype=np.uint32))
+        if self.uvs is not None:
+            object.__setattr__(self, "uvs", _float_array("TriMesh", "uvs", self.uvs, 2, nv))
+        if self.normals is not None:
+            object.__setattr__(self, "normals",
+                               _float_array("TriMesh", "normals", self.normals, 3, nv))
+
+    @property
+    def vertex_count(self) -> int:
+        """V, the number of vertices."""
+        return int(self.positions.shape[0])
+
+    @property
+    def face_count(self) -> int:
+        """F, the number of triangles."""
+        return int(self.faces.shape[0])
+
+    def __repr__(self) -> str:
+        extras = [n for n in ("uvs", "normals") if getattr(self, n) is not None]
+        return (f"TriMesh({self.vertex_count} vertices, {self.face_count} faces"
+                f"{', ' + ', '.join(extras) if extras else ''})")
+
+
+def transform_mesh(mesh: TriMesh, matrix, tangents=None, tsign=None):
+    """Bake an affine ``to_world`` into a mesh, its vertex tangents and their signs.
+
+    Mitsuba's mesh loaders apply a shape's ``to_world`` to positions and normals but never to
+    attributes, and a loaded mesh keeps no transform, so a mesh that carries
+    ``vertex_tangent`` / ``vertex_tsign`` must be given in world space: transform it here and
+    load it with an identity ``to_world`` (e.g. through :func:`to_mitsuba` or
+    :func:`write_ply`).
+
+    Args:
+        mesh: the mesh in object space.
+        matrix: (4, 4) affine object-to-world matrix (last row ``0 0 0 1``), invertible.
+        tangents: (V, 3) vertex tangents (object space) or ``None``.
+        tsign: (V,) signs in {-1, +1} or ``None``.
+
+    Returns:
+        ``(mesh', tangents', tsign')``: positions ``M p``; normals by the inverse transpose,
+        normalised; tangents by the linear part ``L`` (tangents are surface directions),
+        normalised; signs times ``sign(det L)``: a mirroring transform flips the handedness of
+        ``(t, b, n)``, and ``b = w cross(n, t)`` must keep pointing along ``+dp/dv``.
+
+    Raises:
+        ValueError: ``matrix`` is not a finite invertible affine 4x4; bad tangent/sign shapes.
+    """
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (4, 4) or not np.isfinite(m).all() or not np.allclose(m[3], [0, 0, 0, 1]):
+        raise ValueError(f"transform_mesh: matrix must be a finite affine (4, 4) array with last "
+                         f"row 0 0 0 1; got shape {m.shape}")
+    linear = m[:3, :3]
+    det = float(np.linalg.det(linear))
+    if not np.isfinite(det) or abs(det) < 1e-30:
+        raise ValueError(f"transform_mesh: matrix is singular (det of its linear part = {det:g})")
+
+    def unit(v):
+        n = np.linalg.norm(v, axis=1, keepdims=True)
+        return (v / np.where(n > 0, n, 1.0)).astype(np.float32)
+
+    positions = (mesh.positions.astype(np.float64) @ linear.T + m[:3, 3]).astype(np.float32)
+    normals = None
+    if mesh.normals is not None:
+        normals = unit(mesh.normals.astype(np.float64) @ np.linalg.inv(linear))
+    out = TriMesh(positions, mesh.faces, mesh.uvs, normals)
+    nv = mesh.vertex_count
+    t_out = s_out = None
+    if tangents is not None:
+        t = _vertex_attribute("vertex_tangent", tangents, 3, nv, "transform_mesh")
+        t_out = unit(t.astype(np.float64) @ linear.T)
+    if tsign is not None:
+        w = _vertex_attribute("vertex_tsign", tsign, 1, nv, "transform_mesh")
+        s_out = (w.reshape(-1) * np.float32(np.sign(det))).astype(np.float32)
+    return out, t_out, s_out
+
+
+# ---------------------------------------------------------------------------------------
+# Splitting vertices where corner tangents differ
+# ---------------------------------------------------------------------------------------
+def _mesh_normals(mesh: TriMesh) -> np.ndarray:
+    """The mesh's normals, or Mitsuba's angle-weighted vertex normals when it has none."""
+    if mesh.normals is not None:
+        return mesh.normals
+
+    return np.asarray(vertex_normals(mesh.positions, mesh.faces), dtype=np.float32)
+
+
+def _coordinate_tangent(normals: np.ndarray) -> np.ndarray:
+    """``coordinate_system(normalize(n))[0]`` (Mitsuba's choice of tangent when it has none)
+    for (N, 3) normals; zero normals count as +z."""
+
+    n = np.asarray(normals, dtype=np.float64)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.where(length > 0, n / np.where(length > 0, length, 1.0), [0.0, 0.0, 1.0])
+    return coordinate_system(n.astype(np.float32))[0]
+
+
+def _check_corner_tangents(corner_tangents, face_count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Validated (C, 3) float32 unit tangents and (C,) float32 signs, ``C = 3 F``."""
+    ct = np.asarray(corner_tangents, dtype=np.float32)
+    if ct.shape != (face_count, 3, 4):
+        raise ValueError(f"split_vertices: corner_tangents has shape {ct.shape}; expected "
+                         f"(F, 3, 4) = ({face_count}, 3, 4), xyz tangent + w per corner")
+    ct = ct.reshape(-1, 4)
+    finite = np.isfinite(ct).all(axis=1)
+    if not finite.all():
+        c = int(np.flatnonzero(~finite)[0])
+        raise ValueError(f"split_vertices: corner_tangents[{c // 3}, {c % 3}] = "
+                         f"{ct[c].tolist()} is not finite")
+    w = ct[:, 3]
+    bad = np.flatnonzero((w != 1.0) & (w != -1.0))
+    if bad.size:
+        c = int(bad[0])
+        raise ValueError(f"split_vertices: corner_tangents[{c // 3}, {c % 3}, 3] = {w[c]}; "
+                         "the sign w must be -1 or +1")
+    t = ct[:, :3]
+    length = np.sqrt(np.einsum("ij,ij->i", t, t))
+    bad = np.flatnonzero(~(length > 0) | ~np.isfinite(length))
+    if bad.size:
+        c = int(bad[0])
+        raise ValueError(f"split_vertices: corner_tangents[{c // 3}, {c % 3}] = "
+                         f"{t[c].tolist()}; tangents must have a non-zero, finite length")
+    return t / length[:, None], np.ascontiguousarray(w)
+
+
+def split_vertices(mesh: TriMesh, corner_tangents, *, angle_tol_deg: float = ANGLE_TOL_DEG,
+                   return_source: bool = False):
+    """Split vertices whose corners disagree on the tangent frame, so tangents become per vertex.
+
+    The corners of one vertex are grouped into clusters; each cluster becomes one output
+    vertex. Two corners of a vertex share a cluster when their signs ``w`` are equal and their
+    tangent directions are within ``angle_tol_deg`` of the cluster's *reference* corner, the
+    first corner of the cluster in corner order (face-major: corner ``(f, k)`` precedes
+    ``(f, k + 1)`` and ``(f + 1, 0)``). Clusters are formed greedily: the first unassigned
+    corner of each vertex starts a cluster that takes every unassigned corner matching it.
+
+    Output vertices: the first cluster of vertex ``i`` keeps index ``i`` (so a mesh that
+    needs no split comes back with identical arrays); further clusters are appended after
+    the ``V`` original vertices, ordered by round, then by original vertex index. The
+    result is deterministic. Positions, UVs and normals are copied from the original vertex.
+    A mesh without normals gets Mitsuba's angle-weighted vertex normals
+    (:func:`mi_normalmap.tangents.vertex_normals`) *before* splitting, because normals that
+    Mitsuba recomputed on the split mesh would differ on both sides of every split.
+
+    Vectorised: one pass over the remaining corners per round; the number of rounds is the
+    largest number of clusters at one vertex.
+
+    Args:
+        mesh: the mesh the tangents were computed on.
+        corner_tangents: (F, 3, 4) per-corner xyz tangent and sign ``w`` in {-1, +1}, as
+            returned by :func:`mi_normalmap.tangents.corner_tangents`; tangents need not be
+            unit (they are normalised).
+        angle_tol_deg: tolerance in degrees, ``0 <= angle_tol_deg < 180`` (0 merges only
+            corners whose normalised tangents are bit-identical).
+        return_source: also return the original vertex index of every output vertex.
+
+    Returns:
+        ``(mesh', tangents, tsign)`` (plus ``source`` if asked): the split :class:`TriMesh`,
+        (V', 3) float32 unit tangents (of each cluster's reference corner; a vertex used by no
+        face gets ``coordinate_system(normal)[0]``), (V',) float32 signs in {-1, +1}
+        (``+1`` for unused vertices), and (V',) int64 original vertex indices.
+
+    Raises:
+        ValueError: ``corner_tangents`` has the wrong shape, a non-finite value, a zero
+            tangent or a sign other than +-1, or ``angle_tol_deg`` is negative or not finite.
+    """
+    if not isinstance(mesh, TriMesh):
+        raise TypeError(f"split_vertices: mesh must be a TriMesh, got {type(mesh).__name__}")
+    tol = float(angle_tol_deg)
+    if not (np.isfinite(tol) and 0.0 <= tol < 180.0):
+        raise ValueError(f"split_vertices: angle_tol_deg = {angle_tol_deg!r}; accepted: "
+                         "0 <= angle_tol_deg < 180")
+    tangent, w = _check_corner_tangents(corner_tangents, mesh.face_count)
+    # Unit vectors a, b are within angle t of each other iff |a - b| <= 2 sin(t / 2); the
+    # chord stays accurate for small angles, where 1 - cos(t) underflows float32.
+    max_chord2 = np.float32((2.0 * np.sin(np.radians(tol) / 2.0)) ** 2)
+    nv = mesh.vertex_count
+    corner_vertex = mesh.faces.reshape(-1).astype(np.int64)          # (C,)
+    # Work in "sorted space": corners grouped by vertex, in corner order within a vertex.
+    key = corner_vertex.astype(np.int32) if nv < 2**31 else corner_vertex
+    order = np.argsort(key, kind="stable")                           # (C,)
+    sv, st, sw = corner_vertex[order], tangent[order], w[order]
+    label_sorted = np.empty(order.size, dtype=np.int64)              # output vertex per corner
+    rem = np.arange(order.size)                                      # unassigned, sorted space
+    ref_pos, ref_labels = [], []
+    next_label, first_round = nv, True
+    while rem.size:
+        rv = sv[rem]
+        run_start = np.empty(rem.size, dtype=bool)
+        run_start[:1] = True
+        np.not_equal(rv[1:], rv[:-1], out=run_start[1:])
+        starts = np.flatnonzero(run_start)
+        run = np.cumsum(run_start) - 1                               # run index of each corner
+        ref = rem[starts]                                            # reference corners
+        if first_round:                                              # rem is every corner
+            d = st - st[ref[run]]
+            same_sign = sw == sw[ref[run]]
+            new = rv[starts]                                         # cluster 0 keeps index
+        else:
+            d = st[rem] - st[ref[run]]
+            same_sign = sw[rem] == sw[ref[run]]
+            new = np.arange(next_label, next_label + starts.size)
+            next_label += starts.size
+        match = (np.einsum("ij,ij->i", d, d) <= max_chord2) & same_sign
+        label_sorted[rem[match]] = new[run[match]]
+        ref_pos.append(ref)
+        ref_labels.append(new)
+        rem = rem[~match]
+        first_round = False
+    label = np.empty_like(label_sorted)
+    label[order] = label_sorted
+    ref_corners = order[np.concatenate(ref_pos)] if ref_pos else np.zeros(0, np.int64)
+    ref_labels = np.concatenate(ref_labels) if ref_labels else np.zeros(0, np.int64)
+
+    source = np.arange(next_label, dtype=np.int64)
+    source[ref_labels] = corner_vertex[ref_corners]
+    normals = _mesh_normals(mesh)
+    out_normals = normals[source]
+    out_tangent = _coordinate_tangent(out_normals)                   # for unused vertices
+    out_tangent[ref_labels] = tangent[ref_corners]
+    out_sign = np.ones(next_label, dtype=np.float32)
+    out_sign[ref_labels] = w[ref_corners]
+    out = TriMesh(mesh.positions[source], label.reshape(-1, 3),
+                  None if mesh.uvs is None else mesh.uvs[source], out_normals)
+    if return_source:
+        return out, out_tangent.astype(np.float32), out_sign, source
+    return out, out_tangent.astype(np.float32), out_sign
+
+
+# ---------------------------------------------------------------------------------------
+# Mitsuba meshes
+# ---------------------------------------------------------------------------------------
+def _vertex_attribute(name: str, value, cols: int, nv: int, func: str) -> np.ndarray | None:
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=np.float32)
+    if cols == 1 and arr.ndim == 2 and arr.shape[1] == 1:
+        arr = arr[:, 0]
+    want = (nv, cols) if cols > 1 else (nv,)
+    if arr.shape != want:
+        raise ValueError(f"{func}: {name} has shape {arr.shape}; expected {want} for a mesh "
+                         f"with {nv} vertices")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{func}: {name} contains NaN or Inf")
+    if cols == 1 and not np.isin(arr, (-1.0, 1.0)).all():
+        bad = arr[~np.isin(arr, (-1.0, 1.0))][0]
+        raise ValueError(f"{func}: {name} contains {bad}; accepted values: -1 and +1")
+    return np.ascontiguousarray(arr)
+
+
+def to_mitsuba(mesh: TriMesh, tangents=None, tsign=None, name: str = "mesh", *,
+               face_normals: bool = False):
+    """Build a ``mi.Mesh`` of the *active* Mitsuba variant from ``mesh``.
+
+    Fills ``vertex_positions``, ``faces``, ``vertex_texcoords`` (if the mesh has UVs) and
+    ``vertex_normals`` through ``mi.traverse`` and adds the attributes ``vertex_tangent``
+    (dim 3) and ``vertex_tsign`` (dim 1) when given. A mesh without normals gets Mitsuba's
+    own angle-weighted vertex normals (computed by ``Mesh.parameters_changed``, as the ``ply``
+    and ``obj`` plugins compute them), unless ``face_normals=True`` (flat shading, like their
+    ``face_normals`` option). The mesh has an identity ``to_world``: positions are used as
+    given, and attributes are not transformed (Mitsuba never transforms them).
+
+    Args:
+        mesh: the mesh; to attach per-vertex tangents, first :func:`split_vertices`.
+        tangents: (V, 3) tangents or ``None``.
+        tsign: (V,) or (V, 1) signs in {-1, +1}, or ``None``.
+        name: the Mitsuba shape's name (shown in its ``repr`` and error messages).
+        face_normals: no vertex normals; only allowed for a mesh without normals.
+
+    Returns:
+        The ``mi.Mesh`` (add a BSDF with ``set_bsdf`` or put it into a scene dict).
+
+    Raises:
+        RuntimeError: no Mitsuba variant is active.
+        ValueError: an attribute has the wrong shape, a non-finite value or a sign other
+            than +-1, or ``face_normals=True`` for a mesh that has normals.
+    """
+    mi = require_variant("to_mitsuba")
+    if not isinstance(mesh, TriMesh):
+        raise TypeError(f"to_mitsuba: mesh must be a TriMesh, got {type(mesh).__name__}")
+    if face_normals and mesh.normals is not None:
+        raise ValueError("to_mitsuba: face_normals=True but the mesh has vertex normals; "
+                         "build the TriMesh with normals=None for flat shading")
+    nv = mesh.vertex_count
+    tangents = _vertex_attribute("tangents", tangents, 3, nv, "to_mitsuba")
+    tsign = _vertex_attribute("tsign", tsign, 1, nv, "to_mitsuba")
+    m = mi.Mesh(str(name), nv, mesh.face_count, has_vertex_normals=not face_normals,
+                has_vertex_texcoords=mesh.uvs is not None)
+    params = mi.traverse(m)
+    buffers = {"vertex_positions": mesh.positions, "faces": mesh.faces}
+    if mesh.uvs is not None:
+        buffers["vertex_texcoords"] = mesh.uvs
+    if mesh.normals is not None:
+        buffers["vertex_normals"] = mesh.normals
+    for key, arr in buffers.items():
+        params[key] = type(params[key])(arr.reshape(-1))
+    # With vertex normals allocated but not set, update() (Mesh.parameters_changed) makes
+    # Mitsuba compute its angle-weighted vertex normals from the new positions.
+    params.update()
+    float_type = type(params["vertex_positions"])
+    if tangents is not None:
+        m.add_attribute("vertex_tangent", 3, float_type(tangents.reshape(-1)))
+    if tsign is not None:
+        m.add_attribute("vertex_tsign", 1, float_type(tsign))
+    return m

@@ -1,0 +1,444 @@
+"""Tangent frames for triangle meshes in Dr.Jit: per-face, Mitsuba's, smooth, MikkTSpace.
+
+API summary
+-----------
+``corner_tangents(positions, uvs, faces, normals=None, method="mikktspace", *,
+                  topology=None, backend=None) -> np.ndarray (F, 3, 4) float32``
+    The main entry point, numpy in / numpy out (Dr.Jit arrays accepted).
+``corner_tangents_dr(...) -> (tangent: Array3f [3F], sign: Float [3F])``
+    Same math, Dr.Jit in / Dr.Jit out, differentiable w.r.t. positions and uvs.
+``TangentTopology.build(positions, uvs, faces, normals=None)``
+    MikkTSpace's welding/grouping (numpy), reusable across calls and AD iterations.
+``per_face``, ``vertex_normals``, ``gram_schmidt``, ``coordinate_system``,
+``mitsuba_frame`` (mesh surface point -> Mitsuba's ``sh_frame``),
+``mitsuba_shape_frame`` (rectangle / disk / sphere).
+
+Conventions (all functions)
+---------------------------
+* **Spaces.** Everything is in the space of ``positions`` (object or world space of the
+  mesh); tangents are not transformed. ``mitsuba_frame``/``mitsuba_shape_frame`` apply a
+  shape's ``to_world`` first, as Mitsuba's loaders do, and return world-space frames.
+* **UVs** are taken as given (no v flip): pass them as Mitsuba holds them (its OBJ loader
+  flips v, its PLY loader does not). Flipping v mirrors every UV triangle, so every sign
+  ``w`` flips while the tangents stay.
+* **Corners.** Output ``[f, k]`` (or flat ``c = 3 f + k``) belongs to vertex ``faces[f, k]``.
+* **Frame.** ``t`` (xyz) is a unit vector orthogonal to the corner's unit normal ``n``;
+  ``w`` in {-1, +1}; the bitangent is ``b = w * cross(n, t)`` (glTF, MikkTSpace). ``w = +1``
+  means that ``(t, b, n)`` with ``b`` along ``+dp/dv`` is right-handed.
+* **Normals.** ``normals=None`` means the vertex normals Mitsuba 3.9.1 generates at load
+  (:func:`vertex_normals`, angle weighted). Given normals are normalised first.
+* **Precision.** float32 throughout (as Mitsuba and MikkTSpace); vectors are scaled by a
+  power of two before they are squared, so huge (1e30) or tiny (1e-30) coordinates neither
+  overflow nor underflow and the directions are bit-identical to unscaled arithmetic.
+
+Methods (``METHODS``)
+---------------------
+``"per_face"``
+    The LearnOpenGL chapter: ``E1 = p1 - p0``, ``E2 = p2 - p0``, ``dUV1 = uv1 - uv0``,
+    ``dUV2 = uv2 - uv0``, ``f = 1 / (dU1 dV2 - dU2 dV1)``, ``T = f (dV2 E1 - dV1 E2)``,
+    ``B = f (-dU2 E1 + dU1 E2)``, ``w = sign(dot(cross(N, T), B))`` with ``N`` the face
+    normal; every corner of a face gets the face's ``T`` (Gram-Schmidt against the corner
+    normal) and ``w``.
+``"mitsuba"``
+    Mitsuba 3.9.1's own shading frame evaluated at the corner: ``s = GS(dp_du)`` against the
+    vertex normal, with Mitsuba's exact ``det == 0`` fallback ``coordinate_system(face n)``
+    and its no-UV fallback ``dp_du = p1 - p0``; ``w = sign(dot(cross(n, s), dp_dv))`` is the
+    handedness Mitsuba itself discards.
+``"average"``
+    Smooth per-vertex tangents the model-loader way: every face adds its unit ``dp_du`` and
+    ``dp_dv`` directions to its three vertices weighted by the corner's interior angle (the
+    weighting Mitsuba uses for vertex normals; faces with ``det == 0`` add nothing); the sum
+    is Gram-Schmidt-orthogonalised against the vertex normal; ``w`` per vertex from the
+    summed bitangent. Vertices are shared by index only (no welding): on a mirrored seam
+    whose vertices are shared the two sides' tangents cancel and ``w`` is that of whichever
+    side dominates the bitangent sum.
+``"mikktspace"``
+    MikkTSpace (``genTangSpaceDefault``): see :mod:`mi_normalmap._tangent_topology` for the
+    grouping and its documented limits; per group the face tangents ``vOs`` are projected
+    into the corner's tangent plane, normalised, weighted by the projected corner angle,
+    summed and normalised; ``w`` from the group's UV orientation.
+
+Robustness
+----------
+Every method returns finite unit tangents orthogonal to ``n`` with ``w`` in {-1, +1} for any
+finite input: wherever a method's tangent is undefined (zero, or within ~0.014 degrees of
+``+-n``) it falls back to ``coordinate_system(n)[0]``, Mitsuba's own choice for a zero
+``dp_du``. Invalid input raises :class:`ValueError` (see :func:`corner_tangents`).
+
+Backends
+--------
+``backend=None`` picks the backend of Dr.Jit input arrays, else the active Mitsuba variant's
+(``llvm_*`` -> ``drjit.llvm.ad``, ``cuda_*`` -> ``drjit.cuda.ad``), else ``drjit.llvm.ad``
+when Dr.Jit has an LLVM backend, else ``"numpy"`` (the numpy baseline in
+:mod:`mi_normalmap._tangents_numpy`, numpy entry points only). Explicit values: ``"llvm"``,
+``"cuda"``, ``"numpy"``. Importing this module does no work and never sets a variant.
+
+Kernels (JIT backends)
+----------------------
+A warm call launches a fixed, small set of fused kernels (docs/tangents.md, "Speed"): one
+that normalises the vertex normals, then ``per_face``/``mitsuba``: one over the corners;
+``average``: faces (scatter-add into the vertices), vertices (Gram-Schmidt, sign), corners
+(output); ``mikktspace``: contributing faces (each corner's projected, weighted tangent),
+pairs (group sums by gathers, :class:`~._tangent_topology.SumPlan`; Gram-Schmidt), corners
+(output). Nothing mesh-specific is compiled in: numpy buffers are handed over 64-byte
+aligned (:func:`_wrap`), outputs are written by nested scatters (no ``k * n`` offsets),
+counts are :func:`drjit.opaque`, and scatter-add targets of 65,536 entries or more are
+padded to a power of two (:func:`_accumulator`). A repeated call, or one with a mesh of
+other sizes (within the same octave above 65,536 vertices), compiles nothing
+(``tests/tangents/test_kernels.py``).
+"""
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+
+from . import numpy_baseline as _np
+from .backend import _is_jit, _jit, _types, _wrap, resolve_backend
+from .inputs import check_arrays, check_mesh, same_faces, unit_normals
+from .kernels import (_as_vec_dr, _check_finite_dr, _coordinate_system_dr, _device_topology,
+                      _faces_dr, _finite_rows, _gram_schmidt_dr, _per_face_dr, _require_nonzero,
+                      _same_faces_dr, _tangents_dr, _unit_normals_dr, _vertex_normals_dr)
+from .topology import TangentTopology, build_topology
+
+__all__ = [
+    "METHODS",
+    "coordinate_system",
+    "corner_tangents",
+    "corner_tangents_dr",
+    "gram_schmidt",
+    "per_face",
+    "vertex_normals",
+]
+
+#: Tangent methods accepted by :func:`corner_tangents`.
+METHODS = ("per_face", "mitsuba", "average", "mikktspace")
+
+
+def coordinate_system(n):
+    """Mitsuba 3.9.1's ``coordinate_system(n)`` (Duff et al. 2017, branchless ONB).
+
+    Args:
+        n: unit normals, a Dr.Jit ``Array3f`` or a numpy (..., 3) array.
+
+    Returns:
+        ``(s, t)`` of the same kind: ``(s, t, n)`` is right-handed orthonormal. ``sign`` is
+        ``copysign(1, n.z)`` (``n.z = -0.0`` counts as negative, as in Mitsuba's C++).
+    """
+    if _is_jit(n):
+        return _coordinate_system_dr(_types(type(n).__module__), n)
+    return _np.coordinate_system(np.asarray(n, np.float32))
+
+
+def gram_schmidt(t, n, w=1.0):
+    """Gram-Schmidt re-orthogonalisation used by every method.
+
+    ``T = normalize(t - dot(t, n) n)``, ``B = w cross(n, T)``.
+
+    Args:
+        t: tangents to orthogonalise (any length). n: unit normals. w: signs (+-1), scalar
+            or per element. Dr.Jit ``Array3f``/``Float`` or numpy (..., 3)/(...,) arrays.
+
+    Returns:
+        ``(T, B)``: unit ``T`` orthogonal to ``n`` (to float32 precision: a second projection
+        pass removes the first one's rounding) and ``B``. Where ``t`` is zero or within ~0.014
+        degrees of ``+-n`` (``|t - (t.n)n| <= 2**-12 |t|``), ``T = coordinate_system(n)[0]``.
+    """
+    if _is_jit(t) or _is_jit(n):
+        return _gram_schmidt_dr(_types(type(t if _is_jit(t) else n).__module__), t, n, w)
+    t = np.asarray(t, np.float32)
+    n = np.asarray(n, np.float32)
+    return _np.gram_schmidt(t, n, np.broadcast_to(np.asarray(w, np.float32), t.shape[:-1]))
+
+
+# ---------------------------------------------------------------------------------------
+# Public mesh API
+# ---------------------------------------------------------------------------------------
+def _check_method(method, topology, where):
+    if method not in METHODS:
+        raise ValueError(f"{where}: method={method!r} is unknown; accepted: "
+                         + ", ".join(METHODS))
+    if topology is not None:
+        if method != "mikktspace":
+            raise ValueError(f"{where}: topology is only used by method='mikktspace' "
+                             f"(got method={method!r}); pass topology=None")
+        if not isinstance(topology, TangentTopology):
+            raise ValueError(f"{where}: topology is a {type(topology).__name__}; expected a "
+                             "TangentTopology (TangentTopology.build(...))")
+
+
+def _check_topology(topology, F, V, where):
+    """``topology`` was built for this mesh: V vertices and the faces ``F`` (F, 3) ints."""
+    if not (topology.n_vertices == V and same_faces(F, topology.faces)):
+        _topology_mismatch(topology, len(F), V, where)
+
+
+def _topology_mismatch(topology, nF, V, where):
+    raise ValueError(f"{where}: topology was built for V={topology.n_vertices}, "
+                     f"F={topology.n_faces} with other faces than the given mesh "
+                     f"(V={V}, F={nF}); rebuild it with TangentTopology.build")
+
+
+def _check_topology_dr(ty, topology, fi, V, where):
+    """:func:`_check_topology` for Dr.Jit faces ``fi`` [3F]: compared on the device."""
+    nF = dr.width(fi) // 3
+    if topology.n_vertices != V or topology.n_faces != nF:
+        _topology_mismatch(topology, nF, V, where)
+    if nF and not bool(_same_faces_dr(ty, fi, _device_topology(ty, topology)["fi"])[0]):
+        _topology_mismatch(topology, nF, V, where)
+
+
+def vertex_normals(positions, faces, *, backend: str | None = None) -> np.ndarray:
+    """Vertex normals as Mitsuba 3.9.1 generates them at load (numpy (V, 3) float32).
+
+    ``Mesh::recompute_vertex_normals``: every face adds its unit geometric normal times its
+    interior angle at the vertex (Thuermer-Wuethrich); zero-area faces add nothing; the sum
+    is normalised; a vertex without contributions gets Mitsuba's placeholder ``(1, 0, 0)``.
+
+    Raises:
+        ValueError: invalid mesh (see :func:`corner_tangents`).
+    """
+    P, _, F, _ = check_arrays(positions, None, faces, None, where="vertex_normals")
+    be = resolve_backend(backend, positions, faces)
+    if be == "numpy" or len(F) == 0:
+        return _np.vertex_normals(P, F.astype(np.int64))
+    ty = _jit(be, "vertex_normals")
+    n = _vertex_normals_dr(ty, _wrap(ty.Float, P, copy=False, anywhere=True),
+                           _wrap(ty.UInt32, F, copy=False, anywhere=True), len(P))
+    return np.ascontiguousarray(np.asarray(n).T, np.float32)
+
+
+def per_face(positions, uvs, faces, *, backend: str | None = None):
+    """The chapter's per-triangle frame (numpy in / numpy out).
+
+    Returns:
+        ``(T, B, N, w)``: unit tangent and bitangent along the chapter's ``T`` and ``B``
+        (F, 3), unit face normal ``N`` (F, 3), ``w = sign(dot(cross(N, T), B))`` (F,),
+        float32. Where ``det == 0`` (or the tangent vanishes) ``T, B = coordinate_system(N)``;
+        zero-area faces have ``N = (0, 0, 1)``. ``uvs=None``: ``T ~ p1 - p0``, ``B ~ p2 - p0``.
+    """
+    P, UV, F, _ = check_arrays(positions, uvs, faces, None, where="per_face")
+    be = resolve_backend(backend, positions, uvs, faces)
+    if be == "numpy" or len(F) == 0:
+        return _np.per_face(P, UV, F.astype(np.int64))
+    ty = _jit(be, "per_face")
+    view = lambda T, a: _wrap(T, a, copy=False)  # noqa: E731
+    t, b, n, w = _per_face_dr(ty, view(ty.Float, P), None if UV is None else view(ty.Float, UV),
+                              view(ty.UInt32, F))
+    as_np = lambda v: np.ascontiguousarray(np.asarray(v).T, np.float32)  # noqa: E731
+    return as_np(t), as_np(b), as_np(n), np.asarray(w, np.float32)
+
+
+def _corners_to_numpy(ty, t, w, index) -> np.ndarray:
+    """(F, 3, 4) float32 from per-entry tangents ``t`` (``Array3f``), signs ``w`` and the
+    corners' entries ``index`` (UInt32 [3F], None: one entry per corner).
+
+    Entries are evaluated into an interleaved (x y z w) buffer, then one kernel gathers the
+    corners' rows (4-float packets) into the output, in its final layout; nested scatters
+    have no literal size in the kernel, unlike ``np.asarray(Array3f)``, whose offsets
+    ``k * 3F`` are compiled in. The numpy result is a view of that buffer (no host copy on
+    LLVM).
+    """
+    def interleaved(v4, n):
+        buf = dr.empty(ty.Float, 4 * n)
+        # one nested scatter (buf[4i + k]): four flat scatters into one target would be
+        # four kernels, each recomputing the tangent
+        dr.scatter(buf, v4, dr.arange(ty.UInt32, n))
+        dr.eval(buf)
+        return buf
+
+    rows = ty.Array4f(t.x, t.y, t.z, w)
+    if index is not None:
+        table = interleaved(rows, dr.width(w))
+        rows = dr.gather(ty.Array4f, table, index)
+    out = interleaved(rows, dr.width(rows))
+    return np.asarray(out).reshape(-1, 3, 4)
+
+
+def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspace", *,
+                    topology: TangentTopology | None = None,
+                    backend: str | None = None) -> np.ndarray:
+    """Per-corner tangent frames of a triangle mesh (numpy in / numpy out).
+
+    Args:
+        positions: (V, 3) vertex positions (any real dtype; computed in float32).
+        uvs: (V, 2) texture coordinates as given (no v flip), or None (Mitsuba's no-UV
+            fallback ``dp_du = p1 - p0``; MikkTSpace then welds on position and normal).
+        faces: (F, 3) integer vertex indices.
+        normals: (V, 3) vertex normals (normalised here) or None for Mitsuba's generated
+            normals (:func:`vertex_normals`).
+        method: one of :data:`METHODS` (see the module docstring).
+        topology: a :class:`TangentTopology` of this mesh to reuse (``"mikktspace"`` only);
+            built on the fly when None.
+        backend: None, ``"llvm"``, ``"cuda"`` or ``"numpy"`` (see the module docstring).
+
+    Accepts numpy arrays, sequences and Dr.Jit arrays (nested ``Array3f``-like, flat
+    buffers such as Mitsuba's ``vertex_positions``, tensors).
+
+    Returns:
+        (F, 3, 4) float32: ``[f, k, :3]`` the unit tangent at corner k of face f (orthogonal
+        to the corner's normal), ``[f, k, 3]`` the sign ``w`` in {-1, +1}; the bitangent is
+        ``w * cross(n, t)``. On the LLVM backend the array is a view of Dr.Jit's output buffer
+        (owned by the array; writable).
+
+    Raises:
+        ValueError: wrong dtype or shape (the message names the parameter, what it got and
+            what is accepted), NaN or Inf (or values beyond float32), a negative or
+            out-of-range face index, a zero-length normal, an unknown method or backend, a
+            topology of another mesh.
+
+    Cost on the JIT backends: on the host one ``isfinite`` pass per array, a min/max of the
+    faces, for ``"mikktspace"`` a comparison with the topology's faces, and copies only of
+    inputs that are not float32 / 32-bit ints or (UVs, faces) not 64-byte aligned; the
+    normals are normalised and checked on the device; the kernels read the numpy buffers
+    in place and write the result in its final layout (docs/tangents.md, "Speed").
+    """
+    where = "corner_tangents"
+    _check_method(method, topology, where)
+    be = resolve_backend(backend, positions, uvs, faces, normals)
+    if be == "numpy":
+        P, UV, F, N = check_mesh(positions, uvs, faces, normals, where=where)
+        if len(F) == 0:
+            return np.zeros((0, 3, 4), np.float32)
+        N = N if N is not None else _np.vertex_normals(P, F)
+        if method == "mikktspace":
+            topology = _topology_for(topology, P, UV, F, N, where)
+        return _np.corner_tangents(P, UV, F, N, method, topology)
+    # isfinite on the device (deferred: read at the end) unless a topology is built here;
+    # with a topology also the faces: the kernels index with the topology's, and checked
+    # against it on the device they are in range iff they equal it
+    on_device = method != "mikktspace" or topology is not None
+    reuse = method == "mikktspace" and topology is not None
+    P, UV, F, N = check_arrays(positions, uvs, faces, normals, where=where,
+                               finite=not on_device, face_range=not reuse)
+    if len(F) == 0:
+        return np.zeros((0, 3, 4), np.float32)
+    V = len(P)
+    if reuse and (topology.n_vertices != V or topology.faces.shape != F.shape):
+        check_arrays(positions, uvs, faces, normals, where=where)     # range errors first
+        _topology_mismatch(topology, len(F), V, where)
+    ty = _jit(be, where)
+    # The caller's buffers are used in place where aligned: all is evaluated before return.
+    view = lambda T, a, anywhere=False: _wrap(T, a, copy=False, anywhere=anywhere)  # noqa: E731
+    Pd = view(ty.Float, P, anywhere=True)
+    UVd = None if UV is None else view(ty.Float, UV)
+    finite = _finite_rows(ty, V, Pd, UVd) if on_device else None
+    if method == "mikktspace":
+        if topology is None:
+            Nh = unit_normals(N, where) if N is not None else _np.vertex_normals(P, F)
+            topology = build_topology(P, UV, F, Nh)
+        fi = _device_topology(ty, topology)["fi"]
+        if reuse:
+            same = _same_faces_dr(ty, view(ty.UInt32, F, anywhere=True), fi)
+            finite = finite & same                        # (same: Bool [1], broadcast)
+    else:
+        fi = view(ty.UInt32, F, anywhere=True)             # only gathered from
+    if N is None:
+        Nd = _vertex_normals_dr(ty, Pd, fi, V)
+        all_ok = None if finite is None else dr.all(finite, axis=None)
+    else:
+        Nd, all_ok = _unit_normals_dr(ty, view(ty.Float, N, anywhere=True), V, check=True,
+                                      also=finite)
+    out = _corners_to_numpy(ty, *_corner_tangents_dr(ty, Pd, UVd, fi, Nd, method, topology))
+    # The checks are read last (no synchronisation midway): NaN/Inf input reaches the kernels
+    # harmlessly (the indices were checked on the host) and raises here.
+    if all_ok is not None and not bool(all_ok[0]):
+        check_arrays(positions, uvs, faces, normals, where=where)   # NaN/Inf, range: raises,
+        if reuse:                                                   # naming the row
+            _check_topology(topology, F, V, where)
+        _require_nonzero(all_ok, where, host=N)                     # else: a zero normal
+    return out
+
+
+def _topology_for(topology, P, UV, F, N, where):
+    if topology is None:
+        return build_topology(P, UV, F, N)
+    _check_topology(topology, F, len(P), where)
+    return topology
+
+
+def _corner_tangents_dr(ty, P, UV, fi, N, method, topology):
+    """Orthogonalised tangents and signs per entry and the corners' entries (see
+    :func:`_tangents_dr`): ``(t, w, index)``.
+
+    ``N``: evaluated unit normals ``Array3f`` [V]. ``P``/``UV``: ``Array3f``/``Array2f`` or
+    flat ``Float`` buffers (only gathered from). Nothing is evaluated here except the
+    scatter targets of ``"average"`` and ``"mikktspace"``.
+    """
+    dev = _device_topology(ty, topology) if method == "mikktspace" else None
+    t, w, n, index = _tangents_dr(ty, P, UV, fi, N, method, dev)
+    t, _ = _gram_schmidt_dr(ty, t, n)
+    return t, w, index
+
+
+def _per_corner(ty, t, w, index):
+    """Entries ``(t, w)`` expanded to corners (lazy gathers from the evaluated entries)."""
+    if index is None:
+        return t, w
+    dr.eval(t, w)                    # one kernel (a gather would evaluate x, y, z, w apart)
+    return dr.gather(ty.Array3f, t, index), dr.gather(ty.Float, w, index)
+
+
+def corner_tangents_dr(positions, uvs, faces, normals=None, method: str = "mikktspace", *,
+                       topology: TangentTopology | None = None, backend: str | None = None,
+                       validate: bool = True):
+    """:func:`corner_tangents` with Dr.Jit in and out, differentiable (AD backends).
+
+    Args:
+        positions: Dr.Jit ``Array3f`` (V), flat ``Float`` (3V, e.g. a Mitsuba mesh's
+            ``vertex_positions`` parameter), tensor (V, 3), or an array-like.
+        uvs: ``Array2f`` (V), flat ``Float`` (2V), tensor (V, 2), array-like, or None.
+        faces: ``UInt32`` (3F) / ``Array3u`` / array-like (F, 3).
+        normals: like ``positions``, or None (Mitsuba's generated normals, computed in Dr.Jit
+            and differentiable w.r.t. positions).
+        method, backend: as :func:`corner_tangents`.
+        topology: required to be reused in a loop for ``"mikktspace"`` (built from the
+            detached values when None, which costs a numpy pass per call).
+        validate: check finiteness, index ranges, zero normals and that ``topology``'s faces
+            are ``faces`` (a few reductions on the device); pass False inside an optimisation
+            loop once the inputs are known to be valid (then only sizes are checked).
+
+    Returns:
+        ``(tangent, sign)``: ``Array3f`` and ``Float`` of width 3F, corner ``c = 3 f + k``,
+        unevaluated. Gradients flow from ``tangent`` to ``positions``, ``uvs`` and
+        ``normals``; ``sign`` is piecewise constant.
+
+    Raises:
+        ValueError: as :func:`corner_tangents` (finiteness only when ``validate``).
+    """
+    where = "corner_tangents_dr"
+    _check_method(method, topology, where)
+    be = resolve_backend(backend, positions, uvs, faces, normals)
+    ty = _jit(be, where)
+    P = _as_vec_dr(ty, positions, 3, "positions", where)
+    V = dr.width(P)
+    UV = None if uvs is None else _as_vec_dr(ty, uvs, 2, "uvs", where)
+    if UV is not None and dr.width(UV) != V:
+        raise ValueError(f"{where}: uvs has {dr.width(UV)} rows but positions has {V}; "
+                         "expected one UV per vertex")
+    fi = _faces_dr(ty, faces, V, where, validate)
+    if validate:
+        _check_finite_dr(ty, P, "positions", where)
+        if UV is not None:
+            _check_finite_dr(ty, UV, "uvs", where)
+    if normals is None:
+        N = _vertex_normals_dr(ty, P, fi, V)
+    else:
+        N = _as_vec_dr(ty, normals, 3, "normals", where)
+        if dr.width(N) != V:
+            raise ValueError(f"{where}: normals has {dr.width(N)} rows but positions has {V}")
+        if validate:
+            _check_finite_dr(ty, N, "normals", where)
+        N, all_ok = _unit_normals_dr(ty, N, V, check=validate)
+        _require_nonzero(all_ok, where)
+    if dr.width(fi) == 0:
+        return dr.zeros(ty.Array3f, 0), dr.zeros(ty.Float, 0)
+    if method == "mikktspace":
+        if topology is None:
+            host = lambda v: None if v is None else np.asarray(dr.detach(v)).T  # noqa: E731
+            topology = TangentTopology.build(host(P), host(UV), np.asarray(fi).reshape(-1, 3),
+                                             None if normals is None else host(N))
+        elif validate:
+            _check_topology_dr(ty, topology, fi, V, where)
+        elif topology.n_vertices != V or 3 * topology.n_faces != dr.width(fi):
+            _topology_mismatch(topology, dr.width(fi) // 3, V, where)
+    return _per_corner(ty, *_corner_tangents_dr(ty, P, UV, fi, N, method, topology))

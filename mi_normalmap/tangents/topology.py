@@ -1,0 +1,517 @@
+"""MikkTSpace's combinatorial half, vectorised in numpy: :class:`TangentTopology`.
+
+MikkTSpace (Morten Mikkelsen's ``mikktspace.c``, the reference Blender, Unity, Unreal and glTF
+follow) splits into a *topology* step that only decides which corners share a tangent, and
+a *math* step that sums and normalises face tangents. This module is the first; the second
+lives in :mod:`mi_normalmap.tangents` (Dr.Jit) and :mod:`mi_normalmap._tangents_numpy`.
+
+What is reproduced, step by step (names are those of ``mikktspace.c``):
+
+1. **Welding** (``GenerateSharedVerticesIndexList``): vertices whose float32 position,
+   normal and UV are all exactly equal (``==``, so ``-0.0 == 0.0``) become one vertex.
+2. **Degenerate triangles** (``MARK_DEGENERATE``): two corners at the same position. They
+   take no part in grouping and later copy the tangent space of the first non-degenerate
+   corner (in face order) of the same welded vertex (``DegenEpilogue``), or keep the
+   default ``(1, 0, 0)``, ``w = -1``.
+3. **Per-triangle flags** (``InitTriInfo``, float32 arithmetic in the same order):
+   ``ORIENT_PRESERVING`` when the doubled signed UV area is ``> 0``; ``GROUP_WITH_ANY``
+   ("GWA", the triangle contributes nothing) unless the area and both derivative magnitudes
+   ``|vOs|/|area|``, ``|vOt|/|area|`` exceed ``FLT_MIN``.
+4. **Neighbours** (``BuildNeighborsFast``): edges are sorted by (min index, max index,
+   triangle) and each edge is paired greedily with the first later unpaired triangle that
+   has it in the opposite direction (non-manifold edges included).
+5. **Groups** (``Build4RuleGroups`` / ``AssignRecur``): around each welded vertex, corners of
+   triangles connected through shared edges and with equal orientation form a group. A GWA
+   triangle takes the orientation of the first group that reaches it (the algorithm's one
+   order dependency), so around vertices touched by GWA triangles the depth-first search
+   is replayed sequentially in the reference order; everywhere else groups are the connected
+   components of a corner graph, found with a vectorised union-find.
+
+Not reproduced: quads (only triangles are accepted) and the sub-group split of
+``GenerateTSpaces``. With the default 180 degree threshold a sub-group splits only where two
+projected unit tangents (or bitangents) of one group have a float32 dot product ``<= -1``,
+i.e. are antiparallel to within ~0.02 degrees, which takes folded UVs inside one orientation
+group; such groups are summed whole here.
+
+The topology depends on faces, on which values are *equal* and on UV orientation, not on the
+values themselves otherwise: build it once and reuse it across calls and AD iterations while
+the mesh keeps its connectivity and UV layout.
+
+:meth:`TangentTopology.sum_plan` derives from it how the Dr.Jit kernels form the group sums
+without a scatter-reduction (fixed-width gather tables, :class:`SumPlan`) and which corners
+share a result (the (group, vertex, sign) pairs).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .numpy_baseline import FLT_MIN, vertex_normals
+
+__all__ = ["SENTINEL", "SUM_WIDTH", "SumPlan", "TangentTopology", "build_topology", "sum_plan"]
+
+F32 = np.float32
+
+
+@dataclass(eq=False)
+class TangentTopology:
+    """Cached MikkTSpace topology of one triangle mesh (all arrays numpy, original face order).
+
+    Build with :meth:`build` (or :func:`mi_normalmap.tangents.TangentTopology.build`); pass
+    it as ``topology=`` to :func:`~mi_normalmap.tangents.corner_tangents` /
+    ``corner_tangents_dr`` with ``method="mikktspace"``.
+
+    Attributes:
+        n_vertices, n_faces: mesh size V, F.
+        faces: (F, 3) int32 vertex indices the topology was built for.
+        has_uvs: whether UVs were given (without UVs: welding ignores UVs and every face uses
+            Mitsuba's no-UV derivative ``dp_du = p1 - p0``).
+        weld: (V,) int32 welded vertex id.
+        degenerate: (F,) bool, two corners at one position (MikkTSpace ``MARK_DEGENERATE``).
+        contrib_faces: (Fc,) int32 faces whose tangent enters the sums (not degenerate, not GWA).
+        face_sign: (F,) float32 +-1, ``+1`` where the UV area is positive (``ORIENT_PRESERVING``).
+        corner_group: (F, 3) int32 group each contributing corner adds into, -1 elsewhere.
+        corner_out: (F, 3) int32 group whose tangent a corner outputs, -1 for the default.
+        corner_sign: (F, 3) float32 output sign ``w`` (``-1`` for default corners).
+        n_groups: number of tangent spaces (groups).
+        n_sequential: corners whose grouping needed the sequential replay (GWA neighbourhoods).
+        timings: seconds per build stage (and ``sum_plan`` once :meth:`sum_plan` ran).
+    """
+
+    n_vertices: int
+    n_faces: int
+    faces: np.ndarray
+    has_uvs: bool
+    weld: np.ndarray
+    degenerate: np.ndarray
+    contrib_faces: np.ndarray
+    face_sign: np.ndarray
+    corner_group: np.ndarray
+    corner_out: np.ndarray
+    corner_sign: np.ndarray
+    n_groups: int
+    n_sequential: int = 0
+    timings: dict = field(default_factory=dict)
+    #: Per-backend device copies of the tables, keyed by types-namespace name; filled and read
+    #: by :func:`mi_normalmap.tangents.kernels._device_topology` (built once per backend).
+    device_cache: dict = field(default_factory=dict, repr=False)
+    _plan: "SumPlan | None" = field(default=None, repr=False)
+
+    @classmethod
+    def build(cls, positions, uvs, faces, normals=None) -> "TangentTopology":
+        """Validate the mesh and build its topology (numpy in; Dr.Jit arrays accepted).
+
+        Args:
+            positions: (V, 3) vertex positions.
+            uvs: (V, 2) texture coordinates as Mitsuba holds them, or None.
+            faces: (F, 3) integer vertex indices.
+            normals: (V, 3) vertex normals (normalised here), or None for Mitsuba's
+                generated angle-weighted normals (:func:`~mi_normalmap.tangents.vertex_normals`).
+
+        Raises:
+            ValueError: as :func:`~mi_normalmap.tangents.corner_tangents`.
+        """
+        from .inputs import check_mesh
+
+        P, UV, Fc, N = check_mesh(positions, uvs, faces, normals, where="TangentTopology.build")
+        if N is None:
+            N = vertex_normals(P, Fc)
+        return build_topology(P, UV, Fc, N)
+
+    def sum_plan(self) -> "SumPlan":
+        """The :class:`SumPlan` of this topology (built on first use, ~0.2-0.4 s at 1M faces,
+        recorded in ``timings["sum_plan"]``, then cached)."""
+        if self._plan is None:
+            t0 = time.perf_counter()
+            self._plan = sum_plan(self)
+            self.timings["sum_plan"] = time.perf_counter() - t0
+        return self._plan
+
+    def summary(self) -> str:
+        """One line: sizes, group count and build time."""
+        total = sum(self.timings.values())
+        return (f"TangentTopology(V={self.n_vertices}, F={self.n_faces}, "
+                f"groups={self.n_groups}, contributing faces={len(self.contrib_faces)}, "
+                f"degenerate={int(self.degenerate.sum())}, sequential corners="
+                f"{self.n_sequential}, built in {total * 1e3:.1f} ms)")
+
+
+# ---------------------------------------------------------------------------------------
+# Build steps
+# ---------------------------------------------------------------------------------------
+def _bits(n: int) -> int:
+    return max(1, int(n - 1).bit_length())
+
+
+def _weld(P, N, UV):
+    """Welded vertex ids (V,) int64, compact, for exact equality of position, normal and UV."""
+    V = len(P)
+    if V == 0:
+        return np.zeros(0, np.int64)
+    pb = (P + F32(0)).view(np.uint32).astype(np.uint64)          # + 0 turns -0.0 into +0.0
+    h = (pb[:, 0] * np.uint64(0x9E3779B185EBCA87)) ^ (pb[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F))
+    h ^= pb[:, 2] * np.uint64(0x165667B19E3779F9)
+    ib = np.uint64(_bits(V))
+    key = ((h >> ib) << ib) | np.arange(V, dtype=np.uint64)        # sort values, not argsort
+    key.sort()
+    hs = key >> ib
+    idx = (key & ((np.uint64(1) << ib) - np.uint64(1))).astype(np.int64)
+    same = hs[1:] == hs[:-1]
+    dup = np.zeros(V, bool)
+    dup[1:] |= same
+    dup[:-1] |= same
+    weld = np.arange(V, dtype=np.int64)
+    cand = idx[dup]                    # vertices whose position hash is shared: weld exactly
+    if cand.size:
+        cols = [P[cand], N[cand]] + ([UV[cand]] if UV is not None else [])
+        rows = np.ascontiguousarray(np.concatenate(cols, axis=1) + F32(0))
+        rows = rows.view(np.dtype((np.void, rows.shape[1] * 4))).ravel()
+        _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+        weld[cand] = cand[first[inverse.ravel()]]
+    is_rep = weld == np.arange(V)
+    return (np.cumsum(is_rep) - 1)[weld]
+
+
+def _tri_info(P, UV, F):
+    """``InitTriInfo`` in float32: (orientation preserving, contributes) per face."""
+    p0, p1, p2 = P[F[:, 0]], P[F[:, 1]], P[F[:, 2]]
+    d1, d2 = p1 - p0, p2 - p0
+    if UV is None:
+        area = np.ones(len(F), F32)
+        vos, vot = d1, d2
+    else:
+        t1, t2, t3 = UV[F[:, 0]], UV[F[:, 1]], UV[F[:, 2]]
+        t21x, t21y = t2[:, 0] - t1[:, 0], t2[:, 1] - t1[:, 1]
+        t31x, t31y = t3[:, 0] - t1[:, 0], t3[:, 1] - t1[:, 1]
+        area = t21x * t31y - t21y * t31x
+        vos = t31y[:, None] * d1 - t21y[:, None] * d2
+        vot = (-t31x)[:, None] * d1 + t21x[:, None] * d2
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        len_s = np.sqrt(vos[:, 0] * vos[:, 0] + vos[:, 1] * vos[:, 1] + vos[:, 2] * vos[:, 2])
+        len_t = np.sqrt(vot[:, 0] * vot[:, 0] + vot[:, 1] * vot[:, 1] + vot[:, 2] * vot[:, 2])
+        abs_area = np.abs(area)
+        nz = abs_area > FLT_MIN
+        safe = np.where(nz, abs_area, F32(1))
+        contrib = nz & (len_s / safe > FLT_MIN) & (len_t / safe > FLT_MIN)
+    return area > 0, contrib
+
+
+def _neighbors(cw):
+    """``BuildNeighborsFast``: (Fg, 3) neighbour across edge k = (v_k, v_k+1), or -1."""
+    Fg = len(cw)
+    n = 3 * Fg
+    nb = np.full(n, -1, np.int64)
+    if Fg == 0:
+        return nb.reshape(0, 3)
+    a = cw.reshape(-1)
+    b = cw[:, [1, 2, 0]].reshape(-1)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    vb = _bits(int(cw.max()) + 1)
+    ib = _bits(n)
+    if 2 * vb + ib <= 63:                 # pack (edge, entry) into one int64 and sort values
+        key = (((lo << vb) | hi) << ib) | np.arange(n, dtype=np.int64)
+        key.sort()
+        order = key & ((1 << ib) - 1)
+        ks = key >> ib
+    else:
+        order = np.lexsort((np.arange(n), hi, lo))
+        ks = np.stack([lo[order], hi[order]], axis=1)
+    new = np.ones(n, bool)
+    new[1:] = (ks[1:] != ks[:-1]) if ks.ndim == 1 else (ks[1:] != ks[:-1]).any(axis=1)
+    starts = np.flatnonzero(new)
+    lens = np.diff(np.append(starts, n))
+    s2 = starts[lens == 2]
+    e1, e2 = order[s2], order[s2 + 1]
+    opposite = a[e1] == b[e2]
+    e1, e2 = e1[opposite], e2[opposite]
+    nb[e1] = e2 // 3
+    nb[e2] = e1 // 3
+    # Non-manifold edges (3+ triangles): replay the reference's greedy pairing in face order.
+    for s, length in zip(starts[lens > 2].tolist(), lens[lens > 2].tolist()):
+        ents = order[s:s + length].tolist()
+        for i, e in enumerate(ents):
+            if nb[e] != -1:
+                continue
+            for e2 in ents[i + 1:]:
+                if nb[e2] == -1 and a[e] == b[e2]:
+                    nb[e] = e2 // 3
+                    nb[e2] = e // 3
+                    break
+    return nb.reshape(Fg, 3)
+
+
+def _union_find(n, u, v):
+    """Root (smallest node id) of every node of the graph with edges (u, v); numpy only."""
+    parent = np.arange(n, dtype=np.int32)             # int32 halves the memory traffic
+    u, v = u.astype(np.int32), v.astype(np.int32)
+    mark = np.zeros(n, bool)
+    mark[u] = True
+    mark[v] = True
+    nodes = np.flatnonzero(mark).astype(np.int32)
+    while u.size:
+        pu, pv = parent[u], parent[v]
+        keep = pu != pv
+        if not keep.any():
+            break
+        u, v, pu, pv = u[keep], v[keep], pu[keep], pv[keep]
+        parent[np.maximum(pu, pv)] = np.minimum(pu, pv)       # hook roots under smaller roots
+        while True:                                            # pointer jumping
+            pn = parent[nodes]
+            ppn = parent[pn]
+            if np.array_equal(pn, ppn):
+                break
+            parent[nodes] = ppn
+    return parent
+
+
+def _corner_of(cw, faces_idx, verts):
+    """Index k in 0..2 with ``cw[faces_idx, k] == verts``."""
+    return np.argmax(cw[faces_idx] == verts[:, None], axis=1)
+
+
+def _replay(cw, nb, gwa, orient, seq_vertex, first_gid):
+    """``Build4RuleGroups`` + ``AssignRecur`` replayed sequentially for corners at the
+    vertices flagged in ``seq_vertex`` (those touched by a GWA triangle).
+
+    Mutates ``orient`` (GWA triangles adopt an orientation). Returns (assigned (3Fg,) group id
+    or -1 for the replayed corners, group orientations list, number of replayed corners).
+    """
+    Fg = len(cw)
+    in_seq = seq_vertex[cw].reshape(-1)
+    assigned = np.full(3 * Fg, -1, np.int64)
+    seeds = np.flatnonzero(in_seq & ~np.repeat(gwa, 3))
+    cwl, nbl, gwal = cw.tolist(), nb.tolist(), gwa.tolist()
+    orl = orient.tolist()
+    asg = assigned.tolist()
+    group_orient = []
+    gid = first_gid
+    for c in seeds.tolist():
+        if asg[c] != -1:
+            continue
+        f, i = divmod(c, 3)
+        vert, gor = cwl[f][i], orl[f]
+        asg[c] = gid
+        group_orient.append(gor)
+        stack = [nbl[f][(i + 2) % 3], nbl[f][i]]          # L is visited before R
+        while stack:
+            t = stack.pop()
+            if t < 0:
+                continue
+            j = cwl[t].index(vert)
+            c2 = 3 * t + j
+            if asg[c2] != -1:                                # own group or another group
+                continue
+            if gwal[t] and asg[3 * t] == -1 and asg[3 * t + 1] == -1 and asg[3 * t + 2] == -1:
+                orl[t] = gor                                 # first group decides (order!)
+            if orl[t] != gor:
+                continue
+            asg[c2] = gid
+            stack.append(nbl[t][(j + 2) % 3])
+            stack.append(nbl[t][j])
+        gid += 1
+    orient[:] = orl
+    return np.asarray(asg, np.int64), group_orient, int(in_seq.sum())
+
+
+def build_topology(P, UV, F, N) -> TangentTopology:
+    """Build a :class:`TangentTopology` from validated float32 arrays (see the module doc).
+
+    Args:
+        P: (V, 3) float32 positions. UV: (V, 2) float32 or None. F: (F, 3) integer faces.
+        N: (V, 3) float32 unit normals (the ones the tangent math will use).
+    """
+    timings = {}
+    t0 = time.perf_counter()
+    V, nF = len(P), len(F)
+    F = np.asarray(F, np.int64)
+    weld = _weld(P, N, UV)
+    cw_all = weld[F]
+    timings["weld"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    p0, p1, p2 = P[F[:, 0]], P[F[:, 1]], P[F[:, 2]]
+    deg = (p0 == p1).all(1) | (p0 == p2).all(1) | (p1 == p2).all(1)
+    orient_all, contrib_all = _tri_info(P, UV, F)
+    gf = np.flatnonzero(~deg)                       # good faces, original order
+    cw = cw_all[gf]
+    gwa = ~contrib_all[gf]
+    orient = orient_all[gf].copy()
+    Fg = len(gf)
+    timings["flags"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    nb = _neighbors(cw)
+    timings["neighbors"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    Vw = int(weld.max()) + 1 if V else 0
+    seq_vertex = np.zeros(Vw, bool)
+    seq_vertex[cw[gwa].reshape(-1)] = True
+    # corner graph: corner (f, k) ~ corner of neighbour g at the same vertex, equal orientation
+    e = np.flatnonzero(nb.reshape(-1) >= 0)
+    fi, k = e // 3, e % 3
+    gj = nb.reshape(-1)[e]
+    sel = (fi < gj) & ~gwa[fi] & ~gwa[gj] & (orient[fi] == orient[gj])
+    fi, k, gj = fi[sel], k[sel], gj[sel]
+    u_list, v_list = [], []
+    for kk in (k, (k + 1) % 3):
+        vert = cw[fi, kk]
+        ok = ~seq_vertex[vert]
+        u_list.append((3 * fi + kk)[ok])
+        v_list.append((3 * gj + _corner_of(cw, gj, vert))[ok])
+    u = np.concatenate(u_list) if u_list else np.zeros(0, np.int64)
+    v = np.concatenate(v_list) if v_list else np.zeros(0, np.int64)
+    root = _union_find(3 * Fg, u, v)
+    vec = np.flatnonzero(~np.repeat(gwa, 3) & ~seq_vertex[cw].reshape(-1))
+    is_root = np.zeros(3 * Fg, bool)
+    is_root[vec] = root[vec] == vec
+    gid_of_root = np.cumsum(is_root) - 1
+    n_vec = int(is_root.sum())
+    assigned = np.full(3 * Fg, -1, np.int64)
+    assigned[vec] = gid_of_root[root[vec]]
+    group_orient = orient[np.flatnonzero(is_root) // 3].tolist()
+    n_seq = 0
+    if seq_vertex.any():
+        asg, seq_orient, n_seq = _replay(cw, nb, gwa, orient, seq_vertex, n_vec)
+        m = asg >= 0
+        assigned[m] = asg[m]
+        group_orient += seq_orient
+    g_sign = np.where(np.asarray(group_orient, bool), F32(1), F32(-1))
+    timings["groups"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    corner_group = np.full((nF, 3), -1, np.int32)
+    corner_out = np.full((nF, 3), -1, np.int32)
+    corner_sign = np.full((nF, 3), -1, F32)
+    contributing = ~np.repeat(gwa, 3)
+    cg = np.where(contributing, assigned, -1).reshape(Fg, 3)
+    corner_group[gf] = cg
+    corner_out[gf] = assigned.reshape(Fg, 3)
+    sign_g = np.where(assigned >= 0, g_sign[np.maximum(assigned, 0)] if len(g_sign) else -1, -1)
+    corner_sign[gf] = sign_g.reshape(Fg, 3)
+    dfaces = np.flatnonzero(deg)
+    if dfaces.size:                                  # DegenEpilogue
+        first = np.full(Vw, np.iinfo(np.int64).max, np.int64)
+        np.minimum.at(first, cw.reshape(-1), np.arange(3 * Fg))
+        src = first[cw_all[dfaces]]
+        has = src < 3 * Fg
+        srcc = np.where(has, src, 0)
+        corner_out[dfaces] = np.where(has, assigned[srcc] if Fg else -1, -1)
+        corner_sign[dfaces] = np.where(has, sign_g[srcc] if Fg else -1, -1)
+    timings["outputs"] = time.perf_counter() - t0
+
+    return TangentTopology(
+        n_vertices=V, n_faces=nF, faces=F.astype(np.int32), has_uvs=UV is not None,
+        weld=weld.astype(np.int32), degenerate=deg,
+        contrib_faces=gf[~gwa].astype(np.int32),
+        face_sign=np.where(orient_all, F32(1), F32(-1)),
+        corner_group=corner_group, corner_out=corner_out, corner_sign=corner_sign,
+        n_groups=len(group_orient), n_sequential=n_seq, timings=timings)
+
+
+# ---------------------------------------------------------------------------------------
+# How the per-call math forms the group sums (used by the Dr.Jit kernels)
+# ---------------------------------------------------------------------------------------
+#: Entries one summation step adds (the unrolled width of the Dr.Jit summation kernels).
+SUM_WIDTH = 8
+#: Marks an unused slot of a summation table (the kernels skip it: masked gather).
+SENTINEL = 0xFFFFFFFF
+
+
+@dataclass(eq=False)
+class SumPlan:
+    """The MikkTSpace group sums as fixed-width gathers, and the corners' output entries.
+
+    Summing by gathers instead of a scatter-reduction makes the sums deterministic (fixed
+    order: face order within a group) and ~2x cheaper on Dr.Jit's LLVM backend, whose
+    scatter-add resolves every distinct address of a 16-lane packet in turn.
+
+    Level 0's entries are the contributions of the contributing corners, code ``3 i + k``
+    for corner k of ``contrib_faces[i]``. Each table (``SUM_WIDTH``, n) lists per output row
+    the (at most ``SUM_WIDTH``) rows of the previous level it sums, padded with
+    :data:`SENTINEL`; groups with more contributions are summed in chunks over several
+    levels (one level for every mesh whose groups have at most ``SUM_WIDTH`` contributing
+    corners). The last table has one column per *pair*.
+
+    A corner's tangent is ``GS(normalize(sum of its group), n of its vertex)`` with a sign
+    fixed by the topology, so corners with the same (group, vertex, sign) share it: these
+    triples are the pairs. Pairs ``0..n_groups`` are the groups themselves (``n_groups`` is
+    MikkTSpace's default frame, no contributions) with one of their corners' vertex and sign;
+    on a mesh whose groups sit at one vertex index each these are all of them.
+
+    Attributes:
+        tables: list of (SUM_WIDTH, n_l) uint32 tables, the last one per pair.
+        pair: (3F,) int64 pair of every corner (corner ``c = 3 f + k``).
+        pair_group: (P,) group of every pair (``n_groups`` = the default frame).
+        pair_vertex: (P,) vertex of every pair. pair_sign: (P,) float32 w of every pair.
+    """
+
+    tables: list
+    pair: np.ndarray
+    pair_group: np.ndarray
+    pair_vertex: np.ndarray
+    pair_sign: np.ndarray
+
+
+def _gather_tables(target: np.ndarray, n_targets: int, width: int = SUM_WIDTH) -> list:
+    """Tables that sum the entries with equal ``target`` in fixed-width gather steps.
+
+    Args:
+        target: (E,) int target row of every entry (``0 <= target < n_targets``).
+
+    Returns:
+        list of (width, n_l) uint32 tables; the last has ``n_targets`` columns, column t
+        listing (in entry order) what target t sums from the level before it.
+    """
+    target = np.asarray(target, np.int64)
+    tables = []
+    while True:
+        order = np.argsort(target, kind="stable")             # entries grouped, entry order
+        counts = np.bincount(target, minlength=n_targets)
+        start = np.cumsum(counts) - counts
+        rank = np.arange(len(target)) - start[target[order]]
+        if counts.max(initial=0) <= width:
+            table = np.full((width, n_targets), SENTINEL, np.uint32)
+            table[rank, target[order]] = order
+            tables.append(table)
+            return tables
+        n_chunks = np.maximum(1, -(-counts // width))
+        chunk = (np.cumsum(n_chunks) - n_chunks)[target[order]] + rank // width
+        table = np.full((width, int(n_chunks.sum())), SENTINEL, np.uint32)
+        table[rank % width, chunk] = order
+        tables.append(table)
+        target = np.repeat(np.arange(n_targets), n_chunks)   # the chunks are the next entries
+
+
+def _corner_pairs(topo: TangentTopology):
+    """(pair (3F,), pair_group, pair_vertex, pair_sign): see :class:`SumPlan`."""
+    G = topo.n_groups
+    out = topo.corner_out.reshape(-1).astype(np.int64)
+    out[out < 0] = G
+    vert = topo.faces.reshape(-1).astype(np.int64)
+    sign = topo.corner_sign.reshape(-1)
+    rep = np.zeros(G + 1, np.int64)
+    rep[out] = np.arange(len(out))                  # some corner of each group represents it
+    rep_v, rep_s = vert[rep], sign[rep]
+    pair = out.copy()
+    other = np.flatnonzero((vert != rep_v[out]) | (sign != rep_s[out]))
+    keys = np.stack([out[other], vert[other], (sign[other] > 0).astype(np.int64)], axis=1)
+    uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+    pair[other] = G + 1 + inv.reshape(-1)
+    return (pair, np.concatenate([np.arange(G + 1), uniq[:, 0]]),
+            np.concatenate([rep_v, uniq[:, 1]]),
+            np.concatenate([rep_s, np.where(uniq[:, 2] > 0, F32(1), F32(-1))]).astype(F32))
+
+
+def sum_plan(topo: TangentTopology) -> SumPlan:
+    """Build the :class:`SumPlan` of ``topo`` (numpy; ~0.2 s at 1M faces)."""
+    G = topo.n_groups
+    cg = topo.corner_group[topo.contrib_faces].reshape(-1).astype(np.int64)
+    cg[cg < 0] = G                     # (none in practice) a corner no group owns: unused row
+    tables = _gather_tables(cg, G + 1)
+    pair, pg, pv, ps = _corner_pairs(topo)
+    tables[-1] = np.ascontiguousarray(tables[-1][:, pg])
+    tables[-1][:, pg == G] = SENTINEL             # the default frame sums nothing
+    return SumPlan(tables=tables, pair=pair, pair_group=pg, pair_vertex=pv, pair_sign=ps)

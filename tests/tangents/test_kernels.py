@@ -1,0 +1,276 @@
+"""Tests of how :mod:`mi_normalmap.tangents` runs on Dr.Jit: kernel reuse, fusion, the
+gather-based MikkTSpace sums, determinism, and the zero-copy host buffers.
+
+Kernel reuse is read from Dr.Jit's kernel history (``JitFlag.KernelHistory``): every
+launched kernel has a ``hash`` of its generated code, so a call that launches only kernels
+an earlier call launched compiles nothing (independently of Dr.Jit's in-memory and disk
+caches, whose ``cache_hit`` flag also counts kernels loaded from disk), and a kernel that
+``cache_hit`` marks False was compiled for that launch.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tests.support import TOL
+from mi_normalmap import tangents as T
+from mi_normalmap.tangents.backend import _aligned
+from mi_normalmap.tangents.topology import SENTINEL, SUM_WIDTH, _gather_tables
+
+pytestmark = pytest.mark.usefixtures("llvm")
+
+
+def _torus(nu: int, nv: int):
+    """A (nu x nv)-quad torus with seam-duplicated vertices: float32 P, UV, N, int32 faces."""
+    u, v = np.meshgrid(np.arange(nu + 1) / nu, np.arange(nv + 1) / nv, indexing="ij")
+    phi, theta = 2 * np.pi * u, 2 * np.pi * v
+    ring = 1 + 0.35 * np.cos(theta)
+    P = np.stack([ring * np.cos(phi), ring * np.sin(phi), 0.35 * np.sin(theta)], -1)
+    N = np.stack([np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi), np.sin(theta)], -1)
+    idx = np.arange((nu + 1) * (nv + 1)).reshape(nu + 1, nv + 1)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    F = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                        np.stack([a, c, d], -1).reshape(-1, 3)])
+    f32 = lambda x: np.ascontiguousarray(x.reshape(-1, x.shape[-1]), np.float32)  # noqa: E731
+    return f32(P), f32(np.stack([u, v], -1)), F.astype(np.int32), f32(N)
+
+
+def _fan(n: int):
+    """A flat disc of ``n`` triangles around vertex 0 (one MikkTSpace group of n corners
+    there), non-affine UVs; flat, so that both backends generate the normal (0, 0, 1)."""
+    phi = 2 * np.pi * np.arange(n) / n
+    P = np.concatenate([[[0, 0, 0]], np.stack([np.cos(phi), np.sin(phi), 0 * phi], 1)])
+    i = np.arange(n)
+    F = np.stack([np.zeros(n, int), 1 + i, 1 + (i + 1) % n], 1)
+    UV = 0.5 + 0.4 * P[:, :2] + 0.05 * P[:, :2] ** 2               # non-affine: varied tangents
+    return P.astype(np.float32), UV.astype(np.float32), F, None
+
+
+def _misaligned(arr: np.ndarray, offset: int) -> np.ndarray:
+    """A copy of ``arr`` at ``offset`` bytes past a 64-byte boundary."""
+    buf = np.empty(arr.nbytes + 128, np.uint8)
+    start = -buf.ctypes.data % 64 + offset
+    out = buf[start:start + arr.nbytes].view(arr.dtype).reshape(arr.shape)
+    out[...] = arr
+    return out
+
+
+def _launches(fn):
+    """(result, JIT kernels launched by ``fn``: list of dicts, compiled = not cache_hit)."""
+    import drjit as dr
+
+    dr.sync_thread()
+    dr.kernel_history_clear()
+    with dr.scoped_set_flag(dr.JitFlag.KernelHistory):
+        out = fn()
+        dr.eval(out) if not isinstance(out, np.ndarray) else None
+        dr.sync_thread()
+        hist = dr.kernel_history()
+    return out, [k for k in hist if k["type"] == dr.KernelType.JIT]
+
+
+def _new(kernels, earlier):
+    """Kernels of ``kernels`` that neither ``earlier`` launched nor a cache held."""
+    seen = {k["hash"] for k in earlier}
+    return [k["operation_count"] for k in kernels if k["hash"] not in seen or not k["cache_hit"]]
+
+
+def _numpy_call(mesh, method, topo, validate=True):
+    return lambda: T.corner_tangents(*mesh, method=method,
+                                     topology=topo if method == "mikktspace" else None)
+
+
+def _drjit_call(mesh, method, topo, validate=False):
+    from drjit.llvm.ad import Float, UInt32
+
+    P, UV, F, N = mesh
+    args = (Float(P.ravel()), Float(UV.ravel()), UInt32(F.view(np.uint32).ravel()),
+            None if N is None else Float(N.ravel()))       # all wrap the numpy buffers
+    return lambda: T.corner_tangents_dr(*args, method=method, validate=validate,
+                                        topology=topo if method == "mikktspace" else None)
+
+
+def _drjit_nested_call(mesh, method, topo, validate=False):
+    """corner_tangents_dr on nested Array3f/Array2f inputs whose columns wrap numpy buffers
+    with the alignment of ``mesh``'s arrays."""
+    from drjit.llvm.ad import Array2f, Array3f, Float, UInt32
+
+    def nested(a, Vec):
+        cols = [_misaligned(np.ascontiguousarray(a[:, k]), a.ctypes.data % 64)
+                for k in range(a.shape[1])]
+        return Vec(*[Float(c) for c in cols])
+
+    P, UV, F, N = mesh
+    args = (nested(P, Array3f), nested(UV, Array2f), UInt32(F.view(np.uint32).ravel()),
+            None if N is None else nested(N, Array3f))
+    return lambda: T.corner_tangents_dr(*args, method=method, validate=validate,
+                                        topology=topo if method == "mikktspace" else None)
+
+
+ENTRIES = {"numpy": _numpy_call, "drjit": _drjit_call, "drjit_nested": _drjit_nested_call}
+
+
+@pytest.mark.parametrize("entry", ENTRIES)
+@pytest.mark.parametrize("given_normals", [True, False])
+@pytest.mark.parametrize("method", T.METHODS)
+def test_repeated_call_compiles_nothing(method, given_normals, entry):
+    """A second call with a mesh of the same sizes, in freshly allocated buffers at another
+    alignment, launches only cached kernels (no size or address is compiled in), and,
+    where no scatter-add is involved (its float order varies), gives the same bits."""
+    P, UV, F, N = _torus(30, 12)
+    mesh = (P, UV, F, N if given_normals else None)
+    topo = T.TangentTopology.build(*mesh)
+    at = lambda offset: tuple(None if a is None else _misaligned(a, offset)  # noqa: E731
+                              for a in mesh)
+    first, earlier = _launches(ENTRIES[entry](at(0), method, topo))    # 64-byte aligned
+    again, kernels = _launches(ENTRIES[entry](at(4), method, topo))    # 4 bytes past
+    assert kernels and _new(kernels, earlier) == []
+    deterministic = method in ("per_face", "mitsuba") or (method == "mikktspace"
+                                                         and given_normals)
+    if entry == "numpy" and deterministic:
+        np.testing.assert_array_equal(again, first)
+
+
+@pytest.mark.parametrize("method", T.METHODS)
+def test_other_mesh_sizes_reuse_kernels(method):
+    """Meshes of other sizes reuse the kernels: below 65,536 scatter targets entries any size,
+    above within the same power-of-two octave of the target (see ``_accumulator``)."""
+    for sizes in [((30, 12), (34, 11)), ((300, 250), (320, 240))]:
+        launched = []
+        for nu, nv in sizes:
+            mesh = _torus(nu, nv)[:3] + (None,)
+            topo = T.TangentTopology.build(*mesh) if method == "mikktspace" else None
+            _, kernels = _launches(_numpy_call(mesh, method, topo))
+            launched.append(kernels)
+        assert _new(launched[1], launched[0]) == [], (method, sizes)
+
+
+#: JIT kernels one warm ``corner_tangents`` call launches (given normals): the normals'
+#: normalisation and checks, then per method the fused kernels named in docs/tangents.md
+#: ("Speed"); ``mikktspace`` with a topology first compares the faces with the topology's.
+KERNELS = {"per_face": 2, "mitsuba": 2, "average": 4, "mikktspace": 5}
+
+
+@pytest.mark.parametrize("method", T.METHODS)
+def test_kernels_are_fused(method):
+    """A warm call launches the documented number of kernels (no per-component or per-scatter
+    splits: a gather from an unevaluated Array3f or four scatters into one buffer would each
+    add kernels that recompute the tangents)."""
+    mesh = _torus(30, 12)
+    topo = T.TangentTopology.build(*mesh)
+    _launches(_numpy_call(mesh, method, topo))
+    _, kernels = _launches(_numpy_call(mesh, method, topo))
+    assert len(kernels) == KERNELS[method]
+
+
+def test_mikktspace_is_deterministic():
+    """The gather-based group sums have a fixed order: repeated calls on a mesh big enough to
+    be split across threads are bit-identical (a scatter-add's float order is not)."""
+    mesh = _torus(300, 150)
+    topo = T.TangentTopology.build(*mesh)
+    a = T.corner_tangents(*mesh, topology=topo)
+    b = T.corner_tangents(*mesh, topology=topo)
+    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("n,levels", [(5, 1), (SUM_WIDTH, 1), (SUM_WIDTH + 1, 2),
+                                      (SUM_WIDTH ** 2, 2), (SUM_WIDTH ** 2 + 1, 3)])
+def test_large_groups_are_summed_in_levels(n, levels):
+    """A vertex whose group has more than SUM_WIDTH contributing corners is summed in chunks
+    over several levels, and the result still equals the numpy baseline."""
+    mesh = _fan(n)
+    topo = T.TangentTopology.build(*mesh)
+    assert len(topo.sum_plan().tables) == levels
+    a = T.corner_tangents(*mesh, topology=topo)
+    b = T.corner_tangents(*mesh, topology=topo, backend="numpy")
+    t = [x[..., :3].reshape(-1, 3).astype(np.float64) for x in (a, b)]
+    angle = np.arctan2(np.linalg.norm(np.cross(*t), axis=1), (t[0] * t[1]).sum(1))
+    assert np.degrees(angle).max() <= TOL.impl_angle_deg
+    np.testing.assert_array_equal(a[..., 3], b[..., 3])
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.integers(0, 12), min_size=0, max_size=300), st.integers(1, 5))
+def test_gather_tables_sum_like_bincount(targets, extra_rows):
+    """Property: applying the tables level by level sums exactly the entries of each target
+    (integer values: exact), whatever the group sizes (0 to 300 entries of one target)."""
+    target = np.asarray(targets, np.int64)
+    n_targets = (int(target.max()) + 1 if target.size else 0) + extra_rows
+    values = np.arange(1, len(target) + 1, dtype=np.float64) ** 2
+    rows = values
+    for table in _gather_tables(target, n_targets):
+        assert table.shape[0] == SUM_WIDTH
+        rows = np.where(table != SENTINEL, np.append(rows, 0)[np.minimum(table, len(rows))],
+                        0).sum(0)
+    np.testing.assert_array_equal(rows, np.bincount(target, values, minlength=n_targets))
+
+
+def test_corner_pairs_cover_every_corner():
+    """Every corner's pair has that corner's output group, vertex and sign (so that sharing
+    one Gram-Schmidt per pair is exact)."""
+    mesh = _torus(12, 6)
+    topo = T.TangentTopology.build(*mesh)
+    plan = topo.sum_plan()
+    out = np.where(topo.corner_out < 0, topo.n_groups, topo.corner_out).reshape(-1)
+    np.testing.assert_array_equal(plan.pair_group[plan.pair], out)
+    np.testing.assert_array_equal(plan.pair_vertex[plan.pair], topo.faces.reshape(-1))
+    np.testing.assert_array_equal(plan.pair_sign[plan.pair], topo.corner_sign.reshape(-1))
+
+
+def test_host_buffers_are_wrapped_aligned():
+    """numpy inputs are handed to Dr.Jit 64-byte aligned: in place when they already are
+    (no copy), else through one aligned copy; private copies never alias the caller's."""
+    import drjit as dr
+    from drjit.llvm.ad import Float
+
+    a = np.arange(1000, dtype=np.float32)
+    aligned = _aligned(a, copy=False)
+    assert aligned.ctypes.data % 64 == 0
+    moved = _misaligned(a, 4)
+    assert _aligned(moved, copy=False).ctypes.data % 64 == 0
+    assert not np.shares_memory(_aligned(moved, copy=False), moved)
+    assert np.shares_memory(_aligned(aligned, copy=False), aligned)
+    assert not np.shares_memory(_aligned(aligned, copy=True), aligned)
+    x = T._wrap(Float, aligned)                       # private copy (copy=True)
+    aligned[0] = 42
+    assert dr.slice(x, 0) == 0
+
+
+def test_drjit_entry_rejects_a_topology_of_other_faces():
+    """corner_tangents_dr(validate=True) compares the faces with the topology's on the
+    device; validate=False still rejects other sizes."""
+    from drjit.llvm.ad import Float, UInt32
+
+    P, UV, F, N = _torus(8, 4)
+    topo = T.TangentTopology.build(P, UV, F, N)
+    G = F.copy()
+    G[0] = G[0, [0, 2, 1]]
+    args = (Float(P.ravel()), Float(UV.ravel()), UInt32(G.ravel().astype(np.uint32)),
+            Float(N.ravel()))
+    with pytest.raises(ValueError, match="topology was built for"):
+        T.corner_tangents_dr(*args, topology=topo)
+    small = T.TangentTopology.build(*_torus(6, 4))
+    with pytest.raises(ValueError, match="topology was built for"):
+        T.corner_tangents_dr(*args, topology=small, validate=False)
+
+
+@pytest.mark.parametrize("bad", ["zero normal", "nan position"])
+@pytest.mark.parametrize("entry", ["numpy", "drjit"])
+def test_bad_values_are_reported(entry, bad):
+    """A zero-length normal or a NaN position raises ValueError on the JIT paths too, although
+    these checks are read only after the kernels ran (no synchronisation midway); the numpy
+    entry names the row."""
+    P, UV, F, N = _torus(8, 4)
+    topo = T.TangentTopology.build(P, UV, F, N)
+    P, N = P.copy(), N.copy()
+    if bad == "zero normal":
+        N[5] = 0
+        match = r"normals\[5\].*zero length" if entry == "numpy" else "zero-length normal"
+    else:
+        P[7, 1] = np.nan
+        match = r"positions\[7\].*not finite" if entry == "numpy" else "positions contains NaN"
+    call = ENTRIES[entry]((P, UV, F, N), "mikktspace", topo, validate=True)
+    with pytest.raises(ValueError, match=match):
+        call()
