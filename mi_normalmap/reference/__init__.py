@@ -11,7 +11,7 @@
 May import: ``_util``, ``images``, ``variant`` (measure needs an active variant for its probes).
 Nothing else imports Mitsuba. The formulas: the module docstring of :mod:`.scene`.
 """
-from .textures import FILTER_TYPES, ImageTexture, WRAP_MODES, load_texture, srgb_to_linear
+from .textures import FILTER_TYPES, ImageTexture, WRAP_MODES, load_texture
 from .cameras import OrthographicCamera, PerspectiveCamera, look_at
 from .bsdf import BlinnPhong, FORMULATIONS, Lambertian, NormalMap, blinnphong_eval, blinnphong_f, bsdf_eval, perturbed_frame, shadowing_term
 from .scene import PointLight, QuadHit, QuadScene, intersect_quad, pixel_coverage, quad_frame, radiance, render, shade
@@ -32,7 +32,6 @@ __all__ = [
     "QuadScene",
     "QuadHit",
     "look_at",
-    "srgb_to_linear",
     "load_texture",
     "quad_frame",
     "intersect_quad",

@@ -41,7 +41,7 @@ converges to. What it reproduces, and where Mitsuba defines it:
   ``"bilinear"`` interpolates between the four nearest centres, ``"nearest"`` takes the texel
   containing ``uv``; ``"repeat"``, ``"mirror"`` and ``"clamp"`` resolve texel indices outside
   the image. An 8-bit file read with ``raw=False`` is decoded sRGB -> linear per texel, *before*
-  filtering (:func:`srgb_to_linear`, :func:`load_texture`).
+  filtering (:func:`mi_normalmap.images.srgb_decode`, :func:`load_texture`).
 * **Normal map** (``normalmap``, :class:`NormalMap`): ``n = 2 * texel - 1`` relative to
   ``si.sh_frame`` (tangent space: ``+x = s``, ``+y = t``, ``+z = n``; on a rectangle ``+y`` points
   towards ``+v``, i.e. image *down*, so a DirectX-convention map reads right). With

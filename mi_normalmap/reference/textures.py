@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..images import srgb_decode as srgb_to_linear
+from ..images import srgb_decode
 from ._checks import _choice
 
 
@@ -114,7 +114,7 @@ def load_texture(path, *, raw: bool, filter_type: str = "bilinear",
     """Read an 8-bit RGB image file (PNG, JPEG, ...) into an :class:`ImageTexture`.
 
     The values are what Mitsuba's ``bitmap`` loads from the same file: ``code / 255`` with
-    ``raw=True``, and :func:`srgb_to_linear` of that with ``raw=False``.
+    ``raw=True``, and :func:`mi_normalmap.images.srgb_decode` of that with ``raw=False``.
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
@@ -136,7 +136,7 @@ def load_texture(path, *, raw: bool, filter_type: str = "bilinear",
         codes = np.asarray(im, dtype=np.uint8)
     data = codes.astype(np.float64) / 255.0
     if not raw:
-        data = srgb_to_linear(data)
+        data = srgb_decode(data)
     return ImageTexture(data, filter_type=filter_type, wrap_mode=wrap_mode,
                         filename=path, raw=bool(raw))
 

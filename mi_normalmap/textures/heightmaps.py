@@ -36,7 +36,6 @@ from .encoding import CONVENTIONS
 __all__ = [
     "WRAP_MODES",
     "height_to_normal",
-    "linear_to_srgb",
     "write_height_png",
     "write_texture_png",
 ]
@@ -131,11 +130,6 @@ def height_to_normal(height, strength: float = 1.0, wrap: str = "repeat",
 # ---------------------------------------------------------------------------------------
 # Writing textures
 # ---------------------------------------------------------------------------------------
-def linear_to_srgb(c) -> np.ndarray:
-    """The sRGB transfer function (IEC 61966-2-1) applied to linear values clamped to ``[0, 1]``."""
-    return srgb_encode(np.clip(np.asarray(c, dtype=np.float64), 0.0, 1.0))
-
-
 def _check_directory(func: str, path) -> Path:
     path = Path(path)
     if not path.parent.is_dir():
@@ -171,7 +165,7 @@ def write_texture_png(path, rgb, srgb: bool) -> Path:
         raise TypeError(f"{_MODULE}.{func}(): srgb must be True or False; got {srgb!r}")
     arr = _check.unit_interval(func, "rgb", _image(func, "rgb", rgb, ("H, W, 3", "H, W")))
     path = _check_directory(func, path)
-    values = linear_to_srgb(arr) if srgb else arr
+    values = srgb_encode(arr) if srgb else arr
     return write_png(path, np.rint(values * 255).astype(np.uint8))
 
 

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from tests.support import TOL
+from mi_normalmap import images
 from mi_normalmap import reference as R
 
 # ---------------------------------------------------------------------------------------
@@ -246,7 +247,7 @@ def test_load_texture_decodes_like_mitsuba_and_refuses_16_bit(tmp_path, scalar):
     raw = R.load_texture(tmp_path / "t.png", raw=True)
     srgb = R.load_texture(tmp_path / "t.png", raw=False)
     np.testing.assert_array_equal(raw.data[..., 0], codes / 255.0)
-    np.testing.assert_array_equal(srgb.data, R.srgb_to_linear(raw.data))
+    np.testing.assert_array_equal(srgb.data, images.srgb_decode(raw.data))
     assert srgb.data[0, 0, 0] == 0.0 and srgb.data[-1, -1, 0] == 1.0
     assert srgb.data[8, 0, 0] == pytest.approx(((128 / 255 + 0.055) / 1.055) ** 2.4)
     assert (srgb.filename, srgb.raw) == (str(tmp_path / "t.png"), False)

@@ -9,7 +9,7 @@ import pytest
 
 from tests.support import TOL
 from mi_normalmap.textures import encoding as enc
-from mi_normalmap import cli
+from mi_normalmap import cli, images
 from mi_normalmap import textures as maps
 
 from tests.support import REPO
@@ -274,7 +274,7 @@ def test_write_png_srgb_is_what_mitsuba_decodes(tmp_path, scalar):
     x[0, :3] = [[0.0, 0.001, 0.0031308], [0.5, 0.9, 1.0], [0.2, 0.04, 0.7]]
     path = maps.write_texture_png(tmp_path / "srgb.png", x, srgb=True)
     np.testing.assert_array_equal(_read_png(path),
-                                  np.rint(maps.linear_to_srgb(x) * 255).astype(np.uint8))
+                                  np.rint(images.srgb_encode(np.clip(x, 0.0, 1.0)) * 255).astype(np.uint8))
     linear = np.asarray(mi.Bitmap(str(path)).convert(
         mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False))
     np.testing.assert_allclose(linear, x, atol=TOL.maps_srgb8)
