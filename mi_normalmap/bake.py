@@ -46,13 +46,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .meshes import TriMesh, to_mitsuba
+from .render import View
 from .variant import require_variant
 
 __all__ = [
     "MATERIAL",
     "VIEWS",
     "Bake",
-    "ComparisonView",
     "HeightField",
     "bake_analytic",
     "bake_raycast",
@@ -368,28 +368,6 @@ def bake_raycast(highpoly: TriMesh, resolution: int, *, samples_per_axis: int = 
 # ---------------------------------------------------------------------------------------
 # The comparison scenes (high-poly mesh vs normal-mapped quad, same camera and light)
 # ---------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class ComparisonView:
-    """Camera and point light of a comparison render, quad-local coordinates (``z`` up).
-
-    Attributes:
-        name: ``"fair"`` or ``"grazing"``.
-        origin, target, up: the camera's look-at.
-        fov: degrees along the film's smaller side.
-        light_position: the point light; ``light_intensity`` its grey intensity (W/sr).
-        note: what the view shows.
-    """
-
-    name: str
-    origin: tuple[float, float, float]
-    target: tuple[float, float, float]
-    up: tuple[float, float, float]
-    fov: float
-    light_position: tuple[float, float, float]
-    light_intensity: float
-    note: str
-
-
 def _elevated(distance: float, elevation_deg: float, azimuth_deg: float) -> tuple:
     e, a = math.radians(elevation_deg), math.radians(azimuth_deg)
     return (distance * math.cos(e) * math.cos(a), distance * math.cos(e) * math.sin(a),
@@ -404,15 +382,14 @@ def _elevated(distance: float, elevation_deg: float, azimuth_deg: float) -> tupl
 #: the surface sees its far edge against the sky, and the light 15 degrees high makes the
 #: bumps cast long shadows: what a normal map cannot do.
 VIEWS = {
-    "fair": ComparisonView("fair", _elevated(5.0, 82.0, -90.0), (0.0, 0.0, 0.0),
-                           (0.0, 1.0, 0.0), 20.0, _elevated(6.0, 59.0, 35.0), 1.2 * 6.0 ** 2,
-                           "8 degrees off the normal, light 59 degrees high: no silhouette, "
-                           "no shadows"),
-    "grazing": ComparisonView("grazing", _elevated(2.3, 12.0, -90.0), (0.0, 0.3, 0.0),
-                              (0.0, 0.0, 1.0), 40.0, _elevated(3.0, 15.0, 30.0),
-                              2.5 * 3.0 ** 2,
-                              "12 degrees above the surface, light 15 degrees high: "
-                              "silhouette, parallax and cast shadows"),
+    "fair": View(_elevated(5.0, 82.0, -90.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 20.0,
+                 _elevated(6.0, 59.0, 35.0), 1.2 * 6.0 ** 2, name="fair",
+                 note="8 degrees off the normal, light 59 degrees high: no silhouette, "
+                      "no shadows"),
+    "grazing": View(_elevated(2.3, 12.0, -90.0), (0.0, 0.3, 0.0), (0.0, 0.0, 1.0), 40.0,
+                    _elevated(3.0, 15.0, 30.0), 2.5 * 3.0 ** 2, name="grazing",
+                    note="12 degrees above the surface, light 15 degrees high: "
+                         "silhouette, parallax and cast shadows"),
 }
 
 #: The material of both surfaces: our ``blinnphong``.
@@ -420,7 +397,7 @@ MATERIAL = {"type": "blinnphong", "diffuse_reflectance": {"type": "rgb", "value"
             "specular_reflectance": {"type": "rgb", "value": [0.2] * 3}, "exponent": 40.0}
 
 
-def comparison_scene(mesh: TriMesh, view: ComparisonView, *, normal_map=None,
+def comparison_scene(mesh: TriMesh, view: View, *, normal_map=None,
                      width: int = 128, height: int = 128, spp: int = 16,
                      seed: int = 0) -> dict:
     """A scene dict (active variant, plugins registered): ``mesh`` under ``view``'s camera and
@@ -458,16 +435,6 @@ def comparison_scene(mesh: TriMesh, view: ComparisonView, *, normal_map=None,
     shape.set_bsdf(mi.load_dict(bsdf))
     return {
         "type": "scene",
-        "integrator": {"type": "direct"},
-        "camera": {"type": "perspective", "fov": view.fov, "fov_axis": "smaller",
-                   "to_world": mi.ScalarTransform4f().look_at(
-                       origin=list(view.origin), target=list(view.target), up=list(view.up)),
-                   "sampler": {"type": "independent", "sample_count": int(spp),
-                               "seed": int(seed)},
-                   "film": {"type": "hdrfilm", "width": int(width), "height": int(height),
-                            "pixel_format": "rgb", "component_format": "float32",
-                            "rfilter": {"type": "box"}}},
-        "light": {"type": "point", "position": list(view.light_position),
-                  "intensity": {"type": "rgb", "value": [view.light_intensity] * 3}},
+        **view.scene_entries(width, height, spp, seed),
         "surface": shape,
     }

@@ -30,9 +30,12 @@ import numpy as np
 
 from .images import write_png_preview
 from .io.exr import write_exr
+from .io.scene_xml import LookAt, Matrix, Param
 from .variant import require_variant
 
 __all__ = [
+    "View",
+    "mitsuba_values",
     "MAX_SAMPLES_PER_PASS",
     "RenderResult",
     "SceneError",
@@ -48,6 +51,78 @@ MAX_SAMPLES_PER_PASS = 2 ** 24
 
 _SEED_LIMIT = 2 ** 32  # Mitsuba seeds are UInt32
 _PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+# ---------------------------------------------------------------------------------------
+# A view: camera and point light
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class View:
+    """A perspective camera and a point light (world space), for scenes built in Python.
+
+    Attributes:
+        origin, target, up: the camera's look-at.
+        fov: field of view in degrees along the film's smaller side.
+        light_position: the point light; ``light_intensity`` its grey radiant intensity (W/sr).
+        name, note: optional label and what the view shows.
+    """
+
+    origin: tuple[float, float, float]
+    target: tuple[float, float, float]
+    up: tuple[float, float, float]
+    fov: float
+    light_position: tuple[float, float, float]
+    light_intensity: float
+    name: str = ""
+    note: str = ""
+
+    def plain_entries(self, width, height, spp, seed=0) -> dict:
+        """The ``integrator`` (``direct``), ``camera`` (box-filtered float32 ``hdrfilm``,
+        ``independent`` sampler) and ``light`` entries of a plain scene
+        (:mod:`mi_normalmap.io.scene_xml`) for this view. ``width``, ``height``, ``spp`` may be
+        ints or :class:`~mi_normalmap.io.scene_xml.Param`."""
+        return {
+            "integrator": {"type": "direct"},
+            "camera": {"type": "perspective", "fov": float(self.fov), "fov_axis": "smaller",
+                       "near_clip": 0.01, "far_clip": 10000.0,
+                       "to_world": LookAt(tuple(self.origin), tuple(self.target), tuple(self.up)),
+                       "sampler": {"type": "independent", "sample_count": _int_or_param(spp),
+                                   "seed": int(seed)},
+                       "film": {"type": "hdrfilm", "width": _int_or_param(width),
+                                "height": _int_or_param(height), "pixel_format": "rgb",
+                                "component_format": "float32", "rfilter": {"type": "box"}}},
+            "light": {"type": "point", "position": [float(c) for c in self.light_position],
+                      "intensity": {"type": "rgb", "value": [float(self.light_intensity)] * 3}},
+        }
+
+    def scene_entries(self, width: int, height: int, spp: int, seed: int = 0) -> dict:
+        """:meth:`plain_entries` as ``mi.load_dict`` takes them (:func:`mitsuba_values`)."""
+        return mitsuba_values(self.plain_entries(width, height, spp, seed))
+
+
+def _int_or_param(value):
+    return value if isinstance(value, Param) else int(value)
+
+
+def mitsuba_values(plain):
+    """A plain scene (:mod:`mi_normalmap.io.scene_xml`) as ``mi.load_dict`` takes it:
+    :class:`~mi_normalmap.io.scene_xml.LookAt` and ``Matrix`` become Mitsuba transforms, a
+    ``Param`` its default; everything else is kept (nested dicts and lists are copied)."""
+    import mitsuba as mi
+
+    if isinstance(plain, dict):
+        return {k: mitsuba_values(v) for k, v in plain.items()}
+    if isinstance(plain, LookAt):
+        return mi.ScalarTransform4f().look_at(origin=list(plain.origin),
+                                               target=list(plain.target), up=list(plain.up))
+    if isinstance(plain, Matrix):
+        kind = mi.ScalarTransform4f if len(plain.values) == 4 else mi.ScalarTransform3f
+        return kind([list(row) for row in plain.values])
+    if isinstance(plain, Param):
+        return plain.default
+    if isinstance(plain, list):
+        return [mitsuba_values(v) for v in plain]
+    return plain
 
 
 # ---------------------------------------------------------------------------------------

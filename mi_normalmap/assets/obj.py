@@ -56,15 +56,16 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from xml.etree import ElementTree as ET
 
 import numpy as np
 
-from .._util import atomic_write
 from ..io import obj as objio
 from ..io.mtl import MtlMaterial, MtlTexture, parse_mtl
 from ..meshes import TriMesh, split_vertices, to_mitsuba, write_ply
 from ..tangents import corner_tangents, vertex_normals
+from ..io.scene_xml import Matrix, Param
+from ..io.scene_xml import write_scene_xml as write_xml
+from ..render import View, mitsuba_values
 from ..variant import require_variant
 
 __all__ = [
@@ -251,15 +252,12 @@ def _to_uv(texture: MtlTexture) -> np.ndarray | None:
     return np.array([[su, 0.0, ou], [0.0, sv, 1.0 - sv - ov], [0.0, 0.0, 1.0]])
 
 
-def _bitmap(texture: MtlTexture, raw: bool) -> dict:
-    out = {"type": "bitmap", "filename": str(texture.path), "raw": raw,
+def _bitmap(texture: MtlTexture, raw: bool, path) -> dict:
+    out = {"type": "bitmap", "filename": path(texture.path), "raw": raw,
            "filter_type": "bilinear", "wrap_mode": "clamp" if texture.clamp else "repeat"}
     m = _to_uv(texture)
     if m is not None:
-        import mitsuba as mi
-
-        out["to_uv"] = mi.ScalarTransform4f([[m[0, 0], 0, 0, m[0, 2]], [0, m[1, 1], 0, m[1, 2]],
-                                             [0, 0, 1, 0], [0, 0, 0, 1]])
+        out["to_uv"] = Matrix(m)
     return out
 
 
@@ -267,21 +265,19 @@ def _rgb(value) -> dict:
     return {"type": "rgb", "value": [float(c) for c in value]}
 
 
-def bsdf_dict(material: MtlMaterial | None) -> dict:
-    """The BSDF dictionary of a material (see the module docstring for the mapping).
-
-    Needs an active variant only when a texture has ``-s``/``-o`` (its ``to_uv`` is an
-    ``mi.ScalarTransform4f``).
-    """
+def plain_bsdf(material: MtlMaterial | None, path=str) -> dict:
+    """The BSDF of a material as a plain scene entry (:mod:`mi_normalmap.io.scene_xml`; see the
+    module docstring for the mapping). ``path`` turns a texture's path into the ``filename``
+    written (e.g. relative to an XML file)."""
     bsdf: dict = {"type": "blinnphong"}
     if material is None:
         return bsdf
     if material.map_kd is not None:
-        bsdf["diffuse_reflectance"] = _bitmap(material.map_kd, raw=False)
+        bsdf["diffuse_reflectance"] = _bitmap(material.map_kd, False, path)
     elif material.kd is not None:
         bsdf["diffuse_reflectance"] = _rgb(material.kd)
     if material.map_ks is not None:
-        bsdf["specular_reflectance"] = _bitmap(material.map_ks, raw=True)
+        bsdf["specular_reflectance"] = _bitmap(material.map_ks, True, path)
     elif material.ks is not None:
         bsdf["specular_reflectance"] = _rgb(material.ks)
     if material.ns is not None:
@@ -289,36 +285,22 @@ def bsdf_dict(material: MtlMaterial | None) -> dict:
     if material.normal is None:
         return bsdf
     return {"type": "tangentnormalmap",
-            "normalmap": _bitmap(material.normal, raw=True),
+            "normalmap": _bitmap(material.normal, True, path),
             "convention": "opengl",
             "strength": float(material.normal.bump_multiplier),
             "tangents": "auto",
             "bsdf": bsdf}
 
 
+def bsdf_dict(material: MtlMaterial | None) -> dict:
+    """:func:`plain_bsdf` as ``mi.load_dict`` takes it (a texture's ``-s``/``-o`` becomes an
+    ``mi.ScalarTransform3f``, which needs an active variant)."""
+    return mitsuba_values(plain_bsdf(material))
+
+
 # ---------------------------------------------------------------------------------------
 # Camera and light
 # ---------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class View:
-    """A camera and a point light framing a bounding box (world space, y up).
-
-    Attributes:
-        origin, target: camera position and look-at point.
-        up: the camera's up vector, ``(0, 1, 0)``.
-        fov: field of view in degrees along the film's smaller side.
-        light_position: the point light.
-        light_intensity: its radiant intensity (grey, W/sr).
-    """
-
-    origin: tuple[float, float, float]
-    target: tuple[float, float, float]
-    up: tuple[float, float, float]
-    fov: float
-    light_position: tuple[float, float, float]
-    light_intensity: float
-
-
 def default_view(bounds, *, fov: float = 35.0) -> View:
     """Frame ``bounds`` from the front (+z), 24 degrees above, lit from the upper left.
 
@@ -364,25 +346,6 @@ def _check_film(width, height, spp, seed) -> None:
             raise ValueError(f"{name}={value!r} is invalid; accepted: an integer >= {low}")
 
 
-def _view_dict(view: View, width: int, height: int, spp: int, seed: int) -> dict:
-    import mitsuba as mi
-
-    return {
-        "integrator": {"type": "direct"},
-        "camera": {"type": "perspective", "fov": view.fov, "fov_axis": "smaller",
-                   "near_clip": 0.01, "far_clip": 1e4,
-                   "to_world": mi.ScalarTransform4f().look_at(origin=list(view.origin),
-                                                               target=list(view.target),
-                                                               up=list(view.up)),
-                   "sampler": {"type": "independent", "sample_count": spp, "seed": seed},
-                   "film": {"type": "hdrfilm", "width": width, "height": height,
-                            "pixel_format": "rgb", "component_format": "float32",
-                            "rfilter": {"type": "box"}}},
-        "light": {"type": "point", "position": list(view.light_position),
-                  "intensity": {"type": "rgb", "value": [view.light_intensity] * 3}},
-    }
-
-
 # ---------------------------------------------------------------------------------------
 # Model -> scene dict
 # ---------------------------------------------------------------------------------------
@@ -409,8 +372,7 @@ def scene_dict(model: Model, *, view: View | None = None, framing: bool = True,
     _check_film(width, height, spp, seed)
     out: dict = {"type": "scene"}
     if framing:
-        out.update(_view_dict(view or default_view(model.bounds), int(width), int(height),
-                              int(spp), int(seed)))
+        out.update((view or default_view(model.bounds)).scene_entries(width, height, spp, seed))
     for part in model.parts:
         mesh = to_mitsuba(part.mesh, part.tangents, part.tsign, name=part.name)
         mesh.set_bsdf(mi.load_dict(bsdf_dict(part.material)))
@@ -438,83 +400,18 @@ def load_obj(path, *, split_objects: bool = False, view: View | None = None,
 # ---------------------------------------------------------------------------------------
 # Model -> XML + PLY
 # ---------------------------------------------------------------------------------------
-def _fmt(x: float) -> str:
-    """Shortest text that reads back as the same float64 (so XML and dict scenes agree)."""
-    return repr(float(x))
+def _plain_scene(model: Model, view: View, ply_paths: list[Path], xml_dir: Path,
+                 width: int, height: int, spp: int) -> dict:
+    """The converted scene as a plain scene (one ``ply`` shape per part), paths relative to
+    ``xml_dir``, film size and spp as parameters with the given defaults."""
+    def rel(p) -> str:
+        return Path(os.path.relpath(p, xml_dir)).as_posix()
 
-
-def _el(parent, tag: str, **attrs) -> ET.Element:
-    return ET.SubElement(parent, tag, {k: str(v) for k, v in attrs.items()})
-
-
-def _texture_xml(parent, name: str, texture: MtlTexture, raw: bool, xml_dir: Path) -> None:
-    t = _el(parent, "texture", name=name, type="bitmap")
-    _el(t, "string", name="filename", value=Path(os.path.relpath(texture.path, xml_dir)).as_posix())
-    _el(t, "boolean", name="raw", value=str(raw).lower())
-    _el(t, "string", name="filter_type", value="bilinear")
-    _el(t, "string", name="wrap_mode", value="clamp" if texture.clamp else "repeat")
-    m = _to_uv(texture)
-    if m is not None:
-        tr = _el(t, "transform", name="to_uv")
-        _el(tr, "scale", x=_fmt(m[0, 0]), y=_fmt(m[1, 1]))
-        _el(tr, "translate", x=_fmt(m[0, 2]), y=_fmt(m[1, 2]))
-
-
-def _spectrum_xml(parent, name: str, texture, value, raw: bool, xml_dir: Path) -> None:
-    if texture is not None:
-        _texture_xml(parent, name, texture, raw, xml_dir)
-    elif value is not None:
-        _el(parent, "rgb", name=name, value=", ".join(_fmt(c) for c in value))
-
-
-def _bsdf_xml(parent, material: MtlMaterial | None, xml_dir: Path) -> None:
-    if material is not None and material.normal is not None:
-        outer = _el(parent, "bsdf", type="tangentnormalmap")
-        _texture_xml(outer, "normalmap", material.normal, True, xml_dir)
-        _el(outer, "string", name="convention", value="opengl")
-        _el(outer, "float", name="strength", value=_fmt(material.normal.bump_multiplier))
-        _el(outer, "string", name="tangents", value="auto")
-        parent = outer
-    bsdf = _el(parent, "bsdf", type="blinnphong")
-    if material is None:
-        return
-    _spectrum_xml(bsdf, "diffuse_reflectance", material.map_kd, material.kd, False, xml_dir)
-    _spectrum_xml(bsdf, "specular_reflectance", material.map_ks, material.ks, True, xml_dir)
-    if material.ns is not None:
-        _el(bsdf, "float", name="exponent", value=_fmt(material.ns))
-
-
-def _scene_xml(model: Model, view: View, ply_paths: list[Path], xml_dir: Path,
-               width: int, height: int, spp: int) -> ET.Element:
-    scene = ET.Element("scene", version="3.0.0")
-    for name, value in (("spp", spp), ("width", width), ("height", height)):
-        _el(scene, "default", name=name, value=value)
-    _el(scene, "integrator", type="direct")
-    sensor = _el(scene, "sensor", type="perspective", id="camera")
-    _el(sensor, "float", name="fov", value=_fmt(view.fov))
-    _el(sensor, "string", name="fov_axis", value="smaller")
-    _el(sensor, "float", name="near_clip", value="0.01")
-    _el(sensor, "float", name="far_clip", value="10000")
-    tr = _el(sensor, "transform", name="to_world")
-    _el(tr, "lookat", **{k: ", ".join(_fmt(c) for c in getattr(view, k))
-                         for k in ("origin", "target", "up")})
-    sampler = _el(sensor, "sampler", type="independent")
-    _el(sampler, "integer", name="sample_count", value="$spp")
-    _el(sampler, "integer", name="seed", value="0")
-    film = _el(sensor, "film", type="hdrfilm")
-    _el(film, "integer", name="width", value="$width")
-    _el(film, "integer", name="height", value="$height")
-    _el(film, "string", name="pixel_format", value="rgb")
-    _el(film, "string", name="component_format", value="float32")
-    _el(film, "rfilter", type="box")
-    light = _el(scene, "emitter", type="point", id="light")
-    _el(light, "point", name="position", value=", ".join(_fmt(c) for c in view.light_position))
-    _el(light, "rgb", name="intensity", value=", ".join([_fmt(view.light_intensity)] * 3))
+    scene = {"type": "scene", **view.plain_entries(Param("width", width),
+                                                   Param("height", height), Param("spp", spp))}
     for part, ply in zip(model.parts, ply_paths):
-        shape = _el(scene, "shape", type="ply", id=part.name)
-        _el(shape, "string", name="filename",
-            value=Path(os.path.relpath(ply, xml_dir)).as_posix())
-        _bsdf_xml(shape, part.material, xml_dir)
+        scene[part.name] = {"type": "ply", "filename": rel(ply),
+                            "bsdf": plain_bsdf(part.material, rel)}
     return scene
 
 
@@ -584,16 +481,13 @@ def write_scene_xml(obj_path, xml_path, *, split_objects: bool = False,
         ply = mesh_dir / f"{xml_path.stem}_{part.name}.ply"
         write_ply(ply, part.mesh, part.tangents, part.tsign)
         plys.append(ply)
-    root = _scene_xml(model, view or default_view(model.bounds), plys, xml_dir,
-                      int(width), int(height), int(spp))
-    ET.indent(root, space="    ")
-    header = (f"<?xml version=\"1.0\" encoding=\"utf-8\"?>\n<!--\n"
-              f"    {Path(obj_path).name} converted by mi_normalmap.assets.obj.write_scene_xml\n"
-              f"    (`mi-normalmap convert`): meshes with MikkTSpace tangents in the PLY files,\n"
-              f"    our blinnphong inside tangentnormalmap (OpenGL-convention normal maps).\n"
-              f"    Register our plugins before loading (mi_normalmap.register()).\n-->\n")
-    body = ET.tostring(root, encoding="unicode")
-    atomic_write(xml_path, lambda f: f.write((header + body + "\n").encode("utf-8")))
+    scene = _plain_scene(model, view or default_view(model.bounds), plys, xml_dir,
+                         int(width), int(height), int(spp))
+    write_xml(xml_path, scene, comment=(
+        f"{Path(obj_path).name} converted by mi_normalmap.assets.obj.write_scene_xml\n"
+        "(`mi-normalmap convert`): meshes with MikkTSpace tangents in the PLY files,\n"
+        "our blinnphong inside tangentnormalmap (OpenGL-convention normal maps).\n"
+        "Register our plugins before loading (mi_normalmap.register())."))
     return ConvertResult(xml_path=xml_path, ply_paths=tuple(plys),
                          part_names=tuple(p.name for p in model.parts),
                          face_count=model.face_count,

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from tests.support import TOL
 from mi_normalmap import tangents as T
-from mi_normalmap.tangents.backend import _aligned
+from mi_normalmap.tangents.backend import _aligned, _wrap
 from mi_normalmap.tangents.topology import SENTINEL, SUM_WIDTH, _gather_tables
 
 pytestmark = pytest.mark.usefixtures("llvm")
@@ -233,7 +233,7 @@ def test_host_buffers_are_wrapped_aligned():
     assert not np.shares_memory(_aligned(moved, copy=False), moved)
     assert np.shares_memory(_aligned(aligned, copy=False), aligned)
     assert not np.shares_memory(_aligned(aligned, copy=True), aligned)
-    x = T._wrap(Float, aligned)                       # private copy (copy=True)
+    x = _wrap(Float, aligned)                       # private copy (copy=True)
     aligned[0] = 42
     assert dr.slice(x, 0) == 0
 
