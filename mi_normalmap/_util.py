@@ -2,8 +2,9 @@
 
 * :func:`atomic_write`: write a file through a temporary beside it and a rename, so that a
   reader never sees a partial file and a failed write leaves the old one untouched.
-* :class:`Checks`: argument checks whose messages name the function a user called, the
-  parameter, the value received and what is accepted.
+* :func:`check_integer`, :func:`check_choice` and :class:`Checks` (the same, plus reals and
+  arrays, bound to a module): the package's argument checks, whose messages name the function
+  a user called, the parameter, the value received and what is accepted.
 * :func:`one_line`: an exception (or any text) as one line of text, for the command line.
 * :func:`as_image`, :func:`channels3`: the check and the view shared by the image modules.
 * :func:`shipped_scenes_dir`: where the shipped scenes are (checkout or installed wheel).
@@ -22,8 +23,8 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["Checks", "as_image", "atomic_write", "channels3", "first_index", "one_line",
-           "shipped_scenes_dir"]
+__all__ = ["ArgumentTypeError", "Checks", "as_image", "atomic_write", "channels3", "check_choice",
+           "check_integer", "first_index", "one_line", "shipped_scenes_dir"]
 
 
 def one_line(error, *, with_type: bool = False) -> str:
@@ -93,6 +94,40 @@ def first_index(mask: np.ndarray) -> tuple[int, ...]:
     return tuple(int(i) for i in np.argwhere(mask)[0])
 
 
+class ArgumentTypeError(TypeError, ValueError):
+    """An argument of the wrong type: a ``TypeError`` that is also a ``ValueError``, so that
+    callers catching bad input as ``ValueError`` (the command line does) catch it too."""
+
+
+def check_integer(where: str, name: str, value, *, low: int | None = None) -> int:
+    """``value`` as an ``int``: an integer (not a bool), ``>= low`` if given.
+
+    The one integer check of the package; messages read
+    ``"{where}: {name} must be an integer >= {low}; got {value!r}"``.
+
+    Raises:
+        ArgumentTypeError: not an integer. ValueError: below ``low``.
+    """
+    bound = "" if low is None else f" >= {low}"
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ArgumentTypeError(f"{where}: {name} must be an integer{bound}; got {value!r}")
+    if low is not None and value < low:
+        raise ValueError(f"{where}: {name} must be an integer{bound}; got {value!r}")
+    return int(value)
+
+
+def check_choice(where: str, name: str, value, accepted: tuple):
+    """``value``, which must be one of ``accepted``: the one choice check of the package;
+    messages read ``"{where}: {name} must be one of {accepted}; got {value!r}"``.
+
+    Raises:
+        ValueError: ``value`` is not in ``accepted`` (a str compared with str choices only).
+    """
+    if not isinstance(value, type(accepted[0])) or value not in accepted:
+        raise ValueError(f"{where}: {name} must be one of {tuple(accepted)}; got {value!r}")
+    return value
+
+
 class Checks:
     """The argument checks of the module named ``module``; ``func`` is the checking function's
     name and ``name`` the parameter's."""
@@ -105,10 +140,12 @@ class Checks:
         return ValueError(f"{self.module}.{func}(): {message}")
 
     def one_of(self, func: str, name: str, value, accepted: tuple):
-        """``value``, which must be one of ``accepted`` (else ``ValueError``)."""
-        if value not in accepted:
-            raise self.fail(func, f"{name} must be one of {accepted}; got {value!r}")
-        return value
+        """``value``, which must be one of ``accepted`` (:func:`check_choice`)."""
+        return check_choice(f"{self.module}.{func}()", name, value, accepted)
+
+    def integer(self, func: str, name: str, value, *, low: int | None = None) -> int:
+        """``value`` as an int, ``>= low`` if given (:func:`check_integer`)."""
+        return check_integer(f"{self.module}.{func}()", name, value, low=low)
 
     def real(self, func: str, name: str, value, *, low=None, low_open=False) -> float:
         """``value`` as a finite float, optionally ``>= low`` (``> low`` if ``low_open``).

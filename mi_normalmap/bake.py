@@ -45,7 +45,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .meshes import TriMesh, to_mitsuba
+from ._util import check_integer
+from .meshes import TriMesh, grid_faces, to_mitsuba
 from .render import View
 from .variant import require_variant
 
@@ -66,11 +67,8 @@ __all__ = [
 _MODULE = "mi_normalmap.bake"
 
 
-def _positive_int(func: str, name: str, value, low: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{_MODULE}.{func}(): {name} must be an integer >= {low}; "
-                         f"got {value!r}")
-    return int(value)
+def _positive_int(func: str, name: str, value) -> int:
+    return check_integer(f"{_MODULE}.{func}()", name, value, low=1)
 
 
 # ---------------------------------------------------------------------------------------
@@ -177,12 +175,9 @@ def _chunks(n: int, size: int = 1 << 16):
 # ---------------------------------------------------------------------------------------
 def _grid_faces(n: int) -> np.ndarray:
     """(2 n^2, 3) uint32 triangles of an (n + 1)^2 vertex grid, row-major from ``y = -1``,
-    counter-clockwise seen from ``+z``; each cell split along its ``(i, j)-(i+1, j+1)`` diagonal."""
-    i, j = np.meshgrid(np.arange(n, dtype=np.int64), np.arange(n, dtype=np.int64))
-    a = (j * (n + 1) + i).reshape(-1)
-    b, c, d = a + 1, a + n + 2, a + n + 1
-    return np.stack([np.stack([a, b, c], 1), np.stack([a, c, d], 1)], 1).reshape(-1, 3) \
-        .astype(np.uint32)
+    counter-clockwise seen from ``+z``; each cell split along its ``(i, j)-(i+1, j+1)`` diagonal
+    (:func:`~mi_normalmap.meshes.grid_faces` with its rows running down the picture)."""
+    return grid_faces(n, n, lambda r, c: (n - r) * (n + 1) + c)
 
 
 def _uv(x: np.ndarray, y: np.ndarray) -> np.ndarray:

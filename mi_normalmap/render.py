@@ -28,6 +28,7 @@ from typing import Mapping
 
 import numpy as np
 
+from ._util import check_integer
 from .images import write_png_preview
 from .io.exr import write_exr
 from .io.scene_xml import LookAt, Matrix, Param
@@ -272,9 +273,7 @@ def _as_scene(scene, params):
 # Rendering
 # ---------------------------------------------------------------------------------------
 def _positive_int(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"render: {name} must be a positive int; got {value!r}")
-    return int(value)
+    return check_integer("mi_normalmap.render.render()", name, value, low=1)
 
 
 def _auto_passes(spp: int, n_pixels: int) -> int:

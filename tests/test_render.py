@@ -266,9 +266,9 @@ def test_automatic_passes_bound_samples_per_launch(llvm, monkeypatch, tmp_path):
 
 @pytest.mark.parametrize("kwargs, error, match", [
     ({"spp": 6, "passes": 4}, ValueError, "not divisible by passes=4"),
-    ({"spp": 0}, ValueError, "spp must be a positive int"),
-    ({"spp": 2.5}, ValueError, "spp must be a positive int"),
-    ({"spp": 4, "passes": 0}, ValueError, "passes must be a positive int"),
+    ({"spp": 0}, ValueError, "spp must be an integer >= 1; got 0"),
+    ({"spp": 2.5}, ValueError, "spp must be an integer >= 1; got 2.5"),
+    ({"spp": 4, "passes": 0}, ValueError, "passes must be an integer >= 1; got 0"),
     ({"spp": 4, "seed": -1}, ValueError, "seed must be a non-negative int"),
     ({"spp": 4, "seed": 2 ** 31, "passes": 2}, ValueError, "32-bit seeds"),
     ({"spp": 4, "sensor": 1}, ValueError, "sensor=1"),

@@ -59,6 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._util import check_integer
 from ..io import obj as objio
 from ..io.mtl import MtlMaterial, MtlTexture, parse_mtl
 from ..meshes import TriMesh, split_vertices, to_mitsuba, write_ply
@@ -342,8 +343,7 @@ def default_view(bounds, *, fov: float = 35.0) -> View:
 def _check_film(width, height, spp, seed) -> None:
     for name, value, low in (("width", width, 1), ("height", height, 1), ("spp", spp, 1),
                              ("seed", seed, 0)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"{name}={value!r} is invalid; accepted: an integer >= {low}")
+        check_integer("mi_normalmap.assets.obj", name, value, low=low)
 
 
 # ---------------------------------------------------------------------------------------

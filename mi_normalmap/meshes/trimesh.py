@@ -32,7 +32,8 @@ import numpy as np
 from ..tangents import coordinate_system, vertex_normals
 from ..variant import require_variant
 
-__all__ = ["ANGLE_TOL_DEG", "TriMesh", "split_vertices", "to_mitsuba", "transform_mesh"]
+__all__ = ["ANGLE_TOL_DEG", "TriMesh", "grid_faces", "split_vertices", "to_mitsuba",
+           "transform_mesh"]
 
 #: Default angle (degrees) below which two corner tangents at one vertex count as equal in
 #: :func:`split_vertices`: far above float32 noise between two computations of the same
@@ -408,3 +409,21 @@ def to_mitsuba(mesh: TriMesh, tangents=None, tsign=None, name: str = "mesh", *,
     if tsign is not None:
         m.add_attribute("vertex_tsign", 1, float_type(tsign))
     return m
+
+
+def grid_faces(rows: int, cols: int, index, mirror_from: int | None = None) -> np.ndarray:
+    """Two triangles per cell of a (rows x cols) vertex-index grid ``index(r, c)``.
+
+    Cell ``(r, c)`` has corners ``a = (r, c)``, ``b = (r, c + 1)``, ``d = (r + 1, c)``,
+    ``e = (r + 1, c + 1)``; its triangles are ``(a, d, b)`` and ``(b, d, e)`` (diagonal
+    ``b``-``d``), or, for columns ``c >= mirror_from``, the mirror image ``(a, d, e)`` and
+    ``(a, e, b)`` (diagonal ``a``-``e``). All are counter-clockwise when ``+c`` points to the
+    viewer's right and ``+r`` down (rows run down the picture).
+    """
+    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    r, c = r.ravel(), c.ravel()
+    a, b, d, e = index(r, c), index(r, c + 1), index(r + 1, c), index(r + 1, c + 1)
+    flip = np.zeros(r.shape, bool) if mirror_from is None else c >= mirror_from
+    first = np.where(flip[:, None], np.stack([a, d, e], 1), np.stack([a, d, b], 1))
+    second = np.where(flip[:, None], np.stack([a, e, b], 1), np.stack([b, d, e], 1))
+    return np.concatenate([first, second]).astype(np.uint32)

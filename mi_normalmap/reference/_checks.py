@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._util import check_choice
+
 
 def _choice(owner: str, name: str, value, accepted: tuple[str, ...]) -> str:
-    if not isinstance(value, str) or value not in accepted:
-        raise ValueError(f"{owner}: {name}={value!r} is not supported; "
-                         f"accepted: {', '.join(repr(a) for a in accepted)}")
-    return value
+    return check_choice(owner, name, value, accepted)
 
 
 def _affine(owner: str, name: str, matrix) -> np.ndarray:

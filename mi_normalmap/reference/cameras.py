@@ -9,6 +9,7 @@ from typing import Union
 
 import numpy as np
 
+from .._util import check_integer
 from ._checks import _affine, _vector
 
 
@@ -42,8 +43,7 @@ def look_at(origin, target, up) -> np.ndarray:
 
 def _film_size(owner: str, width, height) -> None:
     for name, v in (("width", width), ("height", height)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise ValueError(f"{owner}: {name}={v!r} is invalid; accepted: an integer >= 1")
+        check_integer(owner, name, v, low=1)
 
 
 def _clip_range(owner: str, near_clip, far_clip) -> None:

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._util import check_integer
 from ..textures.encoding import angle_between
 
 __all__ = [
@@ -124,8 +125,7 @@ def noise_ratio(image, reference, variance, spp: int, mask=None) -> Agreement:
     if not (a.shape == b.shape == v.shape):
         raise ValueError(f"noise_ratio: image, reference and variance must have one shape; "
                          f"got {a.shape}, {b.shape}, {v.shape}")
-    if isinstance(spp, bool) or not isinstance(spp, (int, np.integer)) or spp < 1:
-        raise ValueError(f"noise_ratio: spp={spp!r} is invalid; accepted: an integer >= 1")
+    check_integer("noise_ratio", "spp", spp, low=1)
     sel = _mask(mask, a.shape)
     rms = math.sqrt(float(np.mean(b[sel] ** 2)))
     if rms == 0:

@@ -70,6 +70,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._util import check_integer
 from ._checks import _affine, _choice, _vector
 from .bsdf import BlinnPhong, FORMULATIONS, Lambertian, Material, NormalMap, _dot, bsdf_eval
 from .cameras import Camera, OrthographicCamera, PerspectiveCamera
@@ -259,9 +260,7 @@ def render(scene: QuadScene, samples_per_axis: int = 8, formulation: str = "worl
         (height, width, 3) float64 linear RGB, row 0 at the top (Mitsuba's image layout);
         with ``return_variance``, a tuple ``(image, variance)`` of two such arrays.
     """
-    k = samples_per_axis
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-        raise ValueError(f"render: samples_per_axis={k!r} is invalid; accepted: an integer >= 1")
+    k = check_integer("render", "samples_per_axis", samples_per_axis, low=1)
     _choice("render", "formulation", formulation, FORMULATIONS)
     w, h = scene.camera.width, scene.camera.height
     offsets = (np.arange(k) + 0.5) / k

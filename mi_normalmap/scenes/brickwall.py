@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._util import shipped_scenes_dir
+from .._util import check_integer, shipped_scenes_dir
 from ..reference import (
     BlinnPhong,
     ImageTexture,
@@ -157,9 +157,7 @@ def scene_dict(scene: QuadScene, *, spp: int = 64, seed: int = 0) -> dict:
     if not isinstance(scene, QuadScene):
         raise TypeError(f"scene_dict: scene must be a QuadScene, got {type(scene).__name__}")
     for name, value, low in (("spp", spp, 1), ("seed", seed, 0)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"scene_dict: {name}={value!r} is invalid; "
-                             f"accepted: an integer >= {low}")
+        check_integer("scene_dict", name, value, low=low)
     return {
         "type": "scene",
         "integrator": {"type": "direct"},

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import batch, reference
+from .._util import check_choice, check_integer
 from ..io import exr
 from ..reference import measure
 from ..reference.measure import Agreement
@@ -131,16 +132,11 @@ _LIGHTS = {  # position, grey intensity
 # Building blocks
 # ---------------------------------------------------------------------------------------
 def _size(func: str, name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{func}: {name}={value!r} is invalid; accepted: an integer >= 1")
-    return int(value)
+    return check_integer(func, name, value, low=1)
 
 
 def _choice(func: str, name: str, value, accepted: tuple[str, ...]) -> str:
-    if value not in accepted:
-        raise ValueError(f"{func}: {name}={value!r} is not supported; accepted: "
-                         f"{', '.join(repr(a) for a in accepted)}")
-    return value
+    return check_choice(func, name, value, accepted)
 
 
 def _folder(textures_dir) -> Path:

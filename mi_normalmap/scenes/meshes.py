@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..meshes import TriMesh, split_vertices, write_ply
+from .._util import check_integer
+from ..meshes import TriMesh, grid_faces, split_vertices, write_ply
 from ..tangents import corner_tangents
 
 __all__ = [
@@ -48,9 +49,7 @@ MESH_FILES = {
 
 
 def _count(func: str, name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{func}: {name}={value!r} is invalid; accepted: an integer >= {low}")
-    return int(value)
+    return check_integer(func, name, value, low=low)
 
 
 def _positive(func: str, name: str, value) -> float:
@@ -58,24 +57,6 @@ def _positive(func: str, name: str, value) -> float:
             not (math.isfinite(value) and value > 0):
         raise ValueError(f"{func}: {name}={value!r} is invalid; accepted: a finite number > 0")
     return float(value)
-
-
-def _grid_faces(rows: int, cols: int, index, mirror_from: int | None = None) -> np.ndarray:
-    """Two triangles per cell of a (rows x cols) vertex-index grid ``index(r, c)``.
-
-    Cell ``(r, c)`` has corners ``a = (r, c)``, ``b = (r, c + 1)``, ``d = (r + 1, c)``,
-    ``e = (r + 1, c + 1)``; its triangles are ``(a, d, b)`` and ``(b, d, e)`` (diagonal
-    ``b``-``d``), or, for columns ``c >= mirror_from``, the mirror image ``(a, d, e)`` and
-    ``(a, e, b)`` (diagonal ``a``-``e``). All are counter-clockwise when ``+c`` points to the
-    viewer's right and ``+r`` down (rows run down the picture).
-    """
-    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
-    r, c = r.ravel(), c.ravel()
-    a, b, d, e = index(r, c), index(r, c + 1), index(r + 1, c), index(r + 1, c + 1)
-    flip = np.zeros(r.shape, bool) if mirror_from is None else c >= mirror_from
-    first = np.where(flip[:, None], np.stack([a, d, e], 1), np.stack([a, d, b], 1))
-    second = np.where(flip[:, None], np.stack([a, e, b], 1), np.stack([b, d, e], 1))
-    return np.concatenate([first, second]).astype(np.uint32)
 
 
 def mirrored_plane(columns: int = 4, rows: int = 8) -> TriMesh:
@@ -107,7 +88,7 @@ def mirrored_plane(columns: int = 4, rows: int = 8) -> TriMesh:
     positions = np.stack([xx, yy, np.zeros_like(xx)], -1).reshape(-1, 3)
     uvs = np.stack([u, v], -1).reshape(-1, 2)
     normals = np.tile([0.0, 0.0, 1.0], (positions.shape[0], 1))
-    faces = _grid_faces(rows, nx - 1, lambda r, c: r * nx + c, mirror_from=columns)
+    faces = grid_faces(rows, nx - 1, lambda r, c: r * nx + c, mirror_from=columns)
     return TriMesh(positions, faces, uvs, normals)
 
 
@@ -150,7 +131,7 @@ def uv_sphere(segments: int = 16, rings: int = 8, *, u_tiles: int = 2, v_tiles: 
                               np.tile([0.0, -1.0, 0.0], (segments, 1))])
     uvs = np.concatenate([body_uv, north_uv, south_uv])
     north, south = n_body, n_body + segments
-    faces = [_grid_faces(rings - 2, segments, lambda r, c: r * cols + c)] if rings > 2 else []
+    faces = [grid_faces(rings - 2, segments, lambda r, c: r * cols + c)] if rings > 2 else []
     k = np.arange(segments)
     # North cap: (pole, ring 1 col k, ring 1 col k + 1); south cap: (ring col k, pole, col k+1).
     faces.append(np.stack([north + k, k, k + 1], 1))
@@ -194,7 +175,7 @@ def torus(segments: int = 24, sides: int = 10, *, major_radius: float = 1.0,
     uvs = np.stack(np.broadcast_arrays(u_tiles * i / segments, v_tiles * j / sides),
                    -1).reshape(-1, 2)
     cols = segments + 1
-    faces = _grid_faces(sides, segments, lambda r, c: r * cols + c)
+    faces = grid_faces(sides, segments, lambda r, c: r * cols + c)
     return TriMesh(positions, faces, uvs, normals)
 
 

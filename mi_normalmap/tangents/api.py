@@ -1,91 +1,24 @@
 """Tangent frames for triangle meshes in Dr.Jit: per-face, Mitsuba's, smooth, MikkTSpace.
 
-API summary
------------
 ``corner_tangents(positions, uvs, faces, normals=None, method="mikktspace", *,
                   topology=None, backend=None) -> np.ndarray (F, 3, 4) float32``
     The main entry point, numpy in / numpy out (Dr.Jit arrays accepted).
 ``corner_tangents_dr(...) -> (tangent: Array3f [3F], sign: Float [3F])``
     Same math, Dr.Jit in / Dr.Jit out, differentiable w.r.t. positions and uvs.
-``TangentTopology.build(positions, uvs, faces, normals=None)``
-    MikkTSpace's welding/grouping (numpy), reusable across calls and AD iterations.
-``per_face``, ``vertex_normals``, ``gram_schmidt``, ``coordinate_system``,
-``mitsuba_frame`` (mesh surface point -> Mitsuba's ``sh_frame``),
-``mitsuba_shape_frame`` (rectangle / disk / sphere).
+``per_face``, ``vertex_normals``, ``gram_schmidt``, ``coordinate_system``.
 
-Conventions (all functions)
----------------------------
-* **Spaces.** Everything is in the space of ``positions`` (object or world space of the
-  mesh); tangents are not transformed. ``mitsuba_frame``/``mitsuba_shape_frame`` apply a
-  shape's ``to_world`` first, as Mitsuba's loaders do, and return world-space frames.
-* **UVs** are taken as given (no v flip): pass them as Mitsuba holds them (its OBJ loader
-  flips v, its PLY loader does not). Flipping v mirrors every UV triangle, so every sign
-  ``w`` flips while the tangents stay.
-* **Corners.** Output ``[f, k]`` (or flat ``c = 3 f + k``) belongs to vertex ``faces[f, k]``.
-* **Frame.** ``t`` (xyz) is a unit vector orthogonal to the corner's unit normal ``n``;
-  ``w`` in {-1, +1}; the bitangent is ``b = w * cross(n, t)`` (glTF, MikkTSpace). ``w = +1``
-  means that ``(t, b, n)`` with ``b`` along ``+dp/dv`` is right-handed.
-* **Normals.** ``normals=None`` means the vertex normals Mitsuba 3.9.1 generates at load
-  (:func:`vertex_normals`, angle weighted). Given normals are normalised first.
-* **Precision.** float32 throughout (as Mitsuba and MikkTSpace); vectors are scaled by a
-  power of two before they are squared, so huge (1e30) or tiny (1e-30) coordinates neither
-  overflow nor underflow and the directions are bit-identical to unscaled arithmetic.
+Conventions: everything is in the space of ``positions``; UVs as Mitsuba holds them (its OBJ
+loader flips v, its PLY loader does not; flipping v flips every ``w``); output ``[f, k]``
+belongs to vertex ``faces[f, k]``; ``t`` is a unit vector orthogonal to the corner's unit
+normal, ``w`` in {-1, +1}, bitangent ``b = w * cross(n, t)`` (``w = +1``: ``b`` along
+``+dp/dv``); ``normals=None`` means Mitsuba 3.9.1's angle-weighted vertex normals; float32
+throughout. Methods (:data:`METHODS`): ``per_face`` (the chapter's ``1/det`` formula),
+``mitsuba`` (Mitsuba's own ``sh_frame`` at the corner), ``average`` (angle-weighted smooth
+tangents), ``mikktspace`` (grouping in :mod:`.topology`). Every method returns finite unit
+frames for any finite input (fallback ``coordinate_system(n)[0]``); invalid input raises
+``ValueError``. The backend choice is :func:`~.backend.resolve_backend`.
 
-Methods (``METHODS``)
----------------------
-``"per_face"``
-    The LearnOpenGL chapter: ``E1 = p1 - p0``, ``E2 = p2 - p0``, ``dUV1 = uv1 - uv0``,
-    ``dUV2 = uv2 - uv0``, ``f = 1 / (dU1 dV2 - dU2 dV1)``, ``T = f (dV2 E1 - dV1 E2)``,
-    ``B = f (-dU2 E1 + dU1 E2)``, ``w = sign(dot(cross(N, T), B))`` with ``N`` the face
-    normal; every corner of a face gets the face's ``T`` (Gram-Schmidt against the corner
-    normal) and ``w``.
-``"mitsuba"``
-    Mitsuba 3.9.1's own shading frame evaluated at the corner: ``s = GS(dp_du)`` against the
-    vertex normal, with Mitsuba's exact ``det == 0`` fallback ``coordinate_system(face n)``
-    and its no-UV fallback ``dp_du = p1 - p0``; ``w = sign(dot(cross(n, s), dp_dv))`` is the
-    handedness Mitsuba itself discards.
-``"average"``
-    Smooth per-vertex tangents the model-loader way: every face adds its unit ``dp_du`` and
-    ``dp_dv`` directions to its three vertices weighted by the corner's interior angle (the
-    weighting Mitsuba uses for vertex normals; faces with ``det == 0`` add nothing); the sum
-    is Gram-Schmidt-orthogonalised against the vertex normal; ``w`` per vertex from the
-    summed bitangent. Vertices are shared by index only (no welding): on a mirrored seam
-    whose vertices are shared the two sides' tangents cancel and ``w`` is that of whichever
-    side dominates the bitangent sum.
-``"mikktspace"``
-    MikkTSpace (``genTangSpaceDefault``): see :mod:`mi_normalmap._tangent_topology` for the
-    grouping and its documented limits; per group the face tangents ``vOs`` are projected
-    into the corner's tangent plane, normalised, weighted by the projected corner angle,
-    summed and normalised; ``w`` from the group's UV orientation.
-
-Robustness
-----------
-Every method returns finite unit tangents orthogonal to ``n`` with ``w`` in {-1, +1} for any
-finite input: wherever a method's tangent is undefined (zero, or within ~0.014 degrees of
-``+-n``) it falls back to ``coordinate_system(n)[0]``, Mitsuba's own choice for a zero
-``dp_du``. Invalid input raises :class:`ValueError` (see :func:`corner_tangents`).
-
-Backends
---------
-``backend=None`` picks the backend of Dr.Jit input arrays, else the active Mitsuba variant's
-(``llvm_*`` -> ``drjit.llvm.ad``, ``cuda_*`` -> ``drjit.cuda.ad``), else ``drjit.llvm.ad``
-when Dr.Jit has an LLVM backend, else ``"numpy"`` (the numpy baseline in
-:mod:`mi_normalmap._tangents_numpy`, numpy entry points only). Explicit values: ``"llvm"``,
-``"cuda"``, ``"numpy"``. Importing this module does no work and never sets a variant.
-
-Kernels (JIT backends)
-----------------------
-A warm call launches a fixed, small set of fused kernels (docs/tangents.md, "Speed"): one
-that normalises the vertex normals, then ``per_face``/``mitsuba``: one over the corners;
-``average``: faces (scatter-add into the vertices), vertices (Gram-Schmidt, sign), corners
-(output); ``mikktspace``: contributing faces (each corner's projected, weighted tangent),
-pairs (group sums by gathers, :class:`~._tangent_topology.SumPlan`; Gram-Schmidt), corners
-(output). Nothing mesh-specific is compiled in: numpy buffers are handed over 64-byte
-aligned (:func:`_wrap`), outputs are written by nested scatters (no ``k * n`` offsets),
-counts are :func:`drjit.opaque`, and scatter-add targets of 65,536 entries or more are
-padded to a power of two (:func:`_accumulator`). A repeated call, or one with a mesh of
-other sizes (within the same octave above 65,536 vertices), compiles nothing
-(``tests/tangents/test_kernels.py``).
+Why, with the formulas, the stability table, the kernels and their speed: docs/tangents.md.
 """
 from __future__ import annotations
 

@@ -175,4 +175,4 @@ def mitsuba_shape_frame(shape: str, uv, *, to_world=None, flip_normals: bool = F
     ty = _jit(be, where)
     nd = _up(ty.Array3f, n)
     s, t = _gram_schmidt_dr(ty, _up(ty.Array3f, du), nd)
-    return _frame_out(ty, s, t, nd)
+    return _frame_out(s, t, nd)

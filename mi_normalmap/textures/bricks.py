@@ -22,7 +22,7 @@ import numpy as np
 
 from ..images import srgb_decode
 from .encoding import encode_normals
-from .heightmaps import _MODULE, _check, _integer, height_to_normal, write_height_png, write_texture_png
+from .heightmaps import _MODULE, _check, height_to_normal, write_height_png, write_texture_png
 
 __all__ = ["TEXTURE_FILES", "BrickMaps", "TextureSet", "brick_wall", "smoothstep", "write_texture_set"]
 
@@ -115,13 +115,13 @@ def brick_wall(size: int = 512, *, brick: tuple[int, int] = (64, 32), mortar: fl
         convention, ``wrap="repeat"``) and (size, size, 3) linear diffuse.
     """
     func = "brick_wall"
-    size = _integer(func, "size", size, low=3)
-    seed = _integer(func, "seed", seed, low=0)
+    size = _check.integer(func, "size", size, low=3)
+    seed = _check.integer(func, "seed", seed, low=0)
     if not isinstance(brick, (tuple, list)) or len(brick) != 2:
         raise TypeError(f"{_MODULE}.{func}(): brick must be a (width, height) pair of "
                         f"integers; got {brick!r}")
-    bw = _integer(func, "brick[0] (width)", brick[0], low=1)
-    bh = _integer(func, "brick[1] (height)", brick[1], low=1)
+    bw = _check.integer(func, "brick[0] (width)", brick[0], low=1)
+    bh = _check.integer(func, "brick[1] (height)", brick[1], low=1)
     mortar = _check.real(func, "mortar", mortar, low=0.0)
     if mortar >= min(bw, bh):
         raise _check.fail(func, f"mortar must be smaller than the brick cell {bw}x{bh}; "

@@ -52,14 +52,6 @@ _MODULE = "mi_normalmap.textures"
 _check = Checks(_MODULE)  # the shared argument checks, their messages naming this module
 
 
-def _integer(func: str, name: str, value, *, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{_MODULE}.{func}(): {name} must be an integer; got {value!r}")
-    if value < low:
-        raise _check.fail(func, f"{name} must be >= {low}; got {value!r}")
-    return int(value)
-
-
 def _image(func: str, name: str, x, shapes: tuple[str, ...]) -> np.ndarray:
     """``x`` as a finite float64 array of ndim 2 ('H, W') and/or 3 ('H, W, 3') in ``shapes``."""
     arr = _check.real_dtype(func, name, np.asarray(x))

@@ -63,7 +63,7 @@ def test_pair_noise_ratio_calibrates_itself():
 
 @pytest.mark.parametrize("call,match", [
     (lambda z: measure.noise_ratio(z, z[:2], z, 4), "one shape"),
-    (lambda z: measure.noise_ratio(z + 1, z + 1, z, 0), "spp=0"),
+    (lambda z: measure.noise_ratio(z + 1, z + 1, z, 0), "spp must be an integer >= 1; got 0"),
     (lambda z: measure.noise_ratio(z, z, z, 4), "zero over the mask"),
     (lambda z: measure.noise_ratio(z + 1, z + 1, z, 4, np.zeros((4, 4), bool)), "no pixels"),
     (lambda z: measure.noise_ratio(z + 1, z + 1, z, 4, np.ones((3, 4), bool)), "mask must"),

@@ -211,7 +211,7 @@ def test_scene_description_rejects_bad_values():
     cam = R.PerspectiveCamera(np.eye(4), 8, 8, fov=40.0)
     with pytest.raises(ValueError, match=r"fov=200.*\(0, 180\)"):
         R.PerspectiveCamera(np.eye(4), 8, 8, fov=200.0)
-    with pytest.raises(ValueError, match=r"width=0.*integer >= 1"):
+    with pytest.raises(ValueError, match=r"width must be an integer >= 1; got 0"):
         R.OrthographicCamera(np.eye(4), 0, 8)
     with pytest.raises(ValueError, match=r"to_world must have shape \(4, 4\)"):
         R.QuadScene(np.eye(3), cam, R.PointLight([0, 0, 1]), R.Lambertian())
@@ -221,7 +221,7 @@ def test_scene_description_rejects_bad_values():
         R.BlinnPhong(kd=1.5)
     with pytest.raises(ValueError, match=r"exponent=-1.*>= 0"):
         R.BlinnPhong(exponent=-1.0)
-    with pytest.raises(ValueError, match=r"wrap_mode='tile'.*'repeat', 'mirror', 'clamp'"):
+    with pytest.raises(ValueError, match=r"wrap_mode must be one of \('repeat', 'mirror', 'clamp'\); got 'tile'"):
         R.ImageTexture(np.zeros((2, 2, 3)), wrap_mode="tile")
     with pytest.raises(ValueError, match=r"data must have shape \(H, W, C\)"):
         R.ImageTexture(np.zeros((2, 2)))
@@ -229,7 +229,7 @@ def test_scene_description_rejects_bad_values():
         R.NormalMap(R.ImageTexture(np.zeros((2, 2, 1))))
     with pytest.raises(TypeError, match=r"material must be one of BlinnPhong, Lambertian"):
         R.QuadScene(np.eye(4), cam, R.PointLight([0, 0, 1]), "diffuse")
-    with pytest.raises(ValueError, match=r"formulation='object'.*'world', 'tangent'"):
+    with pytest.raises(ValueError, match=r"formulation must be one of \('world', 'tangent'\); got 'object'"):
         R.render(R.QuadScene(np.eye(4), cam, R.PointLight([0, 0, 1]), R.Lambertian()),
                  formulation="object")
     with pytest.raises(ValueError, match=r"up=\[0.0, 0.0, 1.0\] is parallel"):

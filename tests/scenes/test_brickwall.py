@@ -144,9 +144,9 @@ def test_scene_dict_rejects_bad_arguments():
     desc = small_scene()
     with pytest.raises(TypeError, match=r"scene must be a QuadScene, got dict"):
         scenes.scene_dict({})
-    with pytest.raises(ValueError, match=r"spp=0 is invalid; accepted: an integer >= 1"):
+    with pytest.raises(ValueError, match=r"spp must be an integer >= 1; got 0"):
         scenes.scene_dict(desc, spp=0)
-    with pytest.raises(ValueError, match=r"seed=-1 is invalid; accepted: an integer >= 0"):
+    with pytest.raises(ValueError, match=r"seed must be an integer >= 0; got -1"):
         scenes.scene_dict(desc, seed=-1)
 
 

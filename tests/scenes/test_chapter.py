@@ -352,12 +352,12 @@ def test_mirrored_plane_is_its_own_mirror_image():
 
 
 @pytest.mark.parametrize("call,match", [
-    (lambda: chapter_meshes.uv_sphere(segments=2), "segments=2"),
+    (lambda: chapter_meshes.uv_sphere(segments=2), "segments must be an integer >= 3; got 2"),
     (lambda: chapter_meshes.torus(minor_radius=1.5), "minor_radius"),
-    (lambda: chapter_meshes.mirrored_plane(rows=0), "rows=0"),
-    (lambda: chapter.frame_angles(0), "frames=0"),
-    (lambda: chapter.ground(mode="object"), "mode='object'"),
-    (lambda: chapter.mirrored(plugin="bumpmap"), "plugin='bumpmap'"),
+    (lambda: chapter_meshes.mirrored_plane(rows=0), "rows must be an integer >= 1; got 0"),
+    (lambda: chapter.frame_angles(0), "frames must be an integer >= 1; got 0"),
+    (lambda: chapter.ground(mode="object"), "mode must be one of .*; got 'object'"),
+    (lambda: chapter.mirrored(plugin="bumpmap"), "plugin must be one of .*; got 'bumpmap'"),
 ])
 def test_bad_arguments_are_refused(call, match):
     """Generators and twins refuse bad arguments, naming the parameter and the value."""

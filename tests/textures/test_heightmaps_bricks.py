@@ -343,7 +343,7 @@ def test_texture_command_reports_bad_arguments(tmp_path, capsys):
     """A bad size gives one error line on stderr and exit status 2, no traceback."""
     assert cli.main(["textures", str(tmp_path), "--size", "2"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "size must be >= 3; got 2" in err
+    assert err.count("\n") == 0 and "size must be an integer >= 3; got 2" in err
 
 
 def test_shipped_textures_are_current(tmp_path):
@@ -401,14 +401,14 @@ BAD_INPUT = [
     (maps.height_to_normal, (_H,), {"strength": float("inf")}, ValueError,
      r"strength must be a finite real number; got inf"),
     (maps.height_to_normal, (_H,), {"strength": "1"}, TypeError, r"strength must be a real"),
-    (maps.brick_wall, (2,), {}, ValueError, r"size must be >= 3; got 2"),
-    (maps.brick_wall, (64.0,), {}, TypeError, r"size must be an integer; got 64\.0"),
+    (maps.brick_wall, (2,), {}, ValueError, r"size must be an integer >= 3; got 2"),
+    (maps.brick_wall, (64.0,), {}, TypeError, r"size must be an integer >= 3; got 64\.0"),
     (maps.brick_wall, (), {"brick": (64,)}, TypeError, r"brick must be a \(width, height\)"),
-    (maps.brick_wall, (), {"brick": (0, 32)}, ValueError, r"brick\[0\] \(width\) must be >= 1"),
+    (maps.brick_wall, (), {"brick": (0, 32)}, ValueError, r"brick\[0\] \(width\) must be an integer >= 1"),
     (maps.brick_wall, (), {"mortar": 32}, ValueError, r"mortar must be smaller than the brick"),
     (maps.brick_wall, (), {"noise": 1.0}, ValueError, r"noise must lie in \[0, 1\); got 1\.0"),
     (maps.brick_wall, (), {"bevel": -1}, ValueError, r"bevel must be >= 0"),
-    (maps.brick_wall, (), {"seed": -1}, ValueError, r"seed must be >= 0; got -1"),
+    (maps.brick_wall, (), {"seed": -1}, ValueError, r"seed must be an integer >= 0; got -1"),
     (maps.write_texture_png, ("x.png", np.zeros((4, 4, 4)), False), {}, ValueError,
      r"rgb must have shape \(H, W, 3\) or \(H, W\); got shape \(4, 4, 4\)"),
     (maps.write_texture_png, ("x.png", np.full((2, 2), 1.5), False), {}, ValueError,
