@@ -9,6 +9,7 @@ Typical use::
     import mitsuba as mi
     scene = mi.load_file("scenes/brickwall.xml")
     model = mi.load_dict(mn.load_obj("scenes/models/barrel.obj"))   # OBJ + MTL with normal maps
+    asset = mi.load_dict(mn.load_gltf("model.glb"))                  # glTF 2.0 (.gltf / .glb)
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from .variant import probe_backends, set_variant
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "load_obj", "probe_backends", "register", "set_variant"]
+__all__ = ["__version__", "load_gltf", "load_obj", "probe_backends", "register", "set_variant"]
 
 
 def __getattr__(name: str):
@@ -26,4 +27,8 @@ def __getattr__(name: str):
         from .models import load_obj
 
         return load_obj
+    if name == "load_gltf":
+        from .assets.gltf import load_gltf
+
+        return load_gltf
     raise AttributeError(f"module 'mi_normalmap' has no attribute {name!r}")

@@ -6,7 +6,7 @@ Verbs::
     mi-normalmap sweep SCENE.xml -o OUT_DIR --param NAME --values 0:360:12 [--spp N]
     mi-normalmap compare A.exr B.exr [-o err.exr]
     mi-normalmap tangents MESH -o OUT [--method mikktspace|average|per_face|mitsuba]
-    mi-normalmap convert MODEL.obj -o SCENE.xml [--mesh-dir DIR]
+    mi-normalmap convert MODEL.obj|MODEL.gltf|MODEL.glb -o SCENE.xml [--mesh-dir DIR]
     mi-normalmap textures OUTDIR [--size N] [--seed S]
     mi-normalmap doctor
 
@@ -132,6 +132,8 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     if args.spp < 1 or args.width < 1 or args.height < 1:
         raise UserError(f"--spp/--width/--height must be positive; got {args.spp}, "
                         f"{args.width}, {args.height}")
+    if Path(args.model).suffix.lower() in (".gltf", ".glb"):
+        return _convert_gltf(args, out)
     _activate(args.variant)
     from . import models
 
@@ -140,6 +142,25 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         result = models.write_scene_xml(args.model, out, split_objects=args.split_objects,
                                         width=args.width, height=args.height, spp=args.spp,
                                         mesh_dir=args.mesh_dir)
+    for w in caught:
+        print(f"mi-normalmap: warning: {_one_line(w.message)}", file=sys.stderr)
+    print(result.summary())
+    return 0
+
+
+def _convert_gltf(args: argparse.Namespace, out: Path) -> int:
+    import warnings
+
+    from .assets import gltf
+
+    if args.split_objects:
+        raise UserError("--split-objects applies to OBJ input only (a glTF file has one "
+                        "shape per node and primitive)")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", gltf.GltfWarning)
+        result = gltf.write_gltf_scene_xml(args.model, out, mesh_dir=args.mesh_dir,
+                                           tangents=args.tangents, width=args.width,
+                                           height=args.height, spp=args.spp)
     for w in caught:
         print(f"mi-normalmap: warning: {_one_line(w.message)}", file=sys.stderr)
     print(result.summary())
@@ -229,13 +250,22 @@ def build_parser() -> argparse.ArgumentParser:
                                       "loads the format (OBJ: flipped, PLY/npz: not)")
     t.set_defaults(func=_cmd_tangents)
 
-    v = sub.add_parser("convert", help="OBJ + MTL model (with normal maps) -> Mitsuba scene XML",
+    v = sub.add_parser("convert", help="OBJ + MTL or glTF 2.0 model (with normal maps) -> "
+                                       "Mitsuba scene XML",
                        description="Convert an OBJ + MTL model into a scene: one PLY per "
                                    "material with MikkTSpace tangents, blinnphong inside "
                                    "tangentnormalmap (OpenGL convention) where the MTL has a "
                                    "normal map (map_Bump / bump / norm, -bm strength), a camera "
-                                   "framing the model and a point light. See docs/models.md.")
-    v.add_argument("model", help="input .obj (its mtllib is read from the OBJ's folder)")
+                                   "framing the model and a point light. A .gltf / .glb file "
+                                   "becomes one PLY per node and primitive (the file's TANGENT, "
+                                   "vertex_tsign = -w, or MikkTSpace), principled inside "
+                                   "tangentnormalmap, its images, cameras and lights. See "
+                                   "docs/models.md.")
+    v.add_argument("model", help="input .obj (its mtllib is read from the OBJ's folder), "
+                                 ".gltf or .glb")
+    v.add_argument("--tangents", choices=["auto", "recompute"], default="auto",
+                   help="glTF only: the file's TANGENT where present (auto) or always "
+                        "MikkTSpace (recompute)")
     v.add_argument("-o", "--output", required=True, help="output scene .xml")
     v.add_argument("--mesh-dir", dest="mesh_dir", default=None,
                    help="folder for the PLY meshes (default: the XML's folder)")

@@ -36,6 +36,7 @@ from ._meshio import atomic_write, fan_triangulate
 __all__ = [
     "ANGLE_TOL_DEG",
     "MESH_EXTENSIONS",
+    "SIGN_TOL",
     "TANGENTS_HELP",
     "TangentsFileResult",
     "TriMesh",
@@ -56,6 +57,12 @@ __all__ = [
 #: :func:`split_vertices`: far above float32 noise between two computations of the same
 #: tangent (~1e-5 deg), far below anything visible or measured (MikkTSpace parity: 0.05 deg).
 ANGLE_TOL_DEG = 0.01
+
+#: How far from +-1 a tangent sign may be and still count as +-1 (:func:`to_mitsuba`,
+#: :func:`write_ply`, :func:`transform_mesh` snap it with ``np.sign``): float32 rounding of a
+#: unit value written by another tool (0.99999994) is ~6e-8; 1e-3 leaves room for 16-bit
+#: normalised encodings and refuses anything that is not meant as a sign.
+SIGN_TOL = 1e-3
 
 #: File formats by extension (lower case) for :func:`read_mesh` / :func:`compute_tangents_file`.
 MESH_EXTENSIONS = (".obj", ".ply", ".npz")
@@ -166,6 +173,10 @@ def transform_mesh(mesh: TriMesh, matrix, tangents=None, tsign=None):
         normalised; tangents by the linear part ``L`` (tangents are surface directions),
         normalised; signs times ``sign(det L)``: a mirroring transform flips the handedness of
         ``(t, b, n)``, and ``b = w cross(n, t)`` must keep pointing along ``+dp/dv``.
+        A mirroring transform (``det L < 0``) also reverses the winding of every face
+        (corners 1 and 2 swapped; vertices keep their indices), as glTF prescribes: the face
+        normal ``cross(p1 - p0, p2 - p0)`` then still points to the side the transformed
+        normals point to, so tangents recomputed on ``mesh'`` agree with ``tangents'``.
 
     Raises:
         ValueError: ``matrix`` is not a finite invertible affine 4x4; bad tangent/sign shapes.
@@ -187,7 +198,8 @@ def transform_mesh(mesh: TriMesh, matrix, tangents=None, tsign=None):
     normals = None
     if mesh.normals is not None:
         normals = unit(mesh.normals.astype(np.float64) @ np.linalg.inv(linear))
-    out = TriMesh(positions, mesh.faces, mesh.uvs, normals)
+    faces = mesh.faces if det > 0 else np.ascontiguousarray(mesh.faces[:, [0, 2, 1]])
+    out = TriMesh(positions, faces, mesh.uvs, normals)
     nv = mesh.vertex_count
     t_out = s_out = None
     if tangents is not None:
@@ -369,9 +381,15 @@ def _vertex_attribute(name: str, value, cols: int, nv: int, func: str) -> np.nda
                          f"with {nv} vertices")
     if not np.isfinite(arr).all():
         raise ValueError(f"{func}: {name} contains NaN or Inf")
-    if cols == 1 and not np.isin(arr, (-1.0, 1.0)).all():
-        bad = arr[~np.isin(arr, (-1.0, 1.0))][0]
-        raise ValueError(f"{func}: {name} contains {bad}; accepted values: -1 and +1")
+    if cols == 1:
+        # Signs within rounding of +-1 (e.g. 0.99999 from a file or an interpolation) are
+        # snapped to +-1; anything else is refused.
+        off = np.abs(np.abs(arr) - 1.0) > SIGN_TOL
+        if off.any():
+            bad = arr[off][0]
+            raise ValueError(f"{func}: {name} contains {bad}; accepted values: -1 and +1 "
+                             f"(within {SIGN_TOL:g})")
+        arr = np.sign(arr).astype(np.float32)
     return np.ascontiguousarray(arr)
 
 
@@ -390,7 +408,8 @@ def to_mitsuba(mesh: TriMesh, tangents=None, tsign=None, name: str = "mesh", *,
     Args:
         mesh: the mesh; to attach per-vertex tangents, first :func:`split_vertices`.
         tangents: (V, 3) tangents or ``None``.
-        tsign: (V,) or (V, 1) signs in {-1, +1}, or ``None``.
+        tsign: (V,) or (V, 1) signs in {-1, +1} (values within :data:`SIGN_TOL` of +-1 are
+            snapped to +-1), or ``None``.
         name: the Mitsuba shape's name (shown in its ``repr`` and error messages).
         face_normals: no vertex normals; only allowed for a mesh without normals.
 

@@ -1,0 +1,1 @@
+"""Files people bring (OBJ + MTL, glTF 2.0) -> Mitsuba scene dictionaries."""

@@ -1,0 +1,1 @@
+"""File formats: one module per format, numpy arrays in and out (no Mitsuba scenes)."""
