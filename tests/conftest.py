@@ -204,6 +204,17 @@ TOL = SimpleNamespace(
     # measured sd 0.027 (64x64, 16 spp, 20 seeds), so 0.15 is 5.5 sd. The bugs it catches
     # sit far outside: passes sharing a seed give log 2.5 = 0.92, full-spp passes -0.47.
     render_log_var_ratio=0.15,
+    # --- glTF assets -------------------------------------------------------------------
+    # A render with the file's tangents vs one with ours (same seed): issue-specified 1e-4.
+    gltf_render_parity=1e-4,
+    # Mean radiance of a flat, constant-normal UV island vs the analytic Lambertian value,
+    # relative: the 8-bit texel is decoded exactly in both, one ray per pixel, so only float32
+    # shading remains: measured <= 1.4e-6. The frame errors it catches are >= 4e-2.
+    gltf_island_radiance=1e-3,
+    # Left-right asymmetry of the mirrored sphere's render (L1, relative) as a multiple of the
+    # L1 difference between two seeds of the same render (pure sampling noise): measured
+    # 1.13-1.15 (fixed seeds, so deterministic); Mitsuba's built-in normalmap: 39-46.
+    gltf_symmetry_vs_noise=1.5,
 )
 
 
