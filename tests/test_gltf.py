@@ -316,3 +316,344 @@ def test_mirrored_half_of_the_sphere_shades_like_its_unmirrored_half(llvm, name)
                  "metallic": 0.0, "roughness": 0.5}}))
     builtin = _render({**{k: v for k, v in scene.items() if k != part.name}, "sphere": mesh})
     assert _asymmetry(builtin) > 5 * TOL.gltf_symmetry_vs_noise * seed_noise
+
+
+# ---------------------------------------------------------------------------------------
+# Small files made here: features and bad input
+# ---------------------------------------------------------------------------------------
+def _png(rgb) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(rgb, dtype=np.uint8)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+NORMAL_PNG = _png(np.full((4, 4, 3), (160, 170, 230)))
+
+
+def tiny_doc(*, tangents=False, image=True):
+    """A unit quad (two triangles, +z facing, glTF UVs) as a glTF JSON dict and its buffer."""
+    pos = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
+    nrm = np.tile(np.float32([0, 0, 1]), (4, 1))
+    uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], np.float32)
+    idx = np.array([0, 1, 2, 0, 2, 3], np.uint16)
+    chunks = [pos.tobytes(), nrm.tobytes(), uv.tobytes(), idx.tobytes()]
+    tan = np.tile(np.float32([1, 0, 0, 1]), (4, 1))
+    if tangents:
+        chunks.append(tan.tobytes())
+    if image:
+        chunks.append(NORMAL_PNG + b"\0" * (-len(NORMAL_PNG) % 4))
+    views, off = [], 0
+    for c in chunks:
+        views.append({"buffer": 0, "byteOffset": off, "byteLength": len(c)})
+        off += len(c)
+    views[3]["byteLength"] = 12
+    if image:
+        views[-1]["byteLength"] = len(NORMAL_PNG)
+    acc = [{"bufferView": 0, "componentType": 5126, "count": 4, "type": "VEC3",
+            "min": [0, 0, 0], "max": [1, 1, 0]},
+           {"bufferView": 1, "componentType": 5126, "count": 4, "type": "VEC3"},
+           {"bufferView": 2, "componentType": 5126, "count": 4, "type": "VEC2"},
+           {"bufferView": 3, "componentType": 5123, "count": 6, "type": "SCALAR"}]
+    attrs = {"POSITION": 0, "NORMAL": 1, "TEXCOORD_0": 2}
+    if tangents:
+        acc.append({"bufferView": 4, "componentType": 5126, "count": 4, "type": "VEC4"})
+        attrs["TANGENT"] = 4
+    doc = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
+           "nodes": [{"mesh": 0, "name": "quad"}],
+           "meshes": [{"primitives": [{"attributes": attrs, "indices": 3, "material": 0}]}],
+           "materials": [{"name": "m", "pbrMetallicRoughness": {"metallicFactor": 0.0}}],
+           "accessors": acc, "bufferViews": views, "buffers": [{"byteLength": off}]}
+    if image:
+        doc["images"] = [{"bufferView": len(views) - 1, "mimeType": "image/png"}]
+        doc["textures"] = [{"source": 0}]
+        doc["materials"][0]["normalTexture"] = {"index": 0}
+    return doc, b"".join(chunks)
+
+
+def write_glb(path: Path, doc: dict, blob: bytes) -> Path:
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    blob += b"\0" * (-len(blob) % 4)
+    body = (struct.pack("<II", len(js), 0x4E4F534A) + js
+            + struct.pack("<II", len(blob), 0x004E4942) + blob)
+    path.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body)
+    return path
+
+
+def write_gltf_json(path: Path, doc: dict, blob: bytes | None, *, bin_name="t.bin") -> Path:
+    doc = json.loads(json.dumps(doc))
+    if blob is not None:
+        (path.parent / bin_name).write_bytes(blob)
+        doc["buffers"][0]["uri"] = bin_name
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_tiny_quad_loads_with_its_tangents_sign_negated(llvm, tmp_path):
+    """TANGENT (1, 0, 0, w=+1) on a quad whose v runs down the picture: glTF's bitangent
+    w cross(n, t) = +y points up the picture, so vertex_tsign = -1 (ours along +dp/dv = -y),
+    which is also what our MikkTSpace computes."""
+    import mitsuba as mi
+
+    doc, blob = tiny_doc(tangents=True)
+    part = ag.read_gltf_model(write_glb(tmp_path / "q.glb", doc, blob)).parts[0]
+    np.testing.assert_array_equal(part.tsign, -1.0)
+    ours = ag.read_gltf_model(tmp_path / "q.glb", tangents="recompute").parts[0]
+    np.testing.assert_array_equal(ours.tsign, -1.0)
+    np.testing.assert_allclose(ours.tangents, part.tangents, atol=TOL.f32)
+    scene = ag.load_gltf(tmp_path / "q.glb", width=16, height=16, spp=1)
+    shape = scene["quad_0"]
+    assert shape.has_attribute("vertex_tsign") and shape.has_attribute("vertex_tangent")
+    assert "tangentnormalmap" in str(shape.bsdf()).lower() or "TangentNormalMap" in str(
+        shape.bsdf())
+    mi.load_dict(scene)
+
+
+def test_non_indexed_sparse_and_strided_accessors(tmp_path):
+    """A primitive without indices draws its vertices in order; a sparse accessor replaces
+    the listed elements of its base (or of zeros when it has no bufferView)."""
+    doc, blob = tiny_doc(image=False)
+    # Non-indexed: 6 vertices (two triangles) made from the indexed ones via a sparse accessor
+    # on a zero base: values at indices 0..5.
+    pos = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 0, 0], [1, 1, 0], [0, 1, 0]],
+                   np.float32)
+    sp_idx = np.arange(1, 6, dtype=np.uint8)            # element 0 stays (0, 0, 0)
+    extra = sp_idx.tobytes() + b"\0" * 3 + pos[1:].tobytes()
+    base = len(blob)
+    blob = blob + extra
+    doc["bufferViews"] += [{"buffer": 0, "byteOffset": base, "byteLength": 5},
+                           {"buffer": 0, "byteOffset": base + 8, "byteLength": 60}]
+    doc["buffers"][0]["byteLength"] = len(blob)
+    doc["accessors"].append({"componentType": 5126, "count": 6, "type": "VEC3",
+                             "sparse": {"count": 5,
+                                        "indices": {"bufferView": 4, "componentType": 5121},
+                                        "values": {"bufferView": 5}}})
+    prim = doc["meshes"][0]["primitives"][0]
+    prim["attributes"] = {"POSITION": 4}
+    del prim["indices"]
+    f = gio.read_gltf(write_glb(tmp_path / "s.glb", doc, blob))
+    (p,) = f.primitives
+    np.testing.assert_array_equal(p.positions, pos)
+    np.testing.assert_array_equal(p.faces, [[0, 1, 2], [3, 4, 5]])
+    assert p.normals is None
+    # No NORMAL: flat normals, one vertex per corner.
+    part = ag.read_gltf_model(tmp_path / "s.glb").parts[0]
+    np.testing.assert_allclose(part.mesh.normals, np.tile([0, 0, 1], (6, 1)), atol=TOL.f32)
+
+
+def test_normalized_integer_texcoords_are_converted(tmp_path):
+    """UNSIGNED_BYTE normalised UVs read as c / 255."""
+    doc, blob = tiny_doc(image=False)
+    q = np.array([[0, 255], [255, 255], [255, 0], [0, 0]], np.uint8)
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": 8})
+    blob += q.tobytes()
+    doc["buffers"][0]["byteLength"] = len(blob)
+    doc["accessors"].append({"bufferView": 4, "componentType": 5121, "normalized": True,
+                             "count": 4, "type": "VEC2"})
+    doc["meshes"][0]["primitives"][0]["attributes"]["TEXCOORD_0"] = 4
+    (p,) = gio.read_gltf(write_glb(tmp_path / "u.glb", doc, blob)).primitives
+    np.testing.assert_allclose(p.texcoords[0], q / 255.0, atol=1e-7)
+
+
+def test_materials_samplers_and_texture_transform(llvm, tmp_path):
+    """baseColor factor x texture (linear), metallicRoughness channels x factors, sampler
+    wrap / filter, KHR_texture_transform offset and scale, MASK alpha, doubleSided."""
+    import mitsuba as mi
+
+    doc, blob = tiny_doc()
+    color = _png(np.array([[[255, 128, 0, 255], [0, 0, 255, 64]]] * 2))
+    mr = _png(np.array([[[0, 200, 50], [0, 100, 250]]] * 2))
+    for data in (color, mr):
+        doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob),
+                                   "byteLength": len(data)})
+        blob += data + b"\0" * (-len(data) % 4)
+        doc["images"].append({"bufferView": len(doc["bufferViews"]) - 1,
+                              "mimeType": "image/png"})
+    doc["buffers"][0]["byteLength"] = len(blob)
+    doc["samplers"] = [{"wrapS": 33071, "wrapT": 33071, "magFilter": 9728}]
+    doc["textures"] += [{"source": 1, "sampler": 0}, {"source": 2}]
+    doc["extensionsUsed"] = ["KHR_texture_transform"]
+    doc["materials"][0] = {
+        "name": "m", "alphaMode": "MASK", "alphaCutoff": 0.5, "doubleSided": True,
+        "normalTexture": {"index": 0, "scale": 0.5, "extensions": {"KHR_texture_transform": {
+            "offset": [0.25, 0.0], "scale": [2.0, 2.0]}}},
+        "pbrMetallicRoughness": {
+            "baseColorFactor": [0.5, 1.0, 1.0, 1.0], "baseColorTexture": {"index": 1},
+            "metallicFactor": 0.5, "roughnessFactor": 0.8,
+            "metallicRoughnessTexture": {"index": 2}}}
+    model = ag.read_gltf_model(write_glb(tmp_path / "m.glb", doc, blob))
+    textures = ag._Textures(model)
+    bsdf = ag.bsdf_dict(model.parts[0].material, textures)
+    assert bsdf["type"] == "mask"
+    two = bsdf["bsdf"]
+    assert two["type"] == "twosided"
+    tnm = two["bsdf"]
+    assert tnm["type"] == "tangentnormalmap" and tnm["strength"] == 0.5
+    np.testing.assert_allclose(tnm["normalmap"]["to_uv"][:2, [0, 1, 3]],
+                               [[2, 0, 0.25], [0, 2, 0]])
+    pr = tnm["bsdf"]
+    base = pr["base_color"]
+    assert base["wrap_mode"] == "clamp" and base["filter_type"] == "nearest" and base["raw"]
+    def px(b):
+        return np.asarray(b).reshape(2, 2, -1)
+
+    np.testing.assert_allclose(px(base["bitmap"])[0, 0], [0.5 * 1.0, 0.21586, 0.0], atol=1e-4)   # sRGB 128
+    np.testing.assert_allclose(px(pr["roughness"]["bitmap"])[0, :, 0],
+                               [0.8 * 200 / 255, 0.8 * 100 / 255], atol=1e-6)
+    np.testing.assert_allclose(px(pr["metallic"]["bitmap"])[0, :, 0],
+                               [0.5 * 50 / 255, 0.5 * 250 / 255], atol=1e-6)
+    np.testing.assert_array_equal(px(bsdf["opacity"]["bitmap"])[0, :, 0], [1.0, 0.0])
+    mi.load_dict(ag._to_mitsuba_values(bsdf))
+    mi.load_dict(ag.load_gltf(tmp_path / "m.glb", width=8, height=8, spp=1))
+
+
+def test_a_rotated_normal_texture_is_refused(tmp_path):
+    doc, blob = tiny_doc()
+    doc["materials"][0]["normalTexture"]["extensions"] = {
+        "KHR_texture_transform": {"rotation": 0.3}}
+    path = write_glb(tmp_path / "r.glb", doc, blob)
+    with pytest.raises(ValueError, match=r"r\.glb: .*rotation 0\.3 on the normalTexture"):
+        ag.write_gltf_scene_xml(path, tmp_path / "r.xml")
+    assert not (tmp_path / "r.xml").exists()
+
+
+def test_cameras_and_punctual_lights_become_the_sensor_and_emitters(llvm, tmp_path):
+    """A glTF camera (looking down its -Z) and KHR_lights_punctual point / spot / directional
+    lights are placed by their nodes."""
+    import mitsuba as mi
+
+    doc, blob = tiny_doc()
+    doc["cameras"] = [{"type": "perspective", "perspective": {"yfov": 0.5, "aspectRatio": 2.0,
+                                                              "znear": 0.1}}]
+    doc["extensionsUsed"] = ["KHR_lights_punctual"]
+    doc["extensions"] = {"KHR_lights_punctual": {"lights": [
+        {"type": "point", "intensity": 5.0, "color": [1, 0.5, 0.25]},
+        {"type": "spot", "spot": {"outerConeAngle": 0.5, "innerConeAngle": 0.2}},
+        {"type": "directional", "intensity": 2.0}]}}
+    doc["nodes"] += [{"camera": 0, "translation": [0.5, 0.5, 3.0]},
+                     {"translation": [0, 2, 0], "extensions": {"KHR_lights_punctual": {"light": 0}}},
+                     {"translation": [0, 0, 2], "extensions": {"KHR_lights_punctual": {"light": 1}}},
+                     {"rotation": [-0.7071068, 0, 0, 0.7071068],
+                      "extensions": {"KHR_lights_punctual": {"light": 2}}}]
+    doc["scenes"][0]["nodes"] = [0, 1, 2, 3, 4]
+    scene = ag.load_gltf(write_glb(tmp_path / "c.glb", doc, blob), height=32, spp=1)
+    cam = scene["camera"]
+    assert cam["film"]["width"] == 64 and cam["fov_axis"] == "y"
+    assert abs(cam["fov"] - np.degrees(0.5)) < 1e-9
+    m = np.asarray(cam["to_world"].matrix)
+    np.testing.assert_allclose(m[:3, 3], [0.5, 0.5, 3.0], atol=1e-6)
+    np.testing.assert_allclose(m[:3, 2], [0, 0, -1], atol=1e-6)    # Mitsuba looks along +Z
+    assert scene["light"]["type"] == "point"
+    np.testing.assert_allclose(scene["light"]["intensity"]["value"], [5, 2.5, 1.25])
+    assert scene["light_1"]["type"] == "spot"
+    assert abs(scene["light_1"]["cutoff_angle"] - np.degrees(0.5)) < 1e-9
+    np.testing.assert_allclose(np.asarray(scene["light_1"]["to_world"].matrix)[:3, 2],
+                               [0, 0, -1], atol=1e-6)
+    np.testing.assert_allclose(scene["light_2"]["direction"], [0, -1, 0], atol=1e-6)
+    img = np.asarray(mi.render(mi.load_dict(scene)))
+    assert img.shape == (32, 64, 3) and img.mean() > 0
+
+
+def test_convert_writes_xml_that_renders_like_load_gltf(llvm, tmp_path):
+    """The XML (PLY meshes with tangents, images written beside it) renders like the dict."""
+    import mitsuba as mi
+
+    out = tmp_path / "out"
+    out.mkdir()
+    src = DATA / "sphere_mirrored.glb"
+    result = ag.write_gltf_scene_xml(src, out / "s.xml", width=48, height=48, spp=4)
+    assert result.image_paths and all(p.is_file() for p in result.image_paths)
+    mesh, attrs = read_ply(result.ply_paths[0], return_attributes=True)
+    part = ag.read_gltf_model(src).parts[0]
+    np.testing.assert_array_equal(attrs["vertex_tsign"][:, 0], part.tsign)
+    a = np.asarray(mi.render(mi.load_file(str(out / "s.xml"))))
+    b = np.asarray(mi.render(mi.load_dict(ag.load_gltf(src, width=48, height=48, spp=4))))
+    assert np.abs(a - b).max() <= TOL.gltf_render_parity
+
+
+def _bad(tmp_path, kind):
+    """Write a broken variant of the tiny quad; returns its path."""
+    doc, blob = tiny_doc()
+    if kind == "missing_buffer":
+        write_gltf_json(tmp_path / "bad.gltf", doc, None)
+        d = json.loads((tmp_path / "bad.gltf").read_text())
+        d["buffers"][0]["uri"] = "gone.bin"
+        (tmp_path / "bad.gltf").write_text(json.dumps(d))
+        return tmp_path / "bad.gltf"
+    if kind == "missing_image":
+        doc["images"] = [{"uri": "gone.png"}]
+        return write_gltf_json(tmp_path / "bad.gltf", doc, blob)
+    if kind == "not_json":
+        (tmp_path / "bad.gltf").write_text("{not json")
+        return tmp_path / "bad.gltf"
+    if kind == "truncated":
+        path = write_glb(tmp_path / "bad.glb", doc, blob)
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) - 40])
+        return path
+    if kind == "mode":
+        doc["meshes"][0]["primitives"][0]["mode"] = 1
+    elif kind == "required":
+        doc["extensionsUsed"] = doc["extensionsRequired"] = ["KHR_draco_mesh_compression"]
+    elif kind == "index":
+        idx = np.array([0, 1, 2, 0, 2, 9], np.uint16).tobytes()
+        v = doc["bufferViews"][3]
+        blob = blob[:v["byteOffset"]] + idx + blob[v["byteOffset"] + 12:]
+    elif kind == "nan":
+        blob = np.float32([np.nan]).tobytes() + blob[4:]
+    elif kind == "accessor":
+        doc["accessors"][0]["count"] = 400
+    elif kind == "no_position":
+        doc["meshes"][0]["primitives"][0]["attributes"] = {}
+    return write_glb(tmp_path / "bad.glb", doc, blob)
+
+
+BAD = {
+    "missing_buffer": (FileNotFoundError, r"bad\.gltf: buffers\[0\] file 'gone\.bin'"),
+    "missing_image": (FileNotFoundError, r"bad\.gltf: images\[0\] file 'gone\.png' not found"),
+    "truncated": (ValueError, r"bad\.glb: truncated GLB"),
+    "mode": (ValueError, r"bad\.glb: meshes\[0\]\.primitives\[0\]: mode 1 \(LINES\) is not "
+                         r"supported; accepted: 4 \(TRIANGLES\)"),
+    "required": (ValueError, r"bad\.glb: requires the extension 'KHR_draco_mesh_compression'"),
+    "index": (ValueError, r"bad\.glb: .*index 5 is 9, out of range for 4 vertices"),
+    "nan": (ValueError, r"bad\.glb: .*POSITION .*element 0 is \[nan, 0\.0, 0\.0\]"),
+    "accessor": (ValueError, r"bad\.glb: accessors\[0\] .*truncated or inconsistent"),
+    "not_json": (ValueError, r"bad\.gltf: not a readable glTF 2\.0 file"),
+    "no_position": (ValueError, r"bad\.glb: meshes\[0\]\.primitives\[0\] has no POSITION"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD))
+def test_bad_files_raise_naming_the_file(tmp_path, kind):
+    """load_gltf's reader raises ValueError or OSError naming the file and what is wrong."""
+    error, match = BAD[kind]
+    with pytest.raises(error, match=match):
+        ag.read_gltf_model(_bad(tmp_path, kind))
+
+
+@pytest.mark.parametrize("kind", sorted(BAD))
+def test_cli_convert_reports_bad_files_in_one_line(tmp_path, kind):
+    """`mi-normalmap convert bad.glb -o x.xml`: one line on stderr, exit 2, nothing written."""
+    path = _bad(tmp_path, kind)
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = subprocess.run([sys.executable, "-m", "mi_normalmap.cli", "convert", str(path),
+                           "-o", str(out / "x.xml")], capture_output=True, text=True)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mi-normalmap: error: "), proc.stderr
+    assert path.name in lines[0]
+    assert list(out.iterdir()) == []
+
+
+def test_cli_convert_glb(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "mi_normalmap.cli", "convert",
+                           str(DATA / "quad_islands.glb"), "-o", str(tmp_path / "q.xml"),
+                           "--mesh-dir", str(tmp_path)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "1 shape(s)" in proc.stdout
+    assert (tmp_path / "q.xml").is_file() and (tmp_path / "q_asset_0.ply").is_file()

@@ -926,3 +926,54 @@ def test_transform_mesh_rejects_bad_matrices():
         meshes.transform_mesh(mesh, np.ones((4, 4)))
     with pytest.raises(ValueError, match=r"shape \(3, 3\)"):
         meshes.transform_mesh(mesh, np.eye(3))
+
+
+def test_transform_mesh_reverses_winding_of_a_mirroring_transform_only():
+    """A mirroring transform (det < 0) swaps corners 1 and 2 of every face, so the face normal
+    cross(p1 - p0, p2 - p0) keeps pointing where the transformed normals point; a rotation
+    or scale keeps the faces as they are."""
+    mesh = heightfield(5, 4)
+    for linear, reversed_ in ((np.diag([-1.0, 1.0, 1.0]), True),
+                              (np.diag([2.0, 0.5, 3.0]), False),
+                              (np.diag([-1.0, -1.0, 1.0]), False)):
+        m = np.eye(4)
+        m[:3, :3] = linear
+        moved, _, _ = meshes.transform_mesh(mesh, m)
+        want = mesh.faces[:, [0, 2, 1]] if reversed_ else mesh.faces
+        np.testing.assert_array_equal(moved.faces, want)
+        p = moved.positions[moved.faces].astype(np.float64)
+        face_n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        assert (np.einsum("ij,ij->i", face_n, moved.normals[moved.faces].mean(1)) > 0).all()
+
+
+@pytest.mark.parametrize("kind", ["mirror", "rotate-scale"])
+def test_tangents_recomputed_after_transform_mesh_agree_with_transformed_ones(kind):
+    """MikkTSpace on the transformed mesh equals the transformed MikkTSpace frames of the
+    original (up to the non-uniform scale, which rotates tangents in the plane: a mirror and a
+    rotation are exact), signs included: the winding reversal keeps the sign consistent."""
+    from mi_normalmap.tangents import corner_tangents
+
+    mesh = heightfield(6, 4, mirror_right_half=True)
+    corner = corner_tangents(mesh.positions, mesh.uvs, mesh.faces, mesh.normals)
+    split, t, w = meshes.split_vertices(mesh, corner)
+    rot = np.array([[0.6, -0.8, 0.0], [0.8, 0.6, 0.0], [0.0, 0.0, 1.0]])
+    linear = rot @ np.diag([-1.0, 1.0, 1.0]) if kind == "mirror" else rot
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = linear, [1.0, 2.0, -0.5]
+    moved, t2, w2 = meshes.transform_mesh(split, m, t, w)
+    again = corner_tangents(moved.positions, moved.uvs, moved.faces, moved.normals)
+    t_corner = t2[moved.faces]
+    cos = np.einsum("fki,fki->fk", again[..., :3], t_corner)
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < TOL.mikk_angle_deg
+    np.testing.assert_array_equal(again[..., 3], w2[moved.faces])
+
+
+def test_to_mitsuba_snaps_signs_within_rounding_of_one(scalar):
+    """Signs within SIGN_TOL of +-1 (e.g. 0.99999 from another tool) are accepted as +-1;
+    0.5 is still refused."""
+    mesh = TriMesh(_P, _F, None, [[0, 0, 1]] * 3)
+    m = to_mitsuba(mesh, np.tile([1.0, 0, 0], (3, 1)), [0.99999, -0.9999999, 1.0])
+    got = np.asarray(m.attribute_buffer("vertex_tsign"))
+    np.testing.assert_array_equal(got, [1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match=r"tsign contains 0\.5; accepted values: -1 and \+1"):
+        to_mitsuba(mesh, np.tile([1.0, 0, 0], (3, 1)), [0.5, 1.0, 1.0])

@@ -544,18 +544,18 @@ class _Reader:
             raise self.fail(f"{what}: mode {mode} ({_MODES.get(mode, 'unknown')}) is not "
                             "supported; accepted: 4 (TRIANGLES)")
         attrs = prim.attributes
-        if attrs.POSITION is None:
+        if _attribute(attrs, "POSITION") is None:
             raise self.fail(f"{what} has no POSITION attribute")
-        positions = self.float_attribute(attrs.POSITION, f"{what} POSITION", 3)
+        positions = self.float_attribute(_attribute(attrs, "POSITION"), f"{what} POSITION", 3)
         nv = len(positions)
         normals = tangents = None
-        if attrs.NORMAL is not None:
-            normals = self.float_attribute(attrs.NORMAL, f"{what} NORMAL", 3)
-        if attrs.TANGENT is not None:
-            tangents = self.float_attribute(attrs.TANGENT, f"{what} TANGENT", 4)
+        if _attribute(attrs, "NORMAL") is not None:
+            normals = self.float_attribute(_attribute(attrs, "NORMAL"), f"{what} NORMAL", 3)
+        if _attribute(attrs, "TANGENT") is not None:
+            tangents = self.float_attribute(_attribute(attrs, "TANGENT"), f"{what} TANGENT", 4)
         texcoords = {}
         for n in range(8):
-            index = getattr(attrs, f"TEXCOORD_{n}", None)
+            index = _attribute(attrs, f"TEXCOORD_{n}")
             if index is not None:
                 texcoords[n] = self.float_attribute(index, f"{what} TEXCOORD_{n}", 2)
         for label, arr in (("NORMAL", normals), ("TANGENT", tangents),
@@ -620,6 +620,22 @@ def read_gltf(path, *, scene_index: int | None = None) -> GltfFile:
             path and names the offending element).
     """
     path = Path(path)
+    try:
+        return _read(path, scene_index)
+    except (AttributeError, TypeError, KeyError, IndexError) as exc:
+        # pygltflib keeps JSON it cannot map (a wrong type, a missing field) as plain values;
+        # what the checks above did not name is reported here, still naming the file.
+        raise ValueError(f"{path}: malformed glTF ({type(exc).__name__}: "
+                         f"{' '.join(str(exc).split())[:200]})") from None
+
+
+def _attribute(attrs, name: str):
+    if isinstance(attrs, dict):
+        return attrs.get(name)
+    return getattr(attrs, name, None)
+
+
+def _read(path: Path, scene_index) -> GltfFile:
     r = _Reader(path)
     g = r.gltf
     scenes = g.scenes or []
