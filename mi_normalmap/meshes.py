@@ -445,11 +445,13 @@ def to_mitsuba(mesh: TriMesh, tangents=None, tsign=None, name: str = "mesh", *,
     # With vertex normals allocated but not set, update() (Mesh.parameters_changed) makes
     # Mitsuba compute its angle-weighted vertex normals from the new positions.
     params.update()
-    float_type = type(params["vertex_positions"])
+    # Mesh.add_attribute (3.9.1) takes a sequence of floats, converted element by element: from
+    # a Python list that is 2x faster than from numpy and 6x faster than from a Dr.Jit array
+    # (1.5 M floats: 0.14 s, 0.26 s, 0.8 s).
     if tangents is not None:
-        m.add_attribute("vertex_tangent", 3, float_type(tangents.reshape(-1)))
+        m.add_attribute("vertex_tangent", 3, tangents.reshape(-1).tolist())
     if tsign is not None:
-        m.add_attribute("vertex_tsign", 1, float_type(tsign))
+        m.add_attribute("vertex_tsign", 1, tsign.reshape(-1).tolist())
     return m
 
 

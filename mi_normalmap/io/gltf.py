@@ -443,6 +443,8 @@ class _Reader:
             raise self.fail(f"accessors[{index}] ({what}) has {arr.shape[1]} components; "
                             f"expected {width}")
         arr = arr.astype(np.float32, copy=False)
+        if np.isfinite(arr).all():
+            return arr
         bad = ~np.isfinite(arr).all(axis=1)
         if bad.any():
             row = int(np.flatnonzero(bad)[0])

@@ -1,0 +1,245 @@
+"""How long ``mi.load_dict(mi_normalmap.load_gltf(path))`` takes on a 1M-triangle GLB.
+
+Usage::
+
+    .venv/bin/python benchmarks/gltf_load.py               # 1,001,112 triangles, 3 cold runs
+    .venv/bin/python benchmarks/gltf_load.py --quick       # 20k triangles (seconds)
+    .venv/bin/python benchmarks/gltf_load.py --repeats 5
+
+The asset: a wavy 708 x 707-quad sheet (1,001,112 triangles, 502,359 vertices) whose right half
+re-uses the left half's UVs mirrored, with NORMAL, TEXCOORD_0, uint32 indices and a material
+with a 256 x 256 PNG normal texture, written twice with pygltflib: with ``TANGENT`` (our
+MikkTSpace, split per vertex; 508k vertices) and without it. Targets: <= 1 s with TANGENT,
+<= 1.5 s without (MikkTSpace computed), on 2 cores.
+
+What is printed, per file:
+
+* **cold**: the headline. Each run is a fresh Python process with an empty Dr.Jit kernel cache
+  (``DRJIT_CACHE_DIR`` a new temporary folder) that imports mitsuba, sets ``llvm_ad_rgb`` and
+  registers our plugins (reported apart as *setup*), then times the call a user writes:
+  ``mi.load_dict(load_gltf(path))`` + ``dr.sync_thread()``. Median and min of ``--repeats``.
+* **warm**: the same call again in that process (file in the page cache, kernels compiled).
+* **stages** (a further fresh process, cold): where the time goes: ``read_gltf`` (pygltflib
+  parse, accessors to numpy, checks), the part (``TriMesh`` validation; with TANGENT the sign
+  conversion, without it ``corner_tangents`` (MikkTSpace topology + kernels) and
+  ``split_vertices``), ``scene_dict`` (``to_mitsuba``, the PNG decoded to an ``mi.Bitmap``,
+  the BSDF loaded) and the final ``mi.load_dict`` (Mitsuba builds its acceleration structure).
+
+The machine's load average is printed beside the figures: these machines are shared.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+CHILD = r"""
+import json, os, sys, time
+t0 = time.perf_counter()
+import drjit as dr
+import mitsuba as mi
+import mi_normalmap as mn
+mn.set_variant("llvm_ad_rgb"); mn.register()
+setup = time.perf_counter() - t0
+path, mode = sys.argv[1], sys.argv[2]
+out = {"setup": setup}
+if mode == "call":
+    for key in ("cold", "warm"):
+        t = time.perf_counter()
+        d = mn.load_gltf(path)
+        dr.sync_thread()
+        t1 = time.perf_counter()
+        scene = mi.load_dict(d)
+        dr.sync_thread()
+        out[key] = time.perf_counter() - t
+        out[key + "_dict"] = t1 - t
+        del scene, d
+elif mode == "ply":
+    for key in ("cold", "warm"):
+        t = time.perf_counter()
+        scene = mi.load_dict({"type": "scene", "s": {"type": "ply", "filename": path}})
+        dr.sync_thread()
+        out[key] = time.perf_counter() - t
+        del scene
+else:
+    from mi_normalmap.assets import gltf as ag
+    from mi_normalmap.io import gltf as gio
+    from mi_normalmap.meshes import TriMesh, split_vertices
+    from mi_normalmap.tangents import corner_tangents
+    t = time.perf_counter(); f = gio.read_gltf(path); out["read_gltf"] = time.perf_counter() - t
+    prim = f.primitives[0]
+    t = time.perf_counter()
+    mesh = TriMesh(prim.positions, prim.faces, prim.texcoords[0], prim.normals)
+    out["TriMesh"] = time.perf_counter() - t
+    if prim.tangents is None:
+        t = time.perf_counter()
+        corner = corner_tangents(mesh.positions, mesh.uvs, mesh.faces, mesh.normals)
+        out["corner_tangents"] = time.perf_counter() - t
+        t = time.perf_counter(); split_vertices(mesh, corner)
+        out["split_vertices"] = time.perf_counter() - t
+    t = time.perf_counter()
+    part = ag._part(f.path, prim, f.materials[0], "auto", "sheet")
+    out["part (all of it)"] = time.perf_counter() - t
+    model = ag.GltfModel(f.path, f, (part,), np.stack([part.mesh.positions.min(0),
+                                                      part.mesh.positions.max(0)]))
+    t = time.perf_counter(); scene = ag.scene_dict(model); out["scene_dict"] = time.perf_counter() - t
+    t = time.perf_counter(); s = mi.load_dict(scene); dr.sync_thread()
+    out["mi.load_dict"] = time.perf_counter() - t
+print("RESULT " + json.dumps(out))
+""".replace("np.stack", "__import__('numpy').stack")
+
+
+def make_sheet(nx: int, ny: int):
+    """Positions, normals, UVs (right half mirrored), faces of a wavy sheet."""
+    x, y = np.meshgrid(np.linspace(0, 2, nx + 1), np.linspace(0, 1, ny + 1))
+    z = 0.05 * np.sin(9 * x) * np.cos(7 * y)
+    dzdx = 0.45 * np.cos(9 * x) * np.cos(7 * y)
+    dzdy = -0.35 * np.sin(9 * x) * np.sin(7 * y)
+    n = np.stack([-dzdx, -dzdy, np.ones_like(x)], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    u = np.where(x <= 1, x, 2 - x)
+    idx = np.arange((nx + 1) * (ny + 1), dtype=np.uint32).reshape(ny + 1, nx + 1)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                            np.stack([a, c, d], -1).reshape(-1, 3)])
+    return (np.stack([x, y, z], -1).reshape(-1, 3).astype(np.float32),
+            n.reshape(-1, 3).astype(np.float32),
+            np.stack([u, 1 - y], -1).reshape(-1, 2).astype(np.float32), faces)
+
+
+def write_glb(path: Path, P, N, UV, F, T, png: bytes) -> None:
+    import pygltflib as G
+
+    chunks, views, accessors = [], [], []
+    off = 0
+
+    def add(raw: bytes, ctype=None, count=None, kind=None, **kw):
+        nonlocal off
+        views.append(G.BufferView(buffer=0, byteOffset=off, byteLength=len(raw)))
+        chunks.append(raw + b"\0" * (-len(raw) % 4))
+        off += len(chunks[-1])
+        if ctype is not None:
+            accessors.append(G.Accessor(bufferView=len(views) - 1, componentType=ctype,
+                                        count=count, type=kind, **kw))
+            return len(accessors) - 1
+        return len(views) - 1
+
+    attrs = {"POSITION": add(P.tobytes(), G.FLOAT, len(P), G.VEC3, min=P.min(0).tolist(),
+                             max=P.max(0).tolist()),
+             "NORMAL": add(N.tobytes(), G.FLOAT, len(N), G.VEC3),
+             "TEXCOORD_0": add(UV.tobytes(), G.FLOAT, len(UV), G.VEC2)}
+    if T is not None:
+        attrs["TANGENT"] = add(T.tobytes(), G.FLOAT, len(T), G.VEC4)
+    indices = add(F.astype(np.uint32).tobytes(), G.UNSIGNED_INT, F.size, G.SCALAR)
+    image = add(png)
+    gltf = G.GLTF2(asset=G.Asset(version="2.0"), scene=0, scenes=[G.Scene(nodes=[0])],
+                   nodes=[G.Node(mesh=0, name="sheet")],
+                   meshes=[G.Mesh(primitives=[G.Primitive(attributes=G.Attributes(**attrs),
+                                                          indices=indices, material=0)])],
+                   materials=[G.Material(normalTexture=G.NormalMaterialTexture(index=0),
+                                         pbrMetallicRoughness=G.PbrMetallicRoughness(
+                                             metallicFactor=0.0))],
+                   textures=[G.Texture(source=0)],
+                   images=[G.Image(bufferView=image, mimeType="image/png")],
+                   accessors=accessors, bufferViews=views, buffers=[G.Buffer(byteLength=off)])
+    gltf.set_binary_blob(b"".join(chunks))
+    gltf.save_binary(str(path))
+
+
+def make_assets(folder: Path, nx: int, ny: int) -> dict[str, Path]:
+    import io
+
+    from PIL import Image
+
+    sys.path.insert(0, str(ROOT))
+    from mi_normalmap.meshes import TriMesh, split_vertices
+    from mi_normalmap.tangents import corner_tangents
+
+    P, N, UV, F = make_sheet(nx, ny)
+    r = np.linspace(0, 1, 256)
+    rgb = np.stack(np.broadcast_arrays(0.5 + 0.3 * np.sin(20 * r)[None, :],
+                                       0.5 + 0.3 * np.cos(15 * r)[:, None],
+                                       np.full((256, 256), 0.9)), -1)
+    buf = io.BytesIO()
+    Image.fromarray((rgb * 255).astype(np.uint8)).save(buf, format="PNG")
+    png = buf.getvalue()
+    mesh = TriMesh(P, F, UV, N)
+    split, t, w = split_vertices(mesh, corner_tangents(P, UV, F, N))
+    T = np.concatenate([t, -w[:, None]], 1).astype(np.float32)       # glTF w = -tsign
+    from mi_normalmap.meshes import write_ply
+
+    write_ply(folder / "sheet.ply", split, t, w)      # Mitsuba's own loader, for the floor
+    out = {"with TANGENT": folder / "sheet_tangent.glb",
+           "without TANGENT": folder / "sheet_notangent.glb"}
+    write_glb(out["with TANGENT"], split.positions, split.normals, split.uvs, split.faces, T,
+              png)
+    write_glb(out["without TANGENT"], P, N, UV, F, None, png)
+    return out
+
+
+def child(path: Path, mode: str) -> dict:
+    with tempfile.TemporaryDirectory(prefix="drjit_cache_") as cache:
+        env = dict(os.environ, DRJIT_CACHE_DIR=cache, PYTHONPATH=str(ROOT))
+        proc = subprocess.run([sys.executable, "-c", CHILD, str(path), mode], env=env,
+                              capture_output=True, text=True, check=False)
+    line = next((s for s in proc.stdout.splitlines() if s.startswith("RESULT ")), None)
+    if proc.returncode != 0 or line is None:
+        raise SystemExit(f"child failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    return json.loads(line[7:])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="100 x 100 quads instead of 708 x 707")
+    ap.add_argument("--repeats", type=int, default=3, help="cold runs per file (default 3)")
+    args = ap.parse_args(argv)
+    nx, ny = (100, 100) if args.quick else (708, 707)
+    targets = {"with TANGENT": 1.0, "without TANGENT": 1.5}
+    with tempfile.TemporaryDirectory(prefix="gltf_bench_") as tmp:
+        files = make_assets(Path(tmp), nx, ny)
+        print(f"asset: {2 * nx * ny:,} triangles; cores: {os.cpu_count()}; "
+              f"load average before: {os.getloadavg()[0]:.2f}")
+        ply = [child(Path(tmp) / "sheet.ply", "ply") for _ in range(args.repeats)]
+        floor = statistics.median(r["cold"] for r in ply)
+        print(f"\nfloor: Mitsuba's own ply plugin, the same mesh (with tangent attributes) "
+              f"into a scene:\n  cold median {floor:.3f} s, warm median "
+              f"{statistics.median(r['warm'] for r in ply):.3f} s (mostly the BVH build)")
+        for name, path in files.items():
+            runs = [child(path, "call") for _ in range(args.repeats)]
+            cold = [r["cold"] for r in runs]
+            warm = [r["warm"] for r in runs]
+            setup = [r["setup"] for r in runs]
+            med = statistics.median(cold)
+            verdict = "meets" if med <= targets[name] else "MISSES"
+            print(f"\n{name} ({path.stat().st_size / 2**20:.1f} MiB GLB):")
+            print(f"  cold  mi.load_dict(load_gltf(path)): median {med:.3f} s, min "
+                  f"{min(cold):.3f} s over {len(cold)} fresh processes -> {verdict} the "
+                  f"{targets[name]:.1f} s target; {med / floor:.2f}x the ply floor")
+            print(f"        of which load_gltf (to the dict): median "
+                  f"{statistics.median(r['cold_dict'] for r in runs):.3f} s")
+            print(f"  warm  same call again in-process:     median {statistics.median(warm):.3f}"
+                  f" s, min {min(warm):.3f} s (load_gltf: "
+                  f"{statistics.median(r['warm_dict'] for r in runs):.3f} s)")
+            print(f"  setup (import, set_variant, register, not in the above): median "
+                  f"{statistics.median(setup):.3f} s")
+            stages = child(path, "stages")
+            print("  stages (one fresh process):")
+            for key, value in stages.items():
+                if key != "setup":
+                    print(f"    {key:<20s} {value:7.3f} s")
+        print(f"\nload average after: {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
