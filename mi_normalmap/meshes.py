@@ -11,8 +11,9 @@ Conventions
 -----------
 * Spaces: every array is in the mesh's own (object) space. Mitsuba does **not** transform
   mesh attributes by ``to_world``, so ``vertex_tangent`` stays in object space.
-* Tangent frame (glTF / MikkTSpace): ``bitangent = tsign * cross(normal, tangent)``, with
-  ``tsign`` in {-1, +1}; ``tsign`` is relative to the UVs *as Mitsuba holds them*.
+* Tangent frame (MikkTSpace's sign): ``bitangent = tsign * cross(normal, tangent)`` along
+  ``+dp/dv``, with ``tsign`` in {-1, +1} relative to the UVs *as Mitsuba holds them*; a glTF
+  ``TANGENT.w`` is ``-tsign`` (docs/tangents.md, "Sign conventions").
 * UVs: v = 0 is the top row of an image texture (Mitsuba's ``bitmap``). Mitsuba's ``obj``
   plugin flips v on load by default (``flip_tex_coords=true``: v -> 1 - v), its ``ply``
   plugin does not. :func:`read_obj` returns the file's values unless ``flip_v=True``;
@@ -755,9 +756,9 @@ class TangentsFileResult:
 
 
 TANGENTS_HELP = """\
-Compute per-corner tangent frames (xyz tangent + sign w, glTF/MikkTSpace convention:
-bitangent = w * cross(normal, tangent)) for a triangle mesh, and write them where Mitsuba
-or your own code can use them.
+Compute per-corner tangent frames (xyz tangent + sign w, MikkTSpace's convention:
+bitangent = w * cross(normal, tangent) along +dp/dv; a glTF TANGENT.w is -w) for a
+triangle mesh, and write them where Mitsuba or your own code can use them.
 
 Formats, by extension: MESH in .obj, .ply, .npz; OUT in .ply or .npz.
   .ply  binary PLY with vertices split where corner tangents differ and the vertex

@@ -23,8 +23,9 @@ Conventions (all functions)
   ``w`` flips while the tangents stay.
 * **Corners.** Output ``[f, k]`` (or flat ``c = 3 f + k``) belongs to vertex ``faces[f, k]``.
 * **Frame.** ``t`` (xyz) is a unit vector orthogonal to the corner's unit normal ``n``;
-  ``w`` in {-1, +1}; the bitangent is ``b = w * cross(n, t)`` (glTF, MikkTSpace). ``w = +1``
-  means that ``(t, b, n)`` with ``b`` along ``+dp/dv`` is right-handed.
+  ``w`` in {-1, +1}; the bitangent is ``b = w * cross(n, t)`` (MikkTSpace; glTF's ``w`` is
+  the negative, docs/tangents.md). ``w = +1`` means that ``(t, b, n)`` with ``b`` along
+  ``+dp/dv`` is right-handed.
 * **Normals.** ``normals=None`` means the vertex normals Mitsuba 3.9.1 generates at load
   (:func:`vertex_normals`, angle weighted). Given normals are normalised first.
 * **Precision.** float32 throughout (as Mitsuba and MikkTSpace); vectors are scaled by a

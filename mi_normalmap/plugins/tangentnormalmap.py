@@ -55,7 +55,7 @@ file, so ``+dp/dv`` points *down* the picture: an ``"opengl"`` map's ``y`` is ta
 * **per-vertex** (``tangents="auto"`` on a mesh with ``vertex_tangent`` and ``vertex_tsign``,
   as written by ``mi_normalmap.meshes.to_mitsuba`` / ``write_ply``): the interpolated tangent,
   Gram-Schmidt-orthogonalised against the shading normal, and ``w = sign(vertex_tsign)``
-  (``bitangent = tsign * cross(normal, tangent)``, glTF/MikkTSpace, relative to the UVs as
+  (``bitangent = tsign * cross(normal, tangent)``, MikkTSpace's sign, relative to the UVs as
   Mitsuba holds them). A tangent that is zero or (within 6e-4 degrees) parallel to the normal
   falls back to the per-face frame.
 
