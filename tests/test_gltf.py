@@ -657,3 +657,33 @@ def test_cli_convert_glb(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "1 shape(s)" in proc.stdout
     assert (tmp_path / "q.xml").is_file() and (tmp_path / "q_asset_0.ply").is_file()
+
+
+def test_convert_xml_with_transform_alpha_camera_and_lights_renders_like_the_dict(llvm,
+                                                                                  tmp_path):
+    """to_uv matrices, mask + twosided, a glTF camera and the three punctual light types
+    survive the XML writer: the XML renders exactly like load_gltf's dict."""
+    import mitsuba as mi
+
+    doc, blob = tiny_doc()
+    m = doc["materials"][0]
+    m["normalTexture"]["extensions"] = {"KHR_texture_transform": {"offset": [0.25, 0.0],
+                                                                  "scale": [2.0, 2.0]}}
+    m.update(alphaMode="BLEND", doubleSided=True)
+    m["pbrMetallicRoughness"]["baseColorFactor"] = [1, 0.5, 0.5, 0.5]
+    doc["cameras"] = [{"type": "perspective", "perspective": {"yfov": 0.5, "aspectRatio": 2.0,
+                                                              "znear": 0.1}}]
+    doc["extensions"] = {"KHR_lights_punctual": {"lights": [
+        {"type": "point", "intensity": 5.0}, {"type": "spot"}, {"type": "directional"}]}}
+    doc["nodes"] += [{"camera": 0, "translation": [0.5, 0.5, 3.0]},
+                     {"translation": [0, 2, 1], "extensions": {"KHR_lights_punctual": {"light": 0}}},
+                     {"translation": [0, 0, 2], "extensions": {"KHR_lights_punctual": {"light": 1}}},
+                     {"rotation": [-0.3826834, 0, 0, 0.9238795],
+                      "extensions": {"KHR_lights_punctual": {"light": 2}}}]
+    doc["scenes"][0]["nodes"] = [0, 1, 2, 3, 4]
+    path = write_glb(tmp_path / "c.glb", doc, blob)
+    ag.write_gltf_scene_xml(path, tmp_path / "c.xml", height=32, spp=4)
+    a = np.asarray(mi.render(mi.load_file(str(tmp_path / "c.xml"))))
+    b = np.asarray(mi.render(mi.load_dict(ag.load_gltf(path, height=32, spp=4))))
+    assert a.shape == (32, 64, 3) and a.mean() > 1e-3
+    assert np.abs(a - b).max() <= TOL.gltf_render_parity

@@ -29,7 +29,7 @@ NORMAL = ROOT / "tests" / "data" / "gltf" / "sphere_mirrored_normal.png"
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(ROOT / "docs" / "img" / "gltf_mirrored_sphere.png"))
-    ap.add_argument("--spp", type=int, default=64)
+    ap.add_argument("--spp", type=int, default=512)
     ap.add_argument("--res", type=int, default=256)
     args = ap.parse_args(argv)
 
@@ -48,7 +48,8 @@ def main(argv=None) -> int:
     scene["camera"]["fov"] = 38.0
     scene["light"] = {"type": "point", "position": [0.0, 3.0, 2.0],
                       "intensity": {"type": "rgb", "value": 12.0}}
-    scene["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": 0.03}}
+    scene["fill"] = {"type": "point", "position": [0.0, -1.5, 3.0],
+                     "intensity": {"type": "rgb", "value": 3.0}}
     ours = np.asarray(mi.render(mi.load_dict(scene)))
     (name,) = [k for k, v in scene.items() if isinstance(v, mi.Mesh)]
     from mi_normalmap.assets import gltf as ag
