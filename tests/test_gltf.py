@@ -2,7 +2,9 @@
 
 The fixtures in tests/data/gltf are written by tools/make_gltf_fixtures.py with pygltflib; their
 TANGENT comes from a reference MikkTSpace (npm ``mikktspace``), not from our code, with glTF's
-sign (``w = -`` MikkTSpace's sign on the file's v-down UVs).
+sign (``w = -`` MikkTSpace's sign on the file's v-down UVs). The ``*_gltf_transform.glb`` files
+are another tool's: glTF-Transform unwelded them, wrote TANGENT with its own sign handling
+and wrote the GLB, so they check our reader and the sign convention independently.
 """
 from __future__ import annotations
 
@@ -39,8 +41,9 @@ def corner_frames(part):
 # ---------------------------------------------------------------------------------------
 def test_fixtures_cover_what_they_claim():
     """Each mesh exists as GLB and .gltf + .bin, with and without TANGENT, under a mirroring
-    node; the quad's UVs are normalised uint16 and the sphere's POSITION/NORMAL strided."""
-    assert len(QUADS) == len(SPHERES) == 5
+    node, and as written by glTF-Transform; the quad's UVs are normalised uint16 and the
+    sphere's POSITION/NORMAL strided."""
+    assert len(QUADS) == len(SPHERES) == 6
     for name in FIXTURES:
         f = gio.read_gltf(DATA / name)
         (prim,) = f.primitives
@@ -49,6 +52,11 @@ def test_fixtures_cover_what_they_claim():
         det = np.linalg.det(prim.world[:3, :3])
         assert (det < 0) == ("mirrornode" in name), name
         assert f.materials[0].normal_texture is not None
+        if "gltf_transform" in name:
+            data = (DATA / name).read_bytes()
+            (length,) = struct.unpack("<I", data[12:16])
+            assert "glTF-Transform" in json.loads(data[20:20 + length])["asset"]["generator"]
+            assert len(prim.positions) == prim.faces.size       # unwelded by that tool
     raw = json.loads((DATA / "sphere_mirrored.gltf").read_text())
     assert raw["bufferViews"][raw["accessors"][raw["meshes"][0]["primitives"][0]["attributes"]
                                                ["POSITION"]]["bufferView"]]["byteStride"] == 24
@@ -210,16 +218,16 @@ def island_errors(parts, tsign_scale=1.0, builtin=False):
     radiance, position = _island_scene(scaled, bsdf_of, LIGHT)
     del mi
     mesh = parts[0].mesh
-    # Islands: connected groups of 25 vertices in file order (5 x 5 grids).
+    # Islands: 32 consecutive faces each (4 x 4 quads), in file order.
     errors = []
     for island in range(5):
         prim = parts[0].primitive
-        sel = slice(island * 25, island * 25 + 25)
+        sel = np.unique(prim.faces[32 * island:32 * island + 32])
         fit_p = prim.positions[sel].astype(np.float64)
         fit_uv = prim.texcoords[0][sel].astype(np.float64)
         world = prim.world
         fit_p = fit_p @ world[:3, :3].T + world[:3, 3]
-        design = np.concatenate([fit_uv, np.ones((25, 1))], axis=1)
+        design = np.concatenate([fit_uv, np.ones((len(sel), 1))], axis=1)
         coef, *_ = np.linalg.lstsq(design, fit_p, rcond=None)
         dpdu, dpdv = coef[0], coef[1]
         normal = np.cross(dpdu, dpdv)
@@ -256,7 +264,7 @@ def test_every_uv_island_shades_as_its_uv_frame_says(llvm, name):
     # the world-space UV frame has tsign = -1 (v down the picture, as authored), wrong where it
     # has +1: the island mirrored in the file, or every other one under a mirroring node.
     builtin = island_errors(parts, builtin=True)
-    tsign = parts[0].tsign[np.arange(5) * 25]
+    tsign = parts[0].tsign[parts[0].mesh.faces[np.arange(5) * 32, 0]]
     assert set(tsign) == {-1.0, 1.0}
     assert (tsign[1] > 0) == ("mirrornode" not in name)
     assert builtin[tsign < 0].max() <= TOL.gltf_island_radiance, builtin

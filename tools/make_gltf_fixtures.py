@@ -23,9 +23,15 @@ Variants: ``<mesh>.glb`` (TANGENT), ``<mesh>_notangent.glb``, ``<mesh>_mirrornod
 (+ ``.bin``; buffer and image as data URIs). The normal maps are PNGs: a constant tilt for
 the quad, smooth bumps for the sphere.
 
+Plus one file per mesh written by **another tool**: ``<mesh>_gltf_transform.glb`` is
+``<mesh>_notangent.glb`` unwelded and given ``TANGENT`` by glTF-Transform 4
+(``@gltf-transform/functions`` ``tangents()``, which runs the same npm ``mikktspace`` and
+applies glTF's sign itself: it negates MikkTSpace's ``w``) and written by its own writer
+(``tools/gltf_transform_tangents.mjs``). Our code takes no part in that file.
+
 Usage (Node.js >= 18 and npm on PATH)::
 
-    python tools/make_gltf_fixtures.py                     # installs mikktspace in a temp dir
+    python tools/make_gltf_fixtures.py                     # installs the npm packages in a temp dir
     python tools/make_gltf_fixtures.py --node-modules /path/to/node_modules
 """
 from __future__ import annotations
@@ -33,6 +39,8 @@ from __future__ import annotations
 import argparse
 import base64
 import io
+import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -255,6 +263,16 @@ MESHES = {
 }
 
 
+GLTF_TRANSFORM = ("@gltf-transform/core@4.5.1", "@gltf-transform/functions@4.5.1")
+
+
+def gltf_transform_tangents(src: Path, dst: Path, node_modules: str) -> None:
+    env = dict(os.environ, NODE_PATH=node_modules)
+    subprocess.run(["node", str(Path(__file__).with_name("gltf_transform_tangents.mjs")),
+                    str(src), str(dst)], check=True, env=env)
+    print(dst.relative_to(ROOT) if dst.is_relative_to(ROOT) else dst)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--node-modules", help="node_modules dir containing 'mikktspace'")
@@ -264,6 +282,9 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         nm = args.node_modules or install_package(tmp)
+        if not Path(nm, "@gltf-transform", "functions").is_dir():
+            subprocess.run(["npm", "install", "--silent", "--prefix", str(Path(nm).parent),
+                            *GLTF_TRANSFORM], check=True)
         for name, (make, kind, layout, mat) in MESHES.items():
             mesh, tangent = reference_mesh(*make(), nm)
             png = normal_png(kind)
@@ -281,6 +302,8 @@ def main(argv=None) -> int:
             write(out / f"{name}_notangent_mirrornode.gltf",
                   *build(mesh, tangent, png, with_tangent=False, mirror_node=True,
                          external=None, data_uri=True, **common), data_uri=True)
+            gltf_transform_tangents(out / f"{name}_notangent.glb",
+                                    out / f"{name}_gltf_transform.glb", nm)
     return 0
 
 
