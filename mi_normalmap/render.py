@@ -123,6 +123,8 @@ def mitsuba_values(plain):
         return plain.default
     if isinstance(plain, list):
         return [mitsuba_values(v) for v in plain]
+    if isinstance(plain, os.PathLike):
+        return os.fspath(plain)
     return plain
 
 

@@ -14,7 +14,7 @@ dict with ``"type"`` (a plugin)     ``<integrator|sensor|emitter|shape|bsdf|text
 ``bool`` / ``int`` / ``float``      ``<boolean>`` / ``<integer>`` / ``<float>`` (floats are
                                     written with ``repr``, which reads back bit for bit)
 ``str``                             ``<string>``
-3 numbers (list or tuple)           ``<point>``
+3 numbers (list or tuple)           ``<point>`` (``<vector>`` under the name ``direction``)
 :class:`LookAt`, :class:`Matrix`    ``<transform><lookat/></transform>``, ``<transform>
                                     <matrix/></transform>`` (always 16 values)
 :class:`Param`                      ``value="$name"`` with the element type of its default;
@@ -146,7 +146,8 @@ def _element(parent: ET.Element, key: str | None, value, params: dict, *, top: b
         ET.SubElement(tr, "matrix", {"value": " ".join(_fmt(x) for row in value.as_4x4()
                                                        for x in row)})
     elif _is_vector3(value):
-        ET.SubElement(parent, "point", {**attrs, "value": ", ".join(_fmt(c) for c in value)})
+        tag = "vector" if key == "direction" else "point"
+        ET.SubElement(parent, tag, {**attrs, "value": ", ".join(_fmt(c) for c in value)})
     else:
         tag, text = _scalar(value)
         ET.SubElement(parent, tag, {**attrs, "value": text})

@@ -336,9 +336,9 @@ class TangentsFileResult:
 
 
 TANGENTS_HELP = """\
-Compute per-corner tangent frames (xyz tangent + sign w, glTF/MikkTSpace convention:
-bitangent = w * cross(normal, tangent)) for a triangle mesh, and write them where Mitsuba
-or your own code can use them.
+Compute per-corner tangent frames (xyz tangent + sign w, MikkTSpace's convention:
+bitangent = w * cross(normal, tangent) along +dp/dv; a glTF TANGENT.w is -w) for a
+triangle mesh, and write them where Mitsuba or your own code can use them.
 
 Formats, by extension: MESH in .obj, .ply, .npz; OUT in .ply or .npz.
   .ply  binary PLY with vertices split where corner tangents differ and the vertex

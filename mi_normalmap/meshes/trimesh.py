@@ -11,8 +11,9 @@ Conventions
 -----------
 * Spaces: every array is in the mesh's own (object) space. Mitsuba does **not** transform
   mesh attributes by ``to_world``, so ``vertex_tangent`` stays in object space.
-* Tangent frame (glTF / MikkTSpace): ``bitangent = tsign * cross(normal, tangent)``, with
-  ``tsign`` in {-1, +1}; ``tsign`` is relative to the UVs *as Mitsuba holds them*.
+* Tangent frame (MikkTSpace's sign): ``bitangent = tsign * cross(normal, tangent)`` along
+  ``+dp/dv``, with ``tsign`` in {-1, +1} relative to the UVs *as Mitsuba holds them*; a glTF
+  ``TANGENT.w`` is ``-tsign`` (docs/tangents.md, "Sign conventions").
 * UVs: v = 0 is the top row of an image texture (Mitsuba's ``bitmap``). Mitsuba's ``obj``
   plugin flips v on load by default (``flip_tex_coords=true``: v -> 1 - v), its ``ply``
   plugin does not. :func:`read_obj` returns the file's values unless ``flip_v=True``;
@@ -32,13 +33,19 @@ import numpy as np
 from ..tangents import coordinate_system, vertex_normals
 from ..variant import require_variant
 
-__all__ = ["ANGLE_TOL_DEG", "TriMesh", "grid_faces", "split_vertices", "to_mitsuba",
+__all__ = ["ANGLE_TOL_DEG", "SIGN_TOL", "TriMesh", "grid_faces", "split_vertices", "to_mitsuba",
            "transform_mesh"]
 
 #: Default angle (degrees) below which two corner tangents at one vertex count as equal in
 #: :func:`split_vertices`: far above float32 noise between two computations of the same
 #: tangent (~1e-5 deg), far below anything visible or measured (MikkTSpace parity: 0.05 deg).
 ANGLE_TOL_DEG = 0.01
+
+#: How far from +-1 a tangent sign may be and still count as +-1 (:func:`to_mitsuba`,
+#: :func:`~mi_normalmap.meshes.write_ply`, :func:`transform_mesh` snap it with ``np.sign``):
+#: float32 rounding of a unit value written by another tool (0.99999994) is ~6e-8; 1e-3 leaves
+#: room for 16-bit normalised encodings and refuses anything that is not meant as a sign.
+SIGN_TOL = 1e-3
 
 
 
@@ -147,6 +154,10 @@ def transform_mesh(mesh: TriMesh, matrix, tangents=None, tsign=None):
         normalised; tangents by the linear part ``L`` (tangents are surface directions),
         normalised; signs times ``sign(det L)``: a mirroring transform flips the handedness of
         ``(t, b, n)``, and ``b = w cross(n, t)`` must keep pointing along ``+dp/dv``.
+        A mirroring transform (``det L < 0``) also reverses the winding of every face
+        (corners 1 and 2 swapped; vertices keep their indices), as glTF prescribes: the face
+        normal ``cross(p1 - p0, p2 - p0)`` then still points to the side the transformed
+        normals point to, so tangents recomputed on ``mesh'`` agree with ``tangents'``.
 
     Raises:
         ValueError: ``matrix`` is not a finite invertible affine 4x4; bad tangent/sign shapes.
@@ -168,7 +179,8 @@ def transform_mesh(mesh: TriMesh, matrix, tangents=None, tsign=None):
     normals = None
     if mesh.normals is not None:
         normals = unit(mesh.normals.astype(np.float64) @ np.linalg.inv(linear))
-    out = TriMesh(positions, mesh.faces, mesh.uvs, normals)
+    faces = mesh.faces if det > 0 else np.ascontiguousarray(mesh.faces[:, [0, 2, 1]])
+    out = TriMesh(positions, faces, mesh.uvs, normals)
     nv = mesh.vertex_count
     t_out = s_out = None
     if tangents is not None:
@@ -348,9 +360,15 @@ def _vertex_attribute(name: str, value, cols: int, nv: int, func: str) -> np.nda
                          f"with {nv} vertices")
     if not np.isfinite(arr).all():
         raise ValueError(f"{func}: {name} contains NaN or Inf")
-    if cols == 1 and not np.isin(arr, (-1.0, 1.0)).all():
-        bad = arr[~np.isin(arr, (-1.0, 1.0))][0]
-        raise ValueError(f"{func}: {name} contains {bad}; accepted values: -1 and +1")
+    if cols == 1:
+        # Signs within rounding of +-1 (e.g. 0.99999 from a file or an interpolation) are
+        # snapped to +-1; anything else is refused.
+        off = np.abs(np.abs(arr) - 1.0) > SIGN_TOL
+        if off.any():
+            bad = arr[off][0]
+            raise ValueError(f"{func}: {name} contains {bad}; accepted values: -1 and +1 "
+                             f"(within {SIGN_TOL:g})")
+        arr = np.sign(arr).astype(np.float32)
     return np.ascontiguousarray(arr)
 
 
@@ -369,7 +387,8 @@ def to_mitsuba(mesh: TriMesh, tangents=None, tsign=None, name: str = "mesh", *,
     Args:
         mesh: the mesh; to attach per-vertex tangents, first :func:`split_vertices`.
         tangents: (V, 3) tangents or ``None``.
-        tsign: (V,) or (V, 1) signs in {-1, +1}, or ``None``.
+        tsign: (V,) or (V, 1) signs in {-1, +1} (values within :data:`SIGN_TOL` of +-1 are
+            snapped to +-1), or ``None``.
         name: the Mitsuba shape's name (shown in its ``repr`` and error messages).
         face_normals: no vertex normals; only allowed for a mesh without normals.
 
@@ -403,11 +422,13 @@ def to_mitsuba(mesh: TriMesh, tangents=None, tsign=None, name: str = "mesh", *,
     # With vertex normals allocated but not set, update() (Mesh.parameters_changed) makes
     # Mitsuba compute its angle-weighted vertex normals from the new positions.
     params.update()
-    float_type = type(params["vertex_positions"])
+    # Mesh.add_attribute (3.9.1) takes a sequence of floats, converted element by element: from
+    # a Python list that is 2x faster than from numpy and 6x faster than from a Dr.Jit array
+    # (1.5 M floats: 0.14 s, 0.26 s, 0.8 s).
     if tangents is not None:
-        m.add_attribute("vertex_tangent", 3, float_type(tangents.reshape(-1)))
+        m.add_attribute("vertex_tangent", 3, tangents.reshape(-1).tolist())
     if tsign is not None:
-        m.add_attribute("vertex_tsign", 1, float_type(tsign))
+        m.add_attribute("vertex_tsign", 1, tsign.reshape(-1).tolist())
     return m
 
 

@@ -11,7 +11,7 @@ Conventions: everything is in the space of ``positions``; UVs as Mitsuba holds t
 loader flips v, its PLY loader does not; flipping v flips every ``w``); output ``[f, k]``
 belongs to vertex ``faces[f, k]``; ``t`` is a unit vector orthogonal to the corner's unit
 normal, ``w`` in {-1, +1}, bitangent ``b = w * cross(n, t)`` (``w = +1``: ``b`` along
-``+dp/dv``); ``normals=None`` means Mitsuba 3.9.1's angle-weighted vertex normals; float32
+``+dp/dv``; glTF's ``w`` is the negative, docs/tangents.md); ``normals=None`` means Mitsuba 3.9.1's angle-weighted vertex normals; float32
 throughout. Methods (:data:`METHODS`): ``per_face`` (the chapter's ``1/det`` formula),
 ``mitsuba`` (Mitsuba's own ``sh_frame`` at the corner), ``average`` (angle-weighted smooth
 tangents), ``mikktspace`` (grouping in :mod:`.topology`). Every method returns finite unit
