@@ -695,3 +695,22 @@ def test_convert_xml_with_transform_alpha_camera_and_lights_renders_like_the_dic
     b = np.asarray(mi.render(mi.load_dict(ag.load_gltf(path, height=32, spp=4))))
     assert a.shape == (32, 64, 3) and a.mean() > 1e-3
     assert np.abs(a - b).max() <= TOL.gltf_render_parity
+
+
+def test_a_grey_normal_texture_is_refused_before_anything_is_written(tmp_path):
+    """A one-channel image cannot be a tangent-space normal map."""
+    doc, blob = tiny_doc(image=False)
+    grey = _png(np.full((4, 4), 128))
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(grey)})
+    blob += grey
+    doc["buffers"][0]["byteLength"] = len(blob)
+    doc["images"] = [{"bufferView": 4, "mimeType": "image/png"}]
+    doc["textures"] = [{"source": 0}]
+    doc["materials"][0]["normalTexture"] = {"index": 0}
+    path = write_glb(tmp_path / "g.glb", doc, blob)
+    out = tmp_path / "out"
+    out.mkdir()
+    with pytest.raises(ValueError, match=r"g\.glb: material 'm': the normal texture "
+                                         r"\(images\[0\]\) has 1 channel\(s\); expected RGB"):
+        ag.write_gltf_scene_xml(path, out / "g.xml")
+    assert list(out.iterdir()) == []

@@ -291,6 +291,18 @@ class _Textures:
         self._done[key] = value
         return value
 
+    def check_normal(self, tex: gio.GltfTexture, material: gio.GltfMaterial) -> None:
+        """Refuse a normal texture the plugin cannot use (rotated, fewer than 3 channels)."""
+        path = self.model.path
+        if tex.rotation != 0.0:
+            raise ValueError(f"{path}: material {material.name!r}: KHR_texture_transform "
+                             f"rotation {tex.rotation} on the normalTexture is not supported "
+                             "(tangentnormalmap follows translations and scales of to_uv only)")
+        channels = self.pixels(tex.image).shape[2]
+        if channels < 3:
+            raise ValueError(f"{path}: material {material.name!r}: the normal texture "
+                             f"(images[{tex.image}]) has {channels} channel(s); expected RGB")
+
     def bitmap(self, tex: gio.GltfTexture, role: str, material: gio.GltfMaterial,
                part_uv_set: int) -> dict:
         """The bitmap dict of ``tex`` for ``role`` (normal, base_color, roughness, metallic,
@@ -305,18 +317,12 @@ class _Textures:
             warnings.warn(f"{path}: material {material.name!r}: sampler wraps S with "
                           f"{tex.wrap_s} and T with {tex.wrap_t}; Mitsuba's bitmap has one "
                           f"wrap mode: {tex.wrap_s} for both", GltfWarning, stacklevel=3)
-        if role == "normal" and tex.rotation != 0.0:
-            raise ValueError(f"{path}: material {material.name!r}: KHR_texture_transform "
-                             f"rotation {tex.rotation} on the normalTexture is not supported "
-                             "(tangentnormalmap follows translations and scales of to_uv only)")
         px = lambda: self.pixels(tex.image)  # noqa: E731
         if role == "normal":
+            self.check_normal(tex, material)
             src = self._source(("n", tex.image), tex.image,
                                None if self.out_dir is not None else (lambda: px()[..., :3]),
                                True, "")
-            if self.out_dir is not None and px().shape[2] < 3:
-                raise ValueError(f"{path}: normal texture image {tex.image} has "
-                                 f"{px().shape[2]} channel(s); expected RGB")
             raw = True
         elif role == "base_color":
             factor = np.asarray(material.base_color_factor[:3], np.float32)
@@ -665,8 +671,8 @@ def _check_images(material, staged: _Textures) -> None:
                 material.metallic_roughness_texture):
         if tex is not None:
             staged.pixels(tex.image)
-    if material.normal_texture is not None and material.normal_texture.rotation != 0.0:
-        staged.bitmap(material.normal_texture, "normal", material, material.normal_texture.tex_coord)
+    if material.normal_texture is not None:
+        staged.check_normal(material.normal_texture, material)
 
 
 def _rel(path: Path, base: Path) -> str:
