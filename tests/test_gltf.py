@@ -714,3 +714,23 @@ def test_a_grey_normal_texture_is_refused_before_anything_is_written(tmp_path):
                                          r"\(images\[0\]\) has 1 channel\(s\); expected RGB"):
         ag.write_gltf_scene_xml(path, out / "g.xml")
     assert list(out.iterdir()) == []
+
+
+def test_instances_scenes_and_arguments(tmp_path):
+    """A mesh drawn by two nodes becomes two shapes with unique names, each in its own world
+    space; scene_index picks a scene; bad arguments are refused by name."""
+    doc, blob = tiny_doc()
+    doc["nodes"] = [{"mesh": 0, "name": "quad"}, {"mesh": 0, "name": "quad",
+                                                 "translation": [3.0, 0.0, 0.0]}]
+    doc["scenes"] = [{"nodes": [0, 1]}, {"nodes": [1]}]
+    path = write_glb(tmp_path / "i.glb", doc, blob)
+    model = ag.read_gltf_model(path)
+    assert [p.name for p in model.parts] == ["quad_0", "quad_0_2"]
+    np.testing.assert_allclose(model.parts[1].mesh.positions - model.parts[0].mesh.positions,
+                               np.tile([3.0, 0.0, 0.0], (4, 1)))
+    assert len(ag.read_gltf_model(path, scene_index=1).parts) == 1
+    with pytest.raises(ValueError, match=r"i\.glb: scene_index=2 is out of range; the file "
+                                         r"has 2 scene"):
+        ag.read_gltf_model(path, scene_index=2)
+    with pytest.raises(ValueError, match=r"tangents='mikk'; accepted: 'auto', 'recompute'"):
+        ag.read_gltf_model(path, tangents="mikk")
