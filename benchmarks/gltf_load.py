@@ -36,7 +36,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CHILD = r"""
 import json, os, sys, time
 t0 = time.perf_counter()
+import numpy as np
 import drjit as dr
 import mitsuba as mi
 import mi_normalmap as mn
@@ -96,7 +96,7 @@ else:
     t = time.perf_counter(); s = mi.load_dict(scene); dr.sync_thread()
     out["mi.load_dict"] = time.perf_counter() - t
 print("RESULT " + json.dumps(out))
-""".replace("np.stack", "__import__('numpy').stack")
+"""
 
 
 def make_sheet(nx: int, ny: int):

@@ -8,7 +8,6 @@ and wrote the GLB, so they check our reader and the sign convention independentl
 """
 from __future__ import annotations
 
-import base64
 import json
 import struct
 import subprocess
