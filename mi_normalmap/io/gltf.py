@@ -145,6 +145,7 @@ class GltfImage:
         mime: ``"image/png"``, ``"image/jpeg"``, ... (from ``mimeType`` or the extension).
         data: the encoded bytes for embedded images, else ``None``.
         path: the external file for ``uri`` images, else ``None``.
+        source: the glTF file (named in error messages).
     """
 
     name: str
