@@ -733,3 +733,20 @@ def test_instances_scenes_and_arguments(tmp_path):
         ag.read_gltf_model(path, scene_index=2)
     with pytest.raises(ValueError, match=r"tangents='mikk'; accepted: 'auto', 'recompute'"):
         ag.read_gltf_model(path, tangents="mikk")
+
+
+def test_what_mitsuba_cannot_hold_is_warned_about(llvm, tmp_path):
+    """Different S and T wrap modes (Mitsuba's bitmap has one) and a texture on another UV set
+    than the shape's each give a GltfWarning naming the file and material."""
+    doc, blob = tiny_doc()
+    doc["samplers"] = [{"wrapS": 33071, "wrapT": 10497}]
+    doc["textures"] = [{"source": 0, "sampler": 0}]
+    doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] = {"index": 0,
+                                                                      "texCoord": 1}
+    path = write_glb(tmp_path / "w.glb", doc, blob)
+    with pytest.warns(ag.GltfWarning) as record:
+        ag.load_gltf(path, width=8, height=8, spp=1)
+    text = " ".join(str(w.message) for w in record)
+    assert "w.glb: material 'm'" in text
+    assert "wraps S with clamp and T with repeat" in text
+    assert "uses TEXCOORD_1, but the shape has TEXCOORD_0" in text
