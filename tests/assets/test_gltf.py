@@ -696,3 +696,59 @@ def test_convert_xml_with_transform_alpha_camera_and_lights_renders_like_the_dic
     b = np.asarray(mi.render(mi.load_dict(ag.load_gltf(path, height=32, spp=4))))
     assert a.shape == (32, 64, 3) and a.mean() > 1e-3
     assert np.abs(a - b).max() <= TOL.gltf_render_parity
+
+
+def test_a_grey_normal_texture_is_refused_before_anything_is_written(tmp_path):
+    """A one-channel image cannot be a tangent-space normal map."""
+    doc, blob = tiny_doc(image=False)
+    grey = _png(np.full((4, 4), 128))
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(grey)})
+    blob += grey
+    doc["buffers"][0]["byteLength"] = len(blob)
+    doc["images"] = [{"bufferView": 4, "mimeType": "image/png"}]
+    doc["textures"] = [{"source": 0}]
+    doc["materials"][0]["normalTexture"] = {"index": 0}
+    path = write_glb(tmp_path / "g.glb", doc, blob)
+    out = tmp_path / "out"
+    out.mkdir()
+    with pytest.raises(ValueError, match=r"g\.glb: material 'm': the normal texture "
+                                         r"\(images\[0\]\) has 1 channel\(s\); expected RGB"):
+        ag.write_gltf_scene_xml(path, out / "g.xml")
+    assert list(out.iterdir()) == []
+
+
+def test_instances_scenes_and_arguments(tmp_path):
+    """A mesh drawn by two nodes becomes two shapes with unique names, each in its own world
+    space; scene_index picks a scene; bad arguments are refused by name."""
+    doc, blob = tiny_doc()
+    doc["nodes"] = [{"mesh": 0, "name": "quad"}, {"mesh": 0, "name": "quad",
+                                                 "translation": [3.0, 0.0, 0.0]}]
+    doc["scenes"] = [{"nodes": [0, 1]}, {"nodes": [1]}]
+    path = write_glb(tmp_path / "i.glb", doc, blob)
+    model = ag.read_gltf_model(path)
+    assert [p.name for p in model.parts] == ["quad_0", "quad_0_2"]
+    np.testing.assert_allclose(model.parts[1].mesh.positions - model.parts[0].mesh.positions,
+                               np.tile([3.0, 0.0, 0.0], (4, 1)))
+    assert len(ag.read_gltf_model(path, scene_index=1).parts) == 1
+    with pytest.raises(ValueError, match=r"i\.glb: scene_index=2 is out of range; the file "
+                                         r"has 2 scene"):
+        ag.read_gltf_model(path, scene_index=2)
+    with pytest.raises(ValueError, match=r"tangents='mikk'; accepted: 'auto', 'recompute'"):
+        ag.read_gltf_model(path, tangents="mikk")
+
+
+def test_what_mitsuba_cannot_hold_is_warned_about(llvm, tmp_path):
+    """Different S and T wrap modes (Mitsuba's bitmap has one) and a texture on another UV set
+    than the shape's each give a GltfWarning naming the file and material."""
+    doc, blob = tiny_doc()
+    doc["samplers"] = [{"wrapS": 33071, "wrapT": 10497}]
+    doc["textures"] = [{"source": 0, "sampler": 0}]
+    doc["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] = {"index": 0,
+                                                                      "texCoord": 1}
+    path = write_glb(tmp_path / "w.glb", doc, blob)
+    with pytest.warns(ag.GltfWarning) as record:
+        ag.load_gltf(path, width=8, height=8, spp=1)
+    text = " ".join(str(w.message) for w in record)
+    assert "w.glb: material 'm'" in text
+    assert "wraps S with clamp and T with repeat" in text
+    assert "uses TEXCOORD_1, but the shape has TEXCOORD_0" in text
