@@ -198,6 +198,13 @@ def specular_probability(kd, ks, diffuse=True, specular=True):
     return dr.select(total > 0.0, ks_mean / dr.select(total > 0.0, total, 1.0), 0.5)
 
 
+#: ``dot(wo, h)`` at or below this gives the Blinn lobe no density: the half-vector Jacobian
+#: ``1 / (4 dot(wo, h))`` overflows float32 for a denormal ``dot(wo, h)`` (``wi.z = 7e-43`` and
+#: ``wo`` nearly ``-wi``, found by hypothesis: the pdf was inf). Such ``wo`` have measure ~0; at
+#: the bound ``D(h) / (4 * 2^-60) < 1e24`` even at ``p = 1e4``, far from float32's 3.4e38.
+_MIN_WO_DOT_H = 2.0 ** -60
+
+
 def blinnphong_pdf(wi, wo, p, q):
     """Solid-angle density of :func:`sample_blinnphong` choosing ``wo``.
 
@@ -215,8 +222,9 @@ def blinnphong_pdf(wi, wo, p, q):
     inv_len = dr.rsqrt(dr.select(h_ok, dr.squared_norm(s), 1.0))
     wo_dot_h = dr.dot(wo, s) * inv_len
     d_h = _blinn_d(sin2, cos2, h_ok, p)
-    jacobian = 0.25 / dr.select(wo_dot_h > 0.0, wo_dot_h, 1.0)
-    specular = dr.select(h_ok & (wo_dot_h > 0.0), d_h * jacobian, 0.0)
+    usable = wo_dot_h > _MIN_WO_DOT_H
+    jacobian = 0.25 / dr.select(usable, wo_dot_h, 1.0)
+    specular = dr.select(h_ok & usable, d_h * jacobian, 0.0)
     diffuse = dr.maximum(wo.z, 0.0) * _INV_PI
     return dr.select(valid, (1.0 - q) * diffuse + q * specular, 0.0)
 

@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 from tests.support import TOL, assert_bsdf_outputs_finite, use_variant
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from mi_normalmap import reference
@@ -410,6 +410,8 @@ _directions = st.one_of(_special, st.tuples(_component, _component, _component))
 
 
 @settings(max_examples=300, deadline=None)
+@example(wi=(0.0, 1.0, 7.03e-43), wo=(0.0, 0.0, 1.0), flip=False, p=0.0,
+         u=(0.0, 0.5, 7.03e-43))   # a denormal cos theta: the density underflowed, weight was inf
 @given(wi=_directions, wo=_directions, flip=st.booleans(),
        p=st.one_of(st.just(0.0), st.floats(0.0, 1e4)),
        u=st.tuples(st.floats(0.0, 1.0 - 2**-24), st.floats(0.0, 1.0 - 2**-24),
