@@ -196,22 +196,28 @@ def test_topology_reuse_and_mismatch():
 
 @needs_llvm
 def test_drjit_inputs_are_accepted():
-    """Flat buffers (Mitsuba parameters), nested arrays and tensors give the numpy result."""
+    """Flat buffers (Mitsuba parameters), nested arrays and tensors give the numpy result.
+
+    The normals are given: generated ones are summed by a multithreaded scatter-add, whose
+    order (and so the last bit of the sum) varies from call to call.
+    """
     import drjit as dr
     from drjit.llvm.ad import Array2f, Array3f, Float, TensorXf, UInt32
 
     d = load("sphere_poles")
     P, UV, F = d["positions"], d["uvs"], d["faces"]
-    ref = T.corner_tangents(P, UV, F)
+    N = tnp.vertex_normals(P, F)
+    ref = T.corner_tangents(P, UV, F, N)
     fi = UInt32(F.ravel().astype(np.uint32))
-    flat = T.corner_tangents(Float(P.ravel()), Float(UV.ravel()), fi)
-    nested = T.corner_tangents(Array3f(P.T), Array2f(UV.T), F)
-    tensor = T.corner_tangents(TensorXf(P), TensorXf(UV), F)
+    flat = T.corner_tangents(Float(P.ravel()), Float(UV.ravel()), fi, Float(N.ravel()))
+    nested = T.corner_tangents(Array3f(P.T), Array2f(UV.T), F, Array3f(N.T))
+    tensor = T.corner_tangents(TensorXf(P), TensorXf(UV), F, TensorXf(N))
     for out in (flat, nested, tensor):
         np.testing.assert_array_equal(out, ref)
-    topo = T.TangentTopology.build(P, UV, F)
+    topo = T.TangentTopology.build(P, UV, F, N)
     t, w = T.corner_tangents_dr(Float(P.ravel()), Float(UV.ravel()),
-                                UInt32(F.ravel().astype(np.uint32)), topology=topo)
+                                UInt32(F.ravel().astype(np.uint32)), Float(N.ravel()),
+                                topology=topo)
     assert dr.width(t) == 3 * len(F)
     np.testing.assert_allclose(np.asarray(t).T.reshape(-1, 3, 3), ref[..., :3], atol=TOL.f32)
     np.testing.assert_array_equal(np.asarray(w).reshape(-1, 3), ref[..., 3])
