@@ -5,6 +5,8 @@
 * :func:`check_integer`, :func:`check_choice` and :class:`Checks` (the same, plus reals and
   arrays, bound to a module): the package's argument checks, whose messages name the function
   a user called, the parameter, the value received and what is accepted.
+* :func:`check_writable`: an output path can be written, checked before the work.
+* :func:`available_memory`: what this process may still allocate.
 * :func:`one_line`: an exception (or any text) as one line of text, for the command line.
 * :func:`as_image`, :func:`channels3`: the check and the view shared by the image modules.
 * :func:`shipped_scenes_dir`: where the shipped scenes are (checkout or installed wheel).
@@ -17,14 +19,18 @@ import contextlib
 import errno
 import math
 import os
+import re
 import secrets
+import stat
+import time
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-__all__ = ["ArgumentTypeError", "Checks", "as_image", "atomic_write", "channels3", "check_choice",
-           "check_integer", "first_index", "one_line", "shipped_scenes_dir"]
+__all__ = ["ArgumentTypeError", "Checks", "as_image", "atomic_write", "available_memory",
+           "channels3", "check_choice", "check_integer", "check_writable",
+           "clean_stale_temporaries", "first_index", "one_line", "shipped_scenes_dir"]
 
 
 def one_line(error, *, with_type: bool = False) -> str:
@@ -43,19 +49,128 @@ def one_line(error, *, with_type: bool = False) -> str:
     return text
 
 
+#: Temporaries of :func:`atomic_write`: ``.NAME.PID.RANDOM.tmp`` (NAME possibly shortened).
+_TMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>[0-9]+)\.[0-9a-f]{12}\.tmp$")
+#: A temporary older than this is stale even when its writer's pid is alive (pid reuse).
+STALE_TMP_AGE_S = 24 * 3600
+
+
+def _name_max(directory: Path) -> int:
+    try:
+        return int(os.pathconf(directory, "PC_NAME_MAX"))
+    except (OSError, ValueError, AttributeError):
+        return 255
+
+
+def _tmp_prefix(name: str, limit: int) -> str:
+    """``name`` shortened (at a UTF-8 character boundary) so that ``.PREFIX.PID.HEX.tmp`` fits
+    in ``limit`` bytes; the shortened prefix gets ``~`` so it cannot equal another name."""
+    room = limit - len(f"..{2 ** 22}.{'0' * 12}.tmp".encode())  # pids stay below 2**22 on Linux
+    raw = name.encode("utf-8", "surrogateescape")
+    if len(raw) <= room:
+        return name
+    return raw[:room - 1].decode("utf-8", "ignore") + "~"
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def clean_stale_temporaries(path) -> list[Path]:
+    """Remove the temporaries :func:`atomic_write` left beside ``path`` in a killed run.
+
+    Only files named like ours for this very ``path`` (``.NAME.PID.RANDOM.tmp``) are touched,
+    and only those whose writer (``PID``) is no longer running on this machine, or that are
+    older than :data:`STALE_TMP_AGE_S`. Returns the files removed; never raises for a file
+    that vanished or could not be removed.
+    """
+    path = Path(path)
+    directory = path.parent
+    prefix = _tmp_prefix(path.name, _name_max(directory))
+    removed = []
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return removed
+    now = time.time()
+    for entry in entries:
+        m = _TMP.match(entry.name)
+        if not m or m["name"] != prefix or int(m["pid"]) == os.getpid():
+            continue
+        try:
+            st = entry.stat(follow_symlinks=False)
+            if not stat.S_ISREG(st.st_mode):
+                continue
+            if _pid_alive(int(m["pid"])) and now - st.st_mtime < STALE_TMP_AGE_S:
+                continue
+            os.unlink(entry.path)
+            removed.append(Path(entry.path))
+        except OSError:
+            continue
+    return removed
+
+
+def check_writable(path, what: str = "output") -> Path:
+    """Check, before any work, that ``path`` can be written; return it as a ``Path``.
+
+    Accepted: an existing regular file that may be replaced, or a new name in a folder that
+    exists and is writable, or in one that can be created (its nearest existing ancestor is a
+    writable folder).
+
+    Raises:
+        ValueError: ``path`` is a directory, its parent (or an ancestor) is a file, or a folder
+            is not writable; the message names the path and says what to fix.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{what} {p}: is a directory; give a file name (e.g. {p / 'out'})")
+    parent = p.parent if str(p.parent) else Path(".")
+    ancestor = parent
+    while not ancestor.exists():
+        if ancestor.parent == ancestor:
+            break
+        ancestor = ancestor.parent
+    if ancestor.exists() and not ancestor.is_dir():
+        raise ValueError(f"{what} {p}: {ancestor} is a file, not a folder; choose another "
+                         "output path")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {p}: folder {ancestor} is not writable; choose a writable "
+                         "folder or fix its permissions")
+    if p.exists() and not os.access(p, os.W_OK) and not os.access(parent, os.W_OK):
+        raise ValueError(f"{what} {p}: exists and cannot be replaced")
+    name_max = _name_max(ancestor)
+    if len(p.name.encode("utf-8", "surrogateescape")) > name_max:
+        raise ValueError(f"{what} {p}: file name is {len(p.name.encode())} bytes; this file "
+                         f"system allows {name_max}")
+    return p
+
+
 def atomic_write(path, write: Callable[[object], None]) -> Path:
     """Call ``write(fileobj)`` on a fresh temporary file beside ``path``, then rename it.
 
-    The temporary file is created with ``O_EXCL`` and mode ``0o666`` filtered by the umask
-    (so the result has the permissions of an ordinary new file). On any exception, including
-    KeyboardInterrupt, it is removed and the exception re-raised; ``path`` is untouched.
+    The temporary ``.NAME.PID.RANDOM.tmp`` (``NAME`` shortened when the whole would exceed
+    the file system's name limit, so any valid ``path`` works) is created with ``O_EXCL`` and
+    mode ``0o666`` filtered by the umask (so the result has the permissions of an ordinary new
+    file). On any exception, including KeyboardInterrupt, it is removed and the exception
+    re-raised; ``path`` is untouched. Temporaries of ``path`` left by a killed writer are
+    removed first (:func:`clean_stale_temporaries`).
     """
     path = Path(path)
     directory = path.parent
     if not directory.is_dir():
         raise FileNotFoundError(errno.ENOENT, f"output directory does not exist (writing {path})",
                                 str(directory))
-    tmp = directory / f".{path.name}.{secrets.token_hex(6)}.tmp"
+    clean_stale_temporaries(path)
+    prefix = _tmp_prefix(path.name, _name_max(directory))
+    tmp = directory / f".{prefix}.{os.getpid()}.{secrets.token_hex(6)}.tmp"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as fileobj:
@@ -68,6 +183,53 @@ def atomic_write(path, write: Callable[[object], None]) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def available_memory() -> int | None:
+    """Bytes this process may still allocate: the least of ``MemAvailable`` (/proc/meminfo),
+    the cgroup v2 limit less its usage, and ``RLIMIT_AS`` / ``RLIMIT_DATA`` less what the
+    process holds; ``None`` when none of them is known (not Linux)."""
+    bounds = []
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    bounds.append(int(line.split()[1]) * 1024)
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        if limit.isdigit():
+            used = int(Path("/sys/fs/cgroup/memory.current").read_text().strip())
+            bounds.append(max(int(limit) - used, 0))
+    except (OSError, ValueError):
+        pass
+    try:
+        import resource
+
+        held_vm, held_data = _held_memory()
+        for which, held in ((resource.RLIMIT_AS, held_vm), (resource.RLIMIT_DATA, held_data)):
+            soft, _ = resource.getrlimit(which)
+            if soft != resource.RLIM_INFINITY and held is not None:
+                bounds.append(max(soft - held, 0))
+    except (ImportError, OSError, ValueError):
+        pass
+    return min(bounds) if bounds else None
+
+
+def _held_memory() -> tuple[int | None, int | None]:
+    """``(VmSize, VmData)`` of this process in bytes, from /proc/self/status."""
+    vm = data = None
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmSize:"):
+                    vm = int(line.split()[1]) * 1024
+                elif line.startswith("VmData:"):
+                    data = int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return vm, data
 
 
 def as_image(image, name: str, func: str) -> np.ndarray:

@@ -34,6 +34,8 @@ from .io.png import write_png
 
 __all__ = [
     "ComparisonResult",
+    "MAX_EXPOSURE",
+    "check_exposure",
     "compare",
     "error_map",
     "side_by_side",
@@ -75,28 +77,58 @@ def _quantise(unit: np.ndarray) -> np.ndarray:
     return np.rint(np.clip(unit, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
+#: Accepted preview exposures, in stops: beyond them every pixel is black or white anyway,
+#: and ``2**exposure`` overflows a float64 near 1024.
+MAX_EXPOSURE = 64.0
+#: Pixels tonemapped per chunk by :func:`to_srgb8`: its float64 temporaries stay a few
+#: megabytes whatever the image size (the output itself is one byte per channel).
+PREVIEW_CHUNK_PIXELS = 1 << 18
+
+
+def check_exposure(exposure, func: str = "to_srgb8") -> float:
+    """``exposure`` as a float in ``[-MAX_EXPOSURE, MAX_EXPOSURE]`` stops, else ``ValueError``."""
+    try:
+        value = float(exposure)
+    except (TypeError, ValueError):
+        raise TypeError(f"{func}: exposure must be a number of stops; got {exposure!r}") from None
+    if not (math.isfinite(value) and abs(value) <= MAX_EXPOSURE):
+        raise ValueError(f"{func}: exposure must be a finite number of stops between "
+                         f"{-MAX_EXPOSURE:g} and {MAX_EXPOSURE:g}; got {exposure!r}")
+    return value
+
+
 def to_srgb8(image, exposure: float = 0.0) -> np.ndarray:
     """Tonemap a linear image to 8-bit sRGB (see the module docstring).
+
+    Works through the image in chunks of :data:`PREVIEW_CHUNK_PIXELS` pixels, so that the
+    memory it needs beyond the input is the uint8 output plus a few megabytes (a float32
+    input is never copied whole).
 
     Args:
         image: (H, W), (H, W, 1), (H, W, 3) or (H, W, 4) linear values; a 4th channel is
             alpha (kept linear, clamped).
-        exposure: stops; values are multiplied by ``2**exposure`` before encoding.
+        exposure: stops in ``[-MAX_EXPOSURE, MAX_EXPOSURE]``; values are multiplied by
+            ``2**exposure`` before encoding.
 
     Returns:
         uint8 array of shape (H, W) for 1 channel, else (H, W, 3) or (H, W, 4).
     """
-    arr = as_image(image, "image", "to_srgb8").astype(np.float64)
-    if not math.isfinite(exposure):
-        raise ValueError(f"to_srgb8: exposure must be a finite number of stops; got {exposure!r}")
-    arr = channels3(arr)
+    arr = channels3(as_image(image, "image", "to_srgb8"))
+    exposure = check_exposure(exposure)
     if arr.shape[2] not in (1, 3, 4):
         raise ValueError(f"to_srgb8: image must have 1, 3 or 4 channels; got shape {arr.shape}")
-    colour = srgb_encode(arr[:, :, :3] * 2.0 ** exposure)
-    out = _quantise(colour)
-    if arr.shape[2] == 4:
-        out = np.concatenate([out, _quantise(arr[:, :, 3:])], axis=2)
-    return out[:, :, 0] if arr.shape[2] == 1 else out
+    h, w, c = arr.shape
+    out = np.empty((h, w, c), dtype=np.uint8)
+    scale = 2.0 ** exposure
+    rows = max(1, PREVIEW_CHUNK_PIXELS // w)
+    for y in range(0, h, rows):
+        block = arr[y:y + rows]
+        with np.errstate(over="ignore", invalid="ignore"):
+            colour = block[:, :, :3].astype(np.float64) * scale
+        out[y:y + rows, :, :min(c, 3)] = _quantise(srgb_encode(colour))
+        if c == 4:
+            out[y:y + rows, :, 3:] = _quantise(block[:, :, 3:].astype(np.float64))
+    return out[:, :, 0] if c == 1 else out
 
 
 def write_png_preview(path, image, exposure: float = 0.0) -> Path:
@@ -168,6 +200,8 @@ class ComparisonResult:
         psnr: ``20 log10(peak / rmse)`` dB with ``peak = max(b)`` over the compared pixels;
             ``inf`` when ``rmse == 0``, NaN when ``peak <= 0``.
         n_pixels: number of compared pixels (each with all its channels).
+        n_nonfinite: number of selected pixels left out because a channel of ``a`` or of
+            ``b`` is NaN or infinite there.
     """
 
     rmse: float
@@ -175,11 +209,15 @@ class ComparisonResult:
     max_abs: float
     psnr: float
     n_pixels: int
+    n_nonfinite: int = 0
 
     def summary(self) -> str:
-        """One line for people: ``rmse=... rel_rmse=... max_abs=... psnr=... dB (N pixels)``."""
+        """One line for people: ``rmse=... rel_rmse=... max_abs=... psnr=... dB (N pixels)``,
+        plus ``, K non-finite pixels excluded`` when there were some."""
+        excluded = (f", {self.n_nonfinite} non-finite pixel(s) excluded"
+                    if self.n_nonfinite else "")
         return (f"rmse={self.rmse:.4g} rel_rmse={self.rel_rmse:.4g} max_abs={self.max_abs:.4g} "
-                f"psnr={self.psnr:.2f} dB ({self.n_pixels} pixels)")
+                f"psnr={self.psnr:.2f} dB ({self.n_pixels} pixels{excluded})")
 
 
 def _pair(a, b, func: str) -> tuple[np.ndarray, np.ndarray]:
@@ -200,10 +238,13 @@ def compare(a, b, mask=None) -> ComparisonResult:
             selected pixel count); default all pixels.
 
     Returns:
-        :class:`ComparisonResult`. Non-finite values propagate into the metrics.
+        :class:`ComparisonResult`. A pixel with a NaN or infinite channel in ``a`` or ``b``
+        is left out of every metric and counted in ``n_nonfinite`` (so the metrics are always
+        finite numbers, or ``inf`` / NaN only as documented for ``rel_rmse`` and ``psnr``).
 
     Raises:
-        ValueError: shapes differ (the message gives both), bad mask shape, empty mask.
+        ValueError: shapes differ (the message gives both), bad mask shape, empty mask, or
+            no selected pixel is finite in both images.
     """
     a, b = _pair(a, b, "compare")
     if mask is None:
@@ -215,6 +256,12 @@ def compare(a, b, mask=None) -> ComparisonResult:
                              f"got dtype {sel.dtype}, shape {sel.shape}")
         if not sel.any():
             raise ValueError("compare: mask selects no pixels")
+    finite = np.isfinite(a).all(axis=2) & np.isfinite(b).all(axis=2)
+    n_nonfinite = int((sel & ~finite).sum())
+    sel = sel & finite
+    if not sel.any():
+        raise ValueError(f"compare: no pixel is finite in both images ({n_nonfinite} "
+                         "selected pixel(s) hold NaN or infinite values)")
     da, db = a[sel], b[sel]  # (N, C)
     rmse = math.sqrt(float(np.mean((da - db) ** 2)))
     rms_ref = math.sqrt(float(np.mean(db ** 2)))
@@ -230,7 +277,7 @@ def compare(a, b, mask=None) -> ComparisonResult:
     else:
         psnr = math.nan
     return ComparisonResult(rmse=rmse, rel_rmse=rel, max_abs=float(np.max(np.abs(da - db))),
-                            psnr=psnr, n_pixels=int(sel.sum()))
+                            psnr=psnr, n_pixels=int(sel.sum()), n_nonfinite=n_nonfinite)
 
 
 def error_map(a, b) -> np.ndarray:

@@ -14,9 +14,17 @@ the mean of ``k`` passes is distributed exactly like one render of ``spp`` sampl
 wider filter (Mitsuba's default ``gaussian``) each pass is a weighted-ratio estimate
 ``sum(w f) / sum(w)``; the mean of the passes converges to the same image, but differs from
 a single render by an O(1 / (spp / k)) ratio-estimator term.
+
+The automatic choice (``passes=None``) is the fewest passes ``k0`` that keep each launch
+within :data:`MAX_SAMPLES_PER_PASS` samples, raised to a divisor of ``spp`` when one lies in
+``[k0, 2 k0]`` (found in O(sqrt(spp))); otherwise (a prime ``spp``, say) the ``k0`` passes
+take ``spp // k0`` or ``spp // k0 + 1`` samples and the mean weights each pass by its sample
+count, which with a box filter is again distributed exactly like one render. A pass never
+has fewer samples than it needs to: a prime ``spp`` costs as many launches as its neighbours.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import re
@@ -28,10 +36,12 @@ from typing import Mapping
 
 import numpy as np
 
-from ._util import check_integer
-from .images import write_png_preview
+from ._util import check_integer, check_writable
+from .images import check_exposure, to_srgb8
 from .io.exr import write_exr
+from .io.png import write_png
 from .io.scene_xml import LookAt, Matrix, Param
+from .scene_checks import check_film_memory, check_scene_file
 from .variant import require_variant
 
 __all__ = [
@@ -173,8 +183,29 @@ _LOCATED = [
 ]
 
 
+_OUR_PLUGINS = ("tangentnormalmap", "worldspacenormalmap", "blinnphong")
+_NOT_FOUND = re.compile(r'Plugin "(?P<name>\w+)" not found')
+
+
+def _register_hint(text: str) -> str:
+    """A hint appended to "Plugin ... not found" for one of our plugins: plugins are
+    registered per variant, so a switch of variant needs another ``register()``."""
+    m = _NOT_FOUND.search(text)
+    if m and m["name"] in _OUR_PLUGINS:
+        import mitsuba as mi
+
+        return (f" (hint: {m['name']} is a mi_normalmap plugin; call mi_normalmap.register() "
+                f"after mi_normalmap.set_variant(), again after every switch of variant; "
+                f"active variant: {mi.variant()})")
+    return ""
+
+
 def _condense_mitsuba_error(message: str, path) -> str:
     """Condense a Mitsuba load error into ``FILE[:LINE:COL]: problem`` on one line."""
+    return _condense(message, path) + _register_hint(message)
+
+
+def _condense(message: str, path) -> str:
     text = _TAG.sub("", message)
     head, tb_marker, tail = text.partition("Traceback (most recent call last):")
     if tb_marker:  # a Python plugin raised: keep its final "Type: message" line
@@ -229,7 +260,10 @@ def load_scene(path, params: Mapping[str, str] | None = None):
 
     Raises:
         SceneNotFoundError: ``path`` does not exist (a :class:`FileNotFoundError`).
-        SceneError: Mitsuba refused the scene (malformed XML, unknown plugin or property,
+        SceneError: a mesh, image or film the scene refers to failed the checks of
+            :func:`mi_normalmap.scene_checks.check_scene_file` (before Mitsuba reads it: an
+            out-of-range PLY index would crash Mitsuba); or Mitsuba refused the scene
+            (malformed XML, unknown plugin or property,
             undefined or unused ``$parameter``, unreadable texture, an error raised by a
             plugin, ...); ``str()`` is one line, ``FILE:LINE:COL: problem`` where Mitsuba
             gives a location.
@@ -241,8 +275,14 @@ def load_scene(path, params: Mapping[str, str] | None = None):
     p = Path(path)
     if not p.exists():
         raise SceneNotFoundError(f"{path}: scene file does not exist", path)
+    if p.is_dir():
+        raise SceneError(f"{path}: is a directory, not a scene file", path)
     if not p.is_file():
         raise SceneError(f"{path}: not a file", path)
+    try:
+        check_scene_file(p, kwargs)
+    except ValueError as exc:
+        raise SceneError(" ".join(str(exc).split()), path, str(exc)) from None
     try:
         return mi.load_file(str(p), **kwargs)
     except RuntimeError as exc:
@@ -278,12 +318,40 @@ def _positive_int(value, name: str) -> int:
     return check_integer("mi_normalmap.render.render()", name, value, low=1)
 
 
-def _auto_passes(spp: int, n_pixels: int) -> int:
-    """Smallest divisor ``k`` of ``spp`` with ``n_pixels * spp / k <= MAX_SAMPLES_PER_PASS``."""
-    for k in range(1, spp + 1):
-        if spp % k == 0 and n_pixels * (spp // k) <= MAX_SAMPLES_PER_PASS:
-            return k
-    return spp
+def _divisors_between(n: int, low: int, high: int) -> list[int]:
+    """Divisors ``d`` of ``n`` with ``low <= d <= high``, ascending; O(sqrt(n))."""
+    found = set()
+    for i in range(1, math.isqrt(n) + 1):
+        if n % i == 0:
+            for d in (i, n // i):
+                if low <= d <= high:
+                    found.add(d)
+    return sorted(found)
+
+
+def _pass_plan(spp: int, n_pixels: int, passes: int | None) -> list[int]:
+    """Samples per pixel of each pass (see the module docstring, "Passes")."""
+    if passes is not None:
+        passes = _positive_int(passes, "passes")
+        if spp % passes:
+            raise ValueError(f"render: spp={spp} is not divisible by passes={passes}; each pass "
+                             "renders spp // passes samples per pixel with equal weight")
+        return [spp // passes] * passes
+    per_launch = max(1, MAX_SAMPLES_PER_PASS // max(n_pixels, 1))
+    k0 = min(spp, -(-spp // per_launch))
+    divisors = _divisors_between(spp, k0, 2 * k0)
+    if divisors:
+        return [spp // divisors[0]] * divisors[0]
+    base, extra = divmod(spp, k0)
+    return [base + 1] * extra + [base] * (k0 - extra)
+
+
+def _film_channels(film) -> int:
+    """Channels of a film's developed image (RGB, RGBA, AOVs...); 4 when unknown."""
+    try:
+        return max(1, int(film.base_channels_count()))
+    except (AttributeError, TypeError, RuntimeError):
+        return 4
 
 
 def _show_progress(progress: bool) -> bool:
@@ -306,34 +374,35 @@ def _render_passes(scene, spp, seed, passes, progress, sensor):
     spp = _positive_int(spp, "spp")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"render: seed must be a non-negative int; got {seed!r}")
-    size = sensors[sensor].film().crop_size()
-    if passes is None:
-        passes = _auto_passes(spp, int(size[0]) * int(size[1]))
-    passes = _positive_int(passes, "passes")
-    if spp % passes:
-        raise ValueError(f"render: spp={spp} is not divisible by passes={passes}; each pass "
-                         "renders spp // passes samples per pixel with equal weight")
+    film = sensors[sensor].film()
+    size = film.crop_size()
+    plan = _pass_plan(spp, int(size[0]) * int(size[1]), passes)
+    passes = len(plan)
+    check_film_memory(int(size[0]), int(size[1]), _film_channels(film), passes, label="render")
     if (int(seed) + 1) * passes > _SEED_LIMIT:
         raise ValueError(f"render: seed={seed} with passes={passes} exceeds Mitsuba's 32-bit "
                          f"seeds (need (seed + 1) * passes <= 2**32)")
-    per_pass = spp // passes
     total = None
     dr.sync_thread()
     start = time.perf_counter()
     bar = tqdm(total=passes, unit="pass", desc=f"render {spp} spp", file=sys.stderr,
                disable=not _show_progress(progress), leave=False)
     try:
-        for i in range(passes):
+        for i, per_pass in enumerate(plan):
             img = mi.render(scene, sensor=sensor, spp=per_pass, seed=int(seed) * passes + i)
             arr = np.array(img, dtype=np.float32)
-            total = arr if passes == 1 else (arr.astype(np.float64) if total is None
-                                             else total + arr)
+            if passes == 1:
+                total = arr
+            else:
+                weighted = arr.astype(np.float64) * per_pass
+                total = weighted if total is None else total + weighted
+            del img
             bar.update(1)
     finally:
         bar.close()
     dr.sync_thread()
     seconds = time.perf_counter() - start
-    image = total if passes == 1 else (total / passes).astype(np.float32)
+    image = total if passes == 1 else (total / spp).astype(np.float32)
     return image, spp, passes, seconds
 
 
@@ -397,7 +466,10 @@ def render_to_files(scene_or_path, out_exr, spp: int | None = None, seed: int = 
     ``<mi.Scene>``), ``params`` (``name=value;...``, only when given), ``spp``, ``seed``,
     ``passes``, ``variant``, ``render_time_s``, ``mitsuba_version``, ``drjit_version``.
     The PNG is :func:`mi_normalmap.images.write_png_preview` with ``exposure`` (stops).
-    Missing parent directories of ``out_exr`` are created.
+    Missing parent directories of ``out_exr`` are created. Both outputs are checked to be
+    writable (:func:`mi_normalmap._util.check_writable`) before the scene is loaded, and the
+    preview is made before either file is written; if writing the PNG fails (or is
+    interrupted), the EXR just written is removed, so the pair is written whole or not at all.
 
     Raises:
         ValueError: ``out_exr`` does not end in ``.exr``; the film has a channel count other
@@ -411,8 +483,10 @@ def render_to_files(scene_or_path, out_exr, spp: int | None = None, seed: int = 
     out_exr = Path(out_exr)
     if out_exr.suffix.lower() != ".exr":
         raise ValueError(f"render_to_files: out_exr={str(out_exr)!r} must end in .exr")
-    if not math.isfinite(exposure):
-        raise ValueError(f"render_to_files: exposure must be finite; got {exposure!r}")
+    exposure = check_exposure(exposure, "render_to_files")
+    png_path = out_exr.with_suffix(".png")
+    for target in (out_exr, png_path):  # before any work: a bad output loses no render
+        check_writable(target, "render_to_files: output")
     scene, label = _as_scene(scene_or_path, params)
     image, spp, passes, seconds = _render_passes(scene, spp, seed, passes, progress, sensor)
     if image.shape[2] not in (1, 3, 4):
@@ -425,9 +499,15 @@ def render_to_files(scene_or_path, out_exr, spp: int | None = None, seed: int = 
     }
     if params:
         metadata["params"] = ";".join(f"{k}={v}" for k, v in _param_strings(params).items())
+    preview = to_srgb8(image, exposure)  # before writing: a failure here leaves no files
     out_exr.parent.mkdir(parents=True, exist_ok=True)
     write_exr(out_exr, image, metadata=metadata)
-    png = write_png_preview(out_exr.with_suffix(".png"), image, exposure=exposure)
+    try:
+        png = write_png(png_path, preview)
+    except BaseException:  # an EXR without its preview is a partial output: take it back
+        with contextlib.suppress(OSError):
+            out_exr.unlink()
+        raise
     return RenderResult(image=image, exr_path=out_exr, png_path=png, spp=spp, seed=int(seed),
                         passes=passes, render_time_s=float(seconds), variant=mi.variant(),
                         metadata=metadata)

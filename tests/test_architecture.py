@@ -22,7 +22,7 @@ FLOORS = {
     "_util": 0,
     "variant": 1, "io": 1, "images": 1,
     "textures": 2, "tangents": 2, "plugins": 2,
-    "meshes": 3, "reference": 3, "render": 3, "bake": 3,
+    "meshes": 3, "reference": 3, "render": 3, "bake": 3, "scene_checks": 3,
     "assets": 4, "scenes": 4, "batch": 4, "recover": 4,
     "cli": 5, "__init__": 5,
 }

@@ -44,7 +44,7 @@ import numpy as np
 
 from .._util import as_image, atomic_write, channels3
 
-__all__ = ["COMPRESSIONS", "read_exr", "write_exr"]
+__all__ = ["COMPRESSIONS", "read_exr", "read_exr_named", "write_exr"]
 
 #: Compression names accepted by :func:`write_exr` (all lossless for float32 pixels).
 COMPRESSIONS = ("zip", "piz", "zips", "rle", "none")
@@ -212,26 +212,8 @@ def _metadata_value(value):
     return value
 
 
-def read_exr(path, channels: Sequence[str] | None = None) -> tuple[np.ndarray, dict]:
-    """Read the first part of a (scanline or tiled, non-deep) OpenEXR file.
-
-    Args:
-        path: the file.
-        channels: names of the channels to return, in this order. By default: ``R, G, B``
-            (then ``A``) when the file has them, followed by any other channels in the
-            file's (alphabetical) order; a single-channel file gives an (H, W) image.
-
-    Returns:
-        ``(image, metadata)``: ``image`` is float32 (H, W, C), or (H, W) for a
-        single-channel file (half and uint channels are converted); ``metadata`` holds the
-        header's non-structural attributes (typed as in the module docstring; other
-        attribute types as the OpenEXR binding returns them).
-
-    Raises:
-        FileNotFoundError: ``path`` does not exist.
-        ValueError: not an OpenEXR file, unreadable or truncated, subsampled channels, or a
-            requested channel is absent (the message names the file and the problem).
-    """
+def _read(path, channels):
+    """The work of :func:`read_exr`: ``(image, names, metadata)``."""
     path = Path(path)
     exr = _open_exr(path)
     planes = {name: ch.pixels for name, ch in exr.channels().items()}
@@ -256,4 +238,36 @@ def read_exr(path, channels: Sequence[str] | None = None) -> tuple[np.ndarray, d
     if image.shape[2] == 1 and channels is None:
         image = image[:, :, 0]
     metadata = {k: _metadata_value(v) for k, v in exr.header().items() if k not in _STRUCTURAL}
-    return np.ascontiguousarray(image), metadata
+    return np.ascontiguousarray(image), tuple(names), metadata
+
+
+def read_exr(path, channels: Sequence[str] | None = None) -> tuple[np.ndarray, dict]:
+    """Read the first part of a (scanline or tiled, non-deep) OpenEXR file.
+
+    Args:
+        path: the file.
+        channels: names of the channels to return, in this order. By default: ``R, G, B``
+            (then ``A``) when the file has them, followed by any other channels in the
+            file's (alphabetical) order; a single-channel file gives an (H, W) image.
+
+    Returns:
+        ``(image, metadata)``: ``image`` is float32 (H, W, C), or (H, W) for a
+        single-channel file (half and uint channels are converted); ``metadata`` holds the
+        header's non-structural attributes (typed as in the module docstring; other
+        attribute types as the OpenEXR binding returns them).
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: not an OpenEXR file, unreadable or truncated, subsampled channels, or a
+            requested channel is absent (the message names the file and the problem).
+    """
+    image, _, metadata = _read(path, channels)
+    return image, metadata
+
+
+def read_exr_named(path, channels: Sequence[str] | None = None
+                   ) -> tuple[np.ndarray, tuple[str, ...], dict]:
+    """:func:`read_exr`, also returning the channel names in the image's channel order:
+    ``(image, names, metadata)``, ``image`` float32 (H, W, C) (one channel: (H, W, 1))."""
+    image, names, metadata = _read(path, channels)
+    return (image[:, :, None] if image.ndim == 2 else image), names, metadata
