@@ -14,8 +14,11 @@ Verbs::
     mi-normalmap doctor [--check]
 
 A user's mistake (missing file, malformed XML, unknown plugin parameter, unreadable texture,
-bad option value) prints one line on stderr, ``mi-normalmap: error: ...``, and exits with
-status 2; never a traceback. Anything else is a bug and keeps its traceback.
+bad option value, an output that cannot be written, a film too large for memory) prints one
+line on stderr, ``mi-normalmap: error: ...``, and exits with status 2; never a traceback
+(Mitsuba's and Dr.Jit's ``RuntimeError`` and an ``OverflowError`` or ``MemoryError`` count as
+such mistakes). Ctrl-C prints one line and exits with status 130. What is checked before any
+work is listed in docs/validation.md.
 """
 from __future__ import annotations
 
@@ -63,6 +66,46 @@ def _scene_file(name: str) -> Path:
     raise UserError(f"scene file not found: {path} (shipped scenes: {names})")
 
 
+def _writable(path: Path, option: str) -> None:
+    """Refuse an output path that cannot be written, before any work."""
+    from ._util import check_writable
+
+    try:
+        check_writable(path, option)
+    except ValueError as exc:
+        raise UserError(_one_line(exc)) from None
+
+
+def _check_exposure(exposure: float) -> None:
+    from .images import MAX_EXPOSURE
+
+    if not (abs(exposure) <= MAX_EXPOSURE):  # also catches NaN
+        raise UserError(f"--exposure {exposure:g}: must be a number of stops between "
+                        f"{-MAX_EXPOSURE:g} and {MAX_EXPOSURE:g}")
+
+
+class _warnings_as_lines:
+    """Show the warnings raised inside as ``mi-normalmap: warning: ...`` lines, once each."""
+
+    def __enter__(self):
+        import warnings
+
+        self._catch = warnings.catch_warnings(record=True)
+        self._caught = self._catch.__enter__()
+        warnings.simplefilter("always")
+        return self
+
+    def __exit__(self, *exc):
+        self._catch.__exit__(*exc)
+        seen = set()
+        for w in self._caught:
+            line = _one_line(w.message)
+            if line not in seen:
+                seen.add(line)
+                print(f"mi-normalmap: warning: {line}", file=sys.stderr)
+        return False
+
+
 def _activate(variant: str | None) -> str:
     from . import plugins, variant as _variant
 
@@ -86,13 +129,19 @@ def _cmd_render(args: argparse.Namespace) -> int:
         raise UserError(f"-o {out}: the output must be an .exr file (a .png preview is written beside it)")
     if args.spp is not None and args.spp < 1:
         raise UserError(f"--spp {args.spp}: must be a positive integer")
+    if args.passes is not None and args.passes < 1:
+        raise UserError(f"--passes {args.passes}: must be a positive integer")
+    _check_exposure(args.exposure)
+    for target in (out, out.with_suffix(".png")):
+        _writable(target, "-o")
     params = _parse_defines(args.define)
     variant = _activate(args.variant)
     from . import render
 
-    result = render.render_to_files(scene, out, spp=args.spp, seed=args.seed, params=params,
-                                    exposure=args.exposure, passes=args.passes,
-                                    progress=not args.quiet)
+    with _warnings_as_lines():
+        result = render.render_to_files(scene, out, spp=args.spp, seed=args.seed, params=params,
+                                        exposure=args.exposure, passes=args.passes,
+                                        progress=not args.quiet)
     height, width = result.image.shape[:2]
     print(f"{result.exr_path}  ({width}x{height}, {result.spp} spp, {variant}, "
           f"{result.render_time_s:.2f} s); preview {result.png_path}")
@@ -118,21 +167,49 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 def _cmd_compare(args: argparse.Namespace) -> int:
     from . import images
-    from .io.exr import read_exr
+    import numpy as np
 
-    a, _ = read_exr(args.a)
-    b, _ = read_exr(args.b)
-    res = images.compare(a, b)
-    print(f"{res.summary()}  (reference: {args.b})")
+    from .io.exr import read_exr_named
+
+    if args.output:
+        stem = Path(args.output)
+        stem = stem.with_suffix("") if stem.suffix.lower() in (".exr", ".png") else stem
+        for target in (stem.with_name(stem.name + ".exr"), stem.with_name(stem.name + ".png")):
+            _writable(target, "-o")
+    a, names_a, _ = read_exr_named(args.a)
+    b, names_b, _ = read_exr_named(args.b)
+    if set(names_a) != set(names_b):
+        raise UserError(f"{args.a} has channels {','.join(names_a)} but {args.b} has "
+                        f"{','.join(names_b)}; compare matches channels by name, so both files "
+                        "need the same ones")
+    if names_a != names_b:  # same names, another order: put b's channels in a's order
+        b = b[:, :, [names_b.index(n) for n in names_a]]
+    if a.shape != b.shape:
+        raise UserError(f"{args.a} is {a.shape[1]}x{a.shape[0]} but {args.b} is "
+                        f"{b.shape[1]}x{b.shape[0]}; compare needs images of the same size")
+    try:
+        res = images.compare(a, b)
+    except ValueError as exc:  # e.g. no finite pixel at all
+        raise UserError(f"{args.a} vs {args.b}: {_one_line(exc)}") from None
+    print(f"{res.summary()}  (channels {','.join(names_a)}; reference: {args.b})")
     if args.output:
         paths = images.write_error_map(args.output, a, b)
         print("error map: " + ", ".join(str(p) for p in paths))
+    if res.n_nonfinite:
+        bad_a = int((~np.isfinite(a)).any(axis=2).sum())
+        bad_b = int((~np.isfinite(b)).any(axis=2).sum())
+        print(f"mi-normalmap: warning: {res.n_nonfinite} pixel(s) with NaN or infinite values "
+              f"({bad_a} in {args.a}, {bad_b} in {args.b}) were left out of the metrics",
+              file=sys.stderr)
+        if args.fail_on_nonfinite:
+            return 1
     return 0
 
 
 def _cmd_tangents(args: argparse.Namespace) -> int:
     from . import meshes
 
+    _writable(Path(args.output), "-o")
     meshes.compute_tangents_file(args.mesh, args.output, method=args.method,
                                  flip_v=args.flip_v)
     print(f"{args.output}: {args.method} tangents for {args.mesh}")
@@ -145,6 +222,16 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     out = Path(args.output)
     if out.suffix.lower() != ".xml":
         raise UserError(f"-o {out}: the output must be a .xml scene file")
+    model = Path(args.model)
+    if model.is_dir():
+        raise UserError(f"{model}: is a directory; convert takes an .obj file")
+    if model.suffix.lower() != ".obj":
+        hint = (" (a PLY mesh needs no conversion: reference it from a scene with "
+                "<shape type=\"ply\">, or add tangents with `mi-normalmap tangents`)"
+                if model.suffix.lower() == ".ply" else "")
+        raise UserError(f"{model}: convert takes an OBJ + MTL model (.obj); got a "
+                        f"{model.suffix or 'suffix-less'} file{hint}")
+    _writable(out, "-o")
     if args.spp < 1 or args.width < 1 or args.height < 1:
         raise UserError(f"--spp/--width/--height must be positive; got {args.spp}, "
                         f"{args.width}, {args.height}")
@@ -185,6 +272,11 @@ def _convert_gltf(args: argparse.Namespace, out: Path) -> int:
 
 def _cmd_textures(args: argparse.Namespace) -> int:
     from .textures import write_texture_set
+    from .textures.bricks import MAX_TEXTURE_SIZE
+
+    if args.size > MAX_TEXTURE_SIZE:  # smaller than 3: write_texture_set says so
+        raise UserError(f"--size {args.size}: must be at most {MAX_TEXTURE_SIZE}")
+    _writable(Path(args.outdir) / "brick_diffuse.png", "outdir")
 
     written = write_texture_set(args.outdir, size=args.size, seed=args.seed)
     for p in (written.diffuse, written.normal_opengl, written.normal_directx, written.height):
@@ -292,6 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("a")
     c.add_argument("b")
     c.add_argument("-o", "--output", default=None, help="write an error map (EXR + PNG)")
+    c.add_argument("--fail-on-nonfinite", dest="fail_on_nonfinite", action="store_true",
+                   help="exit 1 when a pixel holds NaN or Inf (such pixels are always left "
+                        "out of the metrics and counted on stderr)")
     c.set_defaults(func=_cmd_compare)
 
     from .meshes.files import TANGENTS_HELP
@@ -364,8 +459,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``mi-normalmap`` console script; returns the exit status."""
+    """Entry point of the ``mi-normalmap`` console script; returns the exit status.
+
+    A user's mistake is one line on stderr and status 2 (:data:`EXIT_USAGE`); Ctrl-C is one
+    line and status 130 (outputs are written atomically, so nothing partial is left).
+    """
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("mi-normalmap: interrupted (no output was left half-written)", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -381,6 +491,13 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as exc:
         # Our modules raise ValueError (SceneError included) for bad input, naming it.
         message = _one_line(exc)
+    except MemoryError as exc:
+        message = f"out of memory ({_one_line(exc)}); try a smaller film, texture or --spp"
+    except (RuntimeError, OverflowError) as exc:
+        # Mitsuba and Dr.Jit report what they refuse (a plugin's check, a failed kernel) as
+        # RuntimeError; keep the last line of a multi-line message, which names the cause.
+        lines = [ln for ln in str(exc).splitlines() if ln.strip()]
+        message = _one_line(lines[-1] if lines else exc, with_type=True)
     print(f"mi-normalmap: error: {message}", file=sys.stderr)
     return EXIT_USAGE
 

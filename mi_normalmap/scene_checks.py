@@ -10,8 +10,9 @@ substituting ``$name`` parameters and ``<default>`` values, resolving ``<ref>`` 
 * every mesh file of a ``ply``, ``obj`` or ``serialized`` shape (:mod:`mi_normalmap.io.validate`:
   header, truncation, every face index in range);
 * every ``bitmap`` texture's file decodes completely; the normal map of a ``normalmap``,
-  ``tangentnormalmap`` or ``worldspacenormalmap`` BSDF has 3 or 4 channels, and one loaded
-  with ``raw=false`` (sRGB-decoded: wrong normals) gives a :class:`UserWarning`;
+  ``tangentnormalmap`` or ``worldspacenormalmap`` BSDF has 3 or 4 channels, and one of the
+  built-in ``normalmap`` loaded with ``raw=false`` (sRGB-decoded: wrong normals) gives a
+  :class:`UserWarning` (our plugins check this themselves when they load);
 * every film's ``width`` and ``height`` are integers >= 1.
 
 :func:`check_film_memory` compares a loaded film's size with the memory available (the
@@ -176,7 +177,7 @@ def _check_bitmap(walk: _Walk, tex: ET.Element, origin: Path, normal_map_of: str
         extra = (f"; a normal map needs RGB (3) or RGBA (4) channels (bsdf "
                  f"{normal_map_of!r})") if normal_map_of and "channel" in str(exc) else ""
         raise ValueError(f"{origin}: bitmap texture {exc}{extra}") from None
-    if normal_map_of:
+    if normal_map_of == "normalmap":  # our plugins warn themselves (also for scene dicts)
         raw = walk.prop(tex, "raw")
         raw_value = (walk.value(raw) or "").strip().lower() if raw is not None else "false"
         key = str(found)

@@ -40,6 +40,8 @@ __all__ = [
 LLVM_FIX = "apt-get update && apt-get install -y libllvm19"
 
 ENV_VAR = "MI_NORMALMAP_VARIANT"
+#: Dr.Jit's variable naming the libLLVM to load; when set, it is the one library tried.
+LLVM_PATH_VAR = "DRJIT_LIBLLVM_PATH"
 
 # The child process: report versions, then run the operation that aborts with libLLVM 15.
 _PROBE = r"""
@@ -120,6 +122,13 @@ def probe_backends(refresh: bool = False, timeout: float = 120.0) -> BackendStat
         msg = (f"Dr.Jit loaded libLLVM {'.'.join(map(str, version))}, which aborts the "
                f"process on dr.minimum{detail}; the llvm_* variants are unusable. "
                f"Fix: {LLVM_FIX}")
+    forced = os.environ.get(LLVM_PATH_VAR)
+    if not llvm_ok and forced:
+        # Dr.Jit loads exactly this library: installing another one changes nothing.
+        seen = f"libLLVM {'.'.join(map(str, version))}" if version else "no usable libLLVM"
+        msg = (f"${LLVM_PATH_VAR}={forced} makes Dr.Jit load that library ({seen}), and the "
+               f"llvm_* variants do not work with it. Fix: unset {LLVM_PATH_VAR}, or point it "
+               f"at libLLVM 19 (installed by: {LLVM_FIX})")
     # cuda_ok is printed before the LLVM test, so it survives an LLVM abort.
     _cached = BackendStatus(llvm_ok, version, bool(info.get("cuda_ok")), msg)
     return _cached

@@ -62,6 +62,7 @@ import numpy as np
 from .._util import check_integer
 from ..io import obj as objio
 from ..io.mtl import MtlMaterial, MtlTexture, parse_mtl
+from ..io.validate import check_image
 from ..meshes import TriMesh, split_vertices, to_mitsuba, write_ply
 from ..tangents import corner_tangents, vertex_normals
 from ..io.scene_xml import Matrix, Param
@@ -441,6 +442,26 @@ class ConvertResult:
                 f"{', '.join(p.name for p in self.ply_paths)}")
 
 
+def _check_textures(model: Model) -> None:
+    """Decode every texture the model's materials use, so that a corrupt or truncated image
+    (or a normal map without 3 or 4 channels) is refused here, naming the file and the MTL
+    statement, and not when the converted scene is rendered."""
+    seen = set()
+    for part in model.parts:
+        material = part.material
+        if material is None:
+            continue
+        for texture, channels in ((material.map_kd, None), (material.map_ks, None),
+                                  (material.normal, (3, 4))):
+            if texture is None or (texture.path, channels) in seen:
+                continue
+            seen.add((texture.path, channels))
+            try:
+                check_image(texture.path, channels)
+            except ValueError as exc:
+                raise ValueError(f"{texture.where}: {exc}") from None
+
+
 def write_scene_xml(obj_path, xml_path, *, split_objects: bool = False,
                     view: View | None = None, width: int = _DEFAULT_FILM["width"],
                     height: int = _DEFAULT_FILM["height"], spp: int = _DEFAULT_FILM["spp"],
@@ -462,8 +483,9 @@ def write_scene_xml(obj_path, xml_path, *, split_objects: bool = False,
     Raises:
         FileNotFoundError: the OBJ, an MTL or a texture is missing, or the folder of
             ``xml_path`` (or ``mesh_dir``) does not exist.
-        ValueError: ``xml_path`` does not end in ``.xml``, a film setting is invalid, or the
-            model is malformed (see :func:`read_model`).
+        ValueError: ``xml_path`` does not end in ``.xml``, a film setting is invalid, the
+            model is malformed (see :func:`read_model`), or one of its textures does not
+            decode completely (a normal map must have 3 or 4 channels).
     """
     xml_path = Path(xml_path)
     if xml_path.suffix.lower() != ".xml":
@@ -476,6 +498,7 @@ def write_scene_xml(obj_path, xml_path, *, split_objects: bool = False,
             raise FileNotFoundError(2, f"write_scene_xml: the folder of {what} does not "
                                        f"exist: {folder}", str(folder))
     model = read_model(obj_path, split_objects=split_objects)
+    _check_textures(model)
     plys = []
     for part in model.parts:
         ply = mesh_dir / f"{xml_path.stem}_{part.name}.ply"

@@ -137,6 +137,7 @@ written for any RGB or spectral variant (not polarised ones).
 from __future__ import annotations
 
 import math
+import re
 
 from . import perturb
 from ._variant_class import per_variant
@@ -206,6 +207,34 @@ def _normalmap_texture(mi, props):
     return texture
 
 
+def check_normalmap_texture(mi, texture, xml_type: str = XML_TYPE) -> None:
+    """Refuse a bitmap normal map without 3 or 4 channels; warn about ``raw=false``.
+
+    A 1- or 2-channel bitmap cannot hold a normal (Mitsuba would fail deep inside the first
+    render); a bitmap loaded with ``raw=false`` is sRGB-decoded, which bends every normal
+    (``UserWarning``). Textures other than ``bitmap`` (e.g. a constant ``rgb``) pass.
+
+    Raises:
+        ValueError: the bitmap's channel count is not 3 or 4 (names the file).
+    """
+    import warnings
+
+    params = mi.traverse(texture)
+    if "data" not in params:
+        return
+    shape = tuple(params["data"].shape)
+    described = texture.to_string() if hasattr(texture, "to_string") else str(texture)
+    name = re.search(r'name = "([^"]*)"', described)
+    label = f" ({name[1]})" if name else ""
+    if len(shape) != 3 or shape[2] not in (3, 4):
+        raise ValueError(f"{xml_type}: normalmap{label} has {shape[-1]} channel(s); accepted: "
+                         "an RGB or RGBA bitmap (3 or 4 channels) holding n = 2 rgb - 1")
+    if re.search(r"raw = (0|false)", described):
+        warnings.warn(f"{xml_type}: normalmap{label} is loaded with raw=false, so Mitsuba "
+                      "sRGB-decodes it and the normals are wrong; set raw=true on the bitmap",
+                      UserWarning, stacklevel=2)
+
+
 def _texture_axis_signs(mi, texture) -> tuple[float, float]:
     """:func:`perturb.uv_axis_signs` of the texture's ``to_uv`` (``(1, 1)`` if it has none)."""
     params = mi.traverse(texture)
@@ -223,6 +252,7 @@ def _build(mi, dr):
             super().__init__(props)
             self.m_nested_bsdf = _nested_bsdf(mi, props)
             self.m_normalmap = _normalmap_texture(mi, props)
+            check_normalmap_texture(mi, self.m_normalmap)
             self.m_convention = _choice(props, "convention", "opengl", perturb.CONVENTIONS)
             self.m_tangents = _choice(props, "tangents", "auto", TANGENT_MODES)
             self.m_flip_invalid_normals = _boolean(props, "flip_invalid_normals", True)

@@ -52,6 +52,7 @@ Python dictionary::
 from __future__ import annotations
 
 from ._variant_class import per_variant
+from .tangentnormalmap import check_normalmap_texture
 
 __all__ = ["plugin_class", "world_space_frame", "XML_TYPE"]
 
@@ -97,6 +98,7 @@ def _build(mi, dr):
                 raise ValueError(f"{XML_TYPE}: the texture 'normalmap' is required")
             self.m_nested = nested[0]
             self.m_normalmap = props.get_texture("normalmap")
+            check_normalmap_texture(mi, self.m_normalmap, XML_TYPE)
             self.m_components = [self.m_nested.flags(i)
                                  for i in range(self.m_nested.component_count())]
             self.m_flags = self.m_nested.flags()

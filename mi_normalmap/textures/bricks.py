@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._util import available_memory
 from ..images import srgb_decode
 from .encoding import encode_normals
 from .heightmaps import _MODULE, _check, height_to_normal, write_height_png, write_texture_png
@@ -183,6 +184,13 @@ class TextureSet:
     height_bits: int
 
 
+#: Largest ``size`` :func:`write_texture_set` accepts (a 16K texture set is ~60 GiB of work).
+MAX_TEXTURE_SIZE = 16384
+#: Peak bytes per texel of :func:`write_texture_set`, measured with tracemalloc (232-244
+#: at sizes 256 and 1024), rounded up.
+BYTES_PER_TEXEL = 256
+
+
 def write_texture_set(outdir, size: int = 512, seed: int = 0, **wall_options) -> TextureSet:
     """Generate :func:`brick_wall` and write the demo's four PNG files into ``outdir``.
 
@@ -196,8 +204,22 @@ def write_texture_set(outdir, size: int = 512, seed: int = 0, **wall_options) ->
 
     Args:
         outdir: output directory.
-        size, seed, **wall_options: passed to :func:`brick_wall`.
+        size, seed, **wall_options: passed to :func:`brick_wall`; ``size`` at most
+            :data:`MAX_TEXTURE_SIZE`, and small enough that :data:`BYTES_PER_TEXEL` per texel
+            fit in the memory available.
+
+    Raises:
+        ValueError: ``size`` is above ``MAX_TEXTURE_SIZE`` or would not fit in memory
+            (checked before any work), or :func:`brick_wall` refuses it.
     """
+    if isinstance(size, (int, np.integer)) and size > MAX_TEXTURE_SIZE:  # the rest: brick_wall
+        raise ValueError(f"write_texture_set: size must be at most {MAX_TEXTURE_SIZE}; "
+                         f"got {size!r}")
+    need, have = int(size) ** 2 * BYTES_PER_TEXEL, available_memory()
+    if isinstance(size, (int, np.integer)) and have is not None and need > have:
+        raise ValueError(f"write_texture_set: size={size} needs about {need / 2**30:.1f} GiB "
+                         f"but {have / 2**30:.1f} GiB of memory is available; choose a smaller "
+                         "size")
     maps = brick_wall(size, seed=seed, **wall_options)
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
