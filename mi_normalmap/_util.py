@@ -118,6 +118,20 @@ def clean_stale_temporaries(path) -> list[Path]:
     return removed
 
 
+def _can_create_in(folder: Path) -> bool:
+    """Whether a file can be created in ``folder`` (tried: permissions say too little for
+    root or on a read-only mount); the probe is one of our temporaries, removed at once."""
+    probe = folder / f".probe.{os.getpid()}.{secrets.token_hex(6)}.tmp"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except OSError:
+        return False
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(probe)
+    return True
+
+
 def check_writable(path, what: str = "output") -> Path:
     """Check, before any work, that ``path`` can be written; return it as a ``Path``.
 
@@ -141,7 +155,7 @@ def check_writable(path, what: str = "output") -> Path:
     if ancestor.exists() and not ancestor.is_dir():
         raise ValueError(f"{what} {p}: {ancestor} is a file, not a folder; choose another "
                          "output path")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
+    if not os.access(ancestor, os.W_OK | os.X_OK) or not _can_create_in(ancestor):
         raise ValueError(f"{what} {p}: folder {ancestor} is not writable; choose a writable "
                          "folder or fix its permissions")
     if p.exists() and not os.access(p, os.W_OK) and not os.access(parent, os.W_OK):

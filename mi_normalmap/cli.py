@@ -135,6 +135,10 @@ def _cmd_render(args: argparse.Namespace) -> int:
     for target in (out, out.with_suffix(".png")):
         _writable(target, "-o")
     params = _parse_defines(args.define)
+    from .scene_checks import check_scene_file
+
+    with _warnings_as_lines():  # before Mitsuba is imported: a bad mesh is refused at once
+        check_scene_file(scene, params)
     variant = _activate(args.variant)
     from . import render
 

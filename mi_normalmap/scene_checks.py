@@ -221,7 +221,26 @@ def check_scene_file(path, params: Mapping[str, str] | None = None) -> None:
     An XML file that does not parse is left to Mitsuba (its message has the line and column).
     """
     scene = Path(path)
-    walk = _Walk(scene, {k: str(v) for k, v in (params or {}).items()})
+    params = {k: str(v) for k, v in (params or {}).items()}
+    try:
+        st = scene.stat()
+        key = (str(scene.resolve()), st.st_mtime_ns, st.st_size, tuple(sorted(params.items())))
+    except OSError:
+        key = None
+    if key is not None and key in _PASSED:
+        return
+    _check_scene_file(scene, params)
+    if key is not None:
+        _PASSED.add(key)
+
+
+#: Scenes (path, mtime, size, params) that passed in this process: the command line checks
+#: a scene before importing Mitsuba, and load_scene checks it again; once is enough.
+_PASSED: set = set()
+
+
+def _check_scene_file(scene: Path, params: dict) -> None:
+    walk = _Walk(scene, params)
     try:
         root = _parse(scene)
     except _Unparsed:
