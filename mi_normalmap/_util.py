@@ -144,6 +144,10 @@ def check_writable(path, what: str = "output") -> Path:
             is not writable; the message names the path and says what to fix.
     """
     p = Path(path)
+    for part in p.parts:
+        size = len(part.encode("utf-8", "surrogateescape"))
+        if size > 255:  # NAME_MAX of every common file system; checked before any stat()
+            raise ValueError(f"{what} {p}: file name is {size} bytes; file systems allow 255")
     if p.is_dir():
         raise ValueError(f"{what} {p}: is a directory; give a file name (e.g. {p / 'out'})")
     parent = p.parent if str(p.parent) else Path(".")
@@ -160,10 +164,6 @@ def check_writable(path, what: str = "output") -> Path:
                          "folder or fix its permissions")
     if p.exists() and not os.access(p, os.W_OK) and not os.access(parent, os.W_OK):
         raise ValueError(f"{what} {p}: exists and cannot be replaced")
-    name_max = _name_max(ancestor)
-    if len(p.name.encode("utf-8", "surrogateescape")) > name_max:
-        raise ValueError(f"{what} {p}: file name is {len(p.name.encode())} bytes; this file "
-                         f"system allows {name_max}")
     return p
 
 

@@ -329,21 +329,38 @@ def _divisors_between(n: int, low: int, high: int) -> list[int]:
     return sorted(found)
 
 
-def _pass_plan(spp: int, n_pixels: int, passes: int | None) -> list[int]:
-    """Samples per pixel of each pass (see the module docstring, "Passes")."""
+@dataclass(frozen=True)
+class _Plan:
+    """``passes`` passes; the first ``extra`` take ``base + 1`` samples per pixel, the rest
+    ``base`` (so ``passes * base + extra == spp``). Iterates over the per-pass counts."""
+
+    passes: int
+    base: int
+    extra: int = 0
+
+    def __len__(self) -> int:
+        return self.passes
+
+    def __iter__(self):
+        for i in range(self.passes):
+            yield self.base + (1 if i < self.extra else 0)
+
+
+def _pass_plan(spp: int, n_pixels: int, passes: int | None) -> _Plan:
+    """Samples per pixel of each pass (see the module docstring, "Passes"); O(sqrt(spp))."""
     if passes is not None:
         passes = _positive_int(passes, "passes")
         if spp % passes:
             raise ValueError(f"render: spp={spp} is not divisible by passes={passes}; each pass "
                              "renders spp // passes samples per pixel with equal weight")
-        return [spp // passes] * passes
+        return _Plan(passes, spp // passes)
     per_launch = max(1, MAX_SAMPLES_PER_PASS // max(n_pixels, 1))
     k0 = min(spp, -(-spp // per_launch))
     divisors = _divisors_between(spp, k0, 2 * k0)
     if divisors:
-        return [spp // divisors[0]] * divisors[0]
+        return _Plan(divisors[0], spp // divisors[0])
     base, extra = divmod(spp, k0)
-    return [base + 1] * extra + [base] * (k0 - extra)
+    return _Plan(k0, base, extra)
 
 
 def _film_channels(film) -> int:

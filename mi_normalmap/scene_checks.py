@@ -124,7 +124,7 @@ def _collect(walk: _Walk, root: ET.Element, depth: int) -> list[tuple[ET.Element
                 walk.current = found
                 out.extend(_collect(walk, sub, depth + 1))
                 walk.current = before
-        if el.get("id"):
+        if el.get("id") and el.tag != "ref":
             walk.ids[el.get("id")] = el
     return out
 
