@@ -228,13 +228,13 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         raise UserError(f"-o {out}: the output must be a .xml scene file")
     model = Path(args.model)
     if model.is_dir():
-        raise UserError(f"{model}: is a directory; convert takes an .obj file")
-    if model.suffix.lower() != ".obj":
+        raise UserError(f"{model}: is a directory; convert takes an .obj, .gltf or .glb file")
+    if model.suffix.lower() not in (".obj", ".gltf", ".glb"):
         hint = (" (a PLY mesh needs no conversion: reference it from a scene with "
                 "<shape type=\"ply\">, or add tangents with `mi-normalmap tangents`)"
                 if model.suffix.lower() == ".ply" else "")
-        raise UserError(f"{model}: convert takes an OBJ + MTL model (.obj); got a "
-                        f"{model.suffix or 'suffix-less'} file{hint}")
+        raise UserError(f"{model}: convert takes an OBJ + MTL model (.obj) or a glTF 2.0 file "
+                        f"(.gltf, .glb); got a {model.suffix or 'suffix-less'} file{hint}")
     _writable(out, "-o")
     if args.spp < 1 or args.width < 1 or args.height < 1:
         raise UserError(f"--spp/--width/--height must be positive; got {args.spp}, "
