@@ -7,8 +7,9 @@ Prints one table:
    from writing the file, as is Mitsuba's).
 2. The preview of a 4096^2 RGB float32 render: peak Python-allocated memory of ``to_srgb8``
    against the former whole-image float64 version (reproduced here), by tracemalloc.
-3. A render's peak resident memory per pixel (a child process rendering a W x W film at 1 spp
-   through ``render_to_files``, less the same child at 16 x 16), against
+3. A render's peak resident memory per pixel (``VmHWM`` of a child process rendering a W x W
+   film at 1 spp through ``render_to_files``, less the same child at 16 x 16; ``ru_maxrss``
+   would carry the parent's peak over the fork), against
    ``scene_checks.bytes_per_pixel`` (the estimate the film check uses).
 4. A prime spp: wall time of ``render`` with the automatic plan against the former plan (one
    pass per sample), same scene, same machine, one after the other.
@@ -104,11 +105,11 @@ def bench_render_memory(folder: Path, width: int) -> tuple[float, int]:
         scene = folder / f"film{w}.xml"
         scene.write_text(SCENE.format(w=w, shape='<shape type="rectangle"/>'))
         rss[w] = _child(
-            "import resource, mi_normalmap as m; m.set_variant('llvm_ad_rgb'); m.register()\n"
+            "import mi_normalmap as m; m.set_variant('llvm_ad_rgb'); m.register()\n"
             "from mi_normalmap.render import render_to_files\n"
             f"render_to_files({str(scene)!r}, {str(folder / 'o.exr')!r}, progress=False)\n"
-            "import json; print(json.dumps({'kb': resource.getrusage("
-            "resource.RUSAGE_SELF).ru_maxrss}))")["kb"] * 1024
+            "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0]\n"
+            "import json; print(json.dumps({'kb': int(hwm.split()[1])}))")["kb"] * 1024
     print(f"  (peak RSS: {rss[16] / 2**20:.0f} MiB at 16^2, {rss[width] / 2**20:.0f} MiB at "
           f"{width}^2)")
     from mi_normalmap.scene_checks import bytes_per_pixel

@@ -266,11 +266,12 @@ def _check_scene_file(scene: Path, params: dict) -> None:
 def bytes_per_pixel(channels: int, passes: int) -> int:
     """Bytes of host and JIT memory a render of ``channels`` channels holds per pixel.
 
-    The film's storage (channels + weight, float32), the image copied out of it, the float64
-    sum of several passes, the EXR writer's planes and the float32 preview's rows: a measured
-    upper bound (see benchmarks/bench_validation.py), not an exact account.
+    The film's storage (channels + weight, float32, and its developed copy), the image copied
+    out of it and the EXR writer's planes, the float64 sum of several passes, plus 8 bytes of
+    slack: 64 for RGB, where ``benchmarks/validation.py`` measures a peak of 56-57 bytes per
+    pixel (2048^2 and 4096^2 at 1 spp, llvm_ad_rgb). An estimate, not an exact account.
     """
-    per = 4 * (channels + 1) * 2 + 4 * channels * 2  # film storage + develop, image + EXR planes
+    per = 4 * (channels + 1) * 2 + 4 * channels * 2 + 8  # film + develop, image + EXR, slack
     if passes > 1:
         per += 8 * channels
     return per
