@@ -130,3 +130,20 @@ def test_doctor_names_drjit_libllvm_path_when_it_is_the_cause(monkeypatch):
         monkeypatch.delenv("DRJIT_LIBLLVM_PATH")
         variant.probe_backends(refresh=True)
     assert "DRJIT_LIBLLVM_PATH" not in os.environ
+
+
+@pytest.mark.parametrize("make, match", [(bf.png_corrupt, "corrupt"),
+                                         (lambda d: bf.png(d, channels=1), "1 channel")])
+def test_obj_models_with_bad_normal_maps_are_refused_at_load(tmp_path, make, match):
+    """load_obj and write_scene_xml decode the model's textures: a corrupt normal map or a
+    1-channel one is refused naming the MTL statement and the image, before any render."""
+    from mi_normalmap.assets import obj as models
+
+    make(tmp_path)
+    (tmp_path / "m.mtl").write_text("newmtl m\nmap_Bump normal.png\n")
+    bf.obj(tmp_path, "mtllib m.mtl\nusemtl m\n" + bf.GOOD_OBJ, "m.obj")
+    for call in (lambda: models.load_obj(tmp_path / "m.obj"),
+                 lambda: models.write_scene_xml(tmp_path / "m.obj", tmp_path / "s.xml")):
+        with pytest.raises(ValueError, match=rf"m.mtl:2: .*normal.png.*{match}"):
+            call()
+    assert not (tmp_path / "s.xml").exists()

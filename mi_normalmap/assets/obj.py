@@ -392,10 +392,14 @@ def load_obj(path, *, split_objects: bool = False, view: View | None = None,
     textures and the v flip.
 
     Raises:
-        FileNotFoundError, ValueError: see :func:`read_model` and :func:`scene_dict`.
+        FileNotFoundError, ValueError: see :func:`read_model` and :func:`scene_dict`; also a
+            texture that does not decode completely, or a normal map without 3 or 4 channels
+            (checked here, not at the first render).
     """
-    return scene_dict(read_model(path, split_objects=split_objects), view=view,
-                      framing=framing, width=width, height=height, spp=spp, seed=seed)
+    model = read_model(path, split_objects=split_objects)
+    _check_textures(model)
+    return scene_dict(model, view=view, framing=framing, width=width, height=height, spp=spp,
+                      seed=seed)
 
 
 # ---------------------------------------------------------------------------------------
