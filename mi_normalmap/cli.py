@@ -328,6 +328,32 @@ def _cmd_doctor(args: argparse.Namespace) -> int:
     return 0
 
 
+TANGENTS_HELP = """\
+Compute per-corner tangent frames (xyz tangent + sign w, MikkTSpace's convention:
+bitangent = w * cross(normal, tangent) along +dp/dv; a glTF TANGENT.w is -w) for a
+triangle mesh, and write them where Mitsuba or your own code can use them.
+
+Formats, by extension: MESH in .obj, .ply, .npz; OUT in .ply or .npz.
+  .ply  binary PLY with vertices split where corner tangents differ and the vertex
+        properties tangent_x/_y/_z and tsign_x, which Mitsuba's ply plugin loads as the
+        mesh attributes vertex_tangent (dim 3) and vertex_tsign (dim 1). Normals are always
+        written (Mitsuba's angle-weighted ones if MESH has none), so that the split vertices
+        keep the smooth shading of the original.
+  .npz  the mesh as read (keys positions, faces, uvs, normals if present) plus tangents
+        (F, 3, 4) float32, one xyz+w per face corner.
+  OBJ has no place for tangents, so OUT cannot be .obj: write .ply (for Mitsuba) or .npz.
+
+The v flip and the sign w: Mitsuba's obj plugin flips v on load by default
+(flip_tex_coords=true, v -> 1 - v); its ply plugin does not. Tangents are computed in the
+UVs as Mitsuba holds them, so by default an OBJ's v is flipped before computing
+(--flip-v / --no-flip-v override this for any input). Flipping v mirrors the UV layout:
+the tangent (along +u) is unchanged, but the bitangent (along +v) reverses, so every w
+changes sign. The UVs written to OUT are the ones the tangents were computed in: a PLY
+written from an OBJ holds the flipped v and must be loaded with flip_tex_coords=false
+(the default), which renders exactly as the OBJ loaded with Mitsuba's defaults.
+"""
+
+
 def _tangent_methods() -> tuple[str, ...]:
     from .tangents import METHODS
 
@@ -393,7 +419,6 @@ def build_parser() -> argparse.ArgumentParser:
                         "out of the metrics and counted on stderr)")
     c.set_defaults(func=_cmd_compare)
 
-    from .meshes.files import TANGENTS_HELP
     t = sub.add_parser("tangents", help="compute tangents for a mesh (.obj, .ply, .npz)",
                        description=TANGENTS_HELP,
                        formatter_class=argparse.RawDescriptionHelpFormatter)

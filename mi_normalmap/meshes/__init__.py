@@ -7,12 +7,12 @@
 
 May import: ``_util``, ``variant``, ``io``, ``tangents``. Conventions: docs/tangents.md.
 """
-from .files import (MESH_EXTENSIONS, TANGENTS_HELP, TangentsFileResult, compute_tangents_file,
+from .files import (MESH_EXTENSIONS, TangentsFileResult, compute_tangents_file,
                     read_mesh, read_npz, read_obj, read_ply, write_npz, write_obj, write_ply)
 from .trimesh import ANGLE_TOL_DEG, SIGN_TOL, TriMesh, grid_faces, split_vertices, to_mitsuba, transform_mesh
 
 __all__ = [
-    "ANGLE_TOL_DEG", "MESH_EXTENSIONS", "SIGN_TOL", "TANGENTS_HELP", "TangentsFileResult", "TriMesh",
+    "ANGLE_TOL_DEG", "MESH_EXTENSIONS", "SIGN_TOL", "TangentsFileResult", "TriMesh",
     "compute_tangents_file", "grid_faces", "read_mesh", "read_npz", "read_obj", "read_ply", "split_vertices",
     "to_mitsuba", "transform_mesh", "write_npz", "write_obj", "write_ply",
 ]

@@ -20,7 +20,6 @@ from .trimesh import ANGLE_TOL_DEG, TriMesh, _vertex_attribute, split_vertices
 
 __all__ = [
     "MESH_EXTENSIONS",
-    "TANGENTS_HELP",
     "TangentsFileResult",
     "compute_tangents_file",
     "read_mesh",
@@ -335,38 +334,12 @@ class TangentsFileResult:
     negative_w: int
 
 
-TANGENTS_HELP = """\
-Compute per-corner tangent frames (xyz tangent + sign w, MikkTSpace's convention:
-bitangent = w * cross(normal, tangent) along +dp/dv; a glTF TANGENT.w is -w) for a
-triangle mesh, and write them where Mitsuba or your own code can use them.
-
-Formats, by extension: MESH in .obj, .ply, .npz; OUT in .ply or .npz.
-  .ply  binary PLY with vertices split where corner tangents differ and the vertex
-        properties tangent_x/_y/_z and tsign_x, which Mitsuba's ply plugin loads as the
-        mesh attributes vertex_tangent (dim 3) and vertex_tsign (dim 1). Normals are always
-        written (Mitsuba's angle-weighted ones if MESH has none), so that the split vertices
-        keep the smooth shading of the original.
-  .npz  the mesh as read (keys positions, faces, uvs, normals if present) plus tangents
-        (F, 3, 4) float32, one xyz+w per face corner.
-  OBJ has no place for tangents, so OUT cannot be .obj: write .ply (for Mitsuba) or .npz.
-
-The v flip and the sign w: Mitsuba's obj plugin flips v on load by default
-(flip_tex_coords=true, v -> 1 - v); its ply plugin does not. Tangents are computed in the
-UVs as Mitsuba holds them, so by default an OBJ's v is flipped before computing
-(--flip-v / --no-flip-v override this for any input). Flipping v mirrors the UV layout:
-the tangent (along +u) is unchanged, but the bitangent (along +v) reverses, so every w
-changes sign. The UVs written to OUT are the ones the tangents were computed in: a PLY
-written from an OBJ holds the flipped v and must be loaded with flip_tex_coords=false
-(the default), which renders exactly as the OBJ loaded with Mitsuba's defaults.
-"""
-
-
 def compute_tangents_file(in_path, out_path, method: str = "mikktspace", *,
                           flip_v: bool | None = None,
                           angle_tol_deg: float = ANGLE_TOL_DEG) -> TangentsFileResult:
     """Read a mesh, compute its tangents and write them (the ``mi-normalmap tangents`` verb).
 
-    See :data:`TANGENTS_HELP` for the formats and the v-flip convention. ``.ply`` output is
+    Formats and the v-flip convention: ``mi-normalmap tangents --help`` and docs/tangents.md. ``.ply`` output is
     split with :func:`split_vertices` (``angle_tol_deg``) and carries ``tangent_x/_y/_z`` +
     ``tsign_x``; ``.npz`` output is the mesh as read plus ``tangents`` (F, 3, 4).
 

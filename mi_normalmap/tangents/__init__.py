@@ -10,14 +10,34 @@
 
 May import: ``_util``, ``variant``. Conventions and measurements: docs/tangents.md.
 """
-from .api import (METHODS, coordinate_system, corner_tangents, corner_tangents_dr, gram_schmidt,
-                  per_face, vertex_normals)
-from .backend import BACKENDS, resolve_backend
-from .frames import SHAPES, mitsuba_frame, mitsuba_shape_frame
-from .topology import TangentTopology, build_topology
+from __future__ import annotations
 
-__all__ = [
-    "BACKENDS", "METHODS", "SHAPES", "TangentTopology", "build_topology", "coordinate_system",
-    "corner_tangents", "corner_tangents_dr", "gram_schmidt", "mitsuba_frame",
-    "mitsuba_shape_frame", "per_face", "resolve_backend", "vertex_normals",
-]
+import importlib
+
+#: Tangent methods accepted by :func:`corner_tangents` (defined here, without Dr.Jit, so that
+#: the command line can list them without importing Dr.Jit).
+METHODS = ("per_face", "mitsuba", "average", "mikktspace")
+
+#: Public name -> the submodule that defines it, imported on first use (PEP 562): importing
+#: ``mi_normalmap.tangents`` costs nothing until a function is used.
+_WHERE = {
+    **dict.fromkeys(("coordinate_system", "corner_tangents", "corner_tangents_dr",
+                     "gram_schmidt", "per_face", "vertex_normals"), "api"),
+    **dict.fromkeys(("BACKENDS", "resolve_backend"), "backend"),
+    **dict.fromkeys(("SHAPES", "mitsuba_frame", "mitsuba_shape_frame"), "frames"),
+    **dict.fromkeys(("TangentTopology", "build_topology"), "topology"),
+}
+
+__all__ = ["METHODS", *sorted(_WHERE)]
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE))

@@ -25,6 +25,7 @@ from __future__ import annotations
 import drjit as dr
 import numpy as np
 
+from . import METHODS  # defined by the package, without Dr.Jit
 from . import numpy_baseline as _np
 from .backend import _is_jit, _jit, _types, _wrap, resolve_backend
 from .inputs import check_arrays, check_mesh, same_faces, unit_normals
@@ -43,8 +44,6 @@ __all__ = [
     "vertex_normals",
 ]
 
-#: Tangent methods accepted by :func:`corner_tangents`.
-METHODS = ("per_face", "mitsuba", "average", "mikktspace")
 
 
 def coordinate_system(n):
