@@ -261,27 +261,29 @@ def _build(mi, dr):
             return (dr.select(ok, w, h),
                     (dr.select(ok, c, 1.0), dr.select(ok, s, 0.0)))
 
-        def _local_frame(self, si, active):
-            """The perturbed frame relative to ``si.sh_frame`` (``mi.Frame3f``)."""
-            rgb = self.m_normalmap.eval_3(si, active)
+        def _local_frame(self, si, active, rgb=None):
+            """The perturbed frame relative to ``si.sh_frame`` (``mi.Frame3f``); ``rgb``
+            replaces the texture lookup where given."""
+            if rgb is None:
+                rgb = self.m_normalmap.eval_3(si, active)
             w, tangent = self._uv_frame(si, active)
             n = perturb.texel_to_local(rgb, self.m_strength.x, self._sign_u, self._sign_b,
                                        w, tangent)
             return perturb.perturbed_frame(n, si.wi, self.m_flip_invalid_normals, tangent)
 
-        def _perturb(self, si, active):
+        def _perturb(self, si, active, rgb=None):
             """``(perturbed_si, local_frame, active)``: the interaction handed to the nested
             BSDF; ``active`` is cleared where ``wi`` lies exactly in the perturbed tangent
             plane (no reflection there; Mitsuba 3.9.1's ``roughplastic.pdf`` returns NaN)."""
-            local = self._local_frame(si, active)
+            local = self._local_frame(si, active, rgb)
             perturbed = mi.SurfaceInteraction3f(si)
             perturbed.sh_frame = perturb.frame_to_world(local, si.sh_frame)
             perturbed.wi = local.to_local(si.wi)
             return perturbed, local, active & (mi.Frame3f.cos_theta(perturbed.wi) != 0.0)
 
-        def _perturb_wo(self, si, wo, active):
+        def _perturb_wo(self, si, wo, active, rgb=None):
             """:meth:`_perturb` plus ``wo`` in the perturbed frame and the same-side mask."""
-            perturbed, local, active = self._perturb(si, active)
+            perturbed, local, active = self._perturb(si, active, rgb)
             perturbed_wo = local.to_local(wo)
             active = active & (mi.Frame3f.cos_theta(wo)
                                * mi.Frame3f.cos_theta(perturbed_wo) > 0.0)
@@ -304,6 +306,15 @@ def _build(mi, dr):
 
         def eval(self, ctx, si, wo, active=True):
             perturbed, perturbed_wo, local, active = self._perturb_wo(si, wo, active)
+            value = self.m_nested_bsdf.eval(ctx, perturbed, perturbed_wo, active)
+            if self.m_use_shadowing_function:
+                value = value * perturb.shadowing_term(local.n, wo)
+            return dr.select(active, value, 0.0)
+
+        def eval_texel(self, ctx, si, wo, rgb, active=True):
+            """:meth:`eval` with the texel value ``rgb`` (``mi.Color3f``, raw) given per lane
+            instead of read from the map (for searches over candidate normals)."""
+            perturbed, perturbed_wo, local, active = self._perturb_wo(si, wo, active, rgb)
             value = self.m_nested_bsdf.eval(ctx, perturbed, perturbed_wo, active)
             if self.m_use_shadowing_function:
                 value = value * perturb.shadowing_term(local.n, wo)

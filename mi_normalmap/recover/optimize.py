@@ -1,0 +1,547 @@
+"""Gradient descent on a normal map from images under known point lights.
+
+:func:`recover_normal_map` owns the whole loop:
+
+* **Unknown**: per-texel slopes ``(sx, sy)`` with ``n = normalize(-sx, -sy, 1)`` in map space
+  (the texel's raw ``(2 r - 1, 2 g - 1, 2 b - 1)`` frame). Every value is a valid,
+  front-facing unit normal, no projection step is needed, and a flat map is ``s = 0``. (The
+  alternative, an unnormalised 3-vector that the plugin normalises, is compared in
+  ``benchmarks/recovery.py``; see ``docs/recovery.md``.) The texels written are
+  ``rgb = n * 0.5 + 0.5``, which the plugin decodes back to ``n`` (times ``strength`` on x, y).
+* **Coarse to fine**: the slopes live on a grid ``levels[i]`` texels wide, bilinearly
+  upsampled (a fixed linear map, differentiated by Dr.Jit) to the map's resolution; each level
+  starts from the previous one's result. Low levels move whole bevels at once, past the
+  highlight that traps a per-texel start (``docs/recovery.md``).
+* **Every light, every step**: all K images in one pass (:func:`.multilight.render_lights`).
+* **Seeds**: the loss and its derivative ``dL/dI`` come from a primal render with seed
+  ``2 i``, the gradient is back-propagated through an independent render with seed
+  ``2 i + 1`` (``i`` the global iteration, offset by ``seed``): an unbiased gradient of the
+  expected loss, fresh samples every iteration (as ``mi.render(seed=, seed_grad=)``).
+* **Robust loss**: Huber on the pixel residuals (``delta`` a fraction of the mean target),
+  or ``"l2"``.
+* **Early stopping**: a level ends when its smoothed loss has not improved by ``tol``
+  (relative) over ``patience`` iterations, or after its iteration budget; the run ends after
+  the last level, or when ``time_limit`` is near (the best map so far is returned).
+* **Checkpoint**: with ``checkpoint=PATH`` (``.npz``) the state (level, iteration, slopes,
+  Adam moments, best map, history) is written atomically every ``checkpoint_every``
+  iterations and at the end; a later call with the same path and problem resumes from it.
+
+Adam is implemented here in a few Dr.Jit lines so that its moments can be checkpointed.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .multilight import render_lights
+
+__all__ = ["Result", "recover_normal_map", "default_levels", "slopes_from_rgb",
+           "rgb_from_slopes", "angular_error_deg"]
+
+LOSSES = ("huber", "l2")
+
+
+# ---------------------------------------------------------------------------------------
+# numpy helpers
+# ---------------------------------------------------------------------------------------
+def slopes_from_rgb(rgb: np.ndarray, max_slope: float = 20.0) -> np.ndarray:
+    """Raw texel RGB ``(H, W, 3)`` -> slopes ``(H, W, 2)`` (``n.z`` clamped to > 0)."""
+    n = np.asarray(rgb, dtype=np.float64)[..., :3] * 2.0 - 1.0
+    nz = np.maximum(n[..., 2], 1.0 / max_slope)
+    return np.clip(-n[..., :2] / nz[..., None], -max_slope, max_slope).astype(np.float32)
+
+
+def rgb_from_slopes(s: np.ndarray) -> np.ndarray:
+    """Slopes ``(H, W, 2)`` -> raw texel RGB ``(H, W, 3)`` float32."""
+    s = np.asarray(s, dtype=np.float64)
+    n = np.concatenate([-s, np.ones(s.shape[:-1] + (1,))], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return (n * 0.5 + 0.5).astype(np.float32)
+
+
+def angular_error_deg(rgb, truth_rgb) -> np.ndarray:
+    """Per-texel angle (degrees) between two raw maps of the same convention, ``(H, W)``."""
+    a = np.asarray(rgb, dtype=np.float64)[..., :3] * 2.0 - 1.0
+    b = np.asarray(truth_rgb, dtype=np.float64)[..., :3] * 2.0 - 1.0
+    if a.shape != b.shape:
+        raise ValueError(f"angular_error_deg: the maps' shapes differ: {a.shape} vs {b.shape}")
+    cross = np.linalg.norm(np.cross(a, b), axis=-1)
+    return np.degrees(np.arctan2(cross, np.sum(a * b, axis=-1)))
+
+
+def _resample(arr: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Bilinear resampling of ``(h, w, C)`` to ``size`` (texel centres aligned, clamped);
+    integer down-sampling factors use the box average."""
+    h, w = arr.shape[:2]
+    H, W = size
+    if (H, W) == (h, w):
+        return arr.copy()
+    if h % H == 0 and w % W == 0:
+        fy, fx = h // H, w // W
+        return arr.reshape(H, fy, W, fx, -1).mean(axis=(1, 3))
+    wy, iy = _axis_weights(h, H)
+    wx, ix = _axis_weights(w, W)
+    out = np.zeros((H, W, arr.shape[2]))
+    for a in range(2):
+        for b in range(2):
+            out += (wy[a][:, None, None] * wx[b][None, :, None]) * arr[iy[a]][:, ix[b]]
+    return out
+
+
+def _axis_weights(n_in: int, n_out: int):
+    x = (np.arange(n_out) + 0.5) * n_in / n_out - 0.5
+    x0 = np.floor(x)
+    f = x - x0
+    i0 = np.clip(x0, 0, n_in - 1).astype(np.int64)
+    i1 = np.clip(x0 + 1, 0, n_in - 1).astype(np.int64)
+    return (1.0 - f, f), (i0, i1)
+
+
+def default_levels(map_size: tuple[int, int], coarsest: int = 16) -> list[tuple[int, int]]:
+    """Grid sizes from coarse to the map's own: halving while both sides stay >= ``coarsest``
+    and divide evenly (at most 3 levels)."""
+    h, w = map_size
+    levels = [(h, w)]
+    while len(levels) < 3 and h % 2 == 0 and w % 2 == 0 and h // 2 >= coarsest \
+            and w // 2 >= coarsest:
+        h, w = h // 2, w // 2
+        levels.insert(0, (h, w))
+    return levels
+
+
+# ---------------------------------------------------------------------------------------
+# Result
+# ---------------------------------------------------------------------------------------
+@dataclass
+class Result:
+    """What :func:`recover_normal_map` returns.
+
+    Attributes:
+        rgb: ``(H, W, 3)`` float32 raw normal map ``n * 0.5 + 0.5`` in the scene's convention
+            (the best iterate by loss).
+        convention: that convention (``"opengl"`` / ``"directx"``).
+        initial_rgb: the starting map (photometric stereo, flat or the user's).
+        history: one dict per iteration: ``iteration``, ``level`` (grid height), ``time_s``
+            (since the call began), ``loss``, and with a truth ``mean_deg``, ``p95_deg``.
+        timings: ``setup_s`` (loading, compiling excluded), ``init_s``, ``optimise_s``,
+            ``total_s``, ``iterations``, ``per_iteration_s`` (median, first 2 excluded).
+        stopped: ``"converged"``, ``"iterations"`` or ``"time_limit"``.
+    """
+
+    rgb: np.ndarray
+    convention: str
+    initial_rgb: np.ndarray
+    history: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+    stopped: str = "iterations"
+
+    def normals(self) -> np.ndarray:
+        """Unit tangent-space normals ``(H, W, 3)``, OpenGL frame (``+y`` up the picture)."""
+        from ..encoding import decode_normals
+
+        return decode_normals(np.clip(self.rgb, 0.0, 1.0), self.convention)
+
+    def error_deg(self, truth_rgb) -> np.ndarray:
+        """Per-texel angular error (degrees) against a raw truth map of the same convention."""
+        return angular_error_deg(self.rgb, truth_rgb)
+
+    def write(self, path, *, png_bits: int = 8) -> list[Path]:
+        """Write ``path`` (``.exr``, RGB ``n * 0.5 + 0.5``) and a PNG beside it (8 or 16-bit
+        raw codes, :func:`mi_normalmap.encoding.quantize`); atomic. Returns the paths."""
+        from ..encoding import quantize
+        from ..exr import write_exr
+
+        path = Path(path)
+        rgb = np.clip(self.rgb, 0.0, 1.0).astype(np.float32)
+        exr = write_exr(path, rgb, metadata={"convention": self.convention,
+                                             "encoding": "n * 0.5 + 0.5 (raw)"})
+        png = path.with_suffix(".png")
+        codes = quantize(rgb, png_bits)
+        _write_png_codes(png, codes)
+        return [exr, png]
+
+
+def _write_png_codes(path: Path, codes: np.ndarray) -> Path:
+    """Write uint8/uint16 RGB codes as a PNG atomically (Mitsuba's Bitmap writes 16-bit)."""
+    import os
+    import secrets
+
+    import mitsuba as mi
+
+    fmt = mi.Struct.Type.UInt8 if codes.dtype == np.uint8 else mi.Struct.Type.UInt16
+    bitmap = mi.Bitmap(np.ascontiguousarray(codes), mi.Bitmap.PixelFormat.RGB)
+    if bitmap.component_format() != fmt:
+        bitmap = bitmap.convert(mi.Bitmap.PixelFormat.RGB, fmt, False)
+    tmp = path.parent / f".{path.stem}.{secrets.token_hex(6)}.tmp.png"
+    try:
+        bitmap.write(str(tmp))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+# ---------------------------------------------------------------------------------------
+# Dr.Jit pieces
+# ---------------------------------------------------------------------------------------
+class _Adam:
+    """Adam (Kingma & Ba) on one flat ``mi.Float`` parameter; moments exportable."""
+
+    def __init__(self, mi, dr, x: np.ndarray, lr: float, beta1=0.9, beta2=0.99, eps=1e-8):
+        self.mi, self.dr = mi, dr
+        self.shape = x.shape
+        self.x = mi.Float(np.ascontiguousarray(x, dtype=np.float32).ravel())
+        self.m = dr.zeros(mi.Float, dr.width(self.x))
+        self.v = dr.zeros(mi.Float, dr.width(self.x))
+        self.t = 0
+        self.lr, self.b1, self.b2, self.eps = lr, beta1, beta2, eps
+
+    def step(self, grad, lr=None):
+        dr = self.dr
+        lr = self.lr if lr is None else lr
+        self.t += 1
+        self.m = self.b1 * self.m + (1.0 - self.b1) * grad
+        self.v = self.b2 * self.v + (1.0 - self.b2) * dr.square(grad)
+        c1 = 1.0 - self.b1 ** self.t
+        c2 = 1.0 - self.b2 ** self.t
+        step = (lr * math.sqrt(c2) / c1) * self.m / (dr.sqrt(self.v) + self.eps)
+        self.x = dr.detach(self.x) - step
+        dr.eval(self.x, self.m, self.v)
+
+    def state(self) -> dict:
+        return {"x": np.array(self.x).reshape(self.shape), "m": np.array(self.m),
+                "v": np.array(self.v), "t": np.array(self.t)}
+
+    def load(self, state: dict):
+        mi = self.mi
+        self.x = mi.Float(state["x"].astype(np.float32).ravel())
+        self.m = mi.Float(state["m"].astype(np.float32))
+        self.v = mi.Float(state["v"].astype(np.float32))
+        self.t = int(state["t"])
+
+
+class _Upsample:
+    """Bilinear ``(h, w, 2)`` -> ``(H, W, 2)`` as gathers (differentiable), flat arrays."""
+
+    def __init__(self, mi, dr, src: tuple[int, int], dst: tuple[int, int]):
+        self.mi, self.dr = mi, dr
+        self.identity = src == dst
+        if self.identity:
+            return
+        wy, iy = _axis_weights(src[0], dst[0])
+        wx, ix = _axis_weights(src[1], dst[1])
+        self.terms = []
+        for a in range(2):
+            for b in range(2):
+                weight = (wy[a][:, None] * wx[b][None, :]).ravel()
+                index = (iy[a][:, None] * src[1] + ix[b][None, :]).ravel()
+                idx2 = np.stack([index * 2, index * 2 + 1], axis=1).ravel()
+                w2 = np.repeat(weight, 2)
+                self.terms.append((mi.UInt32(idx2.astype(np.uint32)),
+                                   mi.Float(w2.astype(np.float32))))
+
+    def __call__(self, x):
+        if self.identity:
+            return x
+        out = None
+        for idx, w in self.terms:
+            v = self.dr.gather(self.mi.Float, x, idx) * w
+            out = v if out is None else out + v
+        return out
+
+
+def _texels(mi, dr, slopes_flat, n_texels: int, channels: int):
+    """Flat slopes (2 per texel) -> the bitmap's flat data (``channels`` per texel)."""
+    i = dr.arange(mi.UInt32, n_texels)
+    sx = dr.gather(mi.Float, slopes_flat, 2 * i)
+    sy = dr.gather(mi.Float, slopes_flat, 2 * i + 1)
+    inv = dr.rsqrt(sx * sx + sy * sy + 1.0)
+    comps = [0.5 - 0.5 * sx * inv, 0.5 - 0.5 * sy * inv, 0.5 + 0.5 * inv]
+    if channels == 4:
+        comps.append(dr.full(mi.Float, 1.0, n_texels))
+    out = dr.zeros(mi.Float, n_texels * channels)
+    for c, v in enumerate(comps):
+        dr.scatter(out, v, i * channels + c)
+    return out
+
+
+def _loss_grad(dr, mi, image, target, kind: str, delta: float, n: int):
+    """``(loss, dL/dimage)`` of the mean robust loss, both detached."""
+    r = image - target
+    if kind == "l2":
+        return dr.sum(dr.square(r)) / n, (2.0 / n) * r
+    a = dr.abs(r)
+    quad = a <= delta
+    rho = dr.select(quad, 0.5 * dr.square(r) / delta, a - 0.5 * delta)
+    return dr.sum(rho) / n, dr.clip(r / delta, -1.0, 1.0) / n
+
+
+# ---------------------------------------------------------------------------------------
+# The loop
+# ---------------------------------------------------------------------------------------
+def _fingerprint(problem, levels, spp) -> str:
+    h = hashlib.sha1()
+    h.update(np.ascontiguousarray(problem.targets).tobytes())
+    h.update(json.dumps([[list(l.position), list(l.intensity)] for l in problem.lights]).encode())
+    h.update(json.dumps([list(problem.map_size), [list(l) for l in levels], spp]).encode())
+    return h.hexdigest()
+
+
+def _save_checkpoint(path: Path, payload: dict) -> None:
+    from ..exr import atomic_write
+
+    buf = io.BytesIO()
+    np.savez(buf, **payload)
+    atomic_write(path, lambda f: f.write(buf.getvalue()))
+
+
+def recover_normal_map(problem, *, init="photometric", truth=None, levels=None,
+                       iterations=(60, 60, 160), spp: int = 4, lr: float = 0.05,
+                       loss: str = "huber", huber_delta: float = 0.05, seed: int = 0,
+                       lr_decay: float = 0.1, tol: float = 1e-3, patience: int = 40, time_limit: float | None = None,
+                       deadline: float | None = None, checkpoint=None,
+                       checkpoint_every: int = 20, progress: bool = False,
+                       callback=None) -> Result:
+    """Recover the surface's normal map from the problem's images (see the module docstring).
+
+    Args:
+        problem: :class:`~mi_normalmap.recover.problem.Problem` (scene, lights, images).
+        init: ``"photometric"`` (robust photometric stereo, the default), ``"flat"``, or a raw
+            RGB map ``(H, W, 3)`` in the scene's convention.
+        truth: optional raw RGB truth map ``(H, W, 3)`` (same convention): the history then
+            holds the angular error per iteration. Never used by the optimisation.
+        levels: grid sizes ``[(h, w), ...]`` coarse to fine, the last the map's size (default
+            :func:`default_levels`; ``[map_size]`` for a single-resolution run).
+        iterations: maximum iterations per level (an int applies to every level; a sequence
+            is aligned with the *last* levels).
+        spp: samples per pixel of each render. lr: Adam's step on the slopes, decayed
+            exponentially to ``lr * lr_decay`` over each level's iteration budget.
+        loss: ``"huber"`` (``delta = huber_delta * mean(target)``) or ``"l2"``.
+        seed: offset of every sampler seed.
+        tol, patience: early stopping per level (relative improvement of the smoothed loss).
+        time_limit: seconds from this call's start; ``deadline``: an absolute
+            ``time.monotonic()``. The loop stops early enough to return by then.
+        checkpoint: ``.npz`` path to resume from and write to (atomically).
+        progress: show a tqdm bar with the loss (and the angular error with ``truth``).
+        callback: ``callback(iteration, rgb_tensor_or_None, record)`` after each iteration.
+
+    Returns:
+        :class:`Result`.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    t0 = time.monotonic()
+    if time_limit is not None:
+        end = t0 + float(time_limit)
+        deadline = end if deadline is None else min(deadline, end)
+    if loss not in LOSSES:
+        raise ValueError(f"recover_normal_map: loss={loss!r}; accepted: {LOSSES}")
+    if isinstance(spp, bool) or not isinstance(spp, int) or spp < 1:
+        raise ValueError(f"recover_normal_map: spp must be a positive integer; got {spp!r}")
+    map_size = tuple(problem.map_size)
+    levels = [tuple(l) for l in (levels or default_levels(map_size))]
+    if levels[-1] != map_size:
+        raise ValueError(f"recover_normal_map: the last level must be the map's size "
+                         f"{map_size}; got levels={levels}")
+    if isinstance(iterations, int):
+        iters = [iterations] * len(levels)
+    else:
+        iters = list(iterations)[-len(levels):]
+        iters = [iters[0]] * (len(levels) - len(iters)) + iters
+    if truth is not None:
+        truth = np.asarray(truth, dtype=np.float32)[..., :3]
+        if truth.shape[:2] != map_size:
+            raise ValueError(f"recover_normal_map: truth has size {truth.shape[1]}x"
+                             f"{truth.shape[0]}; the map is {map_size[1]}x{map_size[0]}")
+
+    params = problem.params
+    data0 = params["normalmap.data"]
+    channels = int(data0.shape[2])
+    n_texels = map_size[0] * map_size[1]
+    target_np = problem.stacked_targets()
+    target = mi.TensorXf(target_np)
+    n_values = target_np.size
+    delta = huber_delta * max(float(target_np.mean()), 1e-8)
+    fingerprint = _fingerprint(problem, levels, spp)
+
+    # ---- start -------------------------------------------------------------------------
+    state = None
+    ckpt = Path(checkpoint) if checkpoint is not None else None
+    if ckpt is not None and ckpt.exists():
+        with np.load(ckpt, allow_pickle=False) as z:
+            state = {k: z[k] for k in z.files}
+        if str(state["fingerprint"]) != fingerprint:
+            raise ValueError(f"{ckpt}: this checkpoint was written for another problem "
+                             f"(images, lights, map size, levels or spp differ); delete it or "
+                             f"choose another --checkpoint path")
+    t_init = time.monotonic()
+    if state is not None:
+        init_rgb = state["init_rgb"]
+        history = json.loads(str(state["history"]))
+        level_index = int(state["level_index"])
+        level_iter = int(state["level_iter"])
+        global_iter = int(state["global_iter"])
+        best_rgb = state["best_rgb"]
+        best_loss = float(state["best_loss"])
+        elapsed_before = float(state["elapsed"])
+    else:
+        if isinstance(init, str) and init == "photometric":
+            from .photometric import photometric_stereo
+
+            init_rgb, _ = photometric_stereo(problem, robust=True)
+        elif isinstance(init, str) and init == "flat":
+            init_rgb = np.zeros(map_size + (3,), np.float32)
+            init_rgb[..., :2] = 0.5
+            init_rgb[..., 2] = 1.0
+        elif isinstance(init, str):
+            raise ValueError(f"recover_normal_map: init={init!r}; accepted: 'photometric', "
+                             f"'flat' or an (H, W, 3) RGB map")
+        else:
+            init_rgb = np.asarray(init, dtype=np.float32)[..., :3]
+            if init_rgb.shape != map_size + (3,):
+                raise ValueError(f"recover_normal_map: init has shape {init_rgb.shape}; "
+                                 f"accepted: {map_size + (3,)}")
+        history = []
+        level_index, level_iter, global_iter = 0, 0, 0
+        best_rgb, best_loss = init_rgb, math.inf
+        elapsed_before = 0.0
+    init_s = time.monotonic() - t_init
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(iters), initial=min(global_iter, sum(iters)), unit="it",
+                   dynamic_ncols=True, leave=True)
+    stopped = "iterations"
+    per_iter: list[float] = []
+    full_slopes = slopes_from_rgb(init_rgb)
+    opt, li, it = None, level_index, 0
+    for li in range(level_index, len(levels)):
+        size = levels[li]
+        up = _Upsample(mi, dr, size, map_size)
+        opt = _Adam(mi, dr, _resample(full_slopes, size), lr)
+        start_iter = 0
+        if state is not None and li == level_index:
+            opt.load({"x": state["x"], "m": state["m"], "v": state["v"], "t": state["t"]})
+            start_iter = level_iter
+        smooth, best_smooth, since = None, math.inf, 0
+        it = start_iter
+        while it < iters[li]:
+            if deadline is not None:
+                typical = float(np.median(per_iter)) if per_iter else 1.0
+                if time.monotonic() + 2.0 * typical + 0.5 > deadline:
+                    stopped = "time_limit"
+                    break
+            t_it = time.monotonic()
+            x = opt.x
+            dr.enable_grad(x)
+            data = _texels(mi, dr, up(x), n_texels, channels)
+            params["normalmap.data"] = mi.TensorXf(data, (map_size[0], map_size[1], channels))
+            params.update()
+            s = 2 * (global_iter + seed * 100003)
+            with dr.suspend_grad():
+                primal = render_lights(problem.scene, problem.lights, spp=spp, seed=s,
+                                       bsdf=problem.bsdf)
+                value, g = _loss_grad(dr, mi, primal, target, loss, delta, n_values)
+                dr.eval(value, g)
+            image = render_lights(problem.scene, problem.lights, spp=spp, seed=s + 1,
+                                  bsdf=problem.bsdf)
+            dr.backward(dr.sum(image.array * g.array))
+            grad = dr.grad(x)
+            grad = dr.select(dr.isfinite(grad), grad, 0.0)
+            loss_value = float(value.array[0])
+            current = np.array(dr.detach(x)).reshape(size + (2,))
+            # exponential decay to lr * lr_decay over each level's budget
+            opt.step(grad, lr * lr_decay ** (it / max(iters[li] - 1, 1)))
+            dr.disable_grad(x)
+            per_iter.append(time.monotonic() - t_it)
+            rgb_now = rgb_from_slopes(_resample(current, map_size)) if size != map_size \
+                else rgb_from_slopes(current)
+            record = {"iteration": global_iter, "level": int(size[0]),
+                      "time_s": elapsed_before + time.monotonic() - t0, "loss": loss_value}
+            if truth is not None:
+                err = angular_error_deg(rgb_now, truth)
+                record["mean_deg"] = float(err.mean())
+                record["p95_deg"] = float(np.percentile(err, 95))
+            history.append(record)
+            if loss_value < best_loss:
+                best_loss, best_rgb = loss_value, rgb_now
+            if callback is not None:
+                callback(global_iter, rgb_now, record)
+            if bar is not None:
+                post = {"loss": f"{loss_value:.3g}", "level": size[0]}
+                if truth is not None:
+                    post["err"] = f"{record['mean_deg']:.2f}deg"
+                bar.set_postfix(post, refresh=False)
+                bar.update(1)
+            global_iter += 1
+            it += 1
+            # early stopping on the smoothed loss
+            smooth = loss_value if smooth is None else 0.8 * smooth + 0.2 * loss_value
+            if smooth < best_smooth * (1.0 - tol):
+                best_smooth, since = smooth, 0
+            else:
+                since += 1
+                if since >= patience:
+                    stopped = "converged"
+                    break
+            if ckpt is not None and global_iter % checkpoint_every == 0:
+                _save_checkpoint(ckpt, _payload(fingerprint, init_rgb, history, li, it,
+                                                global_iter, opt, best_rgb, best_loss,
+                                                elapsed_before + time.monotonic() - t0))
+        full_slopes = _resample(np.array(opt.x).reshape(size + (2,)), map_size)
+        if stopped == "time_limit":
+            break
+        if li < len(levels) - 1:
+            stopped = "iterations"
+            # a coarser level's best loss is not comparable with the next level's: restart
+            best_loss = math.inf
+    if bar is not None:
+        bar.close()
+    if not math.isfinite(best_loss):            # no iteration ran (resumed a finished run)
+        best_rgb = best_rgb if state is not None else rgb_from_slopes(full_slopes)
+    if ckpt is not None and opt is not None:
+        done = stopped != "time_limit"
+        _save_checkpoint(ckpt, _payload(fingerprint, init_rgb, history,
+                                        len(levels) if done else li, it, global_iter, opt,
+                                        best_rgb, best_loss,
+                                        elapsed_before + time.monotonic() - t0))
+    # leave the scene holding the result
+    params["normalmap.data"] = mi.TensorXf(_rgb_channels(best_rgb, channels))
+    params.update()
+    total = time.monotonic() - t0
+    timings = {"init_s": init_s, "optimise_s": total - init_s, "total_s": total,
+               "iterations": len(per_iter),
+               "per_iteration_s": float(np.median(per_iter[2:])) if len(per_iter) > 2
+               else (float(np.median(per_iter)) if per_iter else float("nan"))}
+    return Result(rgb=np.asarray(best_rgb, np.float32), convention=problem.convention,
+                  initial_rgb=np.asarray(init_rgb, np.float32), history=history,
+                  timings=timings, stopped=stopped)
+
+
+def _rgb_channels(rgb: np.ndarray, channels: int) -> np.ndarray:
+    rgb = np.asarray(rgb, np.float32)
+    if channels == 4:
+        rgb = np.concatenate([rgb, np.ones(rgb.shape[:2] + (1,), np.float32)], axis=2)
+    return rgb
+
+
+def _payload(fingerprint, init_rgb, history, level_index, level_iter, global_iter, opt,
+             best_rgb, best_loss, elapsed) -> dict:
+    st = opt.state()
+    return {"fingerprint": np.array(fingerprint), "init_rgb": init_rgb,
+            "history": np.array(json.dumps(history)), "level_index": np.array(level_index),
+            "level_iter": np.array(level_iter), "global_iter": np.array(global_iter),
+            "x": st["x"], "m": st["m"], "v": st["v"], "t": st["t"],
+            "best_rgb": np.asarray(best_rgb), "best_loss": np.array(best_loss),
+            "elapsed": np.array(elapsed)}

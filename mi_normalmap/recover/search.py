@@ -1,0 +1,170 @@
+"""A global initialiser for non-Lambertian surfaces: per-texel search with the renderer itself.
+
+Gradient descent from a flat map (or from Lambertian photometric stereo) stalls on glossy
+data: a bevel texel would have to rotate *through* a highlight to reach its true normal (a
+local minimum of the image loss). :func:`search_normals` avoids local minima by brute force
+over a grid of candidate normals, with the true forward model (the scene's own BSDF, lights,
+shadows and geometry, through :func:`.multilight.render_lights`):
+
+1. every texel is set to the same candidate normal ``c_j`` (a constant map: each pixel then
+   sees exactly a surface with normal ``c_j``; pixel-centre samples, no noise), the K images
+   are rendered, and each texel keeps the candidate with the lowest squared residual summed
+   over the pixels whose centre falls in it and over all lights and channels;
+2. a finer grid of slope offsets around each texel's winner refines it the same way (texels
+   then differ, but by one common offset: neighbours still look alike).
+
+Candidates are slopes ``(sx, sy)`` (``n = normalize(-sx, -sy, 1)``) on a square grid up to
+``max_angle_deg`` from the geometric normal. Cost: one ``centers=True`` render of K images per
+candidate (about 300 + 49 renders with the defaults). The result is the optimiser's start,
+not the answer: the pixel integral, bilinear texels and the discrete grid all leave a few
+degrees for gradient descent to remove.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["search_normals"]
+
+
+def _texel_index(geo, ok, map_size):
+    h, w = map_size
+    tx = np.floor(geo.tex_uv[:, 0] * w).astype(np.int64) % w
+    ty = np.floor(geo.tex_uv[:, 1] * h).astype(np.int64) % h
+    return np.where(ok, ty * w + tx, h * w)                       # h * w: "no texel"
+
+
+def _centre_hits(mi, dr, problem, pixels):
+    """Surface interactions at the centres of ``pixels`` (flat indices), light terms."""
+    scene = problem.scene
+    width, _ = problem.film_size
+    sensor = scene.sensors()[0]
+    idx = mi.UInt32(pixels.astype(np.uint32))
+    y = idx // width
+    x = idx - y * width
+    height = problem.film_size[1]
+    uv = mi.Point2f((mi.Float(x) + 0.5) / width, (mi.Float(y) + 0.5) / height)
+    ray, _ = sensor.sample_ray(sensor.shutter_open(), 0.0, uv, mi.Point2f(0.5))
+    si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
+    terms = []
+    for light in problem.lights:
+        xl = mi.Point3f(*light.position)
+        d = xl - si.p
+        dist2 = dr.squared_norm(d)
+        visible = ~scene.ray_test(si.spawn_ray_to(xl))
+        terms.append((si.to_local(d * dr.rsqrt(dist2)), dr.rcp(dist2), visible,
+                      mi.Color3f(*light.intensity)))
+    return si, terms
+
+
+def search_normals(problem, *, max_angle_deg: float = 65.0, coarse_step_deg: float = 5.0,
+                   fine_steps: int = 5, batch: int = 24, geometry=None) -> np.ndarray:
+    """Per-texel grid search for the map (module docstring).
+
+    Args:
+        problem: a :class:`~mi_normalmap.recover.problem.Problem`.
+        max_angle_deg: largest tilt searched (degrees from the surface normal).
+        coarse_step_deg: angular spacing of the coarse candidates (rings of constant tilt).
+        fine_steps: the refinement grid is ``fine_steps x fine_steps`` slope offsets
+            spanning one coarse spacing.
+        batch: candidates evaluated per kernel (memory: ``batch x pixels`` lanes).
+        geometry: a precomputed :func:`.photometric.pixel_geometry`.
+
+    Returns:
+        ``(H, W, 3)`` float32 raw map (the scene's convention).
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    from .optimize import rgb_from_slopes
+    from .photometric import pixel_geometry, splat_to_texels
+
+    geo = pixel_geometry(problem) if geometry is None else geometry
+    h, w = problem.map_size
+    n_tex = h * w
+    texel = _texel_index(geo, geo.valid, (h, w))
+    pixels = np.flatnonzero(geo.valid)
+    n_pix = len(pixels)
+    k = len(problem.lights)
+    targets = problem.targets.reshape(k, -1, 3)[:, pixels, :]           # (K, n_pix, 3)
+    ctx = mi.BSDFContext()
+    with dr.suspend_grad():
+        si, terms = _centre_hits(mi, dr, problem, pixels)
+        tgt = [mi.Color3f(targets[i].T.astype(np.float32)) for i in range(k)]
+        tex_of = mi.UInt32(texel[pixels].astype(np.uint32))
+
+        def errors(sx, sy, count):
+            """Per (candidate, texel) summed squared residual; sx, sy: per lane slopes."""
+            lanes = dr.arange(mi.UInt32, n_pix * count)
+            q = lanes % n_pix
+            j = lanes // n_pix
+            s_l = dr.gather(type(si), si, q)
+            inv = dr.rsqrt(sx * sx + sy * sy + 1.0)
+            rgb = mi.Color3f(0.5 - 0.5 * sx * inv, 0.5 - 0.5 * sy * inv, 0.5 + 0.5 * inv)
+            err = dr.zeros(mi.Float, n_pix * count)
+            for (wo, invd2, vis, inten), t in zip(terms, tgt):
+                v = dr.gather(mi.Bool, vis, q)
+                f = problem.bsdf.eval_texel(ctx, s_l, dr.gather(mi.Vector3f, wo, q), rgb, v)
+                val = dr.select(v, f * inten * dr.gather(mi.Float, invd2, q), 0.0)
+                r = val - dr.gather(mi.Color3f, t, q)
+                err += dr.square(r.x) + dr.square(r.y) + dr.square(r.z)
+            acc = dr.zeros(mi.Float, count * n_tex)
+            dr.scatter_reduce(dr.ReduceOp.Add, acc, err, j * n_tex + dr.gather(mi.UInt32, tex_of, q))
+            return np.array(acc).reshape(count, n_tex)
+
+        def run(candidates, per_texel_base=None):
+            """``candidates``: (M, 2) slopes (absolute, or offsets from a per-texel base)."""
+            best_err = np.full(n_tex, np.inf)
+            best = np.zeros((n_tex, 2), np.float32)
+            base = None
+            if per_texel_base is not None:
+                base = per_texel_base.reshape(-1, 2)[texel[pixels]]       # (n_pix, 2)
+                bx, by = mi.Float(base[:, 0].copy()), mi.Float(base[:, 1].copy())
+            for start in range(0, len(candidates), batch):
+                chunk = candidates[start:start + batch]
+                count = len(chunk)
+                lane_j = dr.arange(mi.UInt32, n_pix * count) // n_pix
+                cx = dr.gather(mi.Float, mi.Float(chunk[:, 0].copy()), lane_j)
+                cy = dr.gather(mi.Float, mi.Float(chunk[:, 1].copy()), lane_j)
+                if base is not None:
+                    q = dr.arange(mi.UInt32, n_pix * count) % n_pix
+                    cx = cx + dr.gather(mi.Float, bx, q)
+                    cy = cy + dr.gather(mi.Float, by, q)
+                e = errors(cx, cy, count)
+                arg = np.argmin(e, axis=0)
+                emin = e[arg, np.arange(n_tex)]
+                better = emin < best_err
+                best_err = np.where(better, emin, best_err)
+                best[better] = chunk[arg[better]]
+            if per_texel_base is not None:
+                best = best + per_texel_base.reshape(-1, 2)
+            return best.reshape(h, w, 2), np.isfinite(best_err).reshape(h, w)
+
+        step = math.radians(coarse_step_deg)
+        cands = [(0.0, 0.0)]
+        rings = int(math.floor(max_angle_deg / coarse_step_deg))
+        for r in range(1, rings + 1):
+            theta = r * step
+            count = max(6, int(round(2 * math.pi * math.sin(theta) / step)))
+            for i in range(count):
+                phi = 2 * math.pi * (i + 0.5 * (r % 2)) / count
+                t = math.tan(theta)
+                cands.append((t * math.cos(phi), t * math.sin(phi)))
+        coarse, seen = run(np.array(cands, np.float32))
+        # offsets in slope space spanning one coarse step around each winner, scaled with
+        # the winner's tilt (d(tan)/d(theta) = 1 + tan^2)
+        offs = (np.arange(fine_steps) - (fine_steps - 1) / 2) * (step / max(fine_steps - 1, 1))
+        grid = np.array([(dx, dy) for dx in offs for dy in offs], np.float32)
+        scale = 1.0 + np.sum(coarse ** 2, axis=2, keepdims=True)
+        best_total = None
+        # one pass per distinct scale bucket would be exact; a common scale (the median) is
+        # enough for a start: refine in two passes, plain then scaled
+        fine, _ = run(grid * float(np.median(scale)), per_texel_base=coarse)
+    rgb = rgb_from_slopes(fine)
+    if not seen.all():
+        yy, xx = np.mgrid[0:h, 0:w]
+        uv = np.stack([(xx.ravel() + 0.5) / w, (yy.ravel() + 0.5) / h], axis=1)
+        rgb = splat_to_texels(rgb.reshape(-1, 3), uv, seen.ravel(), (h, w))
+    _ = best_total
+    return rgb
