@@ -8,6 +8,8 @@ Verbs::
     mi-normalmap tangents MESH -o OUT [--method mikktspace|average|per_face|mitsuba]
     mi-normalmap convert MODEL.obj -o SCENE.xml [--mesh-dir DIR]
     mi-normalmap textures OUTDIR [--size N] [--seed S]
+    mi-normalmap recover SCENE.xml --images DIR --lights lights.json -o map.exr [--truth map.png]
+                 [--time-limit S] [--checkpoint state.npz]
     mi-normalmap doctor
 
 A user's mistake (missing file, malformed XML, unknown plugin parameter, unreadable texture,
@@ -155,6 +157,44 @@ def _cmd_textures(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_recover(args: argparse.Namespace) -> int:
+    import time
+
+    start = time.monotonic()
+    out = Path(args.output)
+    if out.suffix.lower() != ".exr":
+        raise UserError(f"-o {out}: the output must be an .exr file (a .png is written beside it)")
+    if not out.parent.is_dir():
+        raise UserError(f"-o {out}: the output folder {out.parent} does not exist")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise UserError(f"--time-limit {args.time_limit}: must be a positive number of seconds")
+    if args.spp < 1:
+        raise UserError(f"--spp {args.spp}: must be a positive integer")
+    if not Path(args.scene).is_file():
+        raise UserError(f"scene file not found: {args.scene}")
+    _activate(args.variant)
+    from . import recover
+
+    deadline = None if args.time_limit is None else start + args.time_limit - 1.0
+    problem = recover.load_problem(args.scene, args.images, args.lights)
+    truth = None
+    if args.truth:
+        truth = recover.read_map(args.truth, problem.map_size, "--truth")
+    result = recover.recover_normal_map(problem, init=args.init, truth=truth, spp=args.spp,
+                                        deadline=deadline, checkpoint=args.checkpoint,
+                                        progress=not args.quiet, seed=args.seed)
+    paths = result.write(out, png_bits=args.png_bits)
+    line = (f"{paths[0]} ({problem.map_size[1]}x{problem.map_size[0]}, "
+            f"{result.timings['iterations']} iterations, {result.stopped}, "
+            f"{time.monotonic() - start:.1f} s); png {paths[1]}")
+    if truth is not None:
+        err = result.error_deg(truth)
+        line += (f"; angular error mean {float(err.mean()):.2f} deg, "
+                 f"p95 {float(sorted(err.ravel())[int(0.95 * (err.size - 1))]):.2f} deg")
+    print(line)
+    return 0
+
+
 def _cmd_doctor(args: argparse.Namespace) -> int:
     from .variant import _main
 
@@ -252,6 +292,32 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--size", type=int, default=512)
     x.add_argument("--seed", type=int, default=0)
     x.set_defaults(func=_cmd_textures)
+
+    rc = sub.add_parser("recover", help="recover a normal map from images under known point lights",
+                        description="Recover the tangent-space normal map of the scene's "
+                                    "tangentnormalmap surface from one linear EXR per point light "
+                                    "(DIR, sorted by name, matching lights.json). Writes the map "
+                                    "as RGB n*0.5+0.5 in the scene's convention (EXR + PNG). "
+                                    "See docs/recovery.md.")
+    rc.add_argument("scene", help="scene XML: the camera and the surface (emitters ignored)")
+    rc.add_argument("--images", required=True, help="folder of one .exr per light")
+    rc.add_argument("--lights", required=True,
+                    help='JSON list of {"position": [x, y, z], "intensity": v or [r, g, b]}')
+    rc.add_argument("-o", "--output", required=True, help="output map .exr (+ .png beside it)")
+    rc.add_argument("--truth", default=None,
+                    help="the true map (.png/.exr, the scene's convention): report the error")
+    rc.add_argument("--time-limit", dest="time_limit", type=float, default=None,
+                    help="seconds for the whole command; the best map so far is written")
+    rc.add_argument("--checkpoint", default=None,
+                    help="state file (.npz): resumed from if present, written as it runs")
+    rc.add_argument("--init", default="search", choices=["search", "photometric", "flat"],
+                    help="starting map (default: search, a per-texel grid search)")
+    rc.add_argument("--spp", type=int, default=4)
+    rc.add_argument("--png-bits", dest="png_bits", type=int, default=8, choices=[8, 16])
+    rc.add_argument("--seed", type=int, default=0)
+    rc.add_argument("--variant", default=None)
+    rc.add_argument("-q", "--quiet", action="store_true")
+    rc.set_defaults(func=_cmd_recover)
 
     d = sub.add_parser("doctor", help="report the Dr.Jit backends (LLVM, CUDA) that work here")
     d.set_defaults(func=_cmd_doctor)

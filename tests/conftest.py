@@ -204,6 +204,26 @@ TOL = SimpleNamespace(
     # measured sd 0.027 (64x64, 16 spp, 20 seeds), so 0.15 is 5.5 sd. The bugs it catches
     # sit far outside: passes sharing a seed give log 2.5 = 0.92, full-spp passes -0.47.
     render_log_var_ratio=0.15,
+    # --- recovery ---------------------------------------------------------------------
+    # render_lights vs Mitsuba's direct/prb (independent seeds): rmse(ours - theirs) over
+    # rmse(theirs - theirs again) is ~1 for the same expected image. With 3 x 32 x 32 x K
+    # values the ratio of two RMSEs is known to ~2 %; 1.2 is 10 sd, and a missing cosine or a
+    # wrong 1/d^2 gives > 3 (a light moved by 1 % of its distance gives 1.3).
+    multilight_noise_ratio=1.2,
+    # the same, same seed, same sampler: the very same samples, float32 summation order only.
+    multilight_same_seed=1e-5,
+    # gradient vectors (all texels) of ours vs prb at 64 spp, independent seeds: |ours - prb|
+    # over |prb - prb again|, ~1 for equal expected gradients; sd of that ratio ~5 % here.
+    multilight_grad_ratio=1.3,
+    # central differences of render_lights along a unit random direction of all 3 x 32 x 32
+    # texels: float32 image rounding (~1e-7 per value) limits the step from below (measured:
+    # FD wanders by 5-10 % at 1e-4..3e-4), kinks and flip decisions from above; 1e-2 agrees
+    # with AD to 3e-4 relative (blinnphong and diffuse), judged by tnm_fd_gradient.
+    multilight_fd_step_texel=1e-2,
+    # photometric stereo on analytic Lambertian data (exact model, float32 images): the
+    # normal's error is float32 rounding of the radiances (~1e-7 relative) over the
+    # conditioning of the 6 x 3 system (~10): 1e-6 rad = 6e-5 deg; x20 margin.
+    ps_analytic_deg=2e-3,
 )
 
 

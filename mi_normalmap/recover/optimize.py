@@ -303,7 +303,7 @@ def _save_checkpoint(path: Path, payload: dict) -> None:
     atomic_write(path, lambda f: f.write(buf.getvalue()))
 
 
-def recover_normal_map(problem, *, init="photometric", truth=None, levels=None,
+def recover_normal_map(problem, *, init="search", truth=None, levels=None,
                        iterations=(60, 60, 160), spp: int = 4, lr: float = 0.05,
                        loss: str = "huber", huber_delta: float = 0.05, seed: int = 0,
                        lr_decay: float = 0.1, tol: float = 1e-3, patience: int = 40, time_limit: float | None = None,
@@ -314,8 +314,10 @@ def recover_normal_map(problem, *, init="photometric", truth=None, levels=None,
 
     Args:
         problem: :class:`~mi_normalmap.recover.problem.Problem` (scene, lights, images).
-        init: ``"photometric"`` (robust photometric stereo, the default), ``"flat"``, or a raw
-            RGB map ``(H, W, 3)`` in the scene's convention.
+        init: ``"search"`` (the per-texel grid search with the scene's own BSDF,
+            :func:`.search.search_normals`; the default), ``"photometric"`` (robust
+            Lambertian photometric stereo), ``"flat"``, or a raw RGB map ``(H, W, 3)`` in the
+            scene's convention.
         truth: optional raw RGB truth map ``(H, W, 3)`` (same convention): the history then
             holds the angular error per iteration. Never used by the optimisation.
         levels: grid sizes ``[(h, w), ...]`` coarse to fine, the last the map's size (default
@@ -394,7 +396,11 @@ def recover_normal_map(problem, *, init="photometric", truth=None, levels=None,
         best_loss = float(state["best_loss"])
         elapsed_before = float(state["elapsed"])
     else:
-        if isinstance(init, str) and init == "photometric":
+        if isinstance(init, str) and init == "search":
+            from .search import search_normals
+
+            init_rgb = search_normals(problem)
+        elif isinstance(init, str) and init == "photometric":
             from .photometric import photometric_stereo
 
             init_rgb, _ = photometric_stereo(problem, robust=True)
@@ -403,8 +409,8 @@ def recover_normal_map(problem, *, init="photometric", truth=None, levels=None,
             init_rgb[..., :2] = 0.5
             init_rgb[..., 2] = 1.0
         elif isinstance(init, str):
-            raise ValueError(f"recover_normal_map: init={init!r}; accepted: 'photometric', "
-                             f"'flat' or an (H, W, 3) RGB map")
+            raise ValueError(f"recover_normal_map: init={init!r}; accepted: 'search', "
+                             f"'photometric', 'flat' or an (H, W, 3) RGB map")
         else:
             init_rgb = np.asarray(init, dtype=np.float32)[..., :3]
             if init_rgb.shape != map_size + (3,):

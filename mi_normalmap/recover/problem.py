@@ -26,7 +26,7 @@ import numpy as np
 
 from .multilight import PointLight
 
-__all__ = ["Problem", "load_lights", "parse_lights", "load_images", "find_surface",
+__all__ = ["read_map", "Problem", "load_lights", "parse_lights", "load_images", "find_surface",
            "make_problem", "load_problem"]
 
 
@@ -115,6 +115,42 @@ def load_images(directory, count: int, size: tuple[int, int]) -> np.ndarray:
                              f"infinite, the first at x={x}, y={y}; accepted: finite values")
         images.append(image)
     return np.stack(images).astype(np.float32)
+
+
+def read_map(path, map_size: tuple[int, int] | None = None, what: str = "map") -> np.ndarray:
+    """A raw normal map file (``.exr``, or 8/16-bit ``.png``, read without any sRGB curve)
+    as ``(H, W, 3)`` float32 in [0, 1]; checked against ``map_size`` ``(H, W)``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(2, f"No such file or directory ({what})", str(path))
+    if path.suffix.lower() == ".exr":
+        from ..exr import read_exr
+
+        rgb, _ = read_exr(path)
+    else:
+        from PIL import Image
+
+        try:
+            with Image.open(path) as im:
+                arr = np.array(im)
+        except OSError as exc:
+            raise ValueError(f"{what} {path}: not a readable image ({exc})") from None
+        if arr.dtype == np.uint8:
+            rgb = arr.astype(np.float32) / 255.0
+        elif arr.dtype in (np.uint16, np.int32):
+            rgb = arr.astype(np.float32) / 65535.0
+        else:
+            raise ValueError(f"{what} {path}: pixel type {arr.dtype}; accepted: 8 or 16-bit "
+                             f"RGB PNG, or EXR")
+    if rgb.ndim != 3 or rgb.shape[2] < 3:
+        raise ValueError(f"{what} {path}: expected an RGB image; got shape {rgb.shape}")
+    rgb = rgb[:, :, :3].astype(np.float32)
+    if map_size is not None and rgb.shape[:2] != tuple(map_size):
+        raise ValueError(f"{what} {path}: size {rgb.shape[1]}x{rgb.shape[0]} does not match "
+                         f"the scene's normal map {map_size[1]}x{map_size[0]}")
+    if not np.all(np.isfinite(rgb)):
+        raise ValueError(f"{what} {path}: NaN or infinite texels; accepted: finite values")
+    return rgb
 
 
 def find_surface(scene):
