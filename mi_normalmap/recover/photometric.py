@@ -20,9 +20,9 @@ from their neighbours (flat where nothing is known).
 
 The robust variant (``robust=True``) drops, per pixel, measurements that a Lambertian model
 cannot explain: shadowed (``V_k = 0`` or ``b_k`` below ``shadow`` times the pixel's largest
-value, or predicted ``n . l_k <= 0``) and, one at a time while more than 3 remain, the largest
-positive residual above ``highlight`` times its prediction (a specular highlight only adds
-light). It is a heuristic (no specular model): see ``docs/recovery.md`` for where it fails.
+value) and, one at a time while more than 3 remain, the largest
+positive residual above ``highlight`` times its prediction is fixed by dropping the one
+measurement whose removal leaves the best fit (leave-one-out; a highlight only adds light). It is a heuristic (no specular model): see ``docs/recovery.md`` for where it fails.
 """
 from __future__ import annotations
 
@@ -141,27 +141,36 @@ def solve_lambertian(b: np.ndarray, a: np.ndarray, *, robust: bool = False,
 
     g, ok = solve(weights)
     if robust:
+        cols = np.arange(n)
+
+        def misfit(wts, g_):
+            pred = np.einsum("kni,ni->kn", a, g_)
+            rel = (b - pred) / np.maximum(np.abs(pred), 1e-12)
+            return np.where(wts > 0, rel, -np.inf).max(axis=0), \
+                np.sqrt(np.sum(wts * (b - pred) ** 2, axis=0) / np.maximum(wts.sum(0), 1))
+
         for _ in range(k - 3):
-            pred = np.einsum("kni,ni->kn", a, g)
-            attached = (pred <= 0) & (weights > 0)
-            resid = np.where(weights > 0, b - pred, -np.inf)
-            rel = resid / np.maximum(np.abs(pred), 1e-12)
-            worst = np.argmax(np.where(weights > 0, rel, -np.inf), axis=0)
-            count = weights.sum(axis=0)
-            drop = (rel[worst, np.arange(n)] > highlight) & (count > 3)
-            changed = drop.copy()
-            w_new = weights.copy()
-            w_new[worst[drop], np.arange(n)[drop]] = 0.0
-            # attached shadows (the model says unlit): drop while more than 3 remain
-            att = attached & (w_new.sum(axis=0) > 3)[None, :]
-            w_new[att] = 0.0
-            changed |= att.any(axis=0)
-            if not changed.any():
+            worst_rel, _ = misfit(weights, g)
+            todo = (worst_rel > highlight) & (weights.sum(axis=0) > 3)
+            if not todo.any():
                 break
-            weights = w_new
-            g_new, ok_new = solve(weights)
-            g = np.where(changed[:, None], g_new, g)
-            ok = np.where(changed, ok_new, ok)
+            # leave-one-out: drop the measurement whose removal leaves the best fit
+            best_rms = np.full(n, np.inf)
+            best_k = np.zeros(n, np.int64)
+            best_g = g.copy()
+            for j in range(k):
+                w_j = weights.copy()
+                w_j[j] = 0.0
+                g_j, _ = solve(w_j)
+                _, rms = misfit(w_j, g_j)
+                better = todo & (weights[j] > 0) & (rms < best_rms)
+                best_rms = np.where(better, rms, best_rms)
+                best_k = np.where(better, j, best_k)
+                best_g = np.where(better[:, None], g_j, best_g)
+            sel = todo & np.isfinite(best_rms)
+            weights[best_k[sel], cols[sel]] = 0.0
+            g = np.where(sel[:, None], best_g, g)
+            ok = ok & ((weights.sum(axis=0) >= 3) | ~sel)
     return g, ok
 
 
