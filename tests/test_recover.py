@@ -195,3 +195,28 @@ def test_time_limit_is_kept(llvm):
     assert time.monotonic() - t < 3.0
     assert result.stopped == "time_limit"
     assert result.timings["iterations"] > 3
+
+
+@pytest.mark.parametrize("filter_type", ["bilinear", "nearest"])
+@pytest.mark.parametrize("wrap", ["repeat", "clamp", "mirror"])
+def test_8bit_map_becomes_a_float_texture_that_reads_the_same(llvm, tmp_path, filter_type, wrap):
+    """A raw 8-bit PNG map (stored by Mitsuba as uint8, not differentiable) is replaced by a
+    float32 bitmap that evaluates the same everywhere (filter and wrap mode kept)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from mi_normalmap import maps
+    from mi_normalmap.recover.problem import _probe, make_differentiable
+
+    rgb = np.random.default_rng(1).uniform(0, 1, (8, 8, 3)).astype(np.float32)
+    maps.write_png(tmp_path / "m.png", rgb, srgb=False)
+    bsdf = mi.load_dict({"type": "tangentnormalmap", "bsdf": {"type": "diffuse"},
+                         "normalmap": {"type": "bitmap", "filename": str(tmp_path / "m.png"),
+                                       "raw": True, "filter_type": filter_type,
+                                       "wrap_mode": wrap}})
+    pts = np.random.default_rng(2).uniform(-1.3, 2.1, (200, 2))
+    before = _probe(mi, dr, bsdf.m_normalmap, pts)
+    make_differentiable(bsdf)
+    assert isinstance(mi.traverse(bsdf)["normalmap.data"], mi.TensorXf)
+    np.testing.assert_allclose(_probe(mi, dr, bsdf.m_normalmap, pts), before,
+                               atol=TOL.f32_pipeline)

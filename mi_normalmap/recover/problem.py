@@ -172,6 +172,59 @@ def find_surface(scene):
     return shape, bsdf
 
 
+def _probe(mi, dr, texture, points):
+    """``texture.eval`` at a list of (u, v) points -> (P, 3) numpy."""
+    si = dr.zeros(mi.SurfaceInteraction3f, len(points))
+    si.uv = mi.Point2f(np.array(points, np.float32).T.copy())
+    return np.array(texture.eval(si)).reshape(3, -1).T
+
+
+def make_differentiable(bsdf) -> None:
+    """Give ``bsdf`` (a ``tangentnormalmap``) a float32 bitmap with the same texels, filter,
+    wrap mode and ``to_uv`` if its map is stored as integers (Mitsuba keeps a raw 8-bit PNG
+    as ``uint8``, which is not differentiable). Filter and wrap mode are probed by evaluating
+    the texture on a temporary random pattern (they are not exposed by ``mi.traverse``)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    texture = bsdf.m_normalmap
+    params = mi.traverse(texture)
+    data = params["data"]
+    if isinstance(data, mi.TensorXf):
+        return
+    original = np.array(data)
+    h, w = original.shape[:2]
+    scale = 255.0 if original.dtype == np.uint8 else 65535.0 if original.dtype == np.uint16 \
+        else 1.0
+    rng = np.random.default_rng(0)
+    pattern = rng.integers(0, 256 if scale == 255.0 else 65536, size=original.shape)
+    params["data"] = type(data)(pattern.astype(original.dtype))
+    params.update()
+    pat = pattern.astype(np.float64) / scale
+    if pat.ndim == 2:
+        pat = pat[..., None]
+    v = 0.5 / h
+    got = _probe(mi, dr, texture, [(1.0 / w, v), (-0.5 / w, v), (-1.5 / w, v)])
+    params["data"] = type(data)(original)
+    params.update()
+    row = pat[0, :, :3]
+    filter_type = "bilinear" if np.allclose(got[0], 0.5 * (row[0] + row[1]), atol=1e-3) \
+        else "nearest"
+    if np.allclose(got[1], row[w - 1], atol=1e-3):
+        wrap = "repeat"
+    elif np.allclose(got[2], row[0], atol=1e-3):
+        wrap = "clamp"
+    else:
+        wrap = "mirror"
+    rgb = original.astype(np.float32) / np.float32(scale)
+    new = {"type": "bitmap", "data": mi.TensorXf(rgb), "raw": True,
+           "filter_type": filter_type, "wrap_mode": wrap}
+    if "to_uv" in params:
+        m = np.array(params["to_uv"].matrix, np.float64).reshape(3, 3)
+        new["to_uv"] = mi.ScalarTransform3f(m.tolist())
+    bsdf.m_normalmap = mi.load_dict(new)
+
+
 @dataclass
 class Problem:
     """A loaded recovery problem.
@@ -212,6 +265,7 @@ def make_problem(scene, lights, images) -> Problem:
     shape, bsdf = find_surface(scene)
     import mitsuba as mi
 
+    make_differentiable(bsdf)
     params = mi.traverse(bsdf)
     lights = [l if isinstance(l, PointLight) else PointLight(tuple(l["position"]),
                                                               tuple(l["intensity"]))
