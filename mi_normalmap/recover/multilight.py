@@ -64,7 +64,8 @@ class PointLight:
                 "intensity": {"type": "rgb", "value": list(self.intensity)}}
 
 
-def _sample_rays(mi, dr, sensor, spp: int, seed: int, centers: bool = False):
+def _sample_rays(mi, dr, sensor, spp: int, seed: int, centers: bool = False, sampler=None,
+                 pattern=None):
     """Camera rays for every pixel x ``spp`` samples (pixel-major), Mitsuba's AD layout.
 
     Returns ``(ray, weight, splat_pos)``: the rays, the sensor's ray weight and the film
@@ -77,7 +78,7 @@ def _sample_rays(mi, dr, sensor, spp: int, seed: int, centers: bool = False):
                          "accepted: hdrfilm with sample_border=false (the default)")
     size = film.crop_size()
     offset = film.crop_offset()
-    sampler = sensor.sampler().clone()
+    sampler = (sensor.sampler() if sampler is None else sampler).clone()
     sampler.set_sample_count(spp)
     sampler.set_samples_per_wavefront(spp)
     n = int(size[0]) * int(size[1]) * spp
@@ -87,7 +88,14 @@ def _sample_rays(mi, dr, sensor, spp: int, seed: int, centers: bool = False):
     pos.y = mi.Int32(idx // int(size[0]))
     pos.x = mi.Int32(idx) - pos.y * int(size[0])
     pos += mi.Vector2i(offset)
-    pos_f = mi.Vector2f(pos) + (mi.Vector2f(0.5) if centers else sampler.next_2d())
+    if pattern is not None:
+        offsets = mi.Vector2f(np.asarray(pattern, np.float32).T.copy())
+        jitter = dr.gather(mi.Vector2f, offsets, dr.arange(mi.UInt32, n) % spp)
+    elif centers:
+        jitter = mi.Vector2f(0.5)
+    else:
+        jitter = sampler.next_2d()
+    pos_f = mi.Vector2f(pos) + jitter
     scale = mi.ScalarVector2f(1.0 / size[0], 1.0 / size[1])
     uv = (pos_f - mi.ScalarVector2f(offset)) * scale
     aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Vector2f(0.5)
@@ -100,7 +108,7 @@ def _sample_rays(mi, dr, sensor, spp: int, seed: int, centers: bool = False):
 
 
 def render_lights(scene, lights, *, spp: int = 4, seed: int = 0, sensor: int = 0,
-                  bsdf=None, centers: bool = False):
+                  bsdf=None, centers: bool = False, sampler=None, pattern=None):
     """Render one image per point light in one pass (differentiable w.r.t. BSDF parameters
     and, through ``intensity`` arrays, the lights' intensities).
 
@@ -114,6 +122,10 @@ def render_lights(scene, lights, *, spp: int = 4, seed: int = 0, sensor: int = 0
         sensor: index of the sensor.
         bsdf: optional ``mi.BSDF`` that every hit uses (the surface's, found by the caller):
             one direct call instead of a virtual call over the scene's BSDFs.
+        sampler: an ``mi.Sampler`` to use instead of the sensor's (e.g. ``stratified``:
+            jittered strata per pixel, unbiased, less noise for the same ``spp``).
+        pattern: ``(spp, 2)`` fixed sub-pixel offsets in [0, 1)^2 (a deterministic quadrature
+            of the pixel, for searches; not an unbiased estimate).
         centers: place every sample at its pixel's centre (deterministic; *not* the film's
             expected image, which averages over the pixel: for searches, not for losses).
 
@@ -135,7 +147,8 @@ def render_lights(scene, lights, *, spp: int = 4, seed: int = 0, sensor: int = 0
     film = cam.film()
     k = len(lights)
     with dr.suspend_grad():
-        ray, weight, splat = _sample_rays(mi, dr, cam, int(spp), int(seed), centers)
+        ray, weight, splat = _sample_rays(mi, dr, cam, int(spp), int(seed), centers, sampler,
+                                          pattern)
         si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
         valid = si.is_valid()
         geometry = []

@@ -304,12 +304,12 @@ def _save_checkpoint(path: Path, payload: dict) -> None:
 
 
 def recover_normal_map(problem, *, init="search", truth=None, levels=None,
-                       iterations=(60, 60, 160), spp: int = 4, lr: float = 0.05,
+                       iterations=(60, 60, 400), spp: int = 4, lr: float = 0.05,
                        loss: str = "huber", huber_delta: float = 0.05, seed: int = 0,
                        lr_decay: float = 0.1, tol: float = 1e-3, patience: int = 40, time_limit: float | None = None,
                        deadline: float | None = None, checkpoint=None,
                        checkpoint_every: int = 20, progress: bool = False,
-                       callback=None) -> Result:
+                       sampler: str = "stratified", callback=None) -> Result:
     """Recover the surface's normal map from the problem's images (see the module docstring).
 
     Args:
@@ -320,8 +320,9 @@ def recover_normal_map(problem, *, init="search", truth=None, levels=None,
             scene's convention.
         truth: optional raw RGB truth map ``(H, W, 3)`` (same convention): the history then
             holds the angular error per iteration. Never used by the optimisation.
-        levels: grid sizes ``[(h, w), ...]`` coarse to fine, the last the map's size (default
-            :func:`default_levels`; ``[map_size]`` for a single-resolution run).
+        levels: grid sizes ``[(h, w), ...]`` coarse to fine, the last the map's size
+            (default: :func:`default_levels` from a flat start, else ``[map_size]``: a good
+            start has detail that coarse levels would blur away).
         iterations: maximum iterations per level (an int applies to every level; a sequence
             is aligned with the *last* levels).
         spp: samples per pixel of each render. lr: Adam's step on the slopes, decayed
@@ -333,7 +334,9 @@ def recover_normal_map(problem, *, init="search", truth=None, levels=None,
             ``time.monotonic()``. The loop stops early enough to return by then.
         checkpoint: ``.npz`` path to resume from and write to (atomically).
         progress: show a tqdm bar with the loss (and the angular error with ``truth``).
-        callback: ``callback(iteration, rgb_tensor_or_None, record)`` after each iteration.
+        sampler: ``"stratified"`` (jittered strata in each pixel, ``spp`` a square: lower
+            variance, still unbiased), ``"independent"`` or ``"scene"`` (the sensor's own).
+        callback: ``callback(iteration, rgb, record)`` after each iteration.
 
     Returns:
         :class:`Result`.
@@ -350,7 +353,10 @@ def recover_normal_map(problem, *, init="search", truth=None, levels=None,
     if isinstance(spp, bool) or not isinstance(spp, int) or spp < 1:
         raise ValueError(f"recover_normal_map: spp must be a positive integer; got {spp!r}")
     map_size = tuple(problem.map_size)
-    levels = [tuple(l) for l in (levels or default_levels(map_size))]
+    if levels is None:
+        flat_start = isinstance(init, str) and init == "flat"
+        levels = default_levels(map_size) if flat_start else [map_size]
+    levels = [tuple(l) for l in levels]
     if levels[-1] != map_size:
         raise ValueError(f"recover_normal_map: the last level must be the map's size "
                          f"{map_size}; got levels={levels}")
@@ -374,6 +380,11 @@ def recover_normal_map(problem, *, init="search", truth=None, levels=None,
     n_values = target_np.size
     delta = huber_delta * max(float(target_np.mean()), 1e-8)
     fingerprint = _fingerprint(problem, levels, spp)
+    if sampler not in ("stratified", "independent", "scene"):
+        raise ValueError(f"recover_normal_map: sampler={sampler!r}; accepted: 'stratified', "
+                         f"'independent', 'scene'")
+    sampler_obj = None if sampler == "scene" else mi.load_dict(
+        {"type": sampler, "sample_count": spp})
 
     # ---- start -------------------------------------------------------------------------
     state = None
@@ -457,11 +468,11 @@ def recover_normal_map(problem, *, init="search", truth=None, levels=None,
             s = 2 * (global_iter + seed * 100003)
             with dr.suspend_grad():
                 primal = render_lights(problem.scene, problem.lights, spp=spp, seed=s,
-                                       bsdf=problem.bsdf)
+                                       bsdf=problem.bsdf, sampler=sampler_obj)
                 value, g = _loss_grad(dr, mi, primal, target, loss, delta, n_values)
                 dr.eval(value, g)
             image = render_lights(problem.scene, problem.lights, spp=spp, seed=s + 1,
-                                  bsdf=problem.bsdf)
+                                  bsdf=problem.bsdf, sampler=sampler_obj)
             dr.backward(dr.sum(image.array * g.array))
             grad = dr.grad(x)
             grad = dr.select(dr.isfinite(grad), grad, 0.0)

@@ -25,7 +25,10 @@ import math
 
 import numpy as np
 
-__all__ = ["search_normals"]
+__all__ = ["search_normals", "refine_with_neighbours"]
+
+#: 2 x 2 sub-pixel quadrature used by :func:`refine_with_neighbours`.
+QUADRATURE = [((i + 0.5) / 2, (j + 0.5) / 2) for j in range(2) for i in range(2)]
 
 
 def _texel_index(geo, ok, map_size):
@@ -168,3 +171,93 @@ def search_normals(problem, *, max_angle_deg: float = 65.0, coarse_step_deg: flo
         rgb = splat_to_texels(rgb.reshape(-1, 3), uv, seen.ravel(), (h, w))
     _ = best_total
     return rgb
+
+
+def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_deg: float = 20.0,
+                           local_deg: float = 4.0, sweeps: int = 1, geometry=None) -> np.ndarray:
+    """Coordinate search on the whole image model: texels in 9 interleaved groups (every
+    third row and column), each group tried on candidate normals while all other texels keep
+    their values; a texel takes the candidate that lowers the residual of the pixels around
+    it (3 x 3). Pixels are rendered with a fixed 2 x 2 quadrature, so the pixel footprint,
+    the bilinear texture filter and the neighbours' highlights are modelled, which the
+    constant-map search of :func:`search_normals` cannot do.
+
+    Candidates per texel: its current value, its current value tilted by ``local_deg`` in 8
+    directions, and a global grid every ``step_deg`` up to ``max_angle_deg``. Assumes the
+    film and the map have about one pixel per texel (the 3 x 3 neighbourhood); elsewhere it
+    is a heuristic.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    from .multilight import render_lights
+    from .optimize import _rgb_channels, rgb_from_slopes, slopes_from_rgb
+    from .photometric import pixel_geometry
+
+    geo = pixel_geometry(problem) if geometry is None else geometry
+    h, w = problem.map_size
+    width, height = problem.film_size
+    params = problem.params
+    channels = int(params["normalmap.data"].shape[2])
+    k = len(problem.lights)
+    texel = _texel_index(geo, geo.valid, (h, w))
+    ty, tx = np.divmod(np.where(texel < h * w, texel, 0), w)
+    target = problem.stacked_targets().reshape(height * width, 3 * k).astype(np.float64)
+    valid = geo.valid
+
+    def residual(slopes):
+        params["normalmap.data"] = mi.TensorXf(_rgb_channels(rgb_from_slopes(slopes), channels))
+        params.update()
+        with dr.suspend_grad():
+            img = render_lights(problem.scene, problem.lights, spp=len(QUADRATURE),
+                                bsdf=problem.bsdf, pattern=QUADRATURE)
+        img = np.array(img, np.float64).reshape(height * width, 3 * k)
+        return np.where(valid, np.sum((img - target) ** 2, axis=1), 0.0)
+
+    def per_group_texel(err, gy, gx):
+        """Sum pixel errors onto the group texel inside each pixel's 3 x 3 neighbourhood."""
+        oy = (gy - ty) % 3
+        oy = np.where(oy == 2, -1, oy)
+        ox = (gx - tx) % 3
+        ox = np.where(ox == 2, -1, ox)
+        gty, gtx = (ty + oy) % h, (tx + ox) % w
+        acc = np.zeros(h * w)
+        np.add.at(acc, (gty * w + gtx)[valid], err[valid])
+        return acc.reshape(h, w)
+
+    slopes = slopes_from_rgb(rgb).astype(np.float64)
+    step = math.radians(step_deg)
+    grid = [(0.0, 0.0)]
+    for r in range(1, int(max_angle_deg // step_deg) + 1):
+        count = max(6, int(round(2 * math.pi * math.sin(r * step) / step)))
+        for i in range(count):
+            phi = 2 * math.pi * (i + 0.5 * (r % 2)) / count
+            t = math.tan(r * step)
+            grid.append((t * math.cos(phi), t * math.sin(phi)))
+    grid = np.array(grid)
+    local = math.tan(math.radians(local_deg))
+    locals_ = [(local * math.cos(a), local * math.sin(a))
+               for a in np.linspace(0, 2 * math.pi, 8, endpoint=False)]
+    yy, xx = np.mgrid[0:h, 0:w]
+    for _ in range(sweeps):
+        for gy in range(3):
+            for gx in range(3):
+                member = (yy % 3 == gy) & (xx % 3 == gx)
+                best = per_group_texel(residual(slopes), gy, gx)
+                cands = [("local", d) for d in locals_] + [("abs", g) for g in grid]
+                chosen = slopes.copy()
+                for kind, d in cands:
+                    trial = slopes.copy()
+                    if kind == "local":
+                        trial[member] = slopes[member] + np.array(d) * (
+                            1.0 + np.sum(slopes[member] ** 2, axis=1, keepdims=True))
+                    else:
+                        trial[member] = d
+                    e = per_group_texel(residual(trial), gy, gx)
+                    better = member & (e < best)
+                    best = np.where(better, e, best)
+                    chosen[better] = trial[better]
+                slopes = chosen
+    params["normalmap.data"] = mi.TensorXf(_rgb_channels(rgb_from_slopes(slopes), channels))
+    params.update()
+    return rgb_from_slopes(slopes)
