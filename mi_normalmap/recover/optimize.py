@@ -314,8 +314,9 @@ def recover_normal_map(problem, *, init="search", truth=None, levels=None,
 
     Args:
         problem: :class:`~mi_normalmap.recover.problem.Problem` (scene, lights, images).
-        init: ``"search"`` (the per-texel grid search with the scene's own BSDF,
-            :func:`.search.search_normals`; the default), ``"photometric"`` (robust
+        init: ``"search"`` (the default: the per-texel grid search with the scene's own
+            BSDF, :func:`.search.search_normals`, then the neighbour-aware coordinate search
+            :func:`.search.refine_with_neighbours`; given at most 2/3 of a time limit), ``"photometric"`` (robust
             Lambertian photometric stereo), ``"flat"``, or a raw RGB map ``(H, W, 3)`` in the
             scene's convention.
         truth: optional raw RGB truth map ``(H, W, 3)`` (same convention): the history then
@@ -408,9 +409,15 @@ def recover_normal_map(problem, *, init="search", truth=None, levels=None,
         elapsed_before = float(state["elapsed"])
     else:
         if isinstance(init, str) and init == "search":
-            from .search import search_normals
+            from .photometric import pixel_geometry
+            from .search import refine_with_neighbours, search_normals
 
-            init_rgb = search_normals(problem)
+            geo = pixel_geometry(problem)
+            # leave at least a third of the time to gradient descent
+            init_deadline = None if deadline is None else t0 + (deadline - t0) * 2.0 / 3.0
+            init_rgb = search_normals(problem, geometry=geo, deadline=init_deadline)
+            init_rgb = refine_with_neighbours(problem, init_rgb, geometry=geo,
+                                              deadline=init_deadline)
         elif isinstance(init, str) and init == "photometric":
             from .photometric import photometric_stereo
 

@@ -62,7 +62,8 @@ def _centre_hits(mi, dr, problem, pixels):
 
 
 def search_normals(problem, *, max_angle_deg: float = 65.0, coarse_step_deg: float = 5.0,
-                   fine_steps: int = 5, batch: int = 24, geometry=None) -> np.ndarray:
+                   fine_steps: int = 5, batch: int = 24, geometry=None,
+                   deadline: float | None = None) -> np.ndarray:
     """Per-texel grid search for the map (module docstring).
 
     Args:
@@ -73,10 +74,13 @@ def search_normals(problem, *, max_angle_deg: float = 65.0, coarse_step_deg: flo
             spanning one coarse spacing.
         batch: candidates evaluated per kernel (memory: ``batch x pixels`` lanes).
         geometry: a precomputed :func:`.photometric.pixel_geometry`.
+        deadline: a ``time.monotonic()`` after which the remaining candidates are skipped.
 
     Returns:
         ``(H, W, 3)`` float32 raw map (the scene's convention).
     """
+    import time
+
     import drjit as dr
     import mitsuba as mi
 
@@ -125,6 +129,8 @@ def search_normals(problem, *, max_angle_deg: float = 65.0, coarse_step_deg: flo
                 base = per_texel_base.reshape(-1, 2)[texel[pixels]]       # (n_pix, 2)
                 bx, by = mi.Float(base[:, 0].copy()), mi.Float(base[:, 1].copy())
             for start in range(0, len(candidates), batch):
+                if deadline is not None and start > 0 and time.monotonic() > deadline:
+                    break
                 chunk = candidates[start:start + batch]
                 count = len(chunk)
                 lane_j = dr.arange(mi.UInt32, n_pix * count) // n_pix
@@ -174,7 +180,8 @@ def search_normals(problem, *, max_angle_deg: float = 65.0, coarse_step_deg: flo
 
 
 def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_deg: float = 20.0,
-                           local_deg: float = 4.0, sweeps: int = 1, geometry=None) -> np.ndarray:
+                           local_deg: float = 4.0, sweeps: int = 1, geometry=None,
+                           deadline: float | None = None) -> np.ndarray:
     """Coordinate search on the whole image model: texels in 9 interleaved groups (every
     third row and column), each group tried on candidate normals while all other texels keep
     their values; a texel takes the candidate that lowers the residual of the pixels around
@@ -185,8 +192,10 @@ def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_de
     Candidates per texel: its current value, its current value tilted by ``local_deg`` in 8
     directions, and a global grid every ``step_deg`` up to ``max_angle_deg``. Assumes the
     film and the map have about one pixel per texel (the 3 x 3 neighbourhood); elsewhere it
-    is a heuristic.
+    is a heuristic. Stops between groups once ``deadline`` (``time.monotonic()``) has passed.
     """
+    import time
+
     import drjit as dr
     import mitsuba as mi
 
@@ -242,6 +251,8 @@ def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_de
     for _ in range(sweeps):
         for gy in range(3):
             for gx in range(3):
+                if deadline is not None and time.monotonic() > deadline:
+                    break
                 member = (yy % 3 == gy) & (xx % 3 == gx)
                 best = per_group_texel(residual(slopes), gy, gx)
                 cands = [("local", d) for d in locals_] + [("abs", g) for g in grid]
