@@ -15,7 +15,9 @@ the first kernel compilation included):
 * ``gd_flat``: gradient descent from the flat map, one resolution;
 * ``gd_flat_multires``: the same with the coarse-to-fine schedule (32, 64, 128);
 * ``gd_ps``: gradient descent from robust photometric stereo;
-* ``gd_search``: gradient descent from the search: ``recover_normal_map``'s defaults.
+* ``gd_search``: gradient descent from the search (+ neighbour-aware refinement):
+  ``recover_normal_map``'s default on glossy data (``init="auto"`` picks ``gd_ps`` on
+  diffuse data).
 
 Then the cost of one iteration with 6 lights at 4 spp: the naive loop (one ``prb`` render and
 one backward pass per light, ``mi.render(seed=, seed_grad=)``) against ``render_lights`` (the
@@ -194,6 +196,28 @@ def pictures(problem, truth, rgb_start, rgb_result, outdir: Path, tag: str):
     maps.write_png(outdir / f"recovery_{tag}_error.png", rgba.astype(np.float32), srgb=False)
 
 
+def failure_modes(args) -> int:
+    """ps_robust and the default recovery on harder variants of the set-up."""
+    from mi_normalmap.recover import synthetic as syn
+
+    cases = {
+        "3 lights": dict(lights=syn.ring_lights(3, elevation_deg=45.0, phase_deg=20.0)),
+        "grazing (15 deg)": dict(lights=syn.ring_lights(6, elevation_deg=15.0)),
+        "noisy data (4 spp)": dict(data_spp=4),
+    }
+    for data in args.data.split(","):
+        default = "gd_search" if data == "blinnphong" else "gd_ps"
+        for name, case in cases.items():
+            for method in ("ps_robust", default):
+                problem, truth = setup(data, case.get("data_spp", args.data_spp),
+                                       lights=case.get("lights"))
+                _, _, dt, hist = run_method(method, problem, truth, 30.0)
+                e = hist[-1]
+                print(f"{data:10s} {name:20s} {method:10s} {dt:6.1f} s  mean {e[1]:6.2f} deg  "
+                      f"p95 {e[2]:6.2f} deg   ({load()})", flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--budget-glossy", type=float, default=60.0,
@@ -207,6 +231,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="5 s budgets, for a smoke run")
     ap.add_argument("--pictures", action="store_true", help="write the docs' pictures")
     ap.add_argument("--out", default=str(ROOT / "docs" / "img"))
+    ap.add_argument("--failure-modes", dest="failure_modes", action="store_true",
+                    help="only the hard cases: 3 lights, grazing lights (15 deg), noisy data "
+                         "(4 spp), each with ps_robust and the default (30 s budget)")
     args = ap.parse_args(argv)
     if args.quick:
         args.budget_glossy = args.budget_diffuse = 5.0
@@ -218,6 +245,8 @@ def main(argv=None) -> int:
     mi_normalmap.set_variant("llvm_ad_rgb")
     mi_normalmap.register()
     print(f"# recovery benchmark, llvm_ad_rgb; start: {load()}")
+    if args.failure_modes:
+        return failure_modes(args)
     rows, table = [], []
     for data in args.data.split(","):
         budget = args.budget_glossy if data == "blinnphong" else args.budget_diffuse
@@ -230,7 +259,7 @@ def main(argv=None) -> int:
             table.append((data, method, dt, e[1], e[2]))
             print(f"{data:10s} {method:17s} {dt:7.2f} s  mean {e[1]:6.2f} deg  "
                   f"p95 {e[2]:6.2f} deg   ({load()})", flush=True)
-            if args.pictures and method == "gd_search":
+            if args.pictures and method == ("gd_search" if data == "blinnphong" else "gd_ps"):
                 pictures(problem, truth, start, rgb, out, data)
     problem, _ = setup("blinnphong", args.data_spp)
     naive, ours = iteration_cost(problem, args.rounds)
@@ -242,8 +271,9 @@ def main(argv=None) -> int:
         w.writerows(rows)
     write_chart(rows, out / "recovery.png")
     print("\ntargets:")
+    default = {"blinnphong": "gd_search", "diffuse": "gd_ps"}     # what init="auto" picks
     for data, method, dt, mean, p95 in table:
-        if method != "gd_search":
+        if method != default.get(data):
             continue
         if data == "blinnphong":
             ok = mean <= 2.0 and p95 <= 6.0 and dt <= args.budget_glossy + 1
@@ -251,7 +281,7 @@ def main(argv=None) -> int:
                   f"{dt:.1f} s <= 60: {'MET' if ok else 'NOT MET'}")
         else:
             ok = mean <= 1.0 and dt <= args.budget_diffuse + 1
-            print(f"  diffuse: mean {mean:.2f} <= 1.0 within {dt:.1f} s <= 30: "
+            print(f"  diffuse ({method}): mean {mean:.2f} <= 1.0 within {dt:.1f} s <= 30: "
                   f"{'MET' if ok else 'NOT MET'}")
     print(f"  per iteration {ours:.3f} s <= 0.25 s: {'MET' if ours <= 0.25 else 'NOT MET'}")
     print(f"# end: {load()}; wrote {out / 'recovery.csv'}, {out / 'recovery.png'}")

@@ -310,8 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds for the whole command; the best map so far is written")
     rc.add_argument("--checkpoint", default=None,
                     help="state file (.npz): resumed from if present, written as it runs")
-    rc.add_argument("--init", default="search", choices=["search", "photometric", "flat"],
-                    help="starting map (default: search, a per-texel grid search)")
+    rc.add_argument("--init", default="auto", choices=["auto", "search", "photometric", "flat"],
+                    help="starting map (default auto: photometric stereo for a diffuse "
+                         "material, else a grid search with the scene's own BSDF)")
     rc.add_argument("--spp", type=int, default=4)
     rc.add_argument("--png-bits", dest="png_bits", type=int, default=8, choices=[8, 16])
     rc.add_argument("--seed", type=int, default=0)

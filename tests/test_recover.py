@@ -220,3 +220,59 @@ def test_8bit_map_becomes_a_float_texture_that_reads_the_same(llvm, tmp_path, fi
     assert isinstance(mi.traverse(bsdf)["normalmap.data"], mi.TensorXf)
     np.testing.assert_allclose(_probe(mi, dr, bsdf.m_normalmap, pts), before,
                                atol=TOL.f32_pipeline)
+
+
+def _torus_problem(tangents: str, data_tangents: str = "auto"):
+    """The chapter's low-poly torus (MikkTSpace tangents in the PLY), a constant tilted map
+    (16 x 16), a Lambertian nested BSDF without the shadowing term, 6 lights above; data
+    rendered at pixel centres with ``data_tangents``, the problem's scene with ``tangents``."""
+    from pathlib import Path
+
+    import mitsuba as mi
+
+    from mi_normalmap.recover import PointLight, make_problem, render_lights, synthetic as syn
+
+    root = Path(__file__).resolve().parents[1]
+    n0 = np.array([0.3, -0.25, 1.0])
+    n0 /= np.linalg.norm(n0)
+    truth = np.broadcast_to(n0 * 0.5 + 0.5, (16, 16, 3)).astype(np.float32)
+
+    def scene(rgb, mode):
+        return syn.load({
+            "type": "scene",
+            "sensor": {"type": "perspective", "fov": 45, "fov_axis": "x",
+                       "to_world": mi.ScalarTransform4f().look_at(origin=[0, 2.4, 2.8],
+                                                                  target=[0, -0.1, 0],
+                                                                  up=[0, 1, 0]),
+                       "film": {"type": "hdrfilm", "width": 48, "height": 48,
+                                "rfilter": {"type": "box"}},
+                       "sampler": {"type": "independent", "sample_count": 1}},
+            "mesh": {"type": "ply", "filename": str(root / "scenes/meshes/torus.ply"),
+                     "bsdf": {"type": "tangentnormalmap", "tangents": mode,
+                              "use_shadowing_function": False,
+                              "normalmap": {"type": "bitmap", "data": rgb, "raw": True,
+                                            "wrap_mode": "repeat"},
+                              "bsdf": {"type": "diffuse", "reflectance": 0.6}}}})
+
+    lights = [PointLight((3 * np.cos(a), 3.0, 3 * np.sin(a)), (15, 15, 15))
+              for a in np.linspace(0.3, 2 * np.pi + 0.3, 6, endpoint=False)]
+    img = np.array(render_lights(scene(truth, data_tangents), lights, spp=1, centers=True))
+    images = np.stack([img[:, :, 3 * k:3 * k + 3] for k in range(6)])
+    return make_problem(scene(syn.flat_rgb((16, 16)), tangents), lights, images), truth
+
+
+def test_photometric_stereo_on_a_curved_mesh_needs_the_right_frames(llvm):
+    """On the torus with MikkTSpace tangents, texture-space photometric stereo recovers a
+    constant tilted map (the world normals go back through the plugin's own per-vertex
+    frames); the same data read through per-face frames come out wrong."""
+    from mi_normalmap.recover import angular_error_deg, photometric_stereo
+    from mi_normalmap.recover.photometric import pixel_geometry
+
+    problem, truth = _torus_problem("auto")
+    rgb, _ = photometric_stereo(problem, robust=True)
+    err = angular_error_deg(rgb, truth)
+    assert np.median(err) < 0.5, np.median(err)
+    assert pixel_geometry(problem).valid.mean() > 0.2            # the torus fills the view
+    wrong, _ = _torus_problem("face")
+    err_wrong = angular_error_deg(photometric_stereo(wrong, robust=True)[0], truth)
+    assert np.median(err_wrong) > 5 * max(np.median(err), 0.05), np.median(err_wrong)

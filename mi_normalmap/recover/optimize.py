@@ -303,7 +303,18 @@ def _save_checkpoint(path: Path, payload: dict) -> None:
     atomic_write(path, lambda f: f.write(buf.getvalue()))
 
 
-def recover_normal_map(problem, *, init="search", truth=None, levels=None,
+def _auto_init(problem) -> str:
+    """``"photometric"`` for a purely diffuse nested BSDF (the Lambertian model holds and is
+    fast), else ``"search"``."""
+    import mitsuba as mi
+
+    flags = int(problem.bsdf.m_flags)
+    diffuse = int(mi.BSDFFlags.DiffuseReflection) | int(mi.BSDFFlags.FrontSide) \
+        | int(mi.BSDFFlags.BackSide)
+    return "photometric" if flags & ~diffuse == 0 else "search"
+
+
+def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                        iterations=(60, 60, 400), spp: int = 4, lr: float = 0.05,
                        loss: str = "huber", huber_delta: float = 0.05, seed: int = 0,
                        lr_decay: float = 0.1, tol: float = 1e-3, patience: int = 40, time_limit: float | None = None,
@@ -314,7 +325,8 @@ def recover_normal_map(problem, *, init="search", truth=None, levels=None,
 
     Args:
         problem: :class:`~mi_normalmap.recover.problem.Problem` (scene, lights, images).
-        init: ``"search"`` (the default: the per-texel grid search with the scene's own
+        init: ``"auto"`` (the default: ``"photometric"`` where the nested BSDF is purely
+            diffuse, else ``"search"``), ``"search"`` (the per-texel grid search with the scene's own
             BSDF, :func:`.search.search_normals`, then the neighbour-aware coordinate search
             :func:`.search.refine_with_neighbours`; given at most 2/3 of a time limit), ``"photometric"`` (robust
             Lambertian photometric stereo), ``"flat"``, or a raw RGB map ``(H, W, 3)`` in the
@@ -354,6 +366,8 @@ def recover_normal_map(problem, *, init="search", truth=None, levels=None,
     if isinstance(spp, bool) or not isinstance(spp, int) or spp < 1:
         raise ValueError(f"recover_normal_map: spp must be a positive integer; got {spp!r}")
     map_size = tuple(problem.map_size)
+    if isinstance(init, str) and init == "auto":
+        init = _auto_init(problem)
     if levels is None:
         flat_start = isinstance(init, str) and init == "flat"
         levels = default_levels(map_size) if flat_start else [map_size]
@@ -427,8 +441,8 @@ def recover_normal_map(problem, *, init="search", truth=None, levels=None,
             init_rgb[..., :2] = 0.5
             init_rgb[..., 2] = 1.0
         elif isinstance(init, str):
-            raise ValueError(f"recover_normal_map: init={init!r}; accepted: 'search', "
-                             f"'photometric', 'flat' or an (H, W, 3) RGB map")
+            raise ValueError(f"recover_normal_map: init={init!r}; accepted: 'auto', "
+                             f"'search', 'photometric', 'flat' or an (H, W, 3) RGB map")
         else:
             init_rgb = np.asarray(init, dtype=np.float32)[..., :3]
             if init_rgb.shape != map_size + (3,):
