@@ -168,6 +168,7 @@ def write_chart(rows, path_png: Path):
                 ax.plot(t, e, "-", label=method)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xlim(left=0.1)
         ax.set_xlabel("wall time (s)")
         ax.set_title(f"{data} data")
         ax.grid(True, which="both", alpha=0.3)
@@ -231,6 +232,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="5 s budgets, for a smoke run")
     ap.add_argument("--pictures", action="store_true", help="write the docs' pictures")
     ap.add_argument("--out", default=str(ROOT / "docs" / "img"))
+    ap.add_argument("--chart-only", dest="chart_only", action="store_true",
+                    help="redraw recovery.png from recovery.csv")
     ap.add_argument("--failure-modes", dest="failure_modes", action="store_true",
                     help="only the hard cases: 3 lights, grazing lights (15 deg), noisy data "
                          "(4 spp), each with ps_robust and the default (30 s budget)")
@@ -240,6 +243,12 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
+    if args.chart_only:
+        with open(out / "recovery.csv") as f:
+            rows = [(r["data"], r["method"], float(r["time_s"]), float(r["mean_deg"]),
+                     float(r["p95_deg"])) for r in csv.DictReader(f)]
+        write_chart(rows, out / "recovery.png")
+        return 0
     import mi_normalmap
 
     mi_normalmap.set_variant("llvm_ad_rgb")

@@ -63,7 +63,7 @@ def pixel_geometry(problem) -> PixelGeometry:
         valid = si.is_valid() & (si.shape == mi.ShapePtr(problem.shape))
         a = []
         for light in problem.lights:
-            xl = mi.Point3f(*light.position)
+            xl = mi.Point3f(*[float(c) for c in light.position])
             d = xl - si.p
             dist2 = dr.squared_norm(d)
             visible = valid & ~scene.ray_test(si.spawn_ray_to(xl), valid)

@@ -52,12 +52,12 @@ def _centre_hits(mi, dr, problem, pixels):
     si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
     terms = []
     for light in problem.lights:
-        xl = mi.Point3f(*light.position)
+        xl = mi.Point3f(*[float(c) for c in light.position])
         d = xl - si.p
         dist2 = dr.squared_norm(d)
         visible = ~scene.ray_test(si.spawn_ray_to(xl))
         terms.append((si.to_local(d * dr.rsqrt(dist2)), dr.rcp(dist2), visible,
-                      mi.Color3f(*light.intensity)))
+                      mi.Color3f(*[float(c) for c in light.intensity])))
     return si, terms
 
 
@@ -192,7 +192,8 @@ def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_de
     Candidates per texel: its current value, its current value tilted by ``local_deg`` in 8
     directions, and a global grid every ``step_deg`` up to ``max_angle_deg``. Assumes the
     film and the map have about one pixel per texel (the 3 x 3 neighbourhood); elsewhere it
-    is a heuristic. Stops between groups once ``deadline`` (``time.monotonic()``) has passed.
+    is a heuristic. Stops (keeping what it found) once ``deadline`` (``time.monotonic()``) has
+    passed.
     """
     import time
 
@@ -258,6 +259,8 @@ def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_de
                 cands = [("local", d) for d in locals_] + [("abs", g) for g in grid]
                 chosen = slopes.copy()
                 for kind, d in cands:
+                    if deadline is not None and time.monotonic() > deadline:
+                        break
                     trial = slopes.copy()
                     if kind == "local":
                         trial[member] = slopes[member] + np.array(d) * (
