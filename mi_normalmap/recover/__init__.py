@@ -20,8 +20,9 @@ from .optimize import Result, angular_error_deg, recover_normal_map
 from .photometric import photometric_stereo
 from .problem import (Problem, load_lights, load_problem, make_problem, parse_lights,
                       read_map)
-from .search import search_normals
+from .search import refine_with_neighbours, search_normals
 
 __all__ = ["recover_normal_map", "photometric_stereo", "Result", "render_lights",
            "split_images", "PointLight", "Problem", "load_problem", "make_problem",
-           "load_lights", "parse_lights", "angular_error_deg", "read_map", "search_normals"]
+           "load_lights", "parse_lights", "angular_error_deg", "read_map", "search_normals",
+           "refine_with_neighbours"]

@@ -48,8 +48,6 @@ def pixel_geometry(problem) -> PixelGeometry:
     import drjit as dr
     import mitsuba as mi
 
-    from .. import perturb
-
     scene, bsdf = problem.scene, problem.bsdf
     width, height = problem.film_size
     sensor = scene.sensors()[0]
@@ -89,7 +87,8 @@ def pixel_geometry(problem) -> PixelGeometry:
     s_np = np.broadcast_to(s_np, geo.valid.shape)
 
     def rgb_of(n_world: np.ndarray) -> np.ndarray:
-        """World normals (N, 3) -> raw texel RGB (N, 3): the inverse of the plugin's decode."""
+        """World normals (N, 3) -> raw texel RGB (N, 3): the inverse of the plugin's decode
+        (:func:`mi_normalmap.perturb.texel_to_local`)."""
         nx = np.sum(n_world * fs, axis=1)
         ny = np.sum(n_world * ft, axis=1)
         nz = np.sum(n_world * fn, axis=1)
@@ -107,7 +106,6 @@ def pixel_geometry(problem) -> PixelGeometry:
         if "normalmap.to_uv" in problem.params else np.eye(3)
     uvh = np.concatenate([geo.uv, np.ones((geo.uv.shape[0], 1))], axis=1) @ to_uv.T
     geo.tex_uv = uvh[:, :2]
-    _ = perturb  # the inverse above mirrors perturb.texel_to_local
     return geo
 
 

@@ -166,16 +166,14 @@ def search_normals(problem, *, max_angle_deg: float = 65.0, coarse_step_deg: flo
         offs = (np.arange(fine_steps) - (fine_steps - 1) / 2) * (step / max(fine_steps - 1, 1))
         grid = np.array([(dx, dy) for dx in offs for dy in offs], np.float32)
         scale = 1.0 + np.sum(coarse ** 2, axis=2, keepdims=True)
-        best_total = None
-        # one pass per distinct scale bucket would be exact; a common scale (the median) is
-        # enough for a start: refine in two passes, plain then scaled
+        # the offsets are scaled by the median (1 + tan^2) of the winners: exact per texel
+        # would need one pass per scale; a common scale is enough for a start
         fine, _ = run(grid * float(np.median(scale)), per_texel_base=coarse)
     rgb = rgb_from_slopes(fine)
     if not seen.all():
         yy, xx = np.mgrid[0:h, 0:w]
         uv = np.stack([(xx.ravel() + 0.5) / w, (yy.ravel() + 0.5) / h], axis=1)
         rgb = splat_to_texels(rgb.reshape(-1, 3), uv, seen.ravel(), (h, w))
-    _ = best_total
     return rgb
 
 
