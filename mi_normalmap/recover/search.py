@@ -62,7 +62,7 @@ def _centre_hits(mi, dr, problem, pixels):
 
 
 def search_normals(problem, *, max_angle_deg: float = 65.0, coarse_step_deg: float = 5.0,
-                   fine_steps: int = 5, batch: int = 24, geometry=None,
+                   fine_steps: int = 5, refinements: int = 1, batch: int = 24, geometry=None,
                    deadline: float | None = None) -> np.ndarray:
     """Per-texel grid search for the map (module docstring).
 
@@ -70,8 +70,9 @@ def search_normals(problem, *, max_angle_deg: float = 65.0, coarse_step_deg: flo
         problem: a :class:`~mi_normalmap.recover.problem.Problem`.
         max_angle_deg: largest tilt searched (degrees from the surface normal).
         coarse_step_deg: angular spacing of the coarse candidates (rings of constant tilt).
-        fine_steps: the refinement grid is ``fine_steps x fine_steps`` slope offsets
-            spanning one coarse spacing.
+        fine_steps: each refinement grid is ``fine_steps x fine_steps`` slope offsets
+            spanning one previous spacing (the next spacing: two of its steps).
+        refinements: how many refinement grids follow the coarse one.
         batch: candidates evaluated per kernel (memory: ``batch x pixels`` lanes).
         geometry: a precomputed :func:`.photometric.pixel_geometry`.
         deadline: a ``time.monotonic()`` after which the remaining candidates are skipped.
@@ -163,12 +164,17 @@ def search_normals(problem, *, max_angle_deg: float = 65.0, coarse_step_deg: flo
         coarse, seen = run(np.array(cands, np.float32))
         # offsets in slope space spanning one coarse step around each winner, scaled with
         # the winner's tilt (d(tan)/d(theta) = 1 + tan^2)
-        offs = (np.arange(fine_steps) - (fine_steps - 1) / 2) * (step / max(fine_steps - 1, 1))
-        grid = np.array([(dx, dy) for dx in offs for dy in offs], np.float32)
-        scale = 1.0 + np.sum(coarse ** 2, axis=2, keepdims=True)
-        # the offsets are scaled by the median (1 + tan^2) of the winners: exact per texel
-        # would need one pass per scale; a common scale is enough for a start
-        fine, _ = run(grid * float(np.median(scale)), per_texel_base=coarse)
+        # refinements: a fine_steps x fine_steps grid of slope offsets spanning one previous
+        # spacing, scaled by the median (1 + tan^2) of the winners (d tan / d theta; exact per
+        # texel would need one pass per scale, a common scale is enough for a start)
+        fine = coarse
+        spacing = step
+        for _ in range(refinements):
+            offs = (np.arange(fine_steps) - (fine_steps - 1) / 2) * (spacing / max(fine_steps - 1, 1))
+            grid = np.array([(dx, dy) for dx in offs for dy in offs], np.float32)
+            scale = float(np.median(1.0 + np.sum(fine ** 2, axis=2)))
+            fine, _ = run(grid * scale, per_texel_base=fine)
+            spacing = 2.0 * spacing / max(fine_steps - 1, 1)
     rgb = rgb_from_slopes(fine)
     if not seen.all():
         yy, xx = np.mgrid[0:h, 0:w]
