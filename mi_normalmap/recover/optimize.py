@@ -4,9 +4,8 @@
 
 * **Unknown**: per-texel slopes ``(sx, sy)`` with ``n = normalize(-sx, -sy, 1)`` in map space
   (the texel's raw ``(2 r - 1, 2 g - 1, 2 b - 1)`` frame). Every value is a valid,
-  front-facing unit normal, no projection step is needed, and a flat map is ``s = 0``. (The
-  alternative, an unnormalised 3-vector that the plugin normalises, is compared in
-  ``benchmarks/recovery.py``; see ``docs/recovery.md``.) The texels written are
+  front-facing unit normal, no projection step is needed, and a flat map is ``s = 0``
+  (``docs/recovery.md`` says why not an unnormalised vector or a height). The texels written are
   ``rgb = n * 0.5 + 0.5``, which the plugin decodes back to ``n`` (times ``strength`` on x, y).
 * **Coarse to fine**: the slopes live on a grid ``levels[i]`` texels wide, bilinearly
   upsampled (a fixed linear map, differentiated by Dr.Jit) to the map's resolution; each level
@@ -339,7 +338,8 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         iterations: maximum iterations per level (an int applies to every level; a sequence
             is aligned with the *last* levels).
         spp: samples per pixel of each render. lr: Adam's step on the slopes, decayed
-            exponentially to ``lr * lr_decay`` over each level's iteration budget.
+            exponentially to ``lr * lr_decay`` over each level's iteration budget (on the
+            last level with a time limit: over the time left, if that ends first).
         loss: ``"huber"`` (``delta = huber_delta * mean(target)``) or ``"l2"``.
         seed: offset of every sampler seed.
         tol, patience: early stopping per level (relative improvement of the smoothed loss).
@@ -469,6 +469,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         up = _Upsample(mi, dr, size, map_size)
         opt = _Adam(mi, dr, _resample(full_slopes, size), lr)
         start_iter = 0
+        level_t0 = time.monotonic()
         if state is not None and li == level_index:
             opt.load({"x": state["x"], "m": state["m"], "v": state["v"], "t": state["t"]})
             start_iter = level_iter
@@ -499,8 +500,12 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
             grad = dr.select(dr.isfinite(grad), grad, 0.0)
             loss_value = float(value.array[0])
             current = np.array(dr.detach(x)).reshape(size + (2,))
-            # exponential decay to lr * lr_decay over each level's budget
-            opt.step(grad, lr * lr_decay ** (it / max(iters[li] - 1, 1)))
+            # exponential decay to lr * lr_decay over each level's budget: its iterations, or
+            # on the last level the time left until the deadline, whichever ends first
+            frac = it / max(iters[li] - 1, 1)
+            if deadline is not None and li == len(levels) - 1:
+                frac = max(frac, (time.monotonic() - level_t0) / max(deadline - level_t0, 1e-3))
+            opt.step(grad, lr * lr_decay ** min(frac, 1.0))
             dr.disable_grad(x)
             per_iter.append(time.monotonic() - t_it)
             rgb_now = rgb_from_slopes(_resample(current, map_size)) if size != map_size \
