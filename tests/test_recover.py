@@ -276,3 +276,29 @@ def test_photometric_stereo_on_a_curved_mesh_needs_the_right_frames(llvm):
     wrong, _ = _torus_problem("face")
     err_wrong = angular_error_deg(photometric_stereo(wrong, robust=True)[0], truth)
     assert np.median(err_wrong) > 5 * max(np.median(err), 0.05), np.median(err_wrong)
+
+
+def test_neighbour_refinement_never_raises_its_residual(llvm):
+    """refine_with_neighbours is a coordinate descent: each group's texels own disjoint
+    pixel neighbourhoods, so the summed residual of its quadrature model cannot grow; and it
+    moves the map (the search's start is not already optimal)."""
+    import mitsuba as mi
+
+    from mi_normalmap.recover import render_lights, search_normals
+    from mi_normalmap.recover.search import QUADRATURE, refine_with_neighbours
+
+    problem, truth = _small_problem("blinnphong")
+    target = problem.stacked_targets()
+
+    def residual(rgb):
+        problem.params["normalmap.data"] = mi.TensorXf(rgb)
+        problem.params.update()
+        img = np.array(render_lights(problem.scene, problem.lights, spp=len(QUADRATURE),
+                                     bsdf=problem.bsdf, pattern=QUADRATURE), np.float64)
+        return float(np.sum((img - target) ** 2))
+
+    start = search_normals(problem)
+    refined = refine_with_neighbours(problem, start)
+    before, after = residual(start), residual(refined)
+    assert after <= before * (1 + 1e-6), (before, after)
+    assert np.abs(refined - start).max() > 1e-3
