@@ -319,7 +319,8 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                        lr_decay: float = 0.1, tol: float = 1e-3, patience: int = 40, time_limit: float | None = None,
                        deadline: float | None = None, checkpoint=None,
                        checkpoint_every: int = 20, progress: bool = False,
-                       sampler: str = "stratified", callback=None) -> Result:
+                       sampler: str = "stratified", init_share: float = 2.0 / 3.0,
+                       callback=None) -> Result:
     """Recover the surface's normal map from the problem's images (see the module docstring).
 
     Args:
@@ -327,7 +328,8 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         init: ``"auto"`` (the default: ``"photometric"`` where the nested BSDF is purely
             diffuse, else ``"search"``), ``"search"`` (the per-texel grid search with the scene's own
             BSDF, :func:`.search.search_normals`, then the neighbour-aware coordinate search
-            :func:`.search.refine_with_neighbours`; given at most 2/3 of a time limit), ``"photometric"`` (robust
+            :func:`.search.refine_with_neighbours`; given at most ``init_share`` of a time
+            limit), ``"photometric"`` (robust
             Lambertian photometric stereo), ``"flat"``, or a raw RGB map ``(H, W, 3)`` in the
             scene's convention.
         truth: optional raw RGB truth map ``(H, W, 3)`` (same convention): the history then
@@ -349,6 +351,8 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         progress: show a tqdm bar with the loss (and the angular error with ``truth``).
         sampler: ``"stratified"`` (jittered strata in each pixel, ``spp`` a square: lower
             variance, still unbiased), ``"independent"`` or ``"scene"`` (the sensor's own).
+        init_share: with a time limit, the largest fraction of it the ``"search"`` start may
+            use (the rest is gradient descent's).
         callback: ``callback(iteration, rgb, record)`` after each iteration.
 
     Returns:
@@ -427,8 +431,8 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
             from .search import refine_with_neighbours, search_normals
 
             geo = pixel_geometry(problem)
-            # leave at least a third of the time to gradient descent
-            init_deadline = None if deadline is None else t0 + (deadline - t0) * 2.0 / 3.0
+            # leave the rest of the time to gradient descent
+            init_deadline = None if deadline is None else t0 + (deadline - t0) * init_share
             init_rgb = search_normals(problem, geometry=geo, deadline=init_deadline)
             init_rgb = refine_with_neighbours(problem, init_rgb, geometry=geo,
                                               deadline=init_deadline)
