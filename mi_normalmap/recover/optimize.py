@@ -46,6 +46,9 @@ __all__ = ["Result", "recover_normal_map", "default_levels", "slopes_from_rgb",
 
 LOSSES = ("huber", "l2")
 
+#: Time budgeted for a call's first iteration before it is measured (see the loop).
+_FIRST_ITERATION_S = [4.0]
+
 
 # ---------------------------------------------------------------------------------------
 # numpy helpers
@@ -481,8 +484,11 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         it = start_iter
         while it < iters[li]:
             if deadline is not None:
-                typical = float(np.median(per_iter)) if per_iter else 1.0
-                if time.monotonic() + 2.0 * typical + 0.5 > deadline:
+                # the first iteration traces and compiles its kernels (measured 1-3 s with
+                # our Python BSDFs on 2 busy cores): budget 4 s for it, or twice the last
+                # call's typical iteration in this process (Dr.Jit caches the kernels)
+                typical = float(np.median(per_iter)) if per_iter else _FIRST_ITERATION_S[0]
+                if time.monotonic() + 1.5 * typical + 0.25 > deadline:
                     stopped = "time_limit"
                     break
             t_it = time.monotonic()
@@ -566,6 +572,8 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     # leave the scene holding the result
     params["normalmap.data"] = mi.TensorXf(_rgb_channels(best_rgb, channels))
     params.update()
+    if len(per_iter) > 2:
+        _FIRST_ITERATION_S[0] = 2.0 * float(np.median(per_iter[2:]))
     total = time.monotonic() - t0
     timings = {"init_s": init_s, "optimise_s": total - init_s, "total_s": total,
                "iterations": len(per_iter),
