@@ -3,7 +3,7 @@
 Verbs::
 
     mi-normalmap render SCENE.xml -o OUT.exr [--spp N] [--variant V] [-D name=value ...]
-    mi-normalmap sweep SCENE.xml -o OUT_DIR --param NAME --values 0:360:12 [--spp N]
+    mi-normalmap sweep SCENE.xml -o OUT_DIR (--param NAME --values 0:360:12 | --jobs FILE)
     mi-normalmap compare A.exr B.exr [-o err.exr]
     mi-normalmap tangents MESH -o OUT [--method mikktspace|average|per_face|mitsuba]
     mi-normalmap convert MODEL.obj -o SCENE.xml [--mesh-dir DIR]
@@ -105,15 +105,33 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         raise UserError(f"--spp {args.spp}: must be a positive integer")
     from . import batch
 
-    values = batch.parse_values(args.values)
+    if (args.jobs is None) == (args.param is None):
+        raise UserError("sweep: give either --jobs FILE or --param NAME --values VALUES")
+    if args.param is not None:
+        if args.values is None:
+            raise UserError(f"--param {args.param}: needs --values (e.g. 0:360:12)")
+        jobs = batch.values_to_jobs(args.param, batch.parse_values(args.values))
+    else:
+        jobs = batch.load_job_file(args.jobs)
     params = _parse_defines(args.define)
-    _activate(args.variant)
-    report = batch.sweep(scene, args.output, args.param, values, spp=args.spp, seed=args.seed,
-                         params=params, force=args.force, keep_going=args.keep_going,
-                         progress=not args.quiet)
-    counts = ", ".join(f"{report.count(s)} {s}" for s in batch.STATUSES)
-    print(f"{args.output}: {len(report.results)} jobs ({counts}); summary {report.summary_csv}")
-    return 0 if report.ok else 1
+    executor = args.scheduler
+    variant = _activate(args.variant)  # the workers' variant too, part of the resume key
+    spp = args.spp
+    if spp is None:  # the scene's own sample count
+        from .render import load_scene
+
+        spp = int(load_scene(scene, params).sensors()[0].sampler().sample_count())
+    try:
+        manifest = batch.render_sweep(scene, jobs, args.output, spp=spp, seed=args.seed,
+                                      params=params, executor=executor, variant=variant,
+                                      force=args.force, keep_going=args.keep_going,
+                                      reference=args.reference, progress=not args.quiet)
+    except KeyError as exc:  # an unknown traverse name
+        raise UserError(exc.args[0] if exc.args else str(exc)) from None
+    if not args.quiet:
+        print(manifest.table())
+    print(manifest.summary())
+    return 0 if manifest.ok else 1
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
@@ -248,23 +266,37 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_render)
 
-    w = sub.add_parser("sweep", help="render a scene once per value of a parameter (resumable)",
-                       description="Render SCENE once per value of its $PARAM into OUT_DIR "
-                                   "(NAME_0000.exr, ...) with a summary.csv; outputs that are "
-                                   "already complete are kept, so a killed sweep resumes.")
-    w.add_argument("scene", help="Mitsuba scene XML with a $PARAM parameter")
+    w = sub.add_parser("sweep", help="render a scene once per job (resumable; local or Dask)",
+                       description="Render SCENE once per job into OUT_DIR (NAME.exr + NAME.png, "
+                                   "manifest.jsonl). The scene loads once; a job sets parameters "
+                                   "named as mi.traverse names them (light.position, "
+                                   "quad.to_world, quad.rotate, ...normalmap.filename) in place, "
+                                   "or XML $parameters (reloading). Complete outputs are kept, so "
+                                   "a killed sweep resumes. See docs/batch.md.")
+    w.add_argument("scene", help="Mitsuba scene XML, or the name of a shipped scene")
     w.add_argument("-o", "--output", required=True, help="output folder")
-    w.add_argument("--param", required=True, help="the scene parameter to sweep (e.g. angle)")
-    w.add_argument("--values", required=True,
-                   help='"a,b,c" or "start:stop:count" (stop excluded), e.g. 0:360:12')
-    w.add_argument("--spp", type=int, default=None)
+    w.add_argument("--param", default=None,
+                   help="the parameter to sweep: a traverse name (light.position), an alias "
+                        "(quad.rotate) or an XML $parameter (angle)")
+    w.add_argument("--values", default=None,
+                   help='"a,b,c" or "start:stop:count" (stop excluded), e.g. 0:360:12; '
+                        'vector components separated by spaces ("0 1 2,1 1 2")')
+    w.add_argument("--jobs", default=None, metavar="FILE",
+                   help="jobs.json (a list of objects) or jobs.csv (a header of keys)")
+    w.add_argument("--spp", type=int, default=None, help="default: the scene's sample_count")
     w.add_argument("--seed", type=int, default=0)
     w.add_argument("--variant", default=None)
-    w.add_argument("-D", dest="define", action="append", default=[], metavar="name=value")
+    w.add_argument("-D", dest="define", action="append", default=[], metavar="name=value",
+                   help="XML $parameter the scene loads with; repeatable")
+    w.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="run on a Dask cluster (its scheduler's address; OUT_DIR and the scene "
+                        "on shared storage), or 'dask' for a local 2-worker cluster")
+    w.add_argument("--reference", default=None, metavar="REF.exr",
+                   help="record each frame's relative RMSE against this image")
     w.add_argument("--force", action="store_true", help="re-render complete outputs too")
     w.add_argument("--keep-going", dest="keep_going", action="store_true",
                    help="record a failing job and continue")
-    w.add_argument("-q", "--quiet", action="store_true")
+    w.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no table")
     w.set_defaults(func=_cmd_sweep)
 
     c = sub.add_parser("compare", help="compare two EXR images (B is the reference)")

@@ -60,7 +60,8 @@ _XML_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 # Values
 # ---------------------------------------------------------------------------------------
 def plain(value, where: str = "value"):
-    """``value`` as plain JSON data: a float, int, str, or nested lists of floats.
+    """``value`` as plain JSON data: a float, a str, or nested lists of floats (integers
+    become floats, so ``2`` and ``2.0`` are one value).
 
     Mitsuba transforms give their 4x4 (or 3x3) matrix; Dr.Jit arrays and numpy arrays
     give (nested) lists of floats with a JIT array's width-1 axis dropped; tensors give
@@ -74,9 +75,7 @@ def plain(value, where: str = "value"):
         raise TypeError(f"{where}={value!r}: booleans are not accepted; give 0 or 1")
     if isinstance(value, str):
         return value
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
+    if isinstance(value, (int, np.integer, float, np.floating)):
         if not math.isfinite(value):
             raise ValueError(f"{where}={value!r}: must be finite")
         return float(value)
@@ -143,6 +142,8 @@ def _xml_value(value, where: str) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (str, int, float, np.integer, np.floating)):
+        if isinstance(value, (int, np.integer)):
+            return str(int(value))
         return value if isinstance(value, str) else repr(plain(value, where))
     raise TypeError(f"{where}: an XML parameter takes a str, int, float or bool; got "
                     f"{type(value).__name__}")

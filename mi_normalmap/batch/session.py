@@ -108,10 +108,13 @@ class SceneSession:
             if target in self.originals:
                 continue
             value = self.params[target]
+            if not isinstance(value, (bool, int, float, str)):
+                # traverse hands out references to the plugin's own members: keep a copy,
+                # or the "loaded value" would follow every update.
+                value = dr.copy(value)
             if _is_jit(value):
-                value = type(value)(value)
                 dr.make_opaque(value)
-                self.params[target] = value
+                self.params[target] = dr.copy(value)
                 changed = True
             self.originals[target] = value
         if changed:
@@ -135,7 +138,7 @@ class SceneSession:
         self.prepare(job.updates)
         values = {target_key(k): self._convert(k, v) for k, v in job.updates.items()}
         for target in self._touched - set(values):
-            self.params[target] = self.originals[target]
+            self.params[target] = _copy(self.originals[target])
         for target, value in values.items():
             self.params[target] = value
         if values or self._touched:
@@ -217,7 +220,7 @@ class SceneSession:
     def reset(self) -> None:
         """Put every parameter a job set back to its loaded value."""
         for target in self._touched:
-            self.params[target] = self.originals[target]
+            self.params[target] = _copy(self.originals[target])
         if self._touched:
             self.params.update()
         self._touched = set()
@@ -228,6 +231,12 @@ class SceneSession:
 
         self.apply(job)
         return render(self.scene, spp=job.spp, seed=job.seed, progress=False)
+
+
+def _copy(value):
+    import drjit as dr
+
+    return value if isinstance(value, (bool, int, float, str)) else dr.copy(value)
 
 
 def _short(value) -> str:

@@ -418,9 +418,10 @@ def rotating_sweep(out_dir, frames: int = 12, *, width: int = 64, height: int = 
                    progress: bool = True) -> list[FrameAgreement]:
     """Render ``rotating.xml`` over a full turn and judge every frame against the reference.
 
-    The frames (:func:`frame_angles`) are rendered with :func:`mi_normalmap.batch.sweep`
-    semantics (resumable: complete frames are not rendered again) into ``out_dir``
-    (``rotating_0000.exr`` ..., ``summary.csv``); each is compared with
+    The frames (:func:`frame_angles`) are rendered by :func:`mi_normalmap.batch.render_sweep`
+    on one loaded scene (``$angle = 0``; frame ``k`` sets ``quad.rotate`` to the XML's axis
+    and its angle), resumable: complete frames are not rendered again, into ``out_dir``
+    (``rotating_0000.exr`` ..., ``manifest.jsonl``); each is compared with
     :func:`rotating_description` rendered by the reference over the pixels the quad fully
     covers (:func:`mi_normalmap.reference.measure.noise_ratio`). The table is written atomically to
     ``out_dir / "rotating_report.csv"`` (:data:`REPORT_COLUMNS`).
@@ -436,16 +437,18 @@ def rotating_sweep(out_dir, frames: int = 12, *, width: int = 64, height: int = 
     """
     out = Path(out_dir)
     angles = frame_angles(frames)
-    jobs = batch.sweep_jobs(SCENE_FILES["rotating"], out, "angle", [repr(float(a)) for a in angles],
-                            spp=spp, seed=seed, params={"width": width, "height": height})
-    batch.run_batch(jobs, summary_csv=out / "summary.csv", progress=progress)
+    jobs = [{"name": f"rotating_{k:04d}", "quad.rotate": [*ROTATION_AXIS, float(a)]}
+            for k, a in enumerate(angles)]
+    manifest = batch.render_sweep(SCENE_FILES["rotating"], jobs, out, spp=spp, seed=seed,
+                                  params={"angle": 0, "width": width, "height": height},
+                                  progress=progress)
     rows = []
-    for k, (angle, job) in enumerate(zip(angles, jobs)):
-        image, _ = exr.read_exr(job.output)
+    for k, (angle, path) in enumerate(zip(angles, manifest.paths)):
+        image, _ = exr.read_exr(path)
         desc = rotating_description(float(angle), width=width, height=height)
         ref, var = reference.render(desc, samples_per_axis=ref_samples, return_variance=True)
         result = measure.noise_ratio(image, ref, var, spp, reference.pixel_coverage(desc))
-        rows.append(FrameAgreement(k, float(angle), job.output, result,
+        rows.append(FrameAgreement(k, float(angle), path, result,
                                    result.agrees(measure.NOISE_RATIO)))
     batch.write_csv(out / "rotating_report.csv", REPORT_COLUMNS, [
         (r.frame, f"{r.angle:g}", str(r.output), r.agreement.n_pixels,

@@ -204,9 +204,11 @@ def test_rotating_sweep_reports_every_frame(llvm, tmp_path):
     assert list(table[0]) == list(chapter.REPORT_COLUMNS) and len(table) == 3
     assert [float(t["noise_ratio"]) for t in table] == \
         pytest.approx([r.agreement.ratio for r in rows], rel=1e-3)
+    from mi_normalmap import batch
+
+    before = len(batch.read_manifest(tmp_path / batch.MANIFEST_NAME))
     chapter.rotating_sweep(tmp_path, frames=3, **small)
-    with open(tmp_path / "summary.csv", newline="") as f:
-        assert [r["status"] for r in csv.DictReader(f)] == ["skipped"] * 3
+    assert len(batch.read_manifest(tmp_path / batch.MANIFEST_NAME)) == before == 3
 
 
 # ---------------------------------------------------------------------------------------

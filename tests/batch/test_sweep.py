@@ -1,0 +1,336 @@
+"""render_sweep in this process: in-place updates equal fresh loads, jobs start from the loaded
+scene, names and seeds, the manifest and the EXR header, resume (and what makes a job render
+again), atomic files, the folder lock, a process killed outright."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mi_normalmap import batch
+from mi_normalmap.batch import local
+from mi_normalmap.io import exr
+from tests.batch.helpers import fresh_render, leftovers, manifest_lines, write_scene
+
+
+def sweep(scene, jobs, out, **kw):
+    kw.setdefault("spp", 4)
+    return batch.render_sweep(scene, jobs, out, progress=False, **kw)
+
+
+class Counter:
+    """Counts render_job calls (monkeypatched into batch.local)."""
+
+    def __init__(self, monkeypatch, fail_at=None):
+        self.calls, self.fail_at, self.real = 0, fail_at, local.render_job
+        monkeypatch.setattr(local, "render_job", self)
+
+    def __call__(self, *args, **kwargs):
+        self.calls += 1
+        if self.calls == self.fail_at:
+            raise RuntimeError("simulated crash")
+        return self.real(*args, **kwargs)
+
+
+def test_traverse_updates_equal_fresh_loads(scalar, tmp_path):
+    """Each job's image, made by updating the loaded scene in place, equals the scene loaded
+    from scratch with the same values as XML parameters (bitwise, equal seeds); the texture
+    alias (.filename) equals loading the XML with that file."""
+    scene = write_scene(tmp_path)
+    jobs = [{"light.position": [0.1, 0.2, 1.0]},
+            {"light.intensity.value": 2.5},
+            {"light.position": [-0.4, 0.2, 1.0], "light.intensity.value": [4, 4, 4]},
+            {"quad.bsdf.reflectance.filename": "tex_b.png"}]
+    manifest = sweep(scene, jobs, tmp_path / "out")
+    expected = [fresh_render(scene, px=0.1), fresh_render(scene, intensity=2.5),
+                fresh_render(scene, px=-0.4, intensity=4), fresh_render(scene, tex="tex_b.png")]
+    for path, want in zip(manifest.paths, expected):
+        np.testing.assert_array_equal(exr.read_exr(path)[0], want)
+    assert len({exr.read_exr(p)[0].tobytes() for p in manifest.paths}) == 4
+
+
+def test_each_job_starts_from_the_loaded_scene(scalar, tmp_path):
+    """A parameter a job does not name has its loaded value: updates do not accumulate (a
+    job after one that moved the light renders with the loaded light), and the loaded scene
+    given as an mi.Scene is back to its loaded values after the sweep."""
+    import mitsuba as mi
+
+    scene_file = write_scene(tmp_path)
+    loaded = mi.load_file(str(scene_file))
+    jobs = [{"light.position": [0.1, 0.2, 1.0]}, {}, {"light.intensity.value": 3.0}, {}]
+    manifest = sweep(loaded, jobs, tmp_path / "out")
+    images = [exr.read_exr(p)[0] for p in manifest.paths]
+    base = fresh_render(scene_file)
+    np.testing.assert_array_equal(images[1], base)
+    np.testing.assert_array_equal(images[3], base)
+    np.testing.assert_array_equal(images[2], fresh_render(scene_file, intensity=3))
+    np.testing.assert_array_equal(fresh_render(loaded), base)
+    assert manifest.rows[0]["file"] == "frame_0000.exr"
+
+
+def test_names_seeds_manifest_and_header(scalar, tmp_path):
+    """Default names frame_0000.. in job order, a job's own name and seed; manifest.paths in
+    job order; one manifest row per job (JSON Lines); the EXR header records parameters, spp,
+    seed, variant, versions, the scene's content hash and the resume key."""
+    import drjit as dr
+    import mitsuba as mi
+
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    jobs = [{"light.intensity.value": 2}, {"name": "bright", "seed": 5,
+                                           "light.intensity.value": 9}, {}]
+    manifest = sweep(scene, jobs, out, seed=3)
+    assert [p.name for p in manifest.paths] == ["frame_0000.exr", "bright.exr", "frame_0002.exr"]
+    assert [r["seed"] for r in manifest.rows] == [3, 5, 3]
+    np.testing.assert_array_equal(exr.read_exr(out / "bright.exr")[0],
+                                  fresh_render(scene, seed=5, intensity=9))
+    rows = manifest_lines(out)
+    assert [r["name"] for r in rows] == ["frame_0000", "bright", "frame_0002"]
+    assert all(set(batch.ROW_FIELDS) == set(r) and r["status"] == "rendered" for r in rows)
+    assert rows[1]["params"] == {"light.intensity.value": 9}
+    meta = exr.read_exr(out / "bright.exr")[1]
+    assert set(batch.HEADER_FIELDS) <= set(meta)
+    assert json.loads(meta["params"]) == {"light.intensity.value": 9}
+    assert (meta["spp"], meta["seed"], meta["variant"]) == (4, "5", "scalar_rgb")
+    assert (meta["mitsuba_version"], meta["drjit_version"]) == (mi.__version__, dr.__version__)
+    assert meta["scene_hash"] == batch.scene_content_hash(scene) and meta["job_key"] == rows[1]["key"]
+    assert all((out / f"{r['name']}.png").is_file() for r in rows)
+
+
+def test_xml_parameters_reload_only_for_what_traverse_cannot_reach(scalar, tmp_path):
+    """A key without a dot is an XML $parameter (here the film size): that job reloads the
+    scene; traverse updates apply on top; the next job is back to the scene as loaded."""
+    scene = write_scene(tmp_path)
+    manifest = sweep(scene, [{"res": 12, "light.intensity.value": 2}, {"$res": "6"}, {}],
+                     tmp_path / "out")
+    shapes = [exr.read_exr(p)[0].shape[:2] for p in manifest.paths]
+    assert shapes == [(12, 12), (6, 6), (8, 8)]
+    np.testing.assert_array_equal(exr.read_exr(manifest.paths[0])[0],
+                                  fresh_render(scene, res=12, intensity=2))
+
+
+def test_rerun_skips_complete_jobs_and_appends_no_rows(scalar, tmp_path, monkeypatch):
+    """A finished sweep run again renders nothing (even with the keys of each job given in
+    another order), leaves files untouched and the manifest as it was; the returned manifest
+    reports every job skipped with its earlier render time."""
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    jobs = [{"light.intensity.value": 2, "light.position": [0, 0.2, 1]}, {"res": 6}]
+    first = sweep(scene, jobs, out)
+    stamps = [os.stat(p).st_mtime_ns for p in first.paths]
+    text = (out / batch.MANIFEST_NAME).read_text()
+    counter = Counter(monkeypatch)
+    reordered = [{"light.position": [0, 0.2, 1], "light.intensity.value": 2.0}, {"res": "6"}]
+    again = sweep(scene, reordered, out)
+    assert counter.calls == 0 and again.count("skipped") == 2
+    assert [os.stat(p).st_mtime_ns for p in again.paths] == stamps
+    assert (out / batch.MANIFEST_NAME).read_text() == text
+    assert [r["render_time_s"] for r in again.rows] == [r["render_time_s"] for r in first.rows]
+
+
+@pytest.mark.parametrize("change", ["seed", "spp", "params", "variant", "scene", "texture",
+                                    "alias_file"])
+def test_changed_job_or_scene_renders_again(scalar, tmp_path, monkeypatch, change):
+    """A job renders again when anything its image depends on changed: seed, spp, a
+    parameter, the variant, the XML file's content, a texture it references, or the content
+    of an image file named by a .filename alias."""
+    import mitsuba as mi
+
+    from mi_normalmap.io.png import write_png
+
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    job = {"light.intensity.value": 2, "quad.bsdf.reflectance.filename": "tex_b.png"}
+    sweep(scene, [job], out)
+    kw = {}
+    if change == "seed":
+        kw["seed"] = 1
+    elif change == "spp":
+        kw["spp"] = 8
+    elif change == "params":
+        job = {**job, "light.intensity.value": 3}
+    elif change == "variant":
+        other = "scalar_mono" if "scalar_mono" in mi.variants() else "llvm_ad_rgb"
+        from tests.support import use_variant
+        import mi_normalmap
+
+        use_variant(other)
+        mi_normalmap.register()
+    elif change == "scene":
+        scene.write_text(scene.read_text().replace("<scene", "<!-- edited -->\n<scene"))
+    elif change == "texture":
+        write_png(tmp_path / "tex_a.png", np.full((4, 4, 3), 99, np.uint8))
+    elif change == "alias_file":
+        write_png(tmp_path / "tex_b.png", np.full((4, 4, 3), 99, np.uint8))
+    counter = Counter(monkeypatch)
+    again = sweep(scene, [job], out, **kw)
+    assert counter.calls == 1 and again.rows[0]["status"] == "rendered"
+    assert len(manifest_lines(out)) == 2
+
+
+def test_failure_halfway_then_resume(scalar, tmp_path, monkeypatch):
+    """A job raising halfway stops the sweep: earlier jobs are complete, the failing one has
+    a 'failed' row and no file, later ones nothing; the rerun renders only what is missing.
+    With keep_going the sweep records the failure and renders the rest."""
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    jobs = [{"light.intensity.value": v} for v in (1, 2, 3, 4)]
+    Counter(monkeypatch, fail_at=3)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        sweep(scene, jobs, out)
+    assert sorted(p.name for p in out.glob("frame_*")) == [
+        "frame_0000.exr", "frame_0000.png", "frame_0001.exr", "frame_0001.png"]
+    assert [(r["name"], r["status"]) for r in manifest_lines(out)] == [
+        ("frame_0000", "rendered"), ("frame_0001", "rendered"), ("frame_0002", "failed")]
+    counter = Counter(monkeypatch)
+    again = sweep(scene, jobs, out)
+    assert counter.calls == 2
+    assert [r["status"] for r in again.rows] == ["skipped", "skipped", "rendered", "rendered"]
+    bad = jobs + [{"light.position": [1, 2]}, {"light.intensity.value": 5}]
+    report = sweep(scene, bad, out, keep_going=True)
+    assert [r["status"] for r in report.rows[-2:]] == ["failed", "rendered"]
+    assert "light.position" in report.rows[-2]["failure"] and not report.ok
+
+
+def test_unknown_parameter_is_refused_before_rendering(scalar, tmp_path):
+    """A traverse name the scene does not have is refused before anything renders, naming
+    it and the close names."""
+    scene = write_scene(tmp_path)
+    with pytest.raises(KeyError, match=r"light\.positon.*light\.position"):
+        sweep(scene, [{"light.intensity.value": 2}, {"light.positon": [0, 0, 1]}],
+              tmp_path / "out")
+    assert not list((tmp_path / "out").glob("*.exr"))
+
+
+def test_interrupted_exr_write_leaves_no_partial_file(scalar, tmp_path, monkeypatch):
+    """Ctrl-C while the EXR bytes are being written leaves no EXR, no temporary file and no
+    manifest row; the PNG written before it is replaced when the rerun completes the job."""
+    import OpenEXR
+
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+
+    def half_then_interrupt(self, f):
+        f.write(b"v/1\x01" + b"\0" * 64)
+        f.flush()
+        raise KeyboardInterrupt
+
+    real = OpenEXR.File.write
+    monkeypatch.setattr(OpenEXR.File, "write", half_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        sweep(scene, [{"light.intensity.value": 2}], out, keep_going=True)
+    assert not (out / "frame_0000.exr").exists() and leftovers(out) == []
+    assert manifest_lines(out) == []
+    monkeypatch.setattr(OpenEXR.File, "write", real)
+    manifest = sweep(scene, [{"light.intensity.value": 2}], out)
+    assert manifest.rows[0]["status"] == "rendered"
+
+
+def test_stale_preview_beside_a_complete_exr_is_remade(scalar, tmp_path):
+    """A kill between the PNG and the EXR rename of a later job can leave a PNG that is not
+    the EXR's (the EXR header holds its preview's hash): a resume that keeps the EXR remakes
+    the PNG from it, identical to the original; a missing PNG likewise."""
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    manifest = sweep(scene, [{"light.intensity.value": 2}], out)
+    png = manifest.paths[0].with_suffix(".png")
+    original = png.read_bytes()
+    other = sweep(scene, [{"light.intensity.value": 7}], tmp_path / "other")
+    png.write_bytes(other.paths[0].with_suffix(".png").read_bytes())  # a newer job's preview
+    assert sweep(scene, [{"light.intensity.value": 2}], out).count("skipped") == 1
+    assert png.read_bytes() == original
+    png.unlink()
+    sweep(scene, [{"light.intensity.value": 2}], out)
+    assert png.read_bytes() == original
+
+
+def test_a_folder_in_use_is_refused(scalar, tmp_path):
+    """While one sweep holds a folder, another sweep into it is refused (naming the holder),
+    instead of both writing and mixing files; once released, the folder is usable."""
+    from mi_normalmap.batch.manifest import FolderLock
+
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    with FolderLock(out):
+        with pytest.raises(batch.FolderInUseError, match=f"pid {os.getpid()}"):
+            sweep(scene, [{}], out, seed=1)
+    assert sweep(scene, [{}], out).ok
+
+
+def test_a_folder_locked_by_another_process_is_refused(scalar, tmp_path):
+    """The lock holds across processes (a second sweep process started while one runs)."""
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time
+        from mi_normalmap.batch.manifest import FolderLock
+        with FolderLock({str(out)!r}):
+            print("held", flush=True)
+            sys.stdin.read()
+    """)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(batch.FolderInUseError, match=f"pid {holder.pid}"):
+            sweep(scene, [{}], out)
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
+    assert sweep(scene, [{}], out).ok
+
+
+def test_values_are_bounded(tmp_path):
+    """A range with an absurd count is refused at once (no allocation); so is a job file
+    with more jobs than MAX_JOBS."""
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match="count"):
+        batch.parse_values("0:360:1000000000")
+    assert time.perf_counter() - start < 1.0
+    assert len(batch.parse_values(f"0:1:{batch.MAX_JOBS}")) == batch.MAX_JOBS
+    with pytest.raises(ValueError, match="more than"):
+        batch.normalize_jobs(iter([{}] * (batch.MAX_JOBS + 1)), spp=1)
+
+
+def test_killed_process_resumes(tmp_path):
+    """A sweep process killed with SIGKILL mid-run (no cleanup possible) leaves only complete
+    outputs and no manifest row without its file; rerunning renders exactly the missing jobs."""
+    scene = write_scene(tmp_path, res=64)
+    out = tmp_path / "out"
+    script = textwrap.dedent(f"""
+        import mitsuba as mi
+        mi.set_variant("scalar_rgb")
+        from mi_normalmap import batch
+        jobs = [{{"light.intensity.value": float(k)}} for k in range(1, 9)]
+        m = batch.render_sweep({str(scene)!r}, jobs, {str(out)!r}, spp=16, progress=False)
+        print("rendered", m.count("rendered"), "skipped", m.count("skipped"))
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "frame_0001.exr").exists():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"the sweep process ended or stalled (rc={proc.returncode})")
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+    names = [f"frame_{k:04d}" for k in range(8)]
+    present = [(out / f"{n}.exr").exists() for n in names]
+    assert present[:2] == [True, True] and not all(present)
+    for name, p in zip(names, present):
+        if p:
+            exr.read_exr(out / f"{name}.exr")  # complete, readable
+    assert {r["name"] for r in manifest_lines(out)} <= {n for n, p in zip(names, present) if p}
+    done = sum(present)
+    rerun = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                           timeout=120, check=True)
+    assert rerun.stdout.split() == ["rendered", str(8 - done), "skipped", str(done)]
+    rows = manifest_lines(out)
+    assert sorted(r["name"] for r in rows) == names and leftovers(out) == []
