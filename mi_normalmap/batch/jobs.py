@@ -42,7 +42,7 @@ __all__ = ["ALIASES", "MAX_JOBS", "SweepJob", "job_key", "load_job_file", "norma
 
 #: At most this many jobs in one sweep (and values in one ``--values``): a typo such as
 #: ``0:360:1000000000`` is refused instead of exhausting memory.
-MAX_JOBS = 1_000_000
+MAX_JOBS = 100_000
 
 #: Alias suffixes: ``PREFIX.rotate`` = ``[ax, ay, az, degrees]`` or ``{"axis": [...],
 #: "angle": deg}`` sets ``PREFIX.to_world`` to a rotation about the normalised axis through

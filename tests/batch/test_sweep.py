@@ -286,16 +286,22 @@ def test_a_folder_locked_by_another_process_is_refused(scalar, tmp_path):
     assert sweep(scene, [{}], out).ok
 
 
-def test_values_are_bounded(tmp_path):
-    """A range with an absurd count is refused at once (no allocation); so is a job file
-    with more jobs than MAX_JOBS."""
+def test_values_are_bounded(tmp_path, monkeypatch):
+    """A range with an absurd count is refused at once (no allocation); so is a job list
+    longer than MAX_JOBS (checked while reading it, so an endless iterator stops too)."""
     start = time.perf_counter()
     with pytest.raises(ValueError, match="count"):
         batch.parse_values("0:360:1000000000")
     assert time.perf_counter() - start < 1.0
     assert len(batch.parse_values(f"0:1:{batch.MAX_JOBS}")) == batch.MAX_JOBS
-    with pytest.raises(ValueError, match="more than"):
-        batch.normalize_jobs(iter([{}] * (batch.MAX_JOBS + 1)), spp=1)
+    import itertools
+
+    from mi_normalmap.batch import jobs
+
+    monkeypatch.setattr(jobs, "MAX_JOBS", 50)
+    assert len(batch.normalize_jobs([{}] * 50, spp=1)) == 50
+    with pytest.raises(ValueError, match="more than 50 jobs"):
+        batch.normalize_jobs(itertools.repeat({}), spp=1)
 
 
 def test_killed_process_resumes(tmp_path):

@@ -1,0 +1,101 @@
+"""render_sweep on a Dask distributed.LocalCluster (loopback, 2 worker processes, 1 thread
+each): the same EXRs as the local executor, and a worker killed mid-sweep loses nothing,
+duplicates nothing and leaves no partial file."""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from mi_normalmap import batch
+from mi_normalmap.io import exr
+from tests.batch.helpers import leftovers, manifest_lines, write_scene
+
+distributed = pytest.importorskip("distributed")
+
+
+@pytest.fixture(scope="module")
+def client():
+    """A 2-worker LocalCluster on 127.0.0.1 (no dashboard) and its client."""
+    from mi_normalmap.batch.dask import local_cluster
+
+    client, cluster = local_cluster(n_workers=2, threads_per_worker=1)
+    yield client
+    client.close()
+    cluster.close()
+
+
+def _jobs(n):
+    return [{"light.intensity.value": 1.0 + k, "seed": k} for k in range(n)]
+
+
+def test_dask_sweep_equals_the_local_one(scalar, tmp_path, client):
+    """The cluster's EXRs are bitwise the local executor's (same seeds); both workers took
+    part; the manifest, written by the client, has one row per job; a rerun on the cluster
+    skips everything."""
+    scene = write_scene(tmp_path)
+    jobs = _jobs(6) + [{"res": 6}]
+    here = batch.render_sweep(scene, jobs, tmp_path / "local", spp=4, progress=False)
+    there = batch.render_sweep(scene, jobs, tmp_path / "dask", spp=4, progress=False,
+                               executor=client)
+    assert there.ok and there.count("rendered") == len(jobs)
+    for a, b in zip(here.paths, there.paths):
+        np.testing.assert_array_equal(exr.read_exr(a)[0], exr.read_exr(b)[0])
+    rows = manifest_lines(tmp_path / "dask")
+    assert sorted(r["name"] for r in rows) == sorted(r["name"] for r in here.rows)
+    assert len({r["worker"] for r in rows}) == 2
+    again = batch.render_sweep(scene, jobs, tmp_path / "dask", spp=4, progress=False,
+                               executor=client)
+    assert again.count("skipped") == len(jobs) and len(manifest_lines(tmp_path / "dask")) == 7
+
+
+def test_killing_a_worker_mid_sweep_loses_and_duplicates_nothing(scalar, tmp_path, client):
+    """SIGKILL one worker process while it renders: the scheduler reruns its job elsewhere;
+    every job ends with exactly one manifest row and a complete EXR equal to the local
+    render, and no temporary or partial file is left."""
+    scene = write_scene(tmp_path, res=48)
+    jobs = _jobs(10)
+    out = tmp_path / "dask"
+    pids = client.run(os.getpid)
+    killed = {}
+
+    def kill_when_busy():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            done = len(list(out.glob("frame_*.exr"))) if out.is_dir() else 0
+            busy = [a for a, keys in client.processing().items() if keys]
+            if done >= 2 and busy:
+                killed["pid"] = pids[busy[0]]
+                os.kill(pids[busy[0]], signal.SIGKILL)
+                return
+            time.sleep(0.02)
+
+    killer = threading.Thread(target=kill_when_busy)
+    killer.start()
+    manifest = batch.render_sweep(scene, jobs, out, spp=16, progress=False, executor=client)
+    killer.join()
+    assert "pid" in killed, "no worker was killed (the sweep ended first?)"
+    assert manifest.ok and manifest.count("rendered") == len(jobs)
+    rows = manifest_lines(out)
+    assert sorted(r["name"] for r in rows) == [f"frame_{k:04d}" for k in range(len(jobs))]
+    assert leftovers(out) == []
+    local = batch.render_sweep(scene, jobs, tmp_path / "local", spp=16, progress=False)
+    for a, b in zip(local.paths, manifest.paths):
+        np.testing.assert_array_equal(exr.read_exr(a)[0], exr.read_exr(b)[0])
+    client.wait_for_workers(2, timeout=60)  # the nanny restarted the killed one
+
+
+def test_executor_needs_an_xml_path(scalar, tmp_path, client):
+    """A loaded scene cannot travel to workers: refused, saying what to give instead."""
+    import mitsuba as mi
+
+    loaded = mi.load_file(str(write_scene(tmp_path)))
+    with pytest.raises(TypeError, match="XML path"):
+        batch.render_sweep(loaded, [{}], tmp_path / "o", spp=1, executor=client)
+    with pytest.raises(TypeError, match="executor="):
+        batch.render_sweep(write_scene(tmp_path), [{}], tmp_path / "o", spp=1, executor=42,
+                           progress=False)
