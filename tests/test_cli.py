@@ -175,19 +175,61 @@ def test_tangents_verb_writes_npz_and_rejects_obj_output(tmp_path, capsys):
 
 
 def test_sweep_verb_renders_each_value_and_resumes(scene_file, tmp_path, capsys):
-    """sweep: one EXR per value of $res, a summary; a second run keeps complete outputs;
-    malformed --values is a one-line error."""
+    """sweep: one EXR per value of $res (an XML parameter: a reload per job), a manifest and
+    a summary table; a second run keeps complete outputs; malformed or unbounded --values is
+    a one-line error."""
     out = tmp_path / "sweep"
     args = ["sweep", scene_file, "-o", out, "--param", "res", "--values", "8,12",
-            "--spp", 1, "--variant", "scalar_rgb", "-q"]
+            "--spp", 1, "--variant", "scalar_rgb"]
     code, stdout, err = _run(args, capsys)
     assert code == 0, err
-    assert "2 rendered" in stdout and (out / "summary.csv").is_file()
-    assert [exr.read_exr(out / f"quad_{k:04d}.exr")[0].shape[0] for k in (0, 1)] == [8, 12]
+    assert "2 rendered" in stdout and (out / "manifest.jsonl").is_file()
+    assert "frame_0001  rendered" in stdout  # the table
+    assert [exr.read_exr(out / f"frame_{k:04d}.exr")[0].shape[0] for k in (0, 1)] == [8, 12]
     code, stdout, err = _run(args, capsys)
     assert code == 0 and "0 rendered, 2 skipped" in stdout, (stdout, err)
-    code, _, err = _run(args[:7] + ["1:x:2"] + args[8:], capsys)
-    _assert_user_error(code, err, "1:x:2")
+    for values in ("1:x:2", "0:360:1000000000"):
+        code, _, err = _run(args[:7] + [values] + args[8:], capsys)
+        _assert_user_error(code, err, values)
+
+
+def test_sweep_verb_job_files_and_traverse_names(tmp_path, capsys):
+    """sweep --jobs (JSON and CSV) sets traverse names in place; --param with a traverse name
+    parses vectors; an unknown name, two job sources, or a folder another sweep holds are
+    one-line errors."""
+    import json
+
+    from mi_normalmap.batch.manifest import FolderLock
+    from tests.batch.helpers import write_scene
+
+    scene = write_scene(tmp_path)
+    (tmp_path / "jobs.json").write_text(json.dumps([
+        {"name": "dim", "light.intensity.value": 0.5}, {"light.position": [0, 0.2, 1]}]))
+    (tmp_path / "jobs.csv").write_text("name,light.intensity.value\ndim,0.5\n")
+    base = ["--spp", 2, "--variant", "scalar_rgb", "-q"]
+    code, stdout, err = _run(["sweep", scene, "-o", tmp_path / "a", "--jobs",
+                              tmp_path / "jobs.json", *base], capsys)
+    assert code == 0 and "2 rendered" in stdout, err
+    code, stdout, err = _run(["sweep", scene, "-o", tmp_path / "b", "--jobs",
+                              tmp_path / "jobs.csv", *base], capsys)
+    assert code == 0, err
+    np.testing.assert_array_equal(exr.read_exr(tmp_path / "a" / "dim.exr")[0],
+                                  exr.read_exr(tmp_path / "b" / "dim.exr")[0])
+    code, stdout, err = _run(["sweep", scene, "-o", tmp_path / "c", "--param",
+                              "light.position", "--values", "0 0.2 1,0.3 0.2 1", *base], capsys)
+    assert code == 0 and "2 rendered" in stdout, err
+    np.testing.assert_array_equal(exr.read_exr(tmp_path / "c" / "frame_0000.exr")[0],
+                                  exr.read_exr(tmp_path / "a" / "frame_0001.exr")[0])
+    code, _, err = _run(["sweep", scene, "-o", tmp_path / "d", "--param", "light.positon",
+                         "--values", "0 0 1", *base], capsys)
+    _assert_user_error(code, err, "light.positon", "light.position")
+    code, _, err = _run(["sweep", scene, "-o", tmp_path / "d", "--param", "res", "--values",
+                         "4", "--jobs", tmp_path / "jobs.json", *base], capsys)
+    _assert_user_error(code, err, "--jobs")
+    with FolderLock(tmp_path / "a"):
+        code, _, err = _run(["sweep", scene, "-o", tmp_path / "a", "--jobs",
+                             tmp_path / "jobs.json", "--seed", 1, *base], capsys)
+    _assert_user_error(code, err, "in use by another sweep")
 
 
 def test_convert_verb_writes_a_renderable_scene(tmp_path, capsys):
