@@ -99,9 +99,10 @@ def to_srgb8(image, exposure: float = 0.0) -> np.ndarray:
     return out[:, :, 0] if arr.shape[2] == 1 else out
 
 
-def write_png_preview(path, image, exposure: float = 0.0) -> Path:
-    """Write the 8-bit sRGB preview of a linear image (:func:`to_srgb8`) as a PNG; atomic."""
-    return write_png(path, to_srgb8(image, exposure))
+def write_png_preview(path, image, exposure: float = 0.0, *, compress_level: int = 6) -> Path:
+    """Write the 8-bit sRGB preview of a linear image (:func:`to_srgb8`) as a PNG; atomic
+    (``compress_level``: as :func:`mi_normalmap.io.png.write_png`)."""
+    return write_png(path, to_srgb8(image, exposure), compress_level=compress_level)
 
 
 def side_by_side(images: Sequence, labels: Sequence[str] | None = None, *,

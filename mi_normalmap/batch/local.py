@@ -33,12 +33,17 @@ from .manifest import (MANIFEST_NAME, FolderLock, Manifest, ManifestWriter, read
                        rows_by_name)
 from .session import SceneSession
 
-__all__ = ["HEADER_FIELDS", "is_complete", "render_job", "render_sweep", "scene_label"]
+__all__ = ["HEADER_FIELDS", "is_complete", "render_frame", "render_job", "render_sweep",
+           "scene_label", "write_frame"]
 
 #: EXR header attributes a sweep writes.
 HEADER_FIELDS = ("job", "params", "xml_params", "spp", "seed", "variant", "scene",
                  "scene_hash", "job_key", "png_sha256", "render_time_s", "mitsuba_version",
                  "drjit_version", "mi_normalmap_version")
+
+#: zlib level of the previews: fast (the sweep's files are written while the next job renders,
+#: on the same CPUs).
+_PNG_LEVEL = 1
 
 _TMP = re.compile(r"^\..+\.(exr|png)\.[0-9a-f]{12}\.tmp$")
 
@@ -88,22 +93,28 @@ def _row(job: SweepJob, status: str, key: str, ctx: Mapping, *, seconds=None, er
             "scene_hash": ctx["scene_hash"], "worker": worker}
 
 
-def render_job(session: SceneSession, job: SweepJob, key: str, out_dir, ctx: Mapping,
-               reference=None) -> dict:
-    """Render ``job`` on ``session``'s scene and write its PNG then its EXR (module
-    docstring); return its manifest row. ``ctx``: ``variant``, ``scene``, ``scene_hash``."""
+def render_frame(session: SceneSession, job: SweepJob, reference=None):
+    """Apply ``job`` and render it: ``(image, render seconds, error vs reference or None)``."""
     import drjit as dr
-    import mitsuba as mi
 
-    out = Path(out_dir)
     dr.sync_thread()
     start = time.perf_counter()
     image = session.render(job)
     seconds = time.perf_counter() - start
-    error = _reference_error(reference, job, image)
-    png = write_png_preview(out / f"{job.name}.png", image)
+    return image, seconds, _reference_error(reference, job, image)
+
+
+def write_frame(out_dir, job: SweepJob, key: str, ctx: Mapping, image, seconds: float,
+                error) -> dict:
+    """Write ``job``'s PNG, then its EXR (module docstring); return its manifest row.
+    ``ctx``: ``variant``, ``scene``, ``scene_hash``."""
+    import drjit as dr
+    import mitsuba as mi
+
+    out = Path(out_dir)
+    png = write_png_preview(out / f"{job.name}.png", image, compress_level=_PNG_LEVEL)
     meta = {"job": job.name, "params": _json(job.updates), "xml_params": _json(job.xml_params),
-            "spp": job.spp, "seed": str(job.seed), "variant": mi.variant(),
+            "spp": job.spp, "seed": str(job.seed), "variant": ctx["variant"],
             "scene": ctx["scene"], "scene_hash": ctx["scene_hash"], "job_key": key,
             "png_sha256": _sha256(png), "render_time_s": float(seconds),
             "mitsuba_version": mi.__version__, "drjit_version": dr.__version__,
@@ -111,6 +122,13 @@ def render_job(session: SceneSession, job: SweepJob, key: str, out_dir, ctx: Map
     write_exr(out / f"{job.name}.exr", image, metadata=meta)
     return _row(job, "rendered", key, ctx, seconds=float(seconds), error=error,
                 worker=f"{socket.gethostname()}:{os.getpid()}")
+
+
+def render_job(session: SceneSession, job: SweepJob, key: str, out_dir, ctx: Mapping,
+               reference=None) -> dict:
+    """:func:`render_frame` then :func:`write_frame`: one job to files; its manifest row."""
+    image, seconds, error = render_frame(session, job, reference)
+    return write_frame(out_dir, job, key, ctx, image, seconds, error)
 
 
 def _json(value) -> str:
@@ -133,7 +151,7 @@ def is_complete(out_dir, name: str, key: str) -> dict | None:
         return None
     png = exr.with_suffix(".png")
     if not png.is_file() or _sha256(png) != meta.get("png_sha256"):
-        write_png_preview(png, image)
+        write_png_preview(png, image, compress_level=_PNG_LEVEL)
     meta["_image"] = image
     return meta
 
@@ -271,14 +289,45 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
 
 
 def _run_here(session, todo, out, ctx, reference, keep_going):
-    """Yield the rows of ``todo`` rendered in this process, in order."""
+    """Yield the rows of ``todo`` rendered in this process, in order.
+
+    Job ``k``'s files are written by one background thread while job ``k + 1`` renders
+    (compression and ``fsync`` release the GIL, as do Dr.Jit's kernels), so the files cost
+    little time beyond the renders; at most one job's files are pending at any time.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
     from .._util import one_line
 
-    for job, key in todo:
-        try:
-            yield render_job(session, job, key, out, ctx, reference)
-        except Exception as exc:
-            yield _row(job, "failed", key, ctx, failure=one_line(exc, with_type=True))
-            if not keep_going:
-                raise
+    pending = None  # (job, key, future of its row)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sweep-writer") as pool:
+        def settle():
+            nonlocal pending
+            job, key, fut = pending
+            pending = None
+            try:
+                return fut.result(), None
+            except Exception as exc:
+                return _row(job, "failed", key, ctx, failure=one_line(exc, with_type=True)), exc
 
+        for job, key in todo:
+            try:
+                frame, failure = render_frame(session, job, reference), None
+            except Exception as exc:
+                frame, failure = None, exc
+            if pending is not None:
+                row, err = settle()
+                yield row
+                if err is not None and not keep_going:
+                    raise err
+            if failure is not None:
+                yield _row(job, "failed", key, ctx, failure=one_line(failure, with_type=True))
+                if not keep_going:
+                    raise failure
+                continue
+            pending = (job, key, pool.submit(write_frame, out, job, key, ctx, *frame))
+        if pending is not None:
+            row, err = settle()
+            yield row
+            if err is not None and not keep_going:
+                raise err

@@ -21,12 +21,14 @@ __all__ = ["read_png", "write_png"]
 _MODES = {("uint8", 2): "L", ("uint8", 3): "RGB", ("uint8", 4): "RGBA", ("uint16", 2): "I;16"}
 
 
-def write_png(path, codes) -> Path:
+def write_png(path, codes, *, compress_level: int = 6) -> Path:
     """Write integer codes as a PNG file, atomically; returns the path.
 
     Args:
         path: destination; its directory must exist.
         codes: ``uint8`` (H, W), (H, W, 3) or (H, W, 4), or ``uint16`` (H, W).
+        compress_level: zlib level 0-9 (lossless at every level; 1 is about 5x faster than
+            the default 6 for a rendered 256 x 256 preview, for a file ~15 % larger).
 
     Raises:
         TypeError: another dtype.
@@ -46,7 +48,11 @@ def write_png(path, codes) -> Path:
     picture = Image.fromarray(np.ascontiguousarray(arr))
     if picture.mode != _MODES[key]:           # e.g. an old Pillow making "I" from uint16
         picture = picture.convert(_MODES[key])
-    return atomic_write(Path(path), lambda f: picture.save(f, format="PNG"))
+    level = int(compress_level)
+    if not 0 <= level <= 9:
+        raise ValueError(f"write_png: compress_level must be 0-9; got {compress_level!r}")
+    return atomic_write(Path(path), lambda f: picture.save(f, format="PNG",
+                                                           compress_level=level))
 
 
 def read_png(path) -> tuple[np.ndarray, int]:

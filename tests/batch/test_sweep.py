@@ -27,11 +27,11 @@ def sweep(scene, jobs, out, **kw):
 
 
 class Counter:
-    """Counts render_job calls (monkeypatched into batch.local)."""
+    """Counts render_frame calls (monkeypatched into batch.local)."""
 
     def __init__(self, monkeypatch, fail_at=None):
-        self.calls, self.fail_at, self.real = 0, fail_at, local.render_job
-        monkeypatch.setattr(local, "render_job", self)
+        self.calls, self.fail_at, self.real = 0, fail_at, local.render_frame
+        monkeypatch.setattr(local, "render_frame", self)
 
     def __call__(self, *args, **kwargs):
         self.calls += 1

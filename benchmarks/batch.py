@@ -1,0 +1,312 @@
+"""Sweeps on a loaded scene: overhead, kernel reuse, frames per second, and error vs spp vs time.
+
+    python benchmarks/batch.py [--frames 100] [--res 256] [--spp 16] [--out out/bench_batch]
+                               [--no-dask] [--no-chart] [--only-chart]
+
+1. Overhead (llvm_ad_rgb): ``--frames`` jobs of ``scenes/rotating.xml`` (the brick quad under
+   ``tangentnormalmap``) at ``--res``, once a light sweep (``light.position``) and once a
+   rotation sweep (``quad.rotate``). Per frame: :func:`mi_normalmap.batch.render_sweep`
+   (update, render, PNG + EXR + manifest row) against a bare warm loop on the same loaded scene
+   (``params[k] = v; params.update(); mi.render; dr.eval; dr.sync_thread()``, no files), bare
+   loops run before and after the sweep and averaged. Kernels: Dr.Jit's kernel history over the
+   sweep, counting kernels compiled (not a cache hit) and kernels whose hash the first job did
+   not launch. Beside it, the old way: the XML reloaded with ``$angle`` for every frame.
+2. Frames per second: a fresh sweep (scene load and first compile included), the warm sweep
+   of 1., and a ``distributed.LocalCluster`` of 2 worker processes (1 thread each) on loopback,
+   cold (workers load the scene and compile) and warm (scenes cached in the workers).
+3. Error vs spp vs time: rotating.xml at 30 degrees (the brick quad) against the analytic
+   reference (:mod:`mi_normalmap.reference`, 32 x 32 samples per pixel) over the pixels the quad
+   fully covers, spp 1 to 1024 in ``llvm_ad_rgb`` at 64 x 64, and 1 to 256 in ``scalar_rgb`` at
+   16 x 16 (our Python BSDFs run per sample in scalar variants: a 64 x 64 scalar frame at 1024
+   spp would take hours here). Writes ``docs/img/spp_error_time.png`` and ``.csv``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import shutil
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SCENE = REPO / "scenes" / "rotating.xml"
+
+
+def load_line() -> str:
+    return f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs"
+
+
+def light_jobs(n):
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return [{"light.position": [float(0.8 * np.cos(a)), float(0.8 * np.sin(a)), 1.2]}
+            for a in t]
+
+
+def rotation_jobs(n, axis):
+    return [{"quad.rotate": [*axis, float(a)]} for a in np.linspace(0, 360, n, endpoint=False)]
+
+
+# ---------------------------------------------------------------------------------------
+# 1. Overhead and kernels
+# ---------------------------------------------------------------------------------------
+def _mitsuba_values(session, jobs):
+    """Each job's updates as the Mitsuba values a hand-written loop would assign."""
+    return [{k if not k.endswith(".rotate") else k[:-7] + ".to_world": session._convert(k, v)
+             for k, v in j.updates.items()} for j in jobs]
+
+
+def bare_loop(session, values, spp) -> float:
+    """Seconds per frame of the hand-written loop on the loaded scene."""
+    import drjit as dr
+    import mitsuba as mi
+
+    params = session.params
+    dr.sync_thread()
+    start = time.perf_counter()
+    for i, v in enumerate(values):
+        for k, x in v.items():
+            params[k] = x
+        params.update()
+        img = mi.render(session.scene, spp=spp, seed=0)
+        dr.eval(img)
+        dr.sync_thread()
+    return (time.perf_counter() - start) / len(values)
+
+
+def overhead(kind, jobs, args, session):
+    import drjit as dr
+
+    from mi_normalmap import batch
+
+    sweep_jobs = batch.normalize_jobs(jobs, spp=args.spp)
+    session.prepare({k for j in sweep_jobs for k in j.updates})
+    values = _mitsuba_values(session, sweep_jobs)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    session.render(sweep_jobs[0])  # compile (or load from the disk cache)
+    first = {k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT}
+    bare1 = bare_loop(session, values, args.spp)
+    session.reset()
+    out = Path(args.out) / kind
+    shutil.rmtree(out, ignore_errors=True)
+    dr.kernel_history()
+    start = time.perf_counter()
+    manifest = batch.render_sweep(SCENE, jobs, out, spp=args.spp, session=session,
+                                  progress=False, params=session.load_params)
+    sweep_s = (time.perf_counter() - start) / len(jobs)
+    history = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+    bare2 = bare_loop(session, values, args.spp)
+    session.reset()
+    dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert manifest.ok and manifest.count("rendered") == len(jobs)
+    bare = (bare1 + bare2) / 2
+    compiled = sum(not k["cache_hit"] for k in history)
+    new = len({k["hash"] for k in history} - first)
+    return {"kind": kind, "bare_ms": bare * 1e3, "bare_spread": abs(bare1 - bare2) / bare,
+            "sweep_ms": sweep_s * 1e3, "overhead": sweep_s / bare - 1, "compiled": compiled,
+            "new_kernels": new, "launches": len(history), "fps": 1 / sweep_s}
+
+
+def reload_per_frame(args, n) -> float:
+    """Seconds per frame of the old way: the XML loaded with $angle for every frame."""
+    from mi_normalmap import batch
+
+    out = Path(args.out) / "reload"
+    shutil.rmtree(out, ignore_errors=True)
+    jobs = [{"angle": float(a)} for a in np.linspace(0, 360, n, endpoint=False)]
+    start = time.perf_counter()
+    batch.render_sweep(SCENE, jobs, out, spp=args.spp, progress=False,
+                       params={"width": args.res, "height": args.res})
+    return (time.perf_counter() - start) / n
+
+
+# ---------------------------------------------------------------------------------------
+# 2. Frames per second
+# ---------------------------------------------------------------------------------------
+def fresh_local(args, jobs) -> float:
+    from mi_normalmap import batch
+
+    out = Path(args.out) / "fresh"
+    shutil.rmtree(out, ignore_errors=True)
+    start = time.perf_counter()
+    batch.render_sweep(SCENE, jobs, out, spp=args.spp, progress=False,
+                       params={"width": args.res, "height": args.res, "angle": 0})
+    return len(jobs) / (time.perf_counter() - start)
+
+
+def on_dask(args, jobs) -> dict:
+    from mi_normalmap import batch
+    from mi_normalmap.batch.dask import local_cluster
+
+    out = Path(args.out) / "dask"
+    shutil.rmtree(out, ignore_errors=True)
+    params = {"width": args.res, "height": args.res, "angle": 0}
+    start = time.perf_counter()
+    client, cluster = local_cluster(n_workers=2, threads_per_worker=1)
+    started = time.perf_counter() - start
+    try:
+        t0 = time.perf_counter()
+        m = batch.render_sweep(SCENE, jobs, out, spp=args.spp, progress=False, params=params,
+                               executor=client)
+        cold = time.perf_counter() - t0
+        assert m.ok
+        t0 = time.perf_counter()
+        batch.render_sweep(SCENE, jobs, out, spp=args.spp, progress=False, params=params,
+                           executor=client, force=True)
+        warm = time.perf_counter() - t0
+    finally:
+        client.close()
+        cluster.close()
+    return {"start_s": started, "cold_fps": len(jobs) / (started + cold),
+            "warm_fps": len(jobs) / warm}
+
+
+# ---------------------------------------------------------------------------------------
+# 3. Error vs spp vs time
+# ---------------------------------------------------------------------------------------
+def error_curve(variant, res, spp_levels, out_dir) -> list[dict]:
+    import mi_normalmap
+    from mi_normalmap import batch, reference
+    from mi_normalmap.io import exr
+    from mi_normalmap.scenes.chapter import rotating_description
+
+    mi_normalmap.set_variant(variant)
+    mi_normalmap.register()
+    desc = rotating_description(30.0, width=res, height=res)
+    ref, var = reference.render(desc, samples_per_axis=32, return_variance=True)
+    mask = reference.pixel_coverage(desc)
+    out = Path(out_dir) / f"spp_{variant}"
+    shutil.rmtree(out, ignore_errors=True)
+    jobs = [{"name": "warmup", "spp": 1}] + [{"name": f"spp_{s:04d}", "spp": s}
+                                             for s in spp_levels]
+    manifest = batch.render_sweep(SCENE, jobs, out, spp=1, progress=False,
+                                  params={"width": res, "height": res, "angle": 30})
+    rms_ref = float(np.sqrt(np.mean(ref[mask] ** 2)))
+    rows = []
+    for row, path in zip(manifest.rows[1:], manifest.paths[1:]):
+        image = exr.read_exr(path)[0].astype(np.float64)
+        err = float(np.sqrt(np.mean((image[mask] - ref[mask]) ** 2))) / rms_ref
+        predicted = float(np.sqrt(np.mean(var[mask]) / row["spp"])) / rms_ref
+        rows.append({"variant": variant, "width": res, "height": res, "spp": row["spp"],
+                     "render_time_s": row["render_time_s"], "rel_rmse": err,
+                     "predicted_rel_rmse": predicted})
+    return rows
+
+
+def chart(rows, png: Path, csv_path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mi_normalmap.batch import write_csv
+
+    cols = list(rows[0])
+    write_csv(csv_path, cols, [[r[c] for c in cols] for r in rows])
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for variant, marker in (("llvm_ad_rgb", "o"), ("scalar_rgb", "s")):
+        rs = [r for r in rows if r["variant"] == variant]
+        if not rs:
+            continue
+        spp = np.array([r["spp"] for r in rs], float)
+        err = np.array([r["rel_rmse"] for r in rs])
+        label = f"{variant} ({rs[0]['width']}x{rs[0]['height']})"
+        a.loglog(spp, err, marker + "-", label=label)
+        a.loglog(spp, err[0] / np.sqrt(spp), "k:", lw=1)
+        a.loglog(spp, [r["predicted_rel_rmse"] for r in rs], "--", lw=1,
+                 label=f"{variant}: predicted sqrt(var/spp)")
+        b.loglog([r["render_time_s"] for r in rs], err, marker + "-", label=label)
+    a.plot([], [], "k:", lw=1, label="1/sqrt(spp) from spp=1")
+    a.set_xlabel("samples per pixel")
+    a.set_ylabel("relative RMSE vs analytic reference")
+    a.legend(fontsize=7)
+    a.grid(True, which="both", alpha=0.3)
+    b.set_xlabel("render time per frame (s)")
+    b.set_ylabel("relative RMSE")
+    b.legend(fontsize=7)
+    b.grid(True, which="both", alpha=0.3)
+    fig.suptitle("brick quad (rotating.xml, 30 deg): error vs spp vs time")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="benchmarks/batch.py", description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--spp", type=int, default=16)
+    ap.add_argument("--reload-frames", dest="reload_frames", type=int, default=10)
+    ap.add_argument("--out", default="out/bench_batch")
+    ap.add_argument("--no-dask", dest="dask", action="store_false")
+    ap.add_argument("--no-chart", dest="chart", action="store_false")
+    ap.add_argument("--only-chart", dest="only_chart", action="store_true")
+    ap.add_argument("--llvm-max-spp", dest="llvm_max", type=int, default=1024)
+    ap.add_argument("--scalar-max-spp", dest="scalar_max", type=int, default=256)
+    args = ap.parse_args(argv)
+
+    import mi_normalmap
+    from mi_normalmap import batch
+    from mi_normalmap.scenes.chapter import ROTATION_AXIS
+
+    print(load_line())
+    if not args.only_chart:
+        mi_normalmap.set_variant("llvm_ad_rgb")
+        mi_normalmap.register()
+        params = {"width": args.res, "height": args.res, "angle": 0}
+        n = args.frames
+        print(f"\n1. {n} frames of rotating.xml at {args.res}x{args.res}, {args.spp} spp, "
+              "llvm_ad_rgb")
+        session = batch.SceneSession(SCENE, params)
+        results = [overhead("light", light_jobs(n), args, session),
+                   overhead("rotation", rotation_jobs(n, ROTATION_AXIS), args, session)]
+        print(f"{'sweep':9} {'bare ms':>8} {'sweep ms':>9} {'overhead':>9} {'(bare drift)':>12} "
+              f"{'compiled':>9} {'new kernels':>12} {'launches':>9}")
+        for r in results:
+            print(f"{r['kind']:9} {r['bare_ms']:8.1f} {r['sweep_ms']:9.1f} "
+                  f"{100 * r['overhead']:8.1f}% {100 * r['bare_spread']:11.1f}% "
+                  f"{r['compiled']:9d} {r['new_kernels']:12d} {r['launches']:9d}")
+        reload_s = reload_per_frame(args, args.reload_frames)
+        rot = results[1]["sweep_ms"] / 1e3
+        print(f"old way, XML reloaded per frame ($angle, {args.reload_frames} frames): "
+              f"{reload_s * 1e3:.1f} ms per frame = {reload_s / rot:.2f}x the rotation sweep")
+        print(load_line())
+
+        print(f"\n2. frames per second ({n} frames, light sweep)")
+        fresh = fresh_local(args, light_jobs(n))
+        print(f"local, fresh sweep (load + compile included): {fresh:7.2f} frames/s")
+        print(f"local, warm (1. above):                       {results[0]['fps']:7.2f} frames/s")
+        if args.dask:
+            d = on_dask(args, light_jobs(n))
+            print(f"LocalCluster 2 workers x 1 thread, cold (cluster start {d['start_s']:.1f} s,"
+                  f" worker loads, compiles): {d['cold_fps']:7.2f} frames/s")
+            print(f"LocalCluster 2 workers x 1 thread, warm (scenes cached):"
+                  f"                  {d['warm_fps']:7.2f} frames/s")
+        print(load_line())
+
+    if args.chart:
+        levels = [2 ** k for k in range(11) if 2 ** k <= args.llvm_max]
+        rows = error_curve("llvm_ad_rgb", 64, levels, args.out)
+        rows += error_curve("scalar_rgb", 16, [s for s in levels if s <= args.scalar_max],
+                            args.out)
+        print("\n3. error vs spp vs time (relative RMSE over fully covered pixels)")
+        print(f"{'variant':12} {'res':>5} {'spp':>5} {'time s':>9} {'rel_rmse':>9} "
+              f"{'predicted':>9} {'ratio':>6}")
+        for r in rows:
+            print(f"{r['variant']:12} {r['width']:5d} {r['spp']:5d} {r['render_time_s']:9.4f} "
+                  f"{r['rel_rmse']:9.4g} {r['predicted_rel_rmse']:9.4g} "
+                  f"{r['rel_rmse'] / r['predicted_rel_rmse']:6.3f}")
+        png = REPO / "docs" / "img" / "spp_error_time.png"
+        chart(rows, png, png.with_suffix(".csv"))
+        print(f"chart {png.relative_to(REPO)}, table {png.with_suffix('.csv').relative_to(REPO)}")
+        print(load_line())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
