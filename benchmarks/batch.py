@@ -9,8 +9,9 @@
    (update, render, PNG + EXR + manifest row) against a bare warm loop on the same loaded scene
    (``params[k] = v; params.update(); mi.render; dr.eval; dr.sync_thread()``, no files), bare
    loops run before and after the sweep and averaged. Kernels: Dr.Jit's kernel history over the
-   sweep, counting kernels compiled (not a cache hit) and kernels whose hash the first job did
-   not launch. Beside it, the old way: the XML reloaded with ``$angle`` for every frame.
+   sweeps, counting kernels compiled (not a cache hit) and kernels whose hash the first job did
+   not launch. Bare loop and sweep alternate ``--rounds`` times; the overhead is the median of
+   the per-round ratios (a shared machine drifts). Beside it, the old way: the XML reloaded with ``$angle`` for every frame.
 2. Frames per second: a fresh sweep (scene load and first compile included), the warm sweep
    of 1., and a ``distributed.LocalCluster`` of 2 worker processes (1 thread each) on loopback,
    cold (workers load the scene and compile) and warm (scenes cached in the workers).
@@ -79,6 +80,7 @@ def bare_loop(session, values, spp) -> float:
 
 
 def overhead(kind, jobs, args, session):
+    """Bare loop and sweep alternated ``--rounds`` times (the machine's drift hits both)."""
     import drjit as dr
 
     from mi_normalmap import batch
@@ -89,27 +91,29 @@ def overhead(kind, jobs, args, session):
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()
     session.render(sweep_jobs[0])  # compile (or load from the disk cache)
-    first = {k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT}
-    bare1 = bare_loop(session, values, args.spp)
     session.reset()
+    first = {k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT}
     out = Path(args.out) / kind
     shutil.rmtree(out, ignore_errors=True)
-    dr.kernel_history()
-    start = time.perf_counter()
-    manifest = batch.render_sweep(SCENE, jobs, out, spp=args.spp, session=session,
-                                  progress=False, params=session.load_params)
-    sweep_s = (time.perf_counter() - start) / len(jobs)
-    history = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-    bare2 = bare_loop(session, values, args.spp)
-    session.reset()
+    bare, sweep, history = [], [], []
+    for _ in range(args.rounds):
+        bare.append(bare_loop(session, values, args.spp))
+        session.reset()
+        dr.kernel_history()
+        start = time.perf_counter()
+        manifest = batch.render_sweep(SCENE, jobs, out, spp=args.spp, session=session,
+                                      progress=False, params=session.load_params, force=True)
+        sweep.append((time.perf_counter() - start) / len(jobs))
+        history += [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+        assert manifest.ok and manifest.count("rendered") == len(jobs)
     dr.set_flag(dr.JitFlag.KernelHistory, False)
-    assert manifest.ok and manifest.count("rendered") == len(jobs)
-    bare = (bare1 + bare2) / 2
-    compiled = sum(not k["cache_hit"] for k in history)
-    new = len({k["hash"] for k in history} - first)
-    return {"kind": kind, "bare_ms": bare * 1e3, "bare_spread": abs(bare1 - bare2) / bare,
-            "sweep_ms": sweep_s * 1e3, "overhead": sweep_s / bare - 1, "compiled": compiled,
-            "new_kernels": new, "launches": len(history), "fps": 1 / sweep_s}
+    ratios = [s / b for s, b in zip(sweep, bare)]
+    return {"kind": kind, "bare_ms": statistics.median(bare) * 1e3,
+            "sweep_ms": statistics.median(sweep) * 1e3,
+            "overhead": statistics.median(ratios) - 1, "overhead_min": min(sweep) / min(bare) - 1,
+            "ratios": ratios, "compiled": sum(not k["cache_hit"] for k in history),
+            "new_kernels": len({k["hash"] for k in history} - first),
+            "launches": len(history), "fps": 1 / statistics.median(sweep)}
 
 
 def reload_per_frame(args, n) -> float:
@@ -241,6 +245,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=16)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--reload-frames", dest="reload_frames", type=int, default=10)
     ap.add_argument("--out", default="out/bench_batch")
     ap.add_argument("--no-dask", dest="dask", action="store_false")
@@ -265,12 +270,15 @@ def main(argv=None) -> int:
         session = batch.SceneSession(SCENE, params)
         results = [overhead("light", light_jobs(n), args, session),
                    overhead("rotation", rotation_jobs(n, ROTATION_AXIS), args, session)]
-        print(f"{'sweep':9} {'bare ms':>8} {'sweep ms':>9} {'overhead':>9} {'(bare drift)':>12} "
-              f"{'compiled':>9} {'new kernels':>12} {'launches':>9}")
+        print(f"{args.rounds} rounds of (bare loop, sweep); medians; overhead = median of the "
+              "per-round ratios (beside it: ratio of the minima, and each round's ratio)")
+        print(f"{'sweep':9} {'bare ms':>8} {'sweep ms':>9} {'overhead':>9} {'(minima)':>9} "
+              f"{'compiled':>9} {'new kernels':>12} {'launches':>9}  rounds")
         for r in results:
             print(f"{r['kind']:9} {r['bare_ms']:8.1f} {r['sweep_ms']:9.1f} "
-                  f"{100 * r['overhead']:8.1f}% {100 * r['bare_spread']:11.1f}% "
-                  f"{r['compiled']:9d} {r['new_kernels']:12d} {r['launches']:9d}")
+                  f"{100 * r['overhead']:8.1f}% {100 * r['overhead_min']:8.1f}% "
+                  f"{r['compiled']:9d} {r['new_kernels']:12d} {r['launches']:9d}  "
+                  + " ".join(f"{x:.3f}" for x in r["ratios"]))
         reload_s = reload_per_frame(args, args.reload_frames)
         rot = results[1]["sweep_ms"] / 1e3
         print(f"old way, XML reloaded per frame ($angle, {args.reload_frames} frames): "

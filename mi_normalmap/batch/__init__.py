@@ -17,7 +17,8 @@ from __future__ import annotations
 
 from .jobs import (ALIASES, MAX_JOBS, SweepJob, job_key, load_job_file, normalize_jobs,
                    parse_values, scene_content_hash, values_to_jobs, write_csv)
-from .local import HEADER_FIELDS, is_complete, render_job, render_sweep
+from .frames import HEADER_FIELDS, is_complete, render_job
+from .local import render_sweep
 from .manifest import (LOCK_NAME, MANIFEST_NAME, ROW_FIELDS, STATUSES, FolderInUseError,
                        Manifest, read_manifest)
 from .session import SceneSession

@@ -25,7 +25,7 @@ from typing import Mapping
 import numpy as np
 
 from .jobs import SweepJob, scene_content_hash
-from .local import _row, render_job
+from .frames import _row, render_job
 from .session import SceneSession
 
 __all__ = ["local_cluster", "render_task", "run_on_dask"]
@@ -49,12 +49,14 @@ def _session(scene: str, load_params: Mapping, variant: str, scene_hash: str) ->
 
 
 def render_task(scene: str, load_params: Mapping, variant: str, scene_hash: str, job: dict,
-                key: str, out_dir: str, ctx: Mapping, reference=None) -> dict:
-    """One job in a worker process (the cached scene, loaded on first use); its row."""
+                key: str, out_dir: str, ctx: Mapping, reference=None, swept=()) -> dict:
+    """One job in a worker process (the cached scene, loaded on first use); its row.
+    ``swept``: every update key of the sweep, made opaque before the first render so that
+    no later job compiles a kernel."""
     with _LOCK:
         session = _session(scene, load_params, variant, scene_hash)
         sweep_job = SweepJob.from_dict(job)
-        session.prepare(sweep_job.updates)
+        session.prepare(list(swept) + list(sweep_job.updates))
         return render_job(session, sweep_job, key, out_dir, ctx, reference)
 
 
@@ -88,8 +90,8 @@ def _client(executor):
 
 
 def run_on_dask(executor, scene: Path, load_params: Mapping, variant: str, todo, out_dir,
-                ctx: Mapping, reference, keep_going: bool):
-    """Yield the rows of ``todo`` (``(SweepJob, key)`` pairs) as the cluster finishes them."""
+                reference, keep_going: bool):
+    """Yield the rows of ``todo`` (``(SweepJob, key, context)``) as the cluster finishes them."""
     import distributed
 
     from .._util import one_line
@@ -105,14 +107,15 @@ def run_on_dask(executor, scene: Path, load_params: Mapping, variant: str, todo,
         base_hash = scene_content_hash(scene, load_params)
         token = uuid.uuid4().hex[:8]
         futures = {}
-        for job, key in todo:
+        swept = sorted({k for job, _, _ in todo for k in job.updates})
+        for job, key, ctx in todo:
             fut = client.submit(render_task, str(scene), dict(load_params), variant, base_hash,
-                                job.as_dict(), key, str(out_dir), dict(ctx), ref,
+                                job.as_dict(), key, str(out_dir), dict(ctx), ref, swept,
                                 key=f"mi-normalmap-render-{job.name}-{token}", pure=False)
-            futures[fut] = (job, key)
+            futures[fut] = (job, key, ctx)
         pending = distributed.as_completed(list(futures))
         for fut in pending:
-            job, key = futures[fut]
+            job, key, ctx = futures[fut]
             try:
                 row = fut.result()
             except Exception as exc:

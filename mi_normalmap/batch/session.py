@@ -149,7 +149,6 @@ class SceneSession:
         """A plain value as the type of the parameter it sets (opaque in JIT variants)."""
         import drjit as dr
 
-        mi = self._mi
         target = target_key(key)
         orig = self.originals[target]
         leaf = key.rpartition(".")[2]

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from mi_normalmap import batch
-from mi_normalmap.batch import local
+from mi_normalmap.batch import frames, local
 from mi_normalmap.io import exr
 from tests.batch.helpers import fresh_render, leftovers, manifest_lines, write_scene
 
@@ -30,7 +30,7 @@ class Counter:
     """Counts render_frame calls (monkeypatched into batch.local)."""
 
     def __init__(self, monkeypatch, fail_at=None):
-        self.calls, self.fail_at, self.real = 0, fail_at, local.render_frame
+        self.calls, self.fail_at, self.real = 0, fail_at, frames.render_frame
         monkeypatch.setattr(local, "render_frame", self)
 
     def __call__(self, *args, **kwargs):
