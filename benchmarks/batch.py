@@ -1,7 +1,7 @@
 """Sweeps on a loaded scene: overhead, kernel reuse, frames per second, and error vs spp vs time.
 
     python benchmarks/batch.py [--frames 100] [--res 256] [--spp 16] [--out out/bench_batch]
-                               [--no-dask] [--no-chart] [--only-chart]
+                               [--no-dask] [--no-chart] [--only-chart] [--only-bookkeeping]
 
 1. Overhead (llvm_ad_rgb): ``--frames`` jobs of ``scenes/rotating.xml`` (the brick quad under
    ``tangentnormalmap``) at ``--res``, once a light sweep (``light.position``) and once a
@@ -20,6 +20,8 @@
    fully covers, spp 1 to 1024 in ``llvm_ad_rgb`` at 64 x 64, and 1 to 256 in ``scalar_rgb`` at
    16 x 16 (our Python BSDFs run per sample in scalar variants: a 64 x 64 scalar frame at 1024
    spp would take hours here). Writes ``docs/img/spp_error_time.png`` and ``.csv``.
+4. ``--only-bookkeeping``: a sweep of ``--noop-jobs`` jobs whose renderer does nothing, per
+   job (files, header, manifest row), its resume, and one manifest append.
 """
 from __future__ import annotations
 
@@ -240,12 +242,53 @@ def chart(rows, png: Path, csv_path: Path) -> None:
     fig.savefig(png, dpi=110)
 
 
+# ---------------------------------------------------------------------------------------
+# 4. Bookkeeping
+# ---------------------------------------------------------------------------------------
+def bookkeeping(args) -> dict:
+    """Seconds per job of a sweep whose renderer does nothing (an 8 x 8 image): the files,
+    the header, the manifest row; and the manifest appends alone."""
+    from mi_normalmap import batch
+    from mi_normalmap.batch import local
+    from mi_normalmap.batch.manifest import ManifestWriter
+
+    n = args.noop_jobs
+    out = Path(args.out) / "noop"
+    shutil.rmtree(out, ignore_errors=True)
+    image = np.full((8, 8, 3), 0.5, np.float32)
+    real = local.render_frame
+    local.render_frame = lambda session, job, reference=None: (image, 0.0, None)
+    try:
+        start = time.perf_counter()
+        m = batch.render_sweep(SCENE, [{"light.position": [0, 0, float(k)]} for k in range(n)],
+                               out, spp=1, progress=False, params={"width": 8, "height": 8})
+        sweep_s = time.perf_counter() - start
+        start = time.perf_counter()
+        again = batch.render_sweep(SCENE, [{"light.position": [0, 0, float(k)]}
+                                           for k in range(n)], out, spp=1, progress=False,
+                                   params={"width": 8, "height": 8})
+        resume_s = time.perf_counter() - start
+    finally:
+        local.render_frame = real
+    assert m.count("rendered") == n and again.count("skipped") == n
+    writer = ManifestWriter(out / "appends.jsonl")
+    start = time.perf_counter()
+    for row in m.rows * (4000 // n + 1):
+        writer.append(row)
+    writer.close()
+    appends = (time.perf_counter() - start) / (len(m.rows) * (4000 // n + 1))
+    return {"jobs": n, "per_job_ms": sweep_s / n * 1e3, "resume_per_job_ms": resume_s / n * 1e3,
+            "append_us": appends * 1e6}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="benchmarks/batch.py", description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--noop-jobs", dest="noop_jobs", type=int, default=1000)
+    ap.add_argument("--only-bookkeeping", dest="only_bookkeeping", action="store_true")
     ap.add_argument("--reload-frames", dest="reload_frames", type=int, default=10)
     ap.add_argument("--out", default="out/bench_batch")
     ap.add_argument("--no-dask", dest="dask", action="store_false")
@@ -260,6 +303,16 @@ def main(argv=None) -> int:
     from mi_normalmap.scenes.chapter import ROTATION_AXIS
 
     print(load_line())
+    if args.only_bookkeeping:
+        mi_normalmap.set_variant("llvm_ad_rgb")
+        mi_normalmap.register()
+        b = bookkeeping(args)
+        print(f"\n4. bookkeeping, {b['jobs']} jobs with a no-op renderer (8 x 8 images): "
+              f"{b['per_job_ms']:.2f} ms per job (PNG + EXR, each written atomically with an "
+              f"fsync, + manifest row); resume of the finished sweep {b['resume_per_job_ms']:.2f}"
+              f" ms per job; a manifest append alone {b['append_us']:.1f} us")
+        print(load_line())
+        return 0
     if not args.only_chart:
         mi_normalmap.set_variant("llvm_ad_rgb")
         mi_normalmap.register()

@@ -340,3 +340,28 @@ def test_killed_process_resumes(tmp_path):
     assert rerun.stdout.split() == ["rendered", str(8 - done), "skipped", str(done)]
     rows = manifest_lines(out)
     assert sorted(r["name"] for r in rows) == names and leftovers(out) == []
+
+
+def test_a_scene_dict_is_swept_like_its_xml(scalar, tmp_path):
+    """A scene given as a dict (mi.load_dict) takes the same traverse updates, with the
+    dict's content in the resume key (another dict renders again)."""
+    import mitsuba as mi
+
+    def scene(intensity=1.0):
+        return {"type": "scene", "integrator": {"type": "direct"},
+                "sensor": {"type": "orthographic", "to_world": mi.ScalarTransform4f().look_at(
+                    origin=[0, 0, 2], target=[0, 0, 0], up=[0, 1, 0]),
+                    "film": {"type": "hdrfilm", "width": 8, "height": 8,
+                             "rfilter": {"type": "box"}}},
+                "light": {"type": "point", "position": [0.3, 0.2, 1],
+                          "intensity": {"type": "rgb", "value": intensity}},
+                "quad": {"type": "rectangle"}}
+
+    out = tmp_path / "out"
+    manifest = sweep(scene(), [{"light.intensity.value": 3.0}], out)
+    from mi_normalmap.render import render
+
+    np.testing.assert_array_equal(exr.read_exr(manifest.paths[0])[0],
+                                  render(scene(3.0), spp=4, progress=False))
+    assert sweep(scene(), [{"light.intensity.value": 3.0}], out).count("skipped") == 1
+    assert sweep(scene(2.0), [{"light.intensity.value": 3.0}], out).count("rendered") == 1
