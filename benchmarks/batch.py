@@ -11,7 +11,8 @@
    loops run before and after the sweep and averaged. Kernels: Dr.Jit's kernel history over the
    sweeps, counting kernels compiled (not a cache hit) and kernels whose hash the first job did
    not launch. Bare loop and sweep alternate ``--rounds`` times; the overhead is the median of
-   the per-round ratios (a shared machine drifts). Beside it, the old way: the XML reloaded with ``$angle`` for every frame.
+   the per-round ratios (a shared machine drifts); "no files" is the same sweep with the
+   writing of its files taken out (updates, keys, manifest rows only). Beside it, the old way: the XML reloaded with ``$angle`` for every frame.
 2. Frames per second: a fresh sweep (scene load and first compile included), the warm sweep
    of 1., and a ``distributed.LocalCluster`` of 2 worker processes (1 thread each) on loopback,
    cold (workers load the scene and compile) and warm (scenes cached in the workers).
@@ -86,6 +87,7 @@ def overhead(kind, jobs, args, session):
     import drjit as dr
 
     from mi_normalmap import batch
+    from mi_normalmap.batch import frames, local
 
     sweep_jobs = batch.normalize_jobs(jobs, spp=args.spp)
     session.prepare({k for j in sweep_jobs for k in j.updates})
@@ -97,23 +99,36 @@ def overhead(kind, jobs, args, session):
     first = {k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT}
     out = Path(args.out) / kind
     shutil.rmtree(out, ignore_errors=True)
-    bare, sweep, history = [], [], []
+    bare, sweep, nofiles, history = [], [], [], []
+
+    def timed_sweep():
+        start = time.perf_counter()
+        manifest = batch.render_sweep(SCENE, jobs, out, spp=args.spp, session=session,
+                                      progress=False, params=session.load_params, force=True)
+        assert manifest.ok and manifest.count("rendered") == len(jobs)
+        return (time.perf_counter() - start) / len(jobs)
+
     for _ in range(args.rounds):
         bare.append(bare_loop(session, values, args.spp))
         session.reset()
         dr.kernel_history()
-        start = time.perf_counter()
-        manifest = batch.render_sweep(SCENE, jobs, out, spp=args.spp, session=session,
-                                      progress=False, params=session.load_params, force=True)
-        sweep.append((time.perf_counter() - start) / len(jobs))
+        sweep.append(timed_sweep())
         history += [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-        assert manifest.ok and manifest.count("rendered") == len(jobs)
+        real = local.write_frame  # the same sweep with the files' writing taken out
+        local.write_frame = lambda out_dir, job, key, ctx, *rest: frames._row(
+            job, "rendered", key, ctx)
+        try:
+            nofiles.append(timed_sweep())
+        finally:
+            local.write_frame = real
     dr.set_flag(dr.JitFlag.KernelHistory, False)
     ratios = [s / b for s, b in zip(sweep, bare)]
     return {"kind": kind, "bare_ms": statistics.median(bare) * 1e3,
             "sweep_ms": statistics.median(sweep) * 1e3,
             "overhead": statistics.median(ratios) - 1, "overhead_min": min(sweep) / min(bare) - 1,
-            "ratios": ratios, "compiled": sum(not k["cache_hit"] for k in history),
+            "ratios": ratios,
+            "nofiles": statistics.median([x / b for x, b in zip(nofiles, bare)]) - 1,
+            "compiled": sum(not k["cache_hit"] for k in history),
             "new_kernels": len({k["hash"] for k in history} - first),
             "launches": len(history), "fps": 1 / statistics.median(sweep)}
 
@@ -286,7 +301,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=16)
-    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--noop-jobs", dest="noop_jobs", type=int, default=1000)
     ap.add_argument("--only-bookkeeping", dest="only_bookkeeping", action="store_true")
     ap.add_argument("--reload-frames", dest="reload_frames", type=int, default=10)
@@ -326,10 +341,11 @@ def main(argv=None) -> int:
         print(f"{args.rounds} rounds of (bare loop, sweep); medians; overhead = median of the "
               "per-round ratios (beside it: ratio of the minima, and each round's ratio)")
         print(f"{'sweep':9} {'bare ms':>8} {'sweep ms':>9} {'overhead':>9} {'(minima)':>9} "
-              f"{'compiled':>9} {'new kernels':>12} {'launches':>9}  rounds")
+              f"{'no files':>9} {'compiled':>9} {'new kernels':>12} {'launches':>9}  rounds")
         for r in results:
             print(f"{r['kind']:9} {r['bare_ms']:8.1f} {r['sweep_ms']:9.1f} "
                   f"{100 * r['overhead']:8.1f}% {100 * r['overhead_min']:8.1f}% "
+                  f"{100 * r['nofiles']:8.1f}% "
                   f"{r['compiled']:9d} {r['new_kernels']:12d} {r['launches']:9d}  "
                   + " ".join(f"{x:.3f}" for x in r["ratios"]))
         reload_s = reload_per_frame(args, args.reload_frames)
