@@ -99,3 +99,27 @@ def test_executor_needs_an_xml_path(scalar, tmp_path, client):
     with pytest.raises(TypeError, match="executor="):
         batch.render_sweep(write_scene(tmp_path), [{}], tmp_path / "o", spp=1, executor=42,
                            progress=False)
+
+
+def test_cli_sweep_on_a_scheduler_address(scalar, tmp_path, client, capsys):
+    """mi-normalmap sweep --scheduler tcp://... runs the jobs on that cluster (in the worker
+    processes): the files equal a local CLI sweep's, and a second run skips them."""
+    import json
+
+    from mi_normalmap import cli
+
+    scene = write_scene(tmp_path)
+    (tmp_path / "jobs.json").write_text(json.dumps(_jobs(3)))
+    base = ["sweep", str(scene), "--jobs", str(tmp_path / "jobs.json"), "--spp", "2",
+            "--variant", "scalar_rgb", "-q"]
+    assert cli.main(base + ["-o", str(tmp_path / "local")]) == 0
+    remote = base + ["-o", str(tmp_path / "remote"), "--scheduler", client.scheduler.address]
+    assert cli.main(remote) == 0
+    assert "3 rendered" in capsys.readouterr().out
+    for k in range(3):
+        name = f"frame_{k:04d}.exr"
+        np.testing.assert_array_equal(exr.read_exr(tmp_path / "local" / name)[0],
+                                      exr.read_exr(tmp_path / "remote" / name)[0])
+    assert cli.main(remote) == 0 and "3 skipped" in capsys.readouterr().out
+    pids = {int(r["worker"].rsplit(":", 1)[1]) for r in manifest_lines(tmp_path / "remote")}
+    assert pids and os.getpid() not in pids  # rendered in the workers, not here
