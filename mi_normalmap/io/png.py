@@ -24,12 +24,14 @@ _MODES = {("uint8", 2): "L", ("uint8", 3): "RGB", ("uint8", 4): "RGBA", ("uint16
           ("uint16", 3): None, ("uint16", 4): None}      # None: through mi.Bitmap
 
 
-def write_png(path, codes) -> Path:
+def write_png(path, codes, *, compress_level: int = 6) -> Path:
     """Write integer codes as a PNG file, atomically; returns the path.
 
     Args:
         path: destination; its directory must exist.
         codes: ``uint8`` or ``uint16``, (H, W), (H, W, 3) or (H, W, 4).
+        compress_level: zlib level 0-9 (lossless at every level; 1 is about 5x faster than
+            the default 6 for a rendered 256 x 256 preview, for a file ~15 % larger).
 
     Raises:
         TypeError: another dtype.
@@ -46,12 +48,16 @@ def write_png(path, codes) -> Path:
     if key not in _MODES:
         raise ValueError(f"write_png: codes must have shape (H, W), (H, W, 3) or (H, W, 4); "
                          f"got {arr.dtype} {arr.shape}")
+    level = int(compress_level)
+    if not 0 <= level <= 9:
+        raise ValueError(f"write_png: compress_level must be 0-9; got {compress_level!r}")
     if _MODES[key] is None:
         return atomic_write(Path(path), lambda f: f.write(_bitmap_png_bytes(arr)))
     picture = Image.fromarray(np.ascontiguousarray(arr))
     if picture.mode != _MODES[key]:           # e.g. an old Pillow making "I" from uint16
         picture = picture.convert(_MODES[key])
-    return atomic_write(Path(path), lambda f: picture.save(f, format="PNG"))
+    return atomic_write(Path(path), lambda f: picture.save(f, format="PNG",
+                                                           compress_level=level))
 
 
 def _bitmap_png_bytes(codes: np.ndarray) -> bytes:

@@ -1,0 +1,202 @@
+"""The sweep itself: :func:`render_sweep`, in this process or on Dask (docs/batch.md).
+
+The sweep normalises the jobs, takes the folder's lock, computes each job's resume key,
+skips complete jobs (:func:`mi_normalmap.batch.frames.is_complete`), renders the rest
+(:mod:`~mi_normalmap.batch.frames`) here or on a cluster (:mod:`~mi_normalmap.batch.dask`)
+and appends one manifest row per finished job.
+"""
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+from typing import Iterable, Mapping
+
+from ..io.exr import read_exr
+from .frames import _reference_error, _row, is_complete, render_frame, scene_label, write_frame
+from .jobs import _file_hash, job_key, normalize_jobs, scene_content_hash
+from .manifest import (MANIFEST_NAME, FolderLock, Manifest, ManifestWriter, read_manifest,
+                       rows_by_name)
+from .session import SceneSession
+
+__all__ = ["render_sweep"]
+
+_TMP = re.compile(r"^\..+\.(exr|png)\.[0-9a-f]{12}\.tmp$")
+
+
+def _clean_temporaries(out: Path) -> None:
+    """Remove temporary files of atomic writes left by killed processes (we hold the lock)."""
+    for p in out.iterdir():
+        if _TMP.match(p.name):
+            p.unlink(missing_ok=True)
+
+
+def _bar(total: int, initial: int, progress: bool):
+    from tqdm import tqdm
+
+    isatty = getattr(sys.stderr, "isatty", None)
+    return tqdm(total=total, initial=initial, unit="frame", desc="sweep", file=sys.stderr,
+                dynamic_ncols=True, disable=not (progress and callable(isatty) and isatty()))
+
+
+def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int = 0,
+                 reference=None, executor=None, progress: bool = True,
+                 params: Mapping[str, str] | None = None, variant: str | None = None,
+                 force: bool = False, keep_going: bool = False,
+                 session: SceneSession | None = None) -> Manifest:
+    """Render one image per job of ``scene`` into ``out_dir``; resumable. See docs/batch.md.
+
+    Args:
+        scene: an XML path, a scene dict or a loaded ``mi.Scene`` (changed in place during
+            the sweep, back to its loaded values afterwards). With an executor: an XML path.
+        jobs: dicts of updates (:mod:`mi_normalmap.batch.jobs`): traverse names, aliases
+            (``SHAPE.rotate``, ``TEXTURE.filename``), XML ``$parameters``, and optional
+            ``name``, ``seed``, ``spp``. Each job starts from the scene as loaded.
+        out_dir: the folder (created); ``<name>.exr`` + ``<name>.png`` per job and
+            ``manifest.jsonl``. Locked for the sweep (:class:`FolderInUseError`).
+        spp, seed: samples per pixel and seed of jobs that do not name their own.
+        reference: ``None``, an image (array or EXR path) or ``callable(job_dict) -> image``;
+            each row then has ``error_vs_reference``, the relative RMSE
+            ``sqrt(mean((x - ref)^2)) / sqrt(mean(ref^2))``.
+        executor: ``None`` (this process, the active variant), a ``distributed.Client``, or
+            ``"dask"`` (a 2-worker ``LocalCluster`` on loopback, closed afterwards).
+        progress: a tqdm bar with ETA on stderr (when it is a terminal).
+        params: XML ``$parameters`` to load the scene with (XML path only).
+        variant: the workers' variant with an executor (default: the active one).
+        force: render complete jobs again.
+        keep_going: record a failing job and continue (else it raises after its row).
+        session: reuse an already loaded :class:`SceneSession` of ``scene`` (local only).
+
+    Returns:
+        :class:`Manifest`, rows in job order.
+
+    Raises:
+        FolderInUseError: another sweep holds ``out_dir``.
+        TypeError / ValueError / KeyError: malformed jobs or unknown parameter names (before
+            anything renders, locally).
+    """
+    import mitsuba as mi
+
+    jobs = normalize_jobs(jobs, spp=spp, seed=seed)
+    out = Path(out_dir)
+    load_params = {k: str(v) for k, v in (params or {}).items()}
+    if isinstance(reference, (str, os.PathLike)):
+        reference = read_exr(reference)[0]
+    remote = executor is not None
+    if remote:
+        if not isinstance(scene, (str, os.PathLike)):
+            raise TypeError("render_sweep: with an executor the scene must be an XML path "
+                            f"(the workers load it); got {type(scene).__name__}")
+        scene = Path(scene).resolve()
+        if not scene.is_file():
+            raise FileNotFoundError(f"render_sweep: scene file not found: {scene}")
+        variant = variant or mi.variant()
+        if not variant:
+            raise ValueError("render_sweep: give variant= (or activate one) for the workers")
+    else:
+        if session is None:
+            session = SceneSession(scene, load_params)
+        variant = mi.variant()
+        session.prepare({k for j in jobs for k in j.updates})
+    base = Path(scene).resolve().parent if isinstance(scene, (str, os.PathLike)) else Path.cwd()
+    ctx = {"variant": variant, "scene": scene_label(scene)}
+    out.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out):
+        _clean_temporaries(out)
+        hashes: dict = {}
+        keys, contexts = [], []
+        for job in jobs:
+            xml = {**load_params, **job.xml_params}
+            hkey = tuple(sorted(xml.items()))
+            if hkey not in hashes:
+                hashes[hkey] = scene_content_hash(scene, xml)
+            files = {k: _file_hash(Path(v) if Path(v).is_absolute() else base / v)
+                     for k, v in job.updates.items() if k.endswith(".filename")}
+            keys.append(job_key(job, variant=variant, scene_hash=hashes[hkey],
+                                load_params=load_params, files=files))
+            contexts.append({**ctx, "scene_hash": hashes[hkey]})
+        rows: list = [None] * len(jobs)
+        previous = rows_by_name(read_manifest(out / MANIFEST_NAME))
+        writer = ManifestWriter(out / MANIFEST_NAME)
+        todo = []
+        try:
+            for job, key, jctx in zip(jobs, keys, contexts):
+                meta = None if force else is_complete(out, job.name, key)
+                if meta is None:
+                    todo.append((job, key, jctx))
+                    continue
+                seconds = meta.get("render_time_s")
+                err = _reference_error(reference, job, meta["_image"])
+                rows[job.index] = _row(job, "skipped", key, jctx, error=err, seconds=(
+                    seconds if isinstance(seconds, float) else None))
+                if previous.get(job.name, {}).get("key") != key:
+                    writer.append(rows[job.index])  # rendered, but its row was lost
+            bar = _bar(len(jobs), len(jobs) - len(todo), progress)
+            try:
+                if not todo:
+                    finished = []
+                elif remote:
+                    from .dask import run_on_dask
+
+                    finished = run_on_dask(executor, scene, load_params, variant, todo, out,
+                                           reference, keep_going)
+                else:
+                    finished = _run_here(session, todo, out, reference, keep_going)
+                for row in finished:
+                    rows[row["index"]] = row
+                    writer.append(row)
+                    bar.update(1)
+            finally:
+                bar.close()
+        finally:
+            writer.close()
+            if not remote and session is not None:
+                session.reset()
+        _clean_temporaries(out)
+    return Manifest(out, out / MANIFEST_NAME, tuple(rows))
+
+
+def _run_here(session, todo, out, reference, keep_going):
+    """Yield the rows of ``todo`` rendered in this process, in order.
+
+    Job ``k``'s files are written by one background thread while job ``k + 1`` renders
+    (compression and ``fsync`` release the GIL, as do Dr.Jit's kernels), so the files cost
+    little time beyond the renders; at most one job's files are pending at any time.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from .._util import one_line
+
+    pending = None  # (job, key, future of its row)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sweep-writer") as pool:
+        def settle():
+            nonlocal pending
+            job, key, ctx, fut = pending
+            pending = None
+            try:
+                return fut.result(), None
+            except Exception as exc:
+                return _row(job, "failed", key, ctx, failure=one_line(exc, with_type=True)), exc
+
+        for job, key, ctx in todo:
+            try:
+                frame, failure = render_frame(session, job, reference), None
+            except Exception as exc:
+                frame, failure = None, exc
+            if pending is not None:
+                row, err = settle()
+                yield row
+                if err is not None and not keep_going:
+                    raise err
+            if failure is not None:
+                yield _row(job, "failed", key, ctx, failure=one_line(failure, with_type=True))
+                if not keep_going:
+                    raise failure
+                continue
+            pending = (job, key, ctx, pool.submit(write_frame, out, job, key, ctx, *frame))
+        if pending is not None:
+            row, err = settle()
+            yield row
+            if err is not None and not keep_going:
+                raise err
