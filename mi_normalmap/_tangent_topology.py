@@ -43,14 +43,19 @@ share a result (the (group, vertex, sign) pairs).
 """
 from __future__ import annotations
 
+import os
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ._tangents_numpy import FLT_MIN, vertex_normals
 
-__all__ = ["SENTINEL", "SUM_WIDTH", "SumPlan", "TangentTopology", "build_topology", "sum_plan"]
+__all__ = ["SENTINEL", "SUM_WIDTH", "SumPlan", "TangentTopology", "build_topology",
+           "build_topology_numpy", "cache_get", "cache_put", "clear_topology_cache",
+           "fast_unit_normals", "numba_available", "sum_plan", "sum_plan_numpy", "topology_key"]
 
 F32 = np.float32
 
@@ -111,19 +116,21 @@ class TangentTopology:
         Raises:
             ValueError: as :func:`~mi_normalmap.tangents.corner_tangents`.
         """
-        from ._tangent_inputs import check_mesh
+        from ._tangent_inputs import check_arrays
 
-        P, UV, Fc, N = check_mesh(positions, uvs, faces, normals, where="TangentTopology.build")
+        where = "TangentTopology.build"
+        P, UV, Fc, N = check_arrays(positions, uvs, faces, normals, where=where)
         if N is None:
-            N = vertex_normals(P, Fc)
-        return build_topology(P, UV, Fc, N)
+            return build_topology(P, UV, Fc, vertex_normals(P, Fc.astype(np.int64)))
+        return build_topology(P, UV, Fc, N, unit=False, where=where)
 
     def sum_plan(self) -> "SumPlan":
-        """The :class:`SumPlan` of this topology (built on first use, ~0.2-0.4 s at 1M faces,
-        recorded in ``timings["sum_plan"]``, then cached)."""
+        """The :class:`SumPlan` of this topology (built on first use, ~15 ms at 1M faces with
+        Numba, ~0.2-0.4 s with numpy alone, recorded in ``timings["sum_plan"]``, then
+        cached)."""
         if self._plan is None:
             t0 = time.perf_counter()
-            self._plan = sum_plan(self)
+            self._plan = sum_plan(self)       # (the module function)
             self.timings["sum_plan"] = time.perf_counter() - t0
         return self._plan
 
@@ -313,8 +320,9 @@ def _replay(cw, nb, gwa, orient, seq_vertex, first_gid):
     return np.asarray(asg, np.int64), group_orient, int(in_seq.sum())
 
 
-def build_topology(P, UV, F, N) -> TangentTopology:
-    """Build a :class:`TangentTopology` from validated float32 arrays (see the module doc).
+def build_topology_numpy(P, UV, F, N) -> TangentTopology:
+    """Build a :class:`TangentTopology` from validated float32 arrays (see the module doc):
+    the vectorised numpy reference of :func:`build_topology`.
 
     Args:
         P: (V, 3) float32 positions. UV: (V, 2) float32 or None. F: (F, 3) integer faces.
@@ -503,8 +511,8 @@ def _corner_pairs(topo: TangentTopology):
             np.concatenate([rep_s, np.where(uniq[:, 2] > 0, F32(1), F32(-1))]).astype(F32))
 
 
-def sum_plan(topo: TangentTopology) -> SumPlan:
-    """Build the :class:`SumPlan` of ``topo`` (numpy; ~0.2 s at 1M faces)."""
+def sum_plan_numpy(topo: TangentTopology) -> SumPlan:
+    """Build the :class:`SumPlan` of ``topo`` (numpy reference; ~0.2 s at 1M faces)."""
     G = topo.n_groups
     cg = topo.corner_group[topo.contrib_faces].reshape(-1).astype(np.int64)
     cg[cg < 0] = G                     # (none in practice) a corner no group owns: unused row
@@ -513,3 +521,288 @@ def sum_plan(topo: TangentTopology) -> SumPlan:
     tables[-1] = np.ascontiguousarray(tables[-1][:, pg])
     tables[-1][:, pg == G] = SENTINEL             # the default frame sums nothing
     return SumPlan(tables=tables, pair=pair, pair_group=pg, pair_vertex=pv, pair_sign=ps)
+
+
+# ---------------------------------------------------------------------------------------
+# The compiled fast path (Numba) and the dispatch
+# ---------------------------------------------------------------------------------------
+_NUMBA = None
+
+
+def numba_available() -> bool:
+    """Whether the compiled topology builder (:mod:`._tangent_topology_numba`) can be used:
+    Numba imports and ``MI_NORMALMAP_TOPOLOGY`` is not ``"numpy"``."""
+    return _kernels() is not None
+
+
+def _kernels():
+    global _NUMBA
+    if os.environ.get("MI_NORMALMAP_TOPOLOGY", "").lower() == "numpy":
+        return None
+    if _NUMBA is None:
+        try:
+            from . import _tangent_topology_numba as kernels
+        except ImportError:                    # Numba missing: the numpy builder
+            kernels = False
+        _NUMBA = kernels
+    return _NUMBA or None
+
+
+def _impl(impl: str):
+    if impl not in ("auto", "numba", "numpy"):
+        raise ValueError(f"impl={impl!r}; expected 'auto', 'numba' or 'numpy'")
+    k = None if impl == "numpy" else _kernels()
+    if impl == "numba" and k is None:
+        raise ValueError("impl='numba' but Numba is not importable (pip install numba) or "
+                         "MI_NORMALMAP_TOPOLOGY=numpy is set")
+    return k
+
+
+def aligned_empty(shape, dtype, align: int = 64, row_pad: int = 1) -> np.ndarray:
+    """An uninitialised C-order array at an ``align``-byte aligned address (Dr.Jit's LLVM
+    backend can then wrap it without a copy; see ``tangents._wrap``). With ``row_pad`` > 1
+    the rows of a 2-D array are padded to a multiple of ``row_pad`` elements (a strided view,
+    so that every row starts aligned too)."""
+    shape = tuple(int(x) for x in np.atleast_1d(shape))
+    dtype = np.dtype(dtype)
+    cols = shape[-1]
+    padded = -(-cols // row_pad) * row_pad if len(shape) == 2 else cols
+    n = int(np.prod(shape[:-1], dtype=np.int64)) * padded
+    buf = np.empty(n * dtype.itemsize + align, np.uint8)
+    off = -buf.ctypes.data % align
+    out = buf[off:off + n * dtype.itemsize].view(dtype)
+    if len(shape) == 2:
+        return out.reshape(shape[0], padded)[:, :cols]
+    return out.reshape(shape)
+
+
+class _Scratch:
+    """Scratch buffers of the compiled builder, kept between builds (named, grown on
+    demand): a new mesh of a size seen before then allocates no fresh memory for them,
+    which on some systems (virtual machines) costs more than the computation (~1-2 ms per
+    MB of first-touched pages). Freed by :func:`clear_topology_cache`; guarded by a lock."""
+
+    def __init__(self):
+        self.bufs: dict = {}
+        self.lock = threading.Lock()
+
+    def get(self, name: str, shape, dtype) -> np.ndarray:
+        dtype = np.dtype(dtype)
+        shape = tuple(int(x) for x in np.atleast_1d(shape))
+        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        buf = self.bufs.get(name)
+        if buf is None or buf.nbytes < nbytes:
+            buf = np.empty(max(nbytes + nbytes // 8, 64), np.uint8)
+            self.bufs[name] = buf
+        return buf[:nbytes].view(dtype).reshape(shape)
+
+    def nbytes(self) -> int:
+        return sum(b.nbytes for b in self.bufs.values())
+
+
+_SCRATCH = _Scratch()
+
+
+def fast_unit_normals(N, where: str) -> np.ndarray:
+    """(V, 3) float32 normals normalised bit-identically to
+    :func:`~._tangent_inputs.unit_normals` (compiled when Numba is there).
+
+    Raises:
+        ValueError: a zero-length row (the message of ``unit_normals``).
+    """
+    from ._tangent_inputs import unit_normals
+
+    k = _kernels()
+    if k is None or len(N) == 0:
+        return unit_normals(N, where)
+    N = np.ascontiguousarray(N, F32)
+    out = np.empty(N.shape, F32)
+    if not k.unit_normals(N, out):
+        return unit_normals(N, where)           # raises, naming the row
+    return out
+
+
+def _faces_i32(F) -> np.ndarray:
+    """(F, 3) validated indices as C-contiguous int32 (a view of uint32/int32 input)."""
+    F = np.ascontiguousarray(F)
+    if F.dtype == np.uint32:
+        return F.view(np.int32)
+    return F if F.dtype == np.int32 else F.astype(np.int32)
+
+
+def build_topology(P, UV, F, N, *, impl: str = "auto", unit: bool = True,
+                   where: str = "build_topology") -> TangentTopology:
+    """Build a :class:`TangentTopology` from validated float32 arrays (see the module doc).
+
+    Args:
+        P: (V, 3) float32 positions. UV: (V, 2) float32 or None. F: (F, 3) integer faces.
+        N: (V, 3) float32 unit normals (the ones the tangent math will use), or with
+            ``unit=False`` finite normals as given, normalised here (a zero-length one
+            raises the ValueError of :func:`fast_unit_normals`, naming ``where``).
+        impl: ``"auto"`` (compiled loops when Numba is there, else numpy), ``"numba"`` or
+            ``"numpy"`` (:func:`build_topology_numpy`). Both give identical arrays.
+    """
+    k = _impl(impl)
+    if k is None or len(F) == 0 or len(P) == 0:
+        return build_topology_numpy(P, UV, F, N if unit else fast_unit_normals(N, where))
+    with _SCRATCH.lock:
+        if not unit:
+            N = np.ascontiguousarray(N, F32)
+            Nu = _SCRATCH.get("unit_normals", N.shape, F32)
+            if not k.unit_normals(N, Nu):
+                fast_unit_normals(N, where)     # raises, naming the row
+            N = Nu
+        return _build_numba(k, P, UV, F, N)
+
+
+def _build_numba(k, P, UV, F, N) -> TangentTopology:
+    S = _SCRATCH.get
+    timings = {}
+    t0 = time.perf_counter()
+    P = np.ascontiguousarray(P, F32)
+    N = np.ascontiguousarray(N, F32)
+    has_uv = UV is not None
+    UVc = np.ascontiguousarray(UV, F32) if has_uv else np.zeros((1, 2), F32)
+    Fi = _faces_i32(F)
+    V, nF = len(P), len(Fi)
+    size = 1 << max(1, int(2 * V - 1).bit_length())
+    weld = np.empty(V, np.int32)
+    n_welded = k.weld(P.view(np.uint32), N.view(np.uint32), UVc.view(np.uint32), has_uv,
+                      S("weld_table", size, np.int32), weld)
+    timings["weld"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    deg = np.empty(nF, np.bool_)
+    face_sign = np.empty(nF, F32)
+    gf, cw = S("gf", nF, np.int32), S("cw", (nF, 3), np.int32)
+    gwa, orient = S("gwa", nF, np.bool_), S("orient", nF, np.bool_)
+    Fg, cw_deg = k.tri_flags(P, UVc, Fi, has_uv, weld, deg, face_sign, gf, cw, gwa, orient)
+    gf, cw, gwa, orient = gf[:Fg], cw[:Fg], gwa[:Fg], orient[:Fg]
+    timings["flags"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    nb = S("nb", (Fg, 3), np.int32)
+    k.neighbors(cw, n_welded, nb, S("start", n_welded + 1, np.int32),
+                S("edges", 3 * Fg, np.int64))
+    timings["neighbors"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    asg, gor = S("assigned", 3 * Fg, np.int32), S("group_orient", 3 * Fg, np.bool_)
+    n_groups, n_seq = k.groups(cw, nb, gwa, orient, S("seq", n_welded, np.bool_), asg, gor,
+                               S("stack", 6 * Fg + 2, np.int32))
+    timings["groups"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    corner_group = np.empty((nF, 3), np.int32)
+    corner_out = np.empty((nF, 3), np.int32)
+    corner_sign = np.empty((nF, 3), F32)
+    contrib = aligned_empty(Fg - int(np.count_nonzero(gwa)), np.int32)
+    k.outputs(gf, deg, cw, cw_deg, gwa, asg, gor[:n_groups], S("first", n_welded, np.int32),
+              corner_group, corner_out, corner_sign, contrib)
+    faces = aligned_empty((nF, 3), np.int32)
+    faces[...] = Fi
+    timings["outputs"] = time.perf_counter() - t0
+    return TangentTopology(
+        n_vertices=V, n_faces=nF, faces=faces, has_uvs=has_uv,
+        weld=weld, degenerate=deg, contrib_faces=contrib, face_sign=face_sign,
+        corner_group=corner_group, corner_out=corner_out, corner_sign=corner_sign,
+        n_groups=int(n_groups), n_sequential=int(n_seq), timings=timings)
+
+
+def sum_plan(topo: TangentTopology, *, impl: str = "auto") -> SumPlan:
+    """Build the :class:`SumPlan` of ``topo`` (compiled when Numba is there, else
+    :func:`sum_plan_numpy`; identical values; the compiled ``pair`` is uint32)."""
+    k = _impl(impl)
+    if k is None or topo.n_faces == 0:
+        return sum_plan_numpy(topo)
+    with _SCRATCH.lock:
+        S = _SCRATCH.get
+        G = topo.n_groups
+        target = S("targets", 3 * len(topo.contrib_faces), np.int32)
+        k.contrib_targets(topo.corner_group, topo.contrib_faces, G, target)
+        counts = S("counts", G + 1, np.int32)
+        tables = []
+        while k.level_counts(target, counts) > SUM_WIDTH:     # groups of > SUM_WIDTH corners
+            table, target = k.chunk_level(target, counts, SUM_WIDTH, np.uint32(SENTINEL))
+            tables.append(table)
+        last = S("last_level", (SUM_WIDTH, G + 1), np.uint32)
+        k.final_level(target, S("rank", G + 1, np.int32), last, np.uint32(SENTINEL))
+        pair = aligned_empty(3 * topo.n_faces, np.uint32)
+        pg, pv, ps = k.corner_pairs(topo.corner_out, topo.faces, topo.corner_sign, G,
+                                    S("rep", G + 1, np.int32), pair)
+        table = aligned_empty((SUM_WIDTH, len(pg)), np.uint32, row_pad=16)
+        k.pair_table(last, pg, G, np.uint32(SENTINEL), table)
+        tables.append(table)
+    return SumPlan(tables=tables, pair=pair, pair_group=pg, pair_vertex=pv, pair_sign=ps)
+
+
+# ---------------------------------------------------------------------------------------
+# A cache of topologies keyed on the content of the mesh arrays
+# ---------------------------------------------------------------------------------------
+#: At most this many topologies are kept, and at most ``CACHE_MAX_FACES`` faces in all
+#: (a topology with its sum plan and device copies takes ~250 bytes per face).
+CACHE_MAX_ENTRIES = 8
+CACHE_MAX_FACES = 4_000_000
+_CACHE: "OrderedDict[tuple, TangentTopology]" = OrderedDict()
+
+
+def topology_key(P, UV, F, N) -> tuple:
+    """Key of a mesh for the topology cache: shapes, dtypes and a 256-bit content hash of
+    the bytes of every array (positions, UVs, faces, normals as given, or None).
+
+    The topology depends on the faces, on which float32 values are equal and on the UV
+    orientation, so any change of any value gives another key. The hash is a fast
+    non-cryptographic one (four multiply-xorshift lanes, ~1 ms per 10 MB); a collision needs
+    two different meshes of the same shapes with equal 256-bit hashes.
+    """
+    parts = []
+    h = np.array([0x243F6A8885A308D3, 0x13198A2E03707344, 0xA4093822299F31D0,
+                  0x082EFA98EC4E6C89], np.uint64)
+    k = _kernels()
+    for a in (P, UV, F, N):
+        if a is None:
+            parts.append(None)
+            h[0] ^= np.uint64(0x5555)
+            continue
+        a = np.ascontiguousarray(a)
+        parts.append((a.shape, a.dtype.str))
+        b = a.reshape(-1).view(np.uint8)
+        n8 = len(b) // 8
+        if k is not None:
+            k.hash_words(b[:8 * n8].view(np.uint64), h)
+            tail = b[8 * n8:].tobytes()
+            h[1] ^= np.uint64(int.from_bytes(tail, "little") if tail else 0x77)
+        else:
+            import hashlib
+
+            d = np.frombuffer(hashlib.blake2b(b.tobytes(), digest_size=32).digest(), np.uint64)
+            h ^= d
+            h = h * np.uint64(0x9E3779B185EBCA87)
+    return tuple(parts) + tuple(int(x) for x in h)
+
+
+def cache_get(key) -> "TangentTopology | None":
+    """The cached topology of ``key`` (:func:`topology_key`), or None."""
+    topo = _CACHE.get(key)
+    if topo is not None:
+        _CACHE.move_to_end(key)
+    return topo
+
+
+def cache_put(key, topo: TangentTopology) -> None:
+    """Keep ``topo`` under ``key``; evict the least recently used beyond the limits."""
+    if topo.n_faces > CACHE_MAX_FACES or CACHE_MAX_ENTRIES <= 0:
+        return
+    _CACHE[key] = topo
+    _CACHE.move_to_end(key)
+    while (len(_CACHE) > CACHE_MAX_ENTRIES
+           or sum(t.n_faces for t in _CACHE.values()) > CACHE_MAX_FACES):
+        _CACHE.popitem(last=False)
+
+
+def clear_topology_cache() -> None:
+    """Forget every cached topology (and the device buffers they hold) and free the
+    compiled builder's scratch buffers."""
+    _CACHE.clear()
+    with _SCRATCH.lock:
+        _SCRATCH.bufs.clear()

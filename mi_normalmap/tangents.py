@@ -97,14 +97,16 @@ from types import SimpleNamespace
 import numpy as np
 
 from . import _tangents_numpy as _np
-from ._tangent_inputs import (check_arrays, check_mesh, same_faces, unit_normals,
+from ._tangent_inputs import (check_arrays, check_mesh, same_faces,
                               zero_normal_message)
-from ._tangent_topology import SENTINEL, TangentTopology, build_topology
+from ._tangent_topology import (SENTINEL, TangentTopology, build_topology, cache_get,
+                                cache_put, clear_topology_cache, topology_key)
 
 __all__ = [
     "BACKENDS",
     "METHODS",
     "TangentTopology",
+    "clear_topology_cache",
     "coordinate_system",
     "corner_tangents",
     "corner_tangents_dr",
@@ -763,12 +765,16 @@ def _device_topology(ty, topo: TangentTopology) -> dict:
     if dev is None:
         fc = topo.contrib_faces
         plan = topo.sum_plan()
+        # the topology's own arrays, wrapped where they are aligned uint32 (the compiled
+        # builder allocates them so): private to the topology, never written after the build
+        own = lambda T, a: _wrap(T, a.view(np.uint32) if a.dtype == np.int32 else a,  # noqa
+                                 copy=False)
         dev = {
-            "fi": _up(ty.UInt32, topo.faces.view(np.uint32)),
-            "contrib": _up(ty.UInt32, fc.view(np.uint32)),
+            "fi": own(ty.UInt32, topo.faces),
+            "contrib": own(ty.UInt32, fc),
             "fsign": _up(ty.Float, topo.face_sign[fc]),
-            "tables": [[_up(ty.UInt32, row) for row in table] for table in plan.tables],
-            "pair": _up(ty.UInt32, plan.pair),
+            "tables": [[own(ty.UInt32, row) for row in table] for table in plan.tables],
+            "pair": own(ty.UInt32, plan.pair),
             "pair_group": _up(ty.UInt32, plan.pair_group),
             "pair_vertex": _up(ty.UInt32, plan.pair_vertex),
             "pair_sign": _up(ty.Float, plan.pair_sign),
@@ -1008,13 +1014,26 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
         if method == "mikktspace":
             topology = _topology_for(topology, P, UV, F, N, where)
         return _np.corner_tangents(P, UV, F, N, method, topology)
+    # A mesh seen before (same content: topology_key) takes its topology from the cache.
+    key, cached = None, False
+    if method == "mikktspace" and topology is None:
+        arrays = check_arrays(positions, uvs, faces, normals, where=where, finite=False,
+                              face_range=False)
+        if len(arrays[2]):
+            key = topology_key(*arrays)
+            topology = cache_get(key)
+            cached = topology is not None
     # isfinite on the device (deferred: read at the end) unless a topology is built here;
     # with a topology also the faces: the kernels index with the topology's, and checked
-    # against it on the device they are in range iff they equal it
+    # against it on the device they are in range iff they equal it (a cached topology was
+    # built from these very faces, checked then)
     on_device = method != "mikktspace" or topology is not None
-    reuse = method == "mikktspace" and topology is not None
-    P, UV, F, N = check_arrays(positions, uvs, faces, normals, where=where,
-                               finite=not on_device, face_range=not reuse)
+    reuse = method == "mikktspace" and topology is not None and not cached
+    if cached:
+        P, UV, F, N = arrays
+    else:
+        P, UV, F, N = check_arrays(positions, uvs, faces, normals, where=where,
+                                   finite=not on_device, face_range=not reuse)
     if len(F) == 0:
         return np.zeros((0, 3, 4), np.float32)
     V = len(P)
@@ -1029,8 +1048,12 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
     finite = _finite_rows(ty, V, Pd, UVd) if on_device else None
     if method == "mikktspace":
         if topology is None:
-            Nh = unit_normals(N, where) if N is not None else _np.vertex_normals(P, F)
-            topology = build_topology(P, UV, F, Nh)
+            if N is None:
+                topology = build_topology(P, UV, F, _np.vertex_normals(P, F))
+            else:                                    # normalised inside (compiled)
+                topology = build_topology(P, UV, F, N, unit=False, where=where)
+            if key is not None:
+                cache_put(key, topology)
         fi = _device_topology(ty, topology)["fi"]
         if reuse:
             same = _same_faces_dr(ty, view(ty.UInt32, F, anywhere=True), fi)

@@ -1,0 +1,540 @@
+"""MikkTSpace topology as compiled O(n) loops (Numba): the fast path of :func:`build_topology`.
+
+Same result, array for array and bit for bit, as the vectorised numpy builder in
+:mod:`mi_normalmap._tangent_topology` (the reference these loops are tested against); the
+steps and their names are explained there. What differs is only how each step is done:
+
+* **welding**: one open-addressing hash table over the float32 bit patterns of position,
+  unit normal and UV (``-0.0`` folded into ``+0.0``), vertices visited in index order, so the
+  welded ids come out in order of first appearance, as numpy's ``unique`` gives them;
+* **neighbours**: edges bucketed by their smaller welded vertex with a counting sort (stable,
+  so each bucket is in entry order) and paired greedily inside the bucket, which is
+  ``BuildNeighborsFast``'s pairing order without a global sort;
+* **groups**: a depth-first search per seed corner in corner order (``AssignRecur``) instead
+  of a union-find; for vertices untouched by GWA triangles the components are the same and
+  numbered in the same order (by their smallest corner), the GWA neighbourhoods are replayed
+  afterwards exactly as the numpy builder replays them;
+* **sum plan**: the fixed-width gather tables and the (group, vertex, sign) pairs by counting.
+
+Everything is single-threaded and allocates only the output arrays and a few O(n) scratch
+arrays. Functions are compiled on first use and cached on disk (``cache=True``), so only the
+first call after installing the package pays the compilation (seconds); a new process pays
+Numba's import and the cache load (~0.5 s, once).
+
+Final home: ``mi_normalmap/tangents/topology_kernels.py``.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+F32 = np.float32
+_FLT_MIN = np.float32(np.finfo(np.float32).tiny)
+_EMPTY = np.int64(-1)
+
+
+# ---------------------------------------------------------------------------------------
+# Unit normals (bit-identical to _tangents_numpy.normalize)
+# ---------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def unit_normals(N, out):
+    """(V, 3) float32 rows of C-contiguous ``N`` normalised as ``_tangents_numpy.normalize``
+    into ``out``; returns whether every row had a non-zero length."""
+    V = N.shape[0]
+    bits = N.view(np.uint32)                          # (N is C-contiguous)
+    ok_all = True
+    one = np.float32(1.0)
+    for i in range(V):
+        x, y, z = N[i, 0], N[i, 1], N[i, 2]
+        m = max(abs(x), max(abs(y), abs(z)))
+        if not (m > _FLT_MIN):
+            out[i, 0], out[i, 1], out[i, 2] = x, y, z
+            ok_all = False
+            continue
+        # 2**-floor(log2(m)) from the exponent bits of m
+        ax, ay, az = bits[i, 0] & 0x7FFFFFFF, bits[i, 1] & 0x7FFFFFFF, bits[i, 2] & 0x7FFFFFFF
+        mb = max(ax, max(ay, az))                    # |x| ordered as its bit pattern
+        e = np.int64(mb >> 23) & 0xFF
+        if e < 1:
+            e = 1
+        if e > 253:
+            e = 253
+        s = _f32_from_bits(np.uint32((254 - e) << 23))
+        ux, uy, uz = x * s, y * s, z * s
+        d = ux * ux + uy * uy + uz * uz
+        inv = one / np.sqrt(d)
+        out[i, 0], out[i, 1], out[i, 2] = ux * inv, uy * inv, uz * inv
+    return ok_all
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _f32_from_bits(b):
+    a = np.empty(1, np.uint32)
+    a[0] = b
+    return a.view(np.float32)[0]
+
+
+# ---------------------------------------------------------------------------------------
+# Welding
+# ---------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True, inline="always")
+def _key_word(w):
+    return np.uint32(0) if w == np.uint32(0x80000000) else w      # -0.0 == +0.0
+
+
+@njit(cache=True, nogil=True)
+def weld(Pb, Nb, UVb, has_uv, table, out):
+    """Welded id of every vertex into ``out`` (V,) int32: equal bit patterns of P, N (and UV) (``-0.0``
+    folded), ids in order of first appearance; returns the number of welded vertices.
+    ``*b``: the arrays viewed as uint32. The table is hashed on the position alone (the
+    vertices a seam duplicates probe a few slots further)."""
+    V = Pb.shape[0]
+    size = table.shape[0]                            # a power of two >= 2 V
+    bits = 0
+    while (1 << bits) < size:
+        bits += 1
+    shift = np.uint64(64 - bits)
+    table[:] = -1                                    # vertex index of the representative
+    m1 = np.uint64(0x9E3779B185EBCA87)
+    m2 = np.uint64(0xC2B2AE3D27D4EB4F)
+    m3 = np.uint64(0x165667B19E3779F9)
+    nw = 0
+    for v in range(V):
+        x, y, z = _key_word(Pb[v, 0]), _key_word(Pb[v, 1]), _key_word(Pb[v, 2])
+        h = (np.uint64(x) | (np.uint64(y) << np.uint64(32))) * m1
+        h = (h ^ (h >> np.uint64(29)) ^ np.uint64(z)) * m2
+        h = (h ^ (h >> np.uint64(32))) * m3
+        slot = np.int64(h >> shift)
+        while True:
+            r = table[slot]
+            if r < 0:
+                table[slot] = v
+                out[v] = nw
+                nw += 1
+                break
+            if (_key_word(Pb[r, 0]) == x and _key_word(Pb[r, 1]) == y
+                    and _key_word(Pb[r, 2]) == z and _key_word(Nb[r, 0]) == _key_word(Nb[v, 0])
+                    and _key_word(Nb[r, 1]) == _key_word(Nb[v, 1])
+                    and _key_word(Nb[r, 2]) == _key_word(Nb[v, 2])
+                    and (not has_uv or (_key_word(UVb[r, 0]) == _key_word(UVb[v, 0])
+                                        and _key_word(UVb[r, 1]) == _key_word(UVb[v, 1])))):
+                out[v] = out[r]
+                break
+            slot = (slot + 1) & (size - 1)
+    return nw
+
+
+# ---------------------------------------------------------------------------------------
+# Per-triangle flags (InitTriInfo in float32, same operation order as the numpy builder)
+# ---------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def tri_flags(P, UV, F, has_uv, weld_id, deg, face_sign, gf, cw, gwa, og):
+    """``InitTriInfo`` and ``MARK_DEGENERATE`` per face, and the faces split by degeneracy.
+
+    Writes ``deg`` (F,) bool, ``face_sign`` (F,) float32 (+1 where area > 0, else -1), and
+    for the good faces (the first Fg rows) ``gf`` (F,) int32 (original order), their welded
+    corners ``cw`` (F, 3) int32, GWA flags ``gwa`` and orientation ``og`` (F,) bool.
+    Returns Fg and the degenerate faces' welded corners (Fd, 3) int32."""
+    nF = F.shape[0]
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    Fg = 0
+    for f in range(nF):
+        i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
+        p0x, p0y, p0z = P[i0, 0], P[i0, 1], P[i0, 2]
+        p1x, p1y, p1z = P[i1, 0], P[i1, 1], P[i1, 2]
+        p2x, p2y, p2z = P[i2, 0], P[i2, 1], P[i2, 2]
+        dg = ((p0x == p1x and p0y == p1y and p0z == p1z)
+              or (p0x == p2x and p0y == p2y and p0z == p2z)
+              or (p1x == p2x and p1y == p2y and p1z == p2z))
+        deg[f] = dg
+        d1x, d1y, d1z = p1x - p0x, p1y - p0y, p1z - p0z
+        d2x, d2y, d2z = p2x - p0x, p2y - p0y, p2z - p0z
+        if has_uv:
+            t21x = UV[i1, 0] - UV[i0, 0]
+            t21y = UV[i1, 1] - UV[i0, 1]
+            t31x = UV[i2, 0] - UV[i0, 0]
+            t31y = UV[i2, 1] - UV[i0, 1]
+            area = t21x * t31y - t21y * t31x
+            sx, sy, sz = t31y * d1x - t21y * d2x, t31y * d1y - t21y * d2y, t31y * d1z - t21y * d2z
+            nt = -t31x
+            tx, ty, tz = nt * d1x + t21x * d2x, nt * d1y + t21x * d2y, nt * d1z + t21x * d2z
+        else:
+            area = one
+            sx, sy, sz = d1x, d1y, d1z
+            tx, ty, tz = d2x, d2y, d2z
+        len_s = np.sqrt(sx * sx + sy * sy + sz * sz)
+        len_t = np.sqrt(tx * tx + ty * ty + tz * tz)
+        aa = abs(area)
+        nz = aa > _FLT_MIN
+        safe = aa if nz else one
+        ct = nz and (len_s / safe > _FLT_MIN) and (len_t / safe > _FLT_MIN)
+        face_sign[f] = one if area > zero else -one
+        if not dg:
+            gf[Fg] = f
+            cw[Fg, 0], cw[Fg, 1], cw[Fg, 2] = weld_id[i0], weld_id[i1], weld_id[i2]
+            gwa[Fg] = not ct
+            og[Fg] = area > zero
+            Fg += 1
+    nd = nF - Fg
+    cwd = np.empty((nd, 3), np.int32)
+    j = 0
+    for f in range(nF):
+        if deg[f]:
+            for k in range(3):
+                cwd[j, k] = weld_id[F[f, k]]
+            j += 1
+    return Fg, cwd
+
+
+# ---------------------------------------------------------------------------------------
+# Neighbours (BuildNeighborsFast)
+# ---------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def neighbors(cw, n_vertices, nb, start, ents):
+    """(Fg, 3) int32 neighbour face across edge k = (v_k, v_k+1), or -1 (see module doc).
+
+    Entries (edge k of face f, ``e = 3 f + k``) are bucketed by their smaller welded vertex
+    (counting sort, stable) as ``hi << 32 | e << 1 | (a == lo)``; two entries of one
+    undirected edge run in opposite directions iff their last bits differ (``lo != hi``:
+    the faces are not degenerate)."""
+    Fg = cw.shape[0]
+    nb[:] = -1
+    if Fg == 0:
+        return
+    start[:] = 0
+    for f in range(Fg):
+        a0, a1, a2 = cw[f, 0], cw[f, 1], cw[f, 2]
+        start[min(a0, a1) + 1] += 1
+        start[min(a1, a2) + 1] += 1
+        start[min(a2, a0) + 1] += 1
+    for i in range(n_vertices):
+        start[i + 1] += start[i]
+    for f in range(Fg):
+        for k in range(3):
+            a = cw[f, k]
+            b = cw[f, 0 if k == 2 else k + 1]
+            if a < b:                                # start[v] runs as the fill pointer of
+                j = start[a]                         # bucket v, ending at bucket v + 1's
+                start[a] = j + 1
+                ents[j] = (np.int64(b) << 32) | (np.int64(3 * f + k) << 1) | 1
+            else:
+                j = start[b]
+                start[b] = j + 1
+                ents[j] = (np.int64(a) << 32) | (np.int64(3 * f + k) << 1)
+    for i in range(n_vertices, 0, -1):               # back to the bucket starts
+        start[i] = start[i - 1]
+    start[0] = 0
+    flat = nb.reshape(-1)
+    for lo in range(n_vertices):
+        s0, s1 = start[lo], start[lo + 1]
+        for i in range(s0, s1 - 1):
+            x = ents[i]
+            e = np.int64((x >> 1) & 0x7FFFFFFF)
+            if flat[e] != -1:
+                continue
+            hi = x >> 32
+            d = x & 1
+            for j in range(i + 1, s1):
+                y = ents[j]
+                if (y >> 32) != hi or (y & 1) == d:
+                    continue
+                e2 = np.int64((y >> 1) & 0x7FFFFFFF)
+                if flat[e2] == -1:
+                    flat[e] = e2 // 3
+                    flat[e2] = e // 3
+                    break
+
+
+# ---------------------------------------------------------------------------------------
+# Groups (Build4RuleGroups / AssignRecur)
+# ---------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True, inline="always")
+def _index3(cw, t, vert):
+    if cw[t, 0] == vert:
+        return 0
+    if cw[t, 1] == vert:
+        return 1
+    return 2
+
+
+@njit(cache=True, nogil=True)
+def groups(cw, nb, gwa, orient, seq, asg, gor, stack):
+    """Group of every corner of the good faces (3Fg,) int32 (-1: GWA corner no group
+    reached), group orientations (n_groups,) bool, corners in the sequential replay.
+
+    Pass 0: a depth-first search (``AssignRecur``) from every unassigned non-GWA corner in
+    corner order at vertices no GWA triangle touches. Pass 1: the same at the others, where
+    a GWA triangle adopts the orientation of the first group that reaches it (the replay;
+    ``orient`` is modified). Scratch: ``seq`` (welded V,) bool, ``stack`` (>= 6 Fg + 2,).
+    Writes ``asg`` (3 Fg,) and ``gor`` (>= 3 Fg,); returns (n_groups, n_seq)."""
+    Fg = cw.shape[0]
+    seq[:] = False
+    any_gwa = False
+    for f in range(Fg):
+        if gwa[f]:
+            any_gwa = True
+            seq[cw[f, 0]] = True
+            seq[cw[f, 1]] = True
+            seq[cw[f, 2]] = True
+    asg[:] = -1
+    gid = 0
+    n_seq = 0
+    for pass_ in range(2 if any_gwa else 1):
+        replay = pass_ == 1
+        for f in range(Fg):
+            if gwa[f]:
+                if not replay:
+                    n_seq += 3                       # every corner of a GWA face is at a
+                continue                             # flagged vertex
+            for i in range(3):
+                c = 3 * f + i
+                vert = cw[f, i]
+                if seq[vert] != replay:
+                    if not replay and seq[vert]:
+                        n_seq += 1
+                    continue
+                if asg[c] != -1:
+                    continue
+                g_or = orient[f]
+                gor[gid] = g_or
+                asg[c] = gid
+                stack[0] = nb[f, (i + 2) % 3]        # L is visited before R
+                stack[1] = nb[f, i]
+                top = 2
+                while top > 0:
+                    top -= 1
+                    t = stack[top]
+                    if t < 0:
+                        continue
+                    j = 0 if cw[t, 0] == vert else (1 if cw[t, 1] == vert else 2)
+                    c2 = 3 * t + j
+                    if asg[c2] != -1:
+                        continue
+                    if replay and gwa[t] and asg[3 * t] == -1 and asg[3 * t + 1] == -1 \
+                            and asg[3 * t + 2] == -1:
+                        orient[t] = g_or             # the first group decides
+                    if orient[t] != g_or:
+                        continue
+                    asg[c2] = gid
+                    stack[top] = nb[t, (j + 2) % 3]
+                    stack[top + 1] = nb[t, j]
+                    top += 2
+                gid += 1
+    return gid, n_seq
+
+
+@njit(cache=True, nogil=True)
+def outputs(gf, deg, cw, cw_deg, gwa, asg, gor, first, corner_group, corner_out,
+            corner_sign, contrib_faces):
+    """Writes corner_group, corner_out (F, 3) int32, corner_sign (F, 3) float32
+    (DegenEpilogue included; see :class:`~._tangent_topology.TangentTopology`) and the
+    contributing faces (Fc,) int32. Scratch: ``first`` (welded V,) int32."""
+    nF = deg.shape[0]
+    corner_group[:] = -1
+    corner_out[:] = -1
+    corner_sign[:] = -1
+    Fg = gf.shape[0]
+    n = 0
+    for i in range(Fg):
+        if not gwa[i]:
+            contrib_faces[n] = gf[i]
+            n += 1
+    for i in range(Fg):
+        f = gf[i]
+        for k in range(3):
+            a = asg[3 * i + k]
+            corner_out[f, k] = a
+            if not gwa[i]:
+                corner_group[f, k] = a
+            if a >= 0:
+                corner_sign[f, k] = np.float32(1) if gor[a] else np.float32(-1)
+    nd = cw_deg.shape[0]
+    if nd:
+        first[:] = -1
+        for c in range(3 * Fg - 1, -1, -1):
+            first[cw[c // 3, c % 3]] = c
+        j = 0
+        for f in range(nF):
+            if not deg[f]:
+                continue
+            for k in range(3):
+                src = first[cw_deg[j, k]]
+                if src >= 0:
+                    a = asg[src]
+                    corner_out[f, k] = a
+                    corner_sign[f, k] = ((np.float32(1) if gor[a] else np.float32(-1))
+                                         if a >= 0 else np.float32(-1))
+            j += 1
+
+
+# ---------------------------------------------------------------------------------------
+# Sum plan
+# ---------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def level_counts(target, counts):
+    """Entries per target into ``counts`` (n_targets,) int32; returns the largest count."""
+    counts[:] = 0
+    for e in range(target.shape[0]):
+        counts[target[e]] += 1
+    mx = 0
+    for t in range(counts.shape[0]):
+        mx = max(mx, counts[t])
+    return mx
+
+
+@njit(cache=True, nogil=True)
+def final_level(target, rank, table, sentinel):
+    """The last level of ``_gather_tables`` into ``table`` (width, n_targets): column t lists
+    the entries of target t in entry order. Scratch: ``rank`` (n_targets,) int32."""
+    table[:] = sentinel
+    rank[:] = 0
+    for e in range(target.shape[0]):
+        t = target[e]
+        table[rank[t], t] = e
+        rank[t] += 1
+
+
+@njit(cache=True, nogil=True)
+def chunk_level(target, counts, width, sentinel):
+    """A chunked level of ``_gather_tables`` (some target has more than ``width`` entries):
+    (table (width, chunks) uint32, the chunks' targets, the next level's entries)."""
+    n_targets = counts.shape[0]
+    first = np.empty(n_targets, np.int64)
+    total = 0
+    for t in range(n_targets):
+        first[t] = total
+        total += max(1, -(-counts[t] // width))
+    table = np.full((width, total), sentinel, np.uint32)
+    rank = np.zeros(n_targets, np.int64)
+    for e in range(target.shape[0]):
+        t = target[e]
+        r = rank[t]
+        table[r % width, first[t] + r // width] = e
+        rank[t] += 1
+    nxt = np.empty(total, np.int32)
+    for t in range(n_targets):
+        for c in range(max(1, -(-counts[t] // width))):
+            nxt[first[t] + c] = t
+    return table, nxt
+
+
+@njit(cache=True, nogil=True)
+def contrib_targets(corner_group, contrib_faces, G, out):
+    """Group of each contributing corner into ``out`` (3 Fc,) int32, ``3 i + k`` order
+    (-1 -> ``G``)."""
+    n = contrib_faces.shape[0]
+    for i in range(n):
+        f = contrib_faces[i]
+        for k in range(3):
+            g = corner_group[f, k]
+            out[3 * i + k] = G if g < 0 else g
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _out_of(corner_out, c, G):
+    o = corner_out[c // 3, c % 3]
+    return G if o < 0 else o
+
+
+@njit(cache=True, nogil=True)
+def corner_pairs(corner_out, faces, corner_sign, G, rep, pair):
+    """``_corner_pairs`` of the numpy builder by counting: writes ``pair`` (3F,) uint32;
+    returns (pair_group, pair_vertex, pair_sign) (pairs beyond the groups numbered in sorted
+    key order). Scratch: ``rep`` (G + 1,) int32."""
+    n = 3 * corner_out.shape[0]
+    rep[:] = 0
+    for c in range(n):
+        rep[_out_of(corner_out, c, G)] = c           # the last corner of a group
+    n_other = 0
+    vmax = 0
+    for c in range(n):
+        o = _out_of(corner_out, c, G)
+        r = rep[o]
+        f, k = c // 3, c % 3
+        vmax = max(vmax, np.int64(faces[f, k]))
+        pair[c] = o
+        if faces[f, k] != faces[r // 3, r % 3] or corner_sign[f, k] != corner_sign[r // 3, r % 3]:
+            n_other += 1
+    V2 = 2 * (vmax + 1)
+    keys = np.empty(n_other, np.int64)
+    j = 0
+    if n_other:
+        for c in range(n):
+            o = _out_of(corner_out, c, G)
+            r = rep[o]
+            f, k = c // 3, c % 3
+            if faces[f, k] != faces[r // 3, r % 3] or \
+                    corner_sign[f, k] != corner_sign[r // 3, r % 3]:
+                keys[j] = o * V2 + np.int64(faces[f, k]) * 2 + (1 if corner_sign[f, k] > 0
+                                                               else 0)
+                j += 1
+    uniq = np.unique(keys)
+    U = uniq.shape[0]
+    if n_other:
+        j = 0
+        for c in range(n):
+            o = _out_of(corner_out, c, G)
+            r = rep[o]
+            f, k = c // 3, c % 3
+            if faces[f, k] != faces[r // 3, r % 3] or \
+                    corner_sign[f, k] != corner_sign[r // 3, r % 3]:
+                pair[c] = G + 1 + np.searchsorted(uniq, keys[j])
+                j += 1
+    pg = np.empty(G + 1 + U, np.int64)
+    pv = np.empty(G + 1 + U, np.int64)
+    ps = np.empty(G + 1 + U, np.float32)
+    for g in range(G + 1):
+        r = rep[g]
+        pg[g] = g
+        pv[g] = faces[r // 3, r % 3]
+        ps[g] = corner_sign[r // 3, r % 3]
+    for u in range(U):
+        key = uniq[u]
+        pg[G + 1 + u] = key // V2
+        pv[G + 1 + u] = (key % V2) // 2
+        ps[G + 1 + u] = np.float32(1) if key % 2 else np.float32(-1)
+    return pg, pv, ps
+
+
+@njit(cache=True, nogil=True)
+def pair_table(last, pg, G, sentinel, out):
+    """``last[:, pg]`` into ``out`` (width, P), the default frame's columns (``pg == G``)
+    unused."""
+    W = last.shape[0]
+    P = pg.shape[0]
+    for r in range(W):
+        for p in range(P):
+            out[r, p] = sentinel if pg[p] == G else last[r, pg[p]]
+
+
+# ---------------------------------------------------------------------------------------
+# Content hash (the topology cache key)
+# ---------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def hash_words(words, h):
+    """Fold a uint64 array into the four 64-bit lanes ``h`` (in place): four independent
+    multiply-xorshift chains over interleaved words, so that the loop runs at memory speed."""
+    m = np.uint64(0x9E3779B185EBCA87)
+    n = words.shape[0]
+    a0, a1, a2, a3 = h[0], h[1], h[2], h[3]
+    s29 = np.uint64(29)
+    i = 0
+    while i + 4 <= n:
+        a0 = (a0 ^ words[i]) * m
+        a1 = (a1 ^ words[i + 1]) * m
+        a2 = (a2 ^ words[i + 2]) * m
+        a3 = (a3 ^ words[i + 3]) * m
+        a0 ^= a0 >> s29
+        a1 ^= a1 >> s29
+        a2 ^= a2 >> s29
+        a3 ^= a3 >> s29
+        i += 4
+    while i < n:
+        a0 = (a0 ^ words[i]) * m
+        a0 ^= a0 >> s29
+        i += 1
+    h[0] = a0 ^ np.uint64(n)
+    h[1] = a1 * m
+    h[2] = a2
+    h[3] = a3
