@@ -267,10 +267,17 @@ def _memory_child(method: str, inputs_path: str) -> None:
     mi_normalmap.set_variant("llvm_ad_rgb")
     with np.load(inputs_path) as z:
         inputs = tuple(z[k] for k in ("positions", "uvs", "faces", "normals"))
+    if method in ("numpy", "mikktspace-numpy-topology"):
+        os.environ["MI_NORMALMAP_TOPOLOGY"] = "numpy"
     kwargs = (dict(method="mikktspace", backend="numpy") if method == "numpy"
+              else dict(method="mikktspace") if method == "mikktspace-numpy-topology"
               else dict(method=method))
+    from mi_normalmap import _tangent_topology as TT
+
+    TT.numba_available()                          # Numba's own memory is not the call's
     before = _peak_rss_mb()
     for _ in range(2):
+        tangents.clear_topology_cache()           # a new mesh each time
         tangents.corner_tangents(*inputs, **kwargs)
     print(json.dumps({"delta_mb": _peak_rss_mb() - before}))
 
@@ -357,6 +364,158 @@ def kernel_profile(call, repeats: int, V: int, F: int, method: str) -> list[dict
     rows.append(dict(section="kernels", mesh="torus", triangles=F, method=method,
                      kernel="rest: host checks, tracing, launches, waiting", time_ms=rest))
     return rows
+
+
+#: Torus sizes of the end-to-end first-call section: 10k, 100k and 1M triangles.
+FIRST_CALL_TORI = ((100, 50), (250, 200), (1000, 500))
+QUICK_FIRST_CALL_TORI = ((100, 50), (250, 200))
+#: The configurations of the first-call section, in the order they are timed each round.
+FIRST_CALL_CONFIGS = {
+    "new mesh": "corner_tangents(P, UV, F, normals=N) on a mesh it has not seen "
+                "(topology cache cleared; the builder's scratch buffers kept)",
+    "new mesh, cold scratch": "the same with the scratch buffers freed too (every buffer "
+                              "first-touched, as in a fresh process)",
+    "cached": "the same call again on the same arrays (topology from the content-keyed cache)",
+    "caller-held": "corner_tangents(..., topology=topo) with a TangentTopology built before",
+    "numpy topology": "the call before the compiled builder: topology by the numpy builder "
+                      "(MI_NORMALMAP_TOPOLOGY=numpy), math in Dr.Jit",
+    "numpy": "the numpy baseline: backend='numpy' with the numpy builder, end to end",
+}
+
+
+def first_call(args: argparse.Namespace) -> list[dict]:
+    """Section 0: the call a user writes on a new mesh, end to end (module docstring)."""
+    from mi_normalmap import _tangent_topology as TT
+    from mi_normalmap import tangents
+
+    if not TT.numba_available():
+        print("\n(first-call section skipped: Numba not importable)")
+        return []
+    rows = []
+    for nu, nv in (QUICK_FIRST_CALL_TORI if args.quick else FIRST_CALL_TORI):
+        inputs = as_inputs(torus(nu, nv))
+        tris = inputs[2].shape[0]
+        topo = tangents.TangentTopology.build(*inputs)
+        ref = tangents.corner_tangents(*inputs, topology=topo)
+
+        def new(cold=False):
+            if cold:
+                tangents.clear_topology_cache()
+            else:
+                TT._CACHE.clear()
+            return tangents.corner_tangents(*inputs)
+
+        def numpy_topology(backend=None):
+            TT._CACHE.clear()
+            os.environ["MI_NORMALMAP_TOPOLOGY"] = "numpy"
+            try:
+                return tangents.corner_tangents(*inputs, backend=backend)
+            finally:
+                del os.environ["MI_NORMALMAP_TOPOLOGY"]
+
+        calls = {"new mesh": new, "new mesh, cold scratch": lambda: new(cold=True),
+                 "cached": lambda: tangents.corner_tangents(*inputs),
+                 "caller-held": lambda: tangents.corner_tangents(*inputs, topology=topo),
+                 "numpy topology": numpy_topology,
+                 "numpy": lambda: numpy_topology("numpy")}
+        identical = {}
+        for name, call in calls.items():               # warm-up: kernels, Numba, caches
+            out = call()
+            identical[name] = (bool(np.array_equal(out, ref)) if name != "numpy" else
+                               bool(np.array_equal(out[..., 3], ref[..., 3])))
+        rounds = max(3, args.repeats // (3 if tris >= 10**6 else 1))
+        times = {name: [] for name in calls}
+        for _ in range(rounds):                         # interleaved: the load hits all alike
+            for name, call in calls.items():
+                if name in ("numpy topology", "numpy") and tris >= 10**6 and len(times[name]) >= 3:
+                    continue                            # seconds each: three suffice
+                if name == "cached":
+                    new()                               # a hit on the mesh just built
+                t0 = time.perf_counter()
+                call()
+                times[name].append(time.perf_counter() - t0)
+        numpy_ms = 1e3 * statistics.median(times["numpy"])
+        for name in calls:
+            ms = 1e3 * statistics.median(times[name])
+            rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
+                             method=name, time_ms=ms, speedup_vs_numpy=numpy_ms / ms,
+                             note=("identical to the caller-held result" if identical[name]
+                                   else "DIFFERS") if name != "numpy" else
+                             f"same w as Dr.Jit: {identical[name]}"))
+        if tris >= 10**6 or args.quick:
+            path = Path(tempfile.mkdtemp(prefix="tangents_bench_")) / "torus.npz"
+            np.savez(path, **dict(zip(("positions", "uvs", "faces", "normals"), inputs)))
+            for r in rows[-len(calls):]:
+                kind = {"new mesh": "mikktspace", "numpy topology": "mikktspace-numpy-topology",
+                        "numpy": "numpy"}.get(r["method"])
+                if kind:
+                    r["peak_mem_mb"] = _child_rss(path, kind)
+                    r["mem_kind"] = "peak RSS (VmHWM) growth, fresh process, 2 calls"
+            fresh = _fresh_process(path)
+            rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
+                             method="fresh process", time_ms=fresh["first_ms"],
+                             speedup_vs_numpy=numpy_ms / fresh["first_ms"],
+                             note=f"first call in a new Python process (Numba import and "
+                                  f"cache load {fresh['numba_ms']:.0f} ms included; imports "
+                                  f"+ set_variant before it: {fresh['import_ms']:.0f} ms)"))
+    _print_first_call(rows)
+    return rows
+
+
+def _fresh_process(inputs_path: Path) -> dict:
+    """Times, in a new Python process: imports + set_variant, the Numba import and cache
+    load, and the first ``corner_tangents`` call on the mesh of ``inputs_path``."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--_fresh-child",
+           "--_inputs", str(inputs_path)]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _fresh_child(inputs_path: str) -> None:
+    t0 = time.perf_counter()
+    import mi_normalmap
+    from mi_normalmap import tangents
+
+    mi_normalmap.set_variant("llvm_ad_rgb")
+    import_ms = 1e3 * (time.perf_counter() - t0)
+    with np.load(inputs_path) as z:
+        inputs = tuple(z[k] for k in ("positions", "uvs", "faces", "normals"))
+    t0 = time.perf_counter()
+    tangents.corner_tangents(*inputs)
+    first_ms = 1e3 * (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    import numba  # noqa: F401  (already imported by the call: measured in a third process)
+    code = ("import time; t=time.perf_counter(); import numba; "
+            "from mi_normalmap import _tangent_topology_numba as k; "
+            "k.weld, k.tri_flags, k.neighbors, k.groups, k.outputs; "
+            "print(1e3*(time.perf_counter()-t))")
+    numba_ms = float(subprocess.run([sys.executable, "-c", code], capture_output=True,
+                                    text=True, check=True).stdout.split()[-1])
+    print(json.dumps({"import_ms": import_ms, "first_ms": first_ms, "numba_ms": numba_ms}))
+
+
+def _print_first_call(rows):
+    print("\n== End to end: corner_tangents(P, UV, F, normals=N, method='mikktspace') on a "
+          "torus, llvm_ad_rgb ==")
+    head = (f"{'triangles':>10} {'call':<24} {'median ms':>10} {'vs numpy':>9} "
+            f"{'peak MB':>8}  note")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        mem = f"{r['peak_mem_mb']:.0f}" if "peak_mem_mb" in r else ""
+        print(f"{r['triangles']:>10,} {r['method']:<24} {r['time_ms']:>10.1f} "
+              f"{r['speedup_vs_numpy']:>8.1f}x {mem:>8}  {r['note']}")
+    for name, what in FIRST_CALL_CONFIGS.items():
+        print(f"  {name}: {what}")
+    big = [r for r in rows if r["triangles"] >= 10**6]
+    if big:
+        get = {r["method"]: r for r in big}
+        new, cached = get["new mesh"], get["cached"]
+        print(f"targets (1M): new mesh <= 250 ms: {'PASS' if new['time_ms'] <= 250 else 'FAIL'}"
+              f" ({new['time_ms']:.0f} ms); >= 8x numpy: "
+              f"{'PASS' if new['speedup_vs_numpy'] >= 8 else 'FAIL'} "
+              f"({new['speedup_vs_numpy']:.1f}x); cached <= 35 ms: "
+              f"{'PASS' if cached['time_ms'] <= 35 else 'FAIL'} ({cached['time_ms']:.1f} ms)")
 
 
 def speed(args: argparse.Namespace) -> list[dict]:
@@ -657,6 +816,10 @@ def _parse(argv):
                     help="only redraw the PNG from the CSV already in --out (no measurements)")
     ap.add_argument("--_memory-child", dest="memory_child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--_inputs", dest="inputs", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--_fresh-child", dest="fresh_child", action="store_true",
+                    help=argparse.SUPPRESS)
+    ap.add_argument("--first-call-only", action="store_true",
+                    help="only the end-to-end first-call section (printed, no CSV/PNG)")
     args = ap.parse_args(argv)
     args.repeats = args.repeats or (5 if args.quick else 15)
     if args.repeats < 3:
@@ -670,6 +833,9 @@ def main(argv=None) -> int:
     args = _parse(argv)
     if args.memory_child is not None:
         _memory_child(args.memory_child, args.inputs)
+        return 0
+    if args.fresh_child:
+        _fresh_child(args.inputs)
         return 0
     out = args.out or (Path(tempfile.mkdtemp(prefix="tangents_bench_")) if args.quick
                        else ROOT / "docs" / "img")
@@ -685,7 +851,13 @@ def main(argv=None) -> int:
 
     mi_normalmap.set_variant("llvm_ad_rgb")
     load = os.getloadavg()[0]
-    rows = speed(args)
+    if args.first_call_only:
+        first_call(args)
+        print(f"load average {load:.2f} before / {os.getloadavg()[0]:.2f} after, "
+              f"{os.cpu_count()} CPUs (shared machine)")
+        return 0
+    rows = first_call(args)
+    rows += speed(args)
     rows.append(dict(section="meta", note=f"load average {load:.2f} before / "
                      f"{os.getloadavg()[0]:.2f} after the speed runs, {os.cpu_count()} CPUs "
                      f"(shared machine)"))

@@ -284,15 +284,21 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
             normal referenced by a face; the message names the file and line.
     """
     path = Path(path)
-    scan = _Scan(str(path), path.read_text(encoding="utf-8", errors="replace"))
-    pools = {"v": _numbers(scan, "v", 3, 3), "vt": _numbers(scan, "vt", 1, 2),
-             "vn": _numbers(scan, "vn", 3, 3)}
-    if not scan.rest["f"]:
-        raise ValueError(f"{path}: the OBJ file has no faces ('f' statements)")
-    fast = _corners_fast(scan)
-    corners, sizes = fast if fast is not None else _corners_slow(scan)       # (C, 3), (P,)
-    for col, kind in enumerate(("v", "vt", "vn")):
-        _check_range(scan, sizes, corners[:, col], len(pools[kind]), kind)
+    scanned = _compiled_scan(path)
+    if scanned is not None:
+        pools, corners, sizes, face_material, materials, mtllibs, skipped = scanned
+    else:
+        scan = _Scan(str(path), path.read_text(encoding="utf-8", errors="replace"))
+        pools = {"v": _numbers(scan, "v", 3, 3), "vt": _numbers(scan, "vt", 1, 2),
+                 "vn": _numbers(scan, "vn", 3, 3)}
+        if not scan.rest["f"]:
+            raise ValueError(f"{path}: the OBJ file has no faces ('f' statements)")
+        fast = _corners_fast(scan)
+        corners, sizes = fast if fast is not None else _corners_slow(scan)   # (C, 3), (P,)
+        for col, kind in enumerate(("v", "vt", "vn")):
+            _check_range(scan, sizes, corners[:, col], len(pools[kind]), kind)
+        face_material = np.asarray(scan.material, np.int32)
+        materials, mtllibs, skipped = tuple(scan.materials), tuple(scan.mtllibs), scan.skipped
 
     has_vt, has_vn = corners[:, 1] >= 0, corners[:, 2] >= 0
     if has_vt.any() and not has_vt.all():
@@ -333,9 +339,31 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
         bad = int(np.flatnonzero(~np.all(np.isfinite(positions), axis=1))[0])
         raise ValueError(f"{path}: vertex position v {int(source[bad, 0]) + 1} is not finite")
     return ObjData(positions=positions, faces=faces, uvs=uvs, normals=normals,
-                   face_material=np.asarray(scan.material, np.int32)[polygon],
-                   materials=tuple(scan.materials), mtllibs=tuple(scan.mtllibs),
-                   vertex_source=source, polygon=polygon, skipped=dict(scan.skipped))
+                   face_material=face_material[polygon],
+                   materials=materials, mtllibs=mtllibs,
+                   vertex_source=source, polygon=polygon, skipped=dict(skipped))
+
+
+def _compiled_scan(path: Path):
+    """The compiled scanner's result for ``path`` (:mod:`._objscan`, when Numba imports),
+    as (pools, corners, sizes, face_material, materials, mtllibs, skipped); None where the
+    Python path decides (unusual syntax, any error: it writes the message)."""
+    try:
+        from . import _objscan
+    except ImportError:                       # Numba missing
+        return None
+    res = _objscan.scan_obj(path.read_bytes())
+    if res is None:
+        return None
+    v, vt, vn, corners, sizes, face_material, materials, mtllibs, skipped = res
+    pools = {"v": v, "vt": vt, "vn": vn}
+    if not len(sizes):
+        return None
+    for col, kind in enumerate(("v", "vt", "vn")):
+        if corners.size and int(corners[:, col].max()) >= len(pools[kind]):
+            return None                       # out of range: the Python path names it
+    return (pools, corners, sizes, face_material.astype(np.int32), materials,
+            tuple(mtllibs), skipped)
 
 
 def write_obj_arrays(path, positions: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None = None,

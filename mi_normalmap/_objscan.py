@@ -1,0 +1,335 @@
+"""A compiled (Numba) scanner for the OBJ files exporters write: the fast path of
+:func:`mi_normalmap.objio.parse_obj`.
+
+One pass over the file's bytes parses ``v``/``vt``/``vn`` numbers and resolves ``f`` corners
+(any mix of ``v``, ``v/vt``, ``v//vn``, ``v/vt/vn``; negative indices), and records where
+``usemtl``/``mtllib`` names and skipped keywords are. It gives *exactly* what the Python
+path gives or gives up (status != 0), and the Python path, which also writes the error
+messages, takes over. It gives up on anything it does not know to reproduce bit for bit:
+bytes outside printable ASCII (other than tab, CR, LF, VT, FF), line continuations, numbers
+that are not plain decimals with at most 15 significant digits and a power of ten up to 22
+(so that ``m * 10**e`` or ``m / 10**-e`` is one correctly rounded operation, as ``strtod``),
+and every malformed statement.
+
+Final home: ``mi_normalmap/io/_obj_scan.py``.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+OK = 0
+GIVE_UP = 1
+DEFER = 2
+
+_POW10 = np.array([10.0 ** i for i in range(23)], np.float64)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _is_space(c):
+    return c == 32 or c == 9                     # (CR, VT, FF end a line, as splitlines)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _is_eol(c):
+    return c == 10 or c == 13 or c == 11 or c == 12
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _float(data, i, n, pow10):
+    """Parse a decimal ``[+-]digits[.digits][(e|E)[+-]digits]`` at ``data[i]``:
+    (value, next index, status): ``OK``; ``GIVE_UP`` (not such a token); ``DEFER`` (such a
+    token, but not one correctly rounded by one operation here: parsed afterwards by
+    Python's ``float``, as correctly rounded as ``strtod``)."""
+    neg = False
+    if i < n and (data[i] == 45 or data[i] == 43):
+        neg = data[i] == 45
+        i += 1
+    m = np.int64(0)
+    digits = 0                                   # significant digits kept in m
+    seen = False
+    hard = False
+    exp10 = 0
+    while i < n and 48 <= data[i] <= 57:
+        seen = True
+        if m != 0 or data[i] != 48:
+            if digits >= 15:
+                hard = True
+            else:
+                m = m * 10 + (data[i] - 48)
+                digits += 1
+        i += 1
+    if i < n and data[i] == 46:
+        i += 1
+        while i < n and 48 <= data[i] <= 57:
+            seen = True
+            if m == 0 and data[i] == 48:
+                exp10 -= 1
+            elif digits >= 15:
+                hard = True
+            else:
+                m = m * 10 + (data[i] - 48)
+                digits += 1
+                exp10 -= 1
+            i += 1
+    if not seen:
+        return 0.0, i, GIVE_UP
+    if i < n and (data[i] == 101 or data[i] == 69):
+        i += 1
+        eneg = False
+        if i < n and (data[i] == 45 or data[i] == 43):
+            eneg = data[i] == 45
+            i += 1
+        if not (i < n and 48 <= data[i] <= 57):
+            return 0.0, i, GIVE_UP
+        e = 0
+        while i < n and 48 <= data[i] <= 57:
+            if e < 100000:
+                e = e * 10 + (data[i] - 48)
+            i += 1
+        exp10 += -e if eneg else e
+    if i < n and not (_is_space(data[i]) or _is_eol(data[i]) or data[i] == 35):
+        return 0.0, i, GIVE_UP                   # "1.5x", "1/2": not a number token
+    if hard or (m != 0 and (exp10 > 22 or exp10 < -22)):
+        return 0.0, i, DEFER
+    if m == 0:
+        v = 0.0
+    elif exp10 >= 0:
+        v = np.float64(m) * pow10[exp10]
+    else:
+        v = np.float64(m) / pow10[-exp10]
+    return (-v if neg else v), i, OK
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _int(data, i, n):
+    """Parse ``[+-]digits`` at ``data[i]``: (value, next index, ok)."""
+    neg = False
+    if i < n and (data[i] == 45 or data[i] == 43):
+        neg = data[i] == 45
+        i += 1
+    if not (i < n and 48 <= data[i] <= 57):
+        return 0, i, False
+    v = np.int64(0)
+    while i < n and 48 <= data[i] <= 57:
+        if v > 10**15:
+            return 0, i, False
+        v = v * 10 + (data[i] - 48)
+        i += 1
+    return (-v if neg else v), i, True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _skip_space(data, i, n):
+    while i < n and _is_space(data[i]):
+        i += 1
+    return i
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _line_end(data, i, n):
+    """Index of the end of the line's content (a ``#`` or the end of line) from ``i``."""
+    while i < n and not _is_eol(data[i]) and data[i] != 35:
+        i += 1
+    return i
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _next_line(data, i, n):
+    while i < n and not _is_eol(data[i]):
+        i += 1
+    return i + 1
+
+
+@njit(cache=True, nogil=True)
+def scan(data, pow10):
+    """Scan the OBJ bytes ``data`` (uint8). Returns a tuple:
+
+    status, v (nv, 3) f8, vt (nvt, 2) f8, vn (nvn, 3) f8, corners (C, 3) i8 (0-based, -1 where
+    absent), sizes (P,) i8, polygon_usemtl (P,) i8 (index of the ``usemtl`` statement in
+    effect, -1 none), usemtl (U, 2) i8 byte ranges of the names, mtllib (L, 2) i8 ranges of
+    the rest of each ``mtllib`` line, skipped (S, 2) i8 ranges of the skipped keywords.
+    """
+    n = data.shape[0]
+    # Upper bounds: one statement per line.
+    lines = 1
+    for i in range(n):
+        if data[i] == 10 or data[i] == 13 or data[i] == 11 or data[i] == 12:
+            lines += 1
+    v = np.empty((lines, 3), np.float64)
+    vt = np.empty((lines, 2), np.float64)
+    vn = np.empty((lines, 3), np.float64)
+    sizes = np.empty(lines, np.int64)
+    poly_mtl = np.empty(lines, np.int64)
+    usemtl = np.empty((lines, 2), np.int64)
+    mtllib = np.empty((lines, 2), np.int64)
+    skipped = np.empty((lines, 2), np.int64)
+    defer = np.empty((3 * lines, 4), np.int64)    # (pool, flat index, start, end)
+    nd = 0
+    cap = max(16, n // 4)
+    corners = np.empty((cap, 3), np.int64)
+    nv = nvt = nvn = nf = nc = nu = nl = ns = 0
+    current = -1
+    i = 0
+    bad = (0, v[:0], vt[:0], vn[:0], corners[:0], sizes[:0], poly_mtl[:0], usemtl[:0],
+           mtllib[:0], skipped[:0], defer[:0])
+    for i in range(n):                           # printable ASCII, tab and line ends only
+        c = data[i]
+        if c >= 127 or (c < 32 and not (c == 9 or _is_eol(c))) or c == 92:   # (92: '\\')
+            return (GIVE_UP,) + bad[1:]
+    i = 0
+    while i < n:
+        i = _skip_space(data, i, n)
+        if i >= n:
+            break
+        c = data[i]
+        if _is_eol(c) or c == 35:                 # blank line or comment
+            i = _next_line(data, i, n)
+            continue
+        k0 = i
+        while i < n and not (_is_space(data[i]) or _is_eol(data[i]) or data[i] == 35):
+            i += 1
+        klen = i - k0
+        if klen == 1 and data[k0] == 118:                                   # v
+            for j in range(3):
+                i = _skip_space(data, i, n)
+                t0 = i
+                x, i, st = _float(data, i, n, pow10)
+                if st == GIVE_UP:
+                    return (GIVE_UP,) + bad[1:]
+                if st == DEFER:
+                    defer[nd, 0], defer[nd, 1], defer[nd, 2], defer[nd, 3] = 0, 3 * nv + j, t0, i
+                    nd += 1
+                v[nv, j] = x
+            nv += 1
+            i = _next_line(data, i, n)           # (a w or colours after xyz: ignored)
+        elif klen == 2 and data[k0] == 118 and data[k0 + 1] == 116:      # vt
+            i = _skip_space(data, i, n)
+            t0 = i
+            x, i, st = _float(data, i, n, pow10)
+            if st == GIVE_UP:
+                return (GIVE_UP,) + bad[1:]
+            if st == DEFER:
+                defer[nd, 0], defer[nd, 1], defer[nd, 2], defer[nd, 3] = 1, 2 * nvt, t0, i
+                nd += 1
+            vt[nvt, 0] = x
+            i = _skip_space(data, i, n)
+            if i < n and not _is_eol(data[i]) and data[i] != 35:
+                t0 = i
+                y, i, st = _float(data, i, n, pow10)
+                if st == GIVE_UP:
+                    return (GIVE_UP,) + bad[1:]
+                if st == DEFER:
+                    defer[nd, 0], defer[nd, 1] = 1, 2 * nvt + 1
+                    defer[nd, 2], defer[nd, 3] = t0, i
+                    nd += 1
+                vt[nvt, 1] = y
+            else:
+                vt[nvt, 1] = 0.0
+            nvt += 1
+            i = _next_line(data, i, n)
+        elif klen == 2 and data[k0] == 118 and data[k0 + 1] == 110:      # vn
+            for j in range(3):
+                i = _skip_space(data, i, n)
+                t0 = i
+                x, i, st = _float(data, i, n, pow10)
+                if st == GIVE_UP:
+                    return (GIVE_UP,) + bad[1:]
+                if st == DEFER:
+                    defer[nd, 0], defer[nd, 1], defer[nd, 2], defer[nd, 3] = 2, 3 * nvn + j, t0, i
+                    nd += 1
+                vn[nvn, j] = x
+            nvn += 1
+            i = _next_line(data, i, n)
+        elif klen == 1 and data[k0] == 102:                                 # f
+            count = 0
+            while True:
+                i = _skip_space(data, i, n)
+                if i >= n or _is_eol(data[i]) or data[i] == 35:
+                    break
+                if nc >= cap:
+                    cap *= 2
+                    grown = np.empty((cap, 3), np.int64)
+                    grown[:nc] = corners[:nc]
+                    corners = grown
+                for col in range(3):
+                    corners[nc, col] = -1
+                col = 0
+                while True:
+                    if i < n and (48 <= data[i] <= 57 or data[i] == 45 or data[i] == 43):
+                        k, i, ok = _int(data, i, n)
+                        if not ok or k == 0:
+                            return (GIVE_UP,) + bad[1:]
+                        before = nv if col == 0 else (nvt if col == 1 else nvn)
+                        if k > 0:
+                            corners[nc, col] = k - 1
+                        elif before + k >= 0:
+                            corners[nc, col] = before + k
+                        else:
+                            return (GIVE_UP,) + bad[1:]
+                    elif col == 0:
+                        return (GIVE_UP,) + bad[1:]      # no v index
+                    if i < n and data[i] == 47:          # '/'
+                        col += 1
+                        if col > 2:
+                            return (GIVE_UP,) + bad[1:]
+                        i += 1
+                        continue
+                    break
+                if i < n and not (_is_space(data[i]) or _is_eol(data[i]) or data[i] == 35):
+                    return (GIVE_UP,) + bad[1:]
+                nc += 1
+                count += 1
+            if count < 3:
+                return (GIVE_UP,) + bad[1:]
+            sizes[nf] = count
+            poly_mtl[nf] = current
+            nf += 1
+            i = _next_line(data, i, n)
+        elif klen == 6 and data[k0] == 117 and data[k0 + 1] == 115 and data[k0 + 2] == 101 \
+                and data[k0 + 3] == 109 and data[k0 + 4] == 116 and data[k0 + 5] == 108:
+            s0 = _skip_space(data, i, n)                                       # usemtl
+            usemtl[nu, 0], usemtl[nu, 1] = s0, _line_end(data, s0, n)
+            current = nu
+            nu += 1
+            i = _next_line(data, i, n)
+        elif klen == 6 and data[k0] == 109 and data[k0 + 1] == 116 and data[k0 + 2] == 108 \
+                and data[k0 + 3] == 108 and data[k0 + 4] == 105 and data[k0 + 5] == 98:
+            s0 = _skip_space(data, i, n)                                       # mtllib
+            mtllib[nl, 0], mtllib[nl, 1] = s0, _line_end(data, s0, n)
+            nl += 1
+            i = _next_line(data, i, n)
+        else:
+            skipped[ns, 0], skipped[ns, 1] = k0, i
+            ns += 1
+            i = _next_line(data, i, n)
+    return (OK, v[:nv], vt[:nvt], vn[:nvn], corners[:nc], sizes[:nf], poly_mtl[:nf],
+            usemtl[:nu], mtllib[:nl], skipped[:ns], defer[:nd])
+
+
+def scan_obj(data: bytes):
+    """:func:`scan` of ``data``, or None where the Python path must decide (see the module
+    docstring). Names are decoded: ``(v, vt, vn, corners, sizes, polygon_material,
+    materials, mtllibs, skipped)`` with ``polygon_material`` indexing ``materials`` (names in
+    order of first ``usemtl``), ``mtllibs`` a list, ``skipped`` a dict keyword -> count."""
+    buf = np.frombuffer(data, np.uint8)
+    if buf.size == 0:
+        return None
+    (status, v, vt, vn, corners, sizes, poly_mtl, usemtl, mtllib, skipped,
+     defer) = scan(buf, _POW10)
+    if status != OK:
+        return None
+    pools = (v.reshape(-1), vt.reshape(-1), vn.reshape(-1))
+    for pool, flat, start, end in defer.tolist():       # rare: tiny/huge or long numbers
+        pools[pool][flat] = float(data[start:end])
+    text = lambda r: data[r[0]:r[1]].decode("ascii")  # noqa: E731
+    materials: dict[str, int] = {}
+    index = np.array([materials.setdefault(text(r).strip(), len(materials)) for r in usemtl]
+                     + [-1], np.int64)
+    polygon_material = index[poly_mtl]                # (-1 -> the appended -1)
+    mtllibs = [name for r in mtllib for name in text(r).split()]
+    counts: dict[str, int] = {}
+    for r in skipped:
+        key = text(r)
+        counts[key] = counts.get(key, 0) + 1
+    return (v, vt, vn, corners, sizes, polygon_material, tuple(materials), mtllibs, counts)

@@ -1,0 +1,134 @@
+"""The compiled OBJ scanner (:mod:`mi_normalmap._objscan`) gives what the Python path gives.
+
+``parse_obj`` takes the compiled path when Numba imports and the file uses only what the
+scanner reproduces exactly; anything else (and every error) goes to the Python path. So for
+any text, ``parse_obj`` with the scanner must equal ``parse_obj`` without it: the same
+arrays bit for bit, or the same error message. Random OBJ texts below mix every corner
+format, negative indices, comments, CRLF, blank lines, materials, skipped statements,
+numbers the scanner defers to Python's ``float`` (tiny, huge, long) and malformed lines.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mi_normalmap import objio
+
+pytest.importorskip("numba")
+
+GOOD_NUMBERS = st.one_of(
+    st.floats(-1e3, 1e3, allow_nan=False, width=32).map(lambda x: f"{x:.9g}"),
+    st.floats(-1, 1, allow_nan=False).map(repr),                          # 17 digits
+    st.sampled_from(["0", "-0", "1", "+2.5", "1e-30", "8.26636592e-17", "3.4e38", ".5",
+                     "5.", "-.25e+2", "1E3", "0.000000000000000000000000012345",
+                     "123456789012345678", "0.1", "1.0000000000000002"]),
+)
+BAD_NUMBERS = st.sampled_from(["1e", "x", "1.5.2", "nan", "inf", "1_0", "--1"])
+
+
+@st.composite
+def obj_texts(draw):
+    """Valid files mostly (the compiled path), with a malformed line or index in some."""
+    valid = draw(st.integers(0, 3)) > 0
+    numbers = GOOD_NUMBERS if valid else st.one_of(GOOD_NUMBERS, BAD_NUMBERS)
+    lines = ["v 0 0 0", "v 1 0 0", "v 0 1 0", "vt 0 0", "vn 0 0 1"] if valid else []
+    nv, nvt, nvn = (3, 1, 1) if valid else (0, 0, 0)
+    for _ in range(draw(st.integers(1, 40))):
+        kind = draw(st.sampled_from(["v", "v", "vt", "vn", "f", "f", "f", "usemtl", "mtllib",
+                                     "g", "s", "#", "", "o"]))
+        if kind == "v":
+            lines.append("v " + " ".join(draw(numbers) for _ in range(draw(st.sampled_from(
+                [3, 3, 3, 4, 6] if valid else [3, 2])))))
+            nv += 1
+        elif kind == "vt":
+            lines.append("vt " + " ".join(draw(numbers) for _ in range(draw(st.integers(1, 3)))))
+            nvt += 1
+        elif kind == "vn":
+            lines.append("vn " + " ".join(draw(numbers) for _ in range(3)))
+            nvn += 1
+        elif kind == "f":
+            fmt = draw(st.sampled_from(["v", "v/t", "v//n", "v/t/n", "mixed", "v/", "v/t/"]))
+            corners = []
+            for _ in range(draw(st.sampled_from([3, 3, 4, 5] if valid else [3, 2]))):
+                f = fmt if fmt != "mixed" else draw(st.sampled_from(["v", "v/t", "v//n",
+                                                                    "v/t/n"]))
+
+                def idx(count):
+                    if valid:
+                        k = draw(st.integers(1, count))
+                        return str(k if draw(st.booleans()) else k - count - 1)
+                    return str(draw(st.integers(-max(count, 1) - 1, max(count, 1) + 1)))
+                ref = f.replace("v", idx(nv), 1).replace("t", idx(nvt)).replace("n", idx(nvn))
+                corners.append(ref)
+            lines.append("f " + " ".join(corners))
+        elif kind == "usemtl":
+            lines.append("usemtl " + draw(st.sampled_from(["wood", "metal", " wood ", ""])))
+        elif kind == "mtllib":
+            lines.append("mtllib a.mtl b.mtl")
+        elif kind == "#":
+            lines.append("# a comment v 1 2 3")
+        else:
+            lines.append(kind + (" group" if kind else ""))
+        if draw(st.integers(0, 9)) == 0:
+            lines[-1] += " # trailing"
+    eol = draw(st.sampled_from(["\n", "\r\n", "\n\n"]))
+    return eol.join(lines) + draw(st.sampled_from(["", eol]))
+
+
+def _parse(path, compiled: bool):
+    orig = objio._compiled_scan
+    if not compiled:
+        objio._compiled_scan = lambda p: None
+    try:
+        return objio.parse_obj(path, flip_v=True), None
+    except ValueError as exc:
+        return None, str(exc)
+    finally:
+        objio._compiled_scan = orig
+
+
+def assert_same(path):
+    (a, ea), (b, eb) = _parse(path, True), _parse(path, False)
+    assert ea == eb
+    if a is None:
+        return
+    for name in a.__dataclass_fields__:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape, name
+            np.testing.assert_array_equal(x, y, err_msg=name)
+        else:
+            assert x == y, name
+
+
+@pytest.mark.filterwarnings("ignore:.*face corners have no:UserWarning")
+@settings(max_examples=400, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(obj_texts())
+def test_compiled_scan_equals_python_path(tmp_path, text):
+    path = tmp_path / "m.obj"
+    path.write_bytes(text.encode())
+    assert_same(path)
+
+
+def test_compiled_scan_is_taken_for_an_exporter_file(tmp_path):
+    rng = np.random.default_rng(3)
+    P = rng.normal(size=(50, 3)).astype(np.float32)
+    P[3] = (6.1e-17, 0, -1e-30)                              # deferred to float()
+    UV = rng.random((50, 2)).astype(np.float32)
+    F = rng.integers(0, 50, (80, 3))
+    path = tmp_path / "e.obj"
+    objio.write_obj_arrays(path, P, F, UV, P / np.linalg.norm(P, axis=1, keepdims=True))
+    assert objio._compiled_scan(path) is not None
+    assert_same(path)
+
+
+def test_non_ascii_and_continuations_take_the_python_path(tmp_path):
+    for text in ("v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl b\u00e9ton\nf 1 2 3\n",
+                 "v 0 0 \\\n0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"):
+        path = tmp_path / "u.obj"
+        path.write_bytes(text.encode())
+        assert objio._compiled_scan(path) is None
+        assert_same(path)
