@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 __all__ = ["main", "build_parser"]
@@ -117,9 +118,15 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _cmd_tangents(args: argparse.Namespace) -> int:
     from . import meshes
 
-    meshes.compute_tangents_file(args.mesh, args.output, method=args.method,
-                                 flip_v=args.flip_v)
+    from ._stages import format_times, recording
+
+    t0 = time.perf_counter()
+    with recording() as times:
+        meshes.compute_tangents_file(args.mesh, args.output, method=args.method,
+                                     flip_v=args.flip_v)
     print(f"{args.output}: {args.method} tangents for {args.mesh}")
+    if args.timings:
+        print("timings: " + format_times(times, time.perf_counter() - t0))
     return 0
 
 
@@ -135,7 +142,10 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     _activate(args.variant)
     from . import models
 
-    with warnings.catch_warnings(record=True) as caught:
+    from ._stages import format_times, recording
+
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught, recording() as times:
         warnings.simplefilter("always")
         result = models.write_scene_xml(args.model, out, split_objects=args.split_objects,
                                         width=args.width, height=args.height, spp=args.spp,
@@ -143,6 +153,8 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     for w in caught:
         print(f"mi-normalmap: warning: {_one_line(w.message)}", file=sys.stderr)
     print(result.summary())
+    if args.timings:
+        print("timings: " + format_times(times, time.perf_counter() - t0))
     return 0
 
 
@@ -227,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--flip-v", dest="flip_v", action=argparse.BooleanOptionalAction,
                    default=None, help="flip v (v -> 1-v) on reading; default: as Mitsuba "
                                       "loads the format (OBJ: flipped, PLY/npz: not)")
+    t.add_argument("--timings", action="store_true",
+                   help="print the wall time of each stage (parse, tangents, split, write)")
     t.set_defaults(func=_cmd_tangents)
 
     v = sub.add_parser("convert", help="OBJ + MTL model (with normal maps) -> Mitsuba scene XML",
@@ -245,6 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--height", type=int, default=256)
     v.add_argument("--spp", type=int, default=16)
     v.add_argument("--variant", default=None)
+    v.add_argument("--timings", action="store_true",
+                   help="print the wall time of each stage (parse, tangents, split, write)")
     v.set_defaults(func=_cmd_convert)
 
     x = sub.add_parser("textures", help="write the procedural brick-wall textures")

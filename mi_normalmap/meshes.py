@@ -796,17 +796,24 @@ def compute_tangents_file(in_path, out_path, method: str = "mikktspace", *,
     if methods is not None and method not in methods:
         raise ValueError(f"--method {method!r}: unknown tangent method (accepted: "
                          f"{', '.join(methods)})")
+    from ._stages import stage
+
     flip = (in_path.suffix.lower() == ".obj") if flip_v is None else bool(flip_v)
-    mesh = read_mesh(in_path, flip_v=flip)
-    corner = np.asarray(_tangents.corner_tangents(mesh.positions, mesh.uvs, mesh.faces,
-                                                  mesh.normals, method=method),
-                        dtype=np.float32)
+    with stage("parse"):
+        mesh = read_mesh(in_path, flip_v=flip)
+    with stage("tangents"):
+        corner = np.asarray(_tangents.corner_tangents(mesh.positions, mesh.uvs, mesh.faces,
+                                                      mesh.normals, method=method),
+                            dtype=np.float32)
     if out_ext == ".npz":
-        write_npz(out_path, mesh, corner)
+        with stage("write"):
+            write_npz(out_path, mesh, corner)
         count_out = mesh.vertex_count
     else:
-        split, t, s = split_vertices(mesh, corner, angle_tol_deg=angle_tol_deg)
-        write_ply(out_path, split, t, s)
+        with stage("split"):
+            split, t, s = split_vertices(mesh, corner, angle_tol_deg=angle_tol_deg)
+        with stage("write"):
+            write_ply(out_path, split, t, s)
         count_out = split.vertex_count
     return TangentsFileResult(out_path, method, flip, mesh.face_count, mesh.vertex_count,
                               count_out, int(np.count_nonzero(corner[..., 3] < 0)))

@@ -215,14 +215,18 @@ def read_model(path, *, split_objects: bool = False) -> Model:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(2, f"no such OBJ file: {path}", str(path))
-    data = objio.parse_obj(path, flip_v=True)
-    materials = _materials(path, data)
+    from ._stages import stage
+
+    with stage("parse"):
+        data = objio.parse_obj(path, flip_v=True)
+        materials = _materials(path, data)
     positions, faces, uvs = data.positions, data.faces, data.uvs
     normals = data.normals
     if normals is None:
         from .tangents import vertex_normals
 
-        normals = np.asarray(vertex_normals(positions, faces), dtype=np.float32)
+        with stage("tangents"):
+            normals = np.asarray(vertex_normals(positions, faces), dtype=np.float32)
     needs_tangents = any(materials[m].normal is not None for m in data.materials)
     corner = None
     if needs_tangents:
@@ -233,7 +237,8 @@ def read_model(path, *, split_objects: bool = False) -> Model:
                              "coordinates (vt)")
         from .tangents import corner_tangents
 
-        corner = corner_tangents(positions, uvs, faces, normals, method="mikktspace")
+        with stage("tangents"):
+            corner = corner_tangents(positions, uvs, faces, normals, method="mikktspace")
 
     # Part of each face: (group, material) pairs numbered in order of first appearance.
     material = data.face_material.astype(np.int64) + 1                 # (F,), 0 = none
@@ -255,10 +260,11 @@ def read_model(path, *, split_objects: bool = False) -> Model:
         grp = None if names is None else str(names[group[f0]])
         mat_name = mat.name if mat is not None else DEFAULT_MATERIAL
         name = _identifier(mat_name if grp is None else f"{grp}_{mat_name}", taken)
-        mesh = _submesh(positions, faces[mask], uvs, normals)
-        tangents = tsign = None
-        if mat is not None and mat.normal is not None:
-            mesh, tangents, tsign = split_vertices(mesh, corner[mask])
+        with stage("split"):
+            mesh = _submesh(positions, faces[mask], uvs, normals)
+            tangents = tsign = None
+            if mat is not None and mat.normal is not None:
+                mesh, tangents, tsign = split_vertices(mesh, corner[mask])
         parts.append(ModelPart(name, mat, mesh, tangents, tsign, grp))
     bounds = np.stack([positions.min(axis=0), positions.max(axis=0)]).astype(np.float64)
     return Model(path, tuple(parts), bounds)
@@ -604,11 +610,14 @@ def write_scene_xml(obj_path, xml_path, *, split_objects: bool = False,
         if not folder.is_dir():
             raise FileNotFoundError(2, f"write_scene_xml: the folder of {what} does not "
                                        f"exist: {folder}", str(folder))
+    from ._stages import stage
+
     model = read_model(obj_path, split_objects=split_objects)
     plys = []
     for part in model.parts:
         ply = mesh_dir / f"{xml_path.stem}_{part.name}.ply"
-        write_ply(ply, part.mesh, part.tangents, part.tsign)
+        with stage("write"):
+            write_ply(ply, part.mesh, part.tangents, part.tsign)
         plys.append(ply)
     root = _scene_xml(model, view or default_view(model.bounds), plys, xml_dir,
                       int(width), int(height), int(spp))

@@ -171,6 +171,21 @@ def test_tangents_verb_writes_npz_and_rejects_obj_output(tmp_path, capsys):
     _assert_user_error(code, err, "none.obj")
 
 
+def test_tangents_timings_name_every_stage(tmp_path, capsys):
+    """--timings: one line with parse, tangents, split and write, which add up to no more
+    than the total."""
+    src = tmp_path / "quad.obj"
+    src.write_text(QUAD_OBJ)
+    code, out, err = _run(["tangents", src, "-o", tmp_path / "quad.ply", "--timings"], capsys)
+    assert code == 0, err
+    line = next(x for x in out.splitlines() if x.startswith("timings: "))
+    parts = dict(p.split()[:2] for p in line.removeprefix("timings: ").split(", ")
+                 if not p.startswith("other"))
+    assert set(parts) == {"parse", "tangents", "split", "write"}
+    total = float(line.rsplit("(total ", 1)[1].split()[0])
+    assert sum(float(v) for v in parts.values()) <= total + 1e-3
+
+
 def test_sweep_verb_renders_each_value_and_resumes(scene_file, tmp_path, capsys):
     """sweep: one EXR per value of $res, a summary; a second run keeps complete outputs;
     malformed --values is a one-line error."""

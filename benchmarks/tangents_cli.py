@@ -1,0 +1,133 @@
+"""Where the wall time of ``mi-normalmap tangents`` and ``convert`` goes on a 1M-triangle mesh.
+
+Usage::
+
+    .venv/bin/python benchmarks/tangents_cli.py            # 1M-triangle torus (1000 x 500)
+    .venv/bin/python benchmarks/tangents_cli.py --quick    # 10k triangles
+    .venv/bin/python benchmarks/tangents_cli.py --repeats 3
+
+The torus of ``benchmarks/tangents.py`` (seam-duplicated vertices, analytic normals) is
+written once as an OBJ (``v``/``vt``/``vn``, ``f a/a/a``, ``%.9g``, with an MTL whose
+material has a normal map, so that ``convert`` computes tangents) and as a binary PLY, into
+a cache folder (``--cache``, default ``/tmp/mi_normalmap_bench``). Each command then runs in a
+new process, as a user runs it, ``--repeats`` times (median), with ``--timings``:
+
+* ``tangents torus.obj -o out.ply`` and ``tangents torus.ply -o out.ply``;
+* ``convert torus.obj -o scene.xml``.
+
+Printed per command: the whole command's wall time (process start to exit), and the stages
+it reports: *parse* (reading the mesh; OBJ: the MTL too), *tangents* (``corner_tangents``,
+MikkTSpace topology included), *split* (``split_vertices``), *write* (PLY / XML), *other*
+(within the command: argument checks, variant set-up) and *startup* (the rest of the wall
+time: Python, imports of Mitsuba / Dr.Jit / Numba). Target: the whole command <= 2x the
+tangent time, i.e. parsing must not dominate.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import tangents as bench  # noqa: E402  (the torus)
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = "import sys; from mi_normalmap.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+def _write_obj(path: Path, P, UV, N, F) -> None:
+    """OBJ as exporters write it: ``%.9g`` numbers, ``f a/a/a`` corners, one material."""
+    def rows(prefix, a):
+        return "\n".join(prefix + " ".join(f"{x:.9g}" for x in r) for r in a.tolist())
+    f = F.astype(np.int64) + 1
+    faces = "\n".join(f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}" for a, b, c in f.tolist())
+    text = "\n".join(["mtllib torus.mtl", rows("v ", P), rows("vt ", UV), rows("vn ", N),
+                      "usemtl bumpy", faces, ""])
+    path.write_text(text)
+    (path.parent / "torus.mtl").write_text("newmtl bumpy\nKd 0.6 0.6 0.6\nmap_Bump normal.png\n")
+    from PIL import Image
+
+    Image.fromarray(np.full((16, 16, 3), (128, 128, 255), np.uint8)).save(path.parent /
+                                                                         "normal.png")
+
+
+def make_files(cache: Path, torus_size) -> tuple[Path, Path, int]:
+    nu, nv = torus_size
+    folder = cache / f"torus_{nu}x{nv}"
+    folder.mkdir(parents=True, exist_ok=True)
+    obj, ply = folder / "torus.obj", folder / "torus.ply"
+    P, UV, F, N = bench.as_inputs(bench.torus(nu, nv))
+    if not (obj.exists() and ply.exists()):
+        print(f"writing {obj} and {ply} (once) ...", flush=True)
+        _write_obj(obj, P, UV, N, F)
+        from mi_normalmap import meshes
+
+        meshes.write_ply(ply, meshes.TriMesh(P, F, UV, N))
+    return obj, ply, len(F)
+
+
+def run(args: list[str]) -> tuple[float, dict, str]:
+    """Wall time of one CLI process and the stages its ``--timings`` line reports."""
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, "-c", CLI, *map(str, args), "--timings"],
+                         capture_output=True, text=True, cwd=ROOT)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise SystemExit(f"{' '.join(map(str, args))} failed:\n{res.stderr}")
+    line = next(x for x in res.stdout.splitlines() if x.startswith("timings: "))
+    body, total = line.removeprefix("timings: ").rsplit(" (total ", 1)
+    stages = {p.split()[0]: float(p.split()[1]) for p in body.split(", ")}
+    stages["command"] = float(total.split()[0])
+    return wall, stages, res.stdout
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="10k triangles")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/mi_normalmap_bench"))
+    args = ap.parse_args(argv)
+    obj, ply, tris = make_files(args.cache, (100, 50) if args.quick else bench.FULL_TORUS)
+    out = obj.parent / "out"
+    out.mkdir(exist_ok=True)
+    commands = {
+        "tangents OBJ -> PLY": ["tangents", obj, "-o", out / "from_obj.ply"],
+        "tangents PLY -> PLY": ["tangents", ply, "-o", out / "from_ply.ply"],
+        "convert OBJ -> XML": ["convert", obj, "-o", out / "scene.xml"],
+    }
+    load = os.getloadavg()[0]
+    run(commands["tangents PLY -> PLY"])          # warm: Numba and Dr.Jit caches on disk
+    results = {name: [] for name in commands}
+    for _ in range(args.repeats):                  # interleaved rounds
+        for name, cmd in commands.items():
+            results[name].append(run(cmd)[:2])
+    print(f"\n== mi-normalmap on a {tris:,}-triangle torus ({obj.stat().st_size / 1e6:.0f} MB "
+          f"OBJ, {ply.stat().st_size / 1e6:.0f} MB PLY), median of {args.repeats} runs, "
+          f"one process each ==")
+    keys = ["parse", "tangents", "split", "write", "other"]
+    head = (f"{'command':<22} {'wall s':>7} " + " ".join(f"{k:>9}" for k in keys)
+            + f" {'startup':>8} {'wall/tangents':>14}")
+    print(head)
+    print("-" * len(head))
+    for name, runs in results.items():
+        wall = statistics.median(w for w, _ in runs)
+        med = {k: statistics.median(s.get(k, 0.0) for _, s in runs) for k in keys + ["command"]}
+        startup = wall - med["command"]
+        ratio = wall / med["tangents"] if med["tangents"] else float("nan")
+        print(f"{name:<22} {wall:>7.2f} " + " ".join(f"{med[k]:>9.3f}" for k in keys)
+              + f" {startup:>8.2f} {ratio:>13.1f}x")
+    print("stages in seconds (the command's --timings); startup = wall - the command's own "
+          "time (interpreter, imports)")
+    print(f"target: whole command <= 2x the tangent time; load average {load:.2f} before / "
+          f"{os.getloadavg()[0]:.2f} after, {os.cpu_count()} CPUs (shared machine)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
