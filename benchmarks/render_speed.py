@@ -1,4 +1,5 @@
-"""Render speed of the Python ``blinnphong`` BSDF against Mitsuba's C++ ``diffuse``.
+"""Render speed of the Python ``blinnphong`` BSDF against Mitsuba's C++ ``diffuse``,
+``plastic`` and ``roughplastic``, each inside the C++ ``normalmap`` and our ``tangentnormalmap``.
 
 Usage::
 
@@ -11,8 +12,11 @@ normal map is a sine bump field made in this script (tangent space, ``raw=True``
 
 What is printed (one table):
 
-1. median render time of ``normalmap(blinnphong)`` and ``normalmap(diffuse)``, and their ratio
-   (target <= 1.10x);
+1. median render time of every lobe (``blinnphong``, ``diffuse``, ``plastic``,
+   ``roughplastic`` (Beckmann, alpha 0.2 ~ exponent 48)) inside ``normalmap`` and inside
+   ``tangentnormalmap`` (``tangents="face"``), and the ratios: ``normalmap(blinnphong)`` over
+   ``normalmap(diffuse)`` (target <= 1.10x) and over the C++ glossy lobes, and each
+   ``tangentnormalmap(x)`` over ``normalmap(x)``;
 2. the normal-map overhead: ``normalmap(blinnphong)`` over bare ``blinnphong`` (and, for
    comparison, ``normalmap(diffuse)`` over bare ``diffuse``);
 3. the first render of each configuration (tracing + kernel compilation). By default each
@@ -90,27 +94,44 @@ def scene_dict(mi, bsdf: dict, normal_map, res: int) -> dict:
     }
 
 
-#: The benchmarked configurations, in table order.
-CONFIGURATIONS = ("normalmap(blinnphong)", "normalmap(diffuse)", "blinnphong", "diffuse")
+#: The nested BSDFs: ours (``blinnphong``) and the C++ lobes a user would pick instead.
+LOBES = ("blinnphong", "diffuse", "plastic", "roughplastic")
+#: The benchmarked configurations, in table order: each lobe inside Mitsuba's C++
+#: ``normalmap`` and inside our ``tangentnormalmap`` (per-face frames on the rectangle), and
+#: the two bare lobes of the normal-map overhead.
+CONFIGURATIONS = tuple(f"normalmap({b})" for b in LOBES) + tuple(
+    f"tangentnormalmap({b})" for b in LOBES) + ("blinnphong", "diffuse")
+
+
+def lobes() -> dict[str, dict]:
+    """The nested BSDF dicts, matched: the same diffuse albedo; the glossy lobes' specular
+    weight 0.2 (``plastic``/``roughplastic``: their Fresnel-weighted coating at the default
+    IOR 1.49 instead) and a comparable width (Blinn-Phong exponent 48 ~ Beckmann alpha
+    sqrt(2 / (48 + 2)) = 0.2)."""
+    albedo = {"type": "rgb", "value": [0.6, 0.35, 0.25]}
+    return {
+        "blinnphong": {"type": "blinnphong", "diffuse_reflectance": albedo,
+                       "specular_reflectance": 0.2, "exponent": 48.0},
+        "diffuse": {"type": "diffuse", "reflectance": albedo},
+        "plastic": {"type": "plastic", "diffuse_reflectance": albedo},
+        "roughplastic": {"type": "roughplastic", "distribution": "beckmann", "alpha": 0.2,
+                         "diffuse_reflectance": albedo},
+    }
 
 
 def configurations(mi, normal_map) -> dict[str, dict]:
     """name (one of :data:`CONFIGURATIONS`) -> BSDF dict of the rectangle."""
-    def wrapped(inner):
-        return {"type": "normalmap",
+    def wrapped(kind, inner):
+        extra = {"tangents": "face"} if kind == "tangentnormalmap" else {}
+        return {"type": kind,
                 "normalmap": {"type": "bitmap", "bitmap": mi.Bitmap(normal_map), "raw": True},
-                "bsdf": inner}
+                "bsdf": inner, **extra}
 
-    blinnphong = {"type": "blinnphong",
-                  "diffuse_reflectance": {"type": "rgb", "value": [0.6, 0.35, 0.25]},
-                  "specular_reflectance": 0.2, "exponent": 48.0}
-    diffuse = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.6, 0.35, 0.25]}}
-    return {
-        "normalmap(blinnphong)": wrapped(blinnphong),
-        "normalmap(diffuse)": wrapped(diffuse),
-        "blinnphong": blinnphong,
-        "diffuse": diffuse,
-    }
+    inner = lobes()
+    out = {f"{kind}({b})": wrapped(kind, inner[b]) for kind in ("normalmap", "tangentnormalmap")
+           for b in LOBES}
+    out.update(blinnphong=inner["blinnphong"], diffuse=inner["diffuse"])
+    return out
 
 
 def _worker(name: str, res: int, spp: int) -> int:
@@ -170,20 +191,32 @@ def main(argv=None) -> int:
           f"median of {args.rounds} interleaved renders, one process per configuration; "
           f"Dr.Jit disk cache: {cache}")
     print(harness.machine_line(load_before))
-    print(harness.time_header(24) + f"{'kernels compiled':>18}")
+    print(harness.time_header(30) + f"{'kernels compiled':>18}")
     for name in names:
-        print(harness.time_row(name, times[name], first[name]["seconds"], 24)
+        print(harness.time_row(name, times[name], first[name]["seconds"], 30)
               + f"{first[name]['compiled']:>18d}")
     print()
-    print(f"{'ratio':<46}{'of medians':>11}{'per-round median':>18}{'of minima':>11}")
+    print(f"{'ratio':<52}{'of medians':>11}{'per-round median':>18}{'of minima':>11}")
     for label, a, b, note in [
         ("normalmap(blinnphong) / normalmap(diffuse)", "normalmap(blinnphong)",
          "normalmap(diffuse)", "  (target <= 1.10x)"),
+        ("normalmap(blinnphong) / normalmap(plastic)", "normalmap(blinnphong)",
+         "normalmap(plastic)", ""),
+        ("normalmap(blinnphong) / normalmap(roughplastic)", "normalmap(blinnphong)",
+         "normalmap(roughplastic)", "  (keep < 1)"),
+        ("normalmap(plastic) / normalmap(diffuse)", "normalmap(plastic)",
+         "normalmap(diffuse)", ""),
+        ("normalmap(roughplastic) / normalmap(diffuse)", "normalmap(roughplastic)",
+         "normalmap(diffuse)", ""),
+        *[(f"tangentnormalmap({b}) / normalmap({b})", f"tangentnormalmap({b})",
+           f"normalmap({b})", "") for b in LOBES],
+        ("tangentnormalmap(bp) / normalmap(roughplastic)", "tangentnormalmap(blinnphong)",
+         "normalmap(roughplastic)", ""),
         ("normal-map overhead: normalmap(bp) / bp", "normalmap(blinnphong)", "blinnphong", ""),
         ("  for comparison: normalmap(diffuse) / diffuse", "normalmap(diffuse)", "diffuse", ""),
     ]:
         of_medians, paired, of_minima = harness.ratio(times, a, b)
-        print(f"{label:<46}{of_medians:>10.3f}x{paired:>17.3f}x{of_minima:>10.3f}x{note}")
+        print(f"{label:<52}{of_medians:>10.3f}x{paired:>17.3f}x{of_minima:>10.3f}x{note}")
     print()
     print("re-render after scaling one parameter by 0.9 via mi.traverse "
           "(JIT kernels compiled / from disk cache / in-memory hits; expected 0 compiled):")
