@@ -695,7 +695,11 @@ def plot(rows: list[dict], path: Path) -> None:
     colors = dict(zip(methods + ["numpy"], plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     kernel_rows = [r for r in rows if r["section"] == "kernels"]
     meta = [r for r in rows if r["section"] == "meta"]
-    fig, axes = plt.subplots(2, 3, figsize=(18, 9.5))
+    first_rows = [r for r in rows if r["section"] == "first_call"]
+    fig, axes = plt.subplots(2, 4, figsize=(24, 9.5))
+    _plot_first_call(axes[0, 0], first_rows)
+    _plot_first_call_table(axes[1, 0], first_rows)
+    axes = np.concatenate([axes[:, 1:3], axes[:, 3:]], axis=1)    # the panels as before
 
     ax = axes[0, 0]
     names = [r["method"] for r in speed_rows]
@@ -761,6 +765,50 @@ def plot(rows: list[dict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _plot_first_call(ax, rows):
+    """The headline: the end-to-end first call on a new mesh, per size, against numpy."""
+    if not rows:
+        ax.axis("off")
+        return
+    shown = ["new mesh", "cached", "caller-held", "numpy topology", "numpy"]
+    sizes = sorted({int(r["triangles"]) for r in rows})
+    width = 0.8 / len(shown)
+    cmap = ["tab:red", "tab:orange", "tab:olive", "tab:gray", "tab:blue"]
+    for j, name in enumerate(shown):
+        ys = []
+        for n in sizes:
+            r = next((r for r in rows if int(r["triangles"]) == n and r["method"] == name), None)
+            ys.append(r["time_ms"] if r else np.nan)
+        bars = ax.bar(np.arange(len(sizes)) + (j - len(shown) / 2 + 0.5) * width, ys, width,
+                      color=cmap[j], label=name)
+        for b, n in zip(bars, sizes):
+            r = next((r for r in rows if int(r["triangles"]) == n and r["method"] == name), None)
+            if r and name in ("new mesh", "cached"):
+                ax.annotate(f"{r['time_ms']:.0f}\n{r['speedup_vs_numpy']:.0f}x",
+                            (b.get_x() + b.get_width() / 2, b.get_height()), ha="center",
+                            va="bottom", fontsize=7)
+    ax.axhline(250, color="k", ls=":", lw=1, label="target 250 ms (1M, new mesh)")
+    ax.axhline(35, color="k", ls="--", lw=0.8, label="target 35 ms (1M, cached)")
+    ax.set_xticks(range(len(sizes)), [f"{n:,}" for n in sizes])
+    ax.set_xlabel("triangles (torus)")
+    ax.set_yscale("log")
+    ax.set_ylabel("ms per call, end to end (median, log)")
+    ax.set_title("corner_tangents(P, UV, F, normals=N), mikktspace: first call on a new mesh\n"
+                 "(labels: ms, x faster than the numpy baseline in the same run)", fontsize=10)
+    ax.legend(fontsize=7, loc="upper left")
+
+
+def _plot_first_call_table(ax, rows):
+    ax.axis("off")
+    lines = ["End to end, mikktspace (median ms, x numpy, peak MB)", ""]
+    for r in rows:
+        mem = r.get("peak_mem_mb")
+        mem = f" {mem:.0f} MB" if isinstance(mem, float) and mem == mem else ""
+        lines.append(f"{int(r['triangles']):>9,} {r['method']:<22} {r['time_ms']:8.1f} "
+                     f"{r['speedup_vs_numpy']:6.1f}x{mem}")
+    ax.text(0, 1, "\n".join(lines), va="top", family="monospace", fontsize=7.5)
 
 
 def _plot_kernels(ax, kernel_rows, methods, plt):
