@@ -22,10 +22,14 @@ their ``(v, vt, vn)`` triple (for a file written with ``f a/a/a`` that is the fi
 UV orientation: values are returned as written unless ``flip_v=True`` (``v -> 1 - v``), which
 is what Mitsuba's ``obj`` plugin does by default (``flip_tex_coords=true``).
 
-Speed: one Python pass sorts the statements; numbers are then parsed in bulk by numpy, and so
-are the face corners when every corner has the same format (what exporters write; about 5 s
-per million triangles here). Files that mix corner formats, or hold an invalid index, take
-the corner-by-corner path, which also produces the error messages.
+Speed: with Numba installed, a compiled scanner (:mod:`mi_normalmap._objscan`) reads the
+file's bytes in one pass (about 1.3 s per million triangles here, in a warm process, against
+10-35 s for the Python path) and gives exactly what the Python path gives; files with
+anything it does not reproduce bit for bit (non-ASCII bytes, line continuations, any error)
+take the Python path. There, one Python pass sorts the statements; numbers are then parsed
+in bulk by numpy, and so are the face corners when every corner has the same format. Files
+that mix corner formats, or hold an invalid index, take the corner-by-corner path, which also
+produces the error messages.
 """
 from __future__ import annotations
 
