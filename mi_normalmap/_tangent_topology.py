@@ -646,16 +646,10 @@ def build_topology(P, UV, F, N, *, impl: str = "auto", unit: bool = True,
     if k is None or len(F) == 0 or len(P) == 0:
         return build_topology_numpy(P, UV, F, N if unit else fast_unit_normals(N, where))
     with _SCRATCH.lock:
-        if not unit:
-            N = np.ascontiguousarray(N, F32)
-            Nu = _SCRATCH.get("unit_normals", N.shape, F32)
-            if not k.unit_normals(N, Nu):
-                fast_unit_normals(N, where)     # raises, naming the row
-            N = Nu
-        return _build_numba(k, P, UV, F, N)
+        return _build_numba(k, P, UV, F, N, unit, where)
 
 
-def _build_numba(k, P, UV, F, N) -> TangentTopology:
+def _build_numba(k, P, UV, F, N, unit, where) -> TangentTopology:
     S = _SCRATCH.get
     timings = {}
     t0 = time.perf_counter()
@@ -665,18 +659,32 @@ def _build_numba(k, P, UV, F, N) -> TangentTopology:
     UVc = np.ascontiguousarray(UV, F32) if has_uv else np.zeros((1, 2), F32)
     Fi = _faces_i32(F)
     V, nF = len(P), len(Fi)
-    size = 1 << max(1, int(2 * V - 1).bit_length())
-    weld = np.empty(V, np.int32)
-    n_welded = k.weld(P.view(np.uint32), N.view(np.uint32), UVc.view(np.uint32), has_uv,
-                      S("weld_table", size, np.int32), weld)
-    timings["weld"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
     deg = np.empty(nF, np.bool_)
     face_sign = np.empty(nF, F32)
+    contrib = S("contrib", nF, np.bool_)
+    # The face flags do not depend on the welding: computed at the same time on a second
+    # thread (the compiled functions release the GIL).
+    flags = threading.Thread(target=k.tri_flags,
+                             args=(P, UVc, Fi, has_uv, deg, face_sign, contrib))
+    flags.start()
+    try:
+        if not unit:
+            Nu = S("unit_normals", N.shape, F32)
+            if not k.unit_normals(N, Nu):
+                fast_unit_normals(N, where)     # raises, naming the row
+            N = Nu
+        size = 1 << max(1, int(2 * V - 1).bit_length())
+        weld = np.empty(V, np.int32)
+        n_welded = k.weld(P.view(np.uint32), N.view(np.uint32), UVc.view(np.uint32), has_uv,
+                          S("weld_table", size, np.int64), weld)
+    finally:
+        flags.join()
+    timings["weld"] = time.perf_counter() - t0          # (the flags ran alongside)
+
+    t0 = time.perf_counter()
     gf, cw = S("gf", nF, np.int32), S("cw", (nF, 3), np.int32)
     gwa, orient = S("gwa", nF, np.bool_), S("orient", nF, np.bool_)
-    Fg, cw_deg = k.tri_flags(P, UVc, Fi, has_uv, weld, deg, face_sign, gf, cw, gwa, orient)
+    Fg, cw_deg = k.split_faces(Fi, weld, deg, face_sign, contrib, gf, cw, gwa, orient)
     gf, cw, gwa, orient = gf[:Fg], cw[:Fg], gwa[:Fg], orient[:Fg]
     timings["flags"] = time.perf_counter() - t0
 

@@ -84,20 +84,25 @@ def _key_word(w):
 
 @njit(cache=True, nogil=True)
 def weld(Pb, Nb, UVb, has_uv, table, out):
-    """Welded id of every vertex into ``out`` (V,) int32: equal bit patterns of P, N (and UV) (``-0.0``
-    folded), ids in order of first appearance; returns the number of welded vertices.
-    ``*b``: the arrays viewed as uint32. The table is hashed on the position alone (the
-    vertices a seam duplicates probe a few slots further)."""
+    """Welded id of every vertex into ``out`` (V,) int32: equal bit patterns of P, N (and UV)
+    (``-0.0`` folded), ids in order of first appearance; returns the number of welded
+    vertices. ``*b``: the arrays viewed as uint32; ``table``: (power of two >= 2 V,) int64
+    scratch.
+
+    The table is hashed on the position alone (the vertices a seam duplicates probe a few
+    slots further); each entry packs 32 bits of the hash above the representative's index,
+    so that a probe compares the stored vertex's values only when the hashes agree."""
     V = Pb.shape[0]
-    size = table.shape[0]                            # a power of two >= 2 V
+    size = table.shape[0]
     bits = 0
     while (1 << bits) < size:
         bits += 1
     shift = np.uint64(64 - bits)
-    table[:] = -1                                    # vertex index of the representative
+    table[:] = -1
     m1 = np.uint64(0x9E3779B185EBCA87)
     m2 = np.uint64(0xC2B2AE3D27D4EB4F)
     m3 = np.uint64(0x165667B19E3779F9)
+    low = np.uint64(0xFFFFFFFF)
     nw = 0
     for v in range(V):
         x, y, z = _key_word(Pb[v, 0]), _key_word(Pb[v, 1]), _key_word(Pb[v, 2])
@@ -105,21 +110,25 @@ def weld(Pb, Nb, UVb, has_uv, table, out):
         h = (h ^ (h >> np.uint64(29)) ^ np.uint64(z)) * m2
         h = (h ^ (h >> np.uint64(32))) * m3
         slot = np.int64(h >> shift)
+        tag = np.int64(h & low) << 32
         while True:
-            r = table[slot]
-            if r < 0:
-                table[slot] = v
+            entry = table[slot]
+            if entry == -1:
+                table[slot] = tag | v
                 out[v] = nw
                 nw += 1
                 break
-            if (_key_word(Pb[r, 0]) == x and _key_word(Pb[r, 1]) == y
-                    and _key_word(Pb[r, 2]) == z and _key_word(Nb[r, 0]) == _key_word(Nb[v, 0])
-                    and _key_word(Nb[r, 1]) == _key_word(Nb[v, 1])
-                    and _key_word(Nb[r, 2]) == _key_word(Nb[v, 2])
-                    and (not has_uv or (_key_word(UVb[r, 0]) == _key_word(UVb[v, 0])
-                                        and _key_word(UVb[r, 1]) == _key_word(UVb[v, 1])))):
-                out[v] = out[r]
-                break
+            if (entry & np.int64(-4294967296)) == tag:
+                r = entry & np.int64(0xFFFFFFFF)
+                if (_key_word(Pb[r, 0]) == x and _key_word(Pb[r, 1]) == y
+                        and _key_word(Pb[r, 2]) == z
+                        and _key_word(Nb[r, 0]) == _key_word(Nb[v, 0])
+                        and _key_word(Nb[r, 1]) == _key_word(Nb[v, 1])
+                        and _key_word(Nb[r, 2]) == _key_word(Nb[v, 2])
+                        and (not has_uv or (_key_word(UVb[r, 0]) == _key_word(UVb[v, 0])
+                                            and _key_word(UVb[r, 1]) == _key_word(UVb[v, 1])))):
+                    out[v] = out[r]
+                    break
             slot = (slot + 1) & (size - 1)
     return nw
 
@@ -128,26 +137,21 @@ def weld(Pb, Nb, UVb, has_uv, table, out):
 # Per-triangle flags (InitTriInfo in float32, same operation order as the numpy builder)
 # ---------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def tri_flags(P, UV, F, has_uv, weld_id, deg, face_sign, gf, cw, gwa, og):
-    """``InitTriInfo`` and ``MARK_DEGENERATE`` per face, and the faces split by degeneracy.
-
-    Writes ``deg`` (F,) bool, ``face_sign`` (F,) float32 (+1 where area > 0, else -1), and
-    for the good faces (the first Fg rows) ``gf`` (F,) int32 (original order), their welded
-    corners ``cw`` (F, 3) int32, GWA flags ``gwa`` and orientation ``og`` (F,) bool.
-    Returns Fg and the degenerate faces' welded corners (Fd, 3) int32."""
+def tri_flags(P, UV, F, has_uv, deg, face_sign, contrib):
+    """``InitTriInfo`` and ``MARK_DEGENERATE`` per face: writes ``deg`` (F,) bool,
+    ``face_sign`` (F,) float32 (+1 where the UV area > 0, else -1) and ``contrib`` (F,) bool
+    (not GWA). Independent of the welding (the builder runs both at once)."""
     nF = F.shape[0]
     zero = np.float32(0.0)
     one = np.float32(1.0)
-    Fg = 0
     for f in range(nF):
         i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
         p0x, p0y, p0z = P[i0, 0], P[i0, 1], P[i0, 2]
         p1x, p1y, p1z = P[i1, 0], P[i1, 1], P[i1, 2]
         p2x, p2y, p2z = P[i2, 0], P[i2, 1], P[i2, 2]
-        dg = ((p0x == p1x and p0y == p1y and p0z == p1z)
-              or (p0x == p2x and p0y == p2y and p0z == p2z)
-              or (p1x == p2x and p1y == p2y and p1z == p2z))
-        deg[f] = dg
+        deg[f] = ((p0x == p1x and p0y == p1y and p0z == p1z)
+                  or (p0x == p2x and p0y == p2y and p0z == p2z)
+                  or (p1x == p2x and p1y == p2y and p1z == p2z))
         d1x, d1y, d1z = p1x - p0x, p1y - p0y, p1z - p0z
         d2x, d2y, d2z = p2x - p0x, p2y - p0y, p2z - p0z
         if has_uv:
@@ -168,13 +172,25 @@ def tri_flags(P, UV, F, has_uv, weld_id, deg, face_sign, gf, cw, gwa, og):
         aa = abs(area)
         nz = aa > _FLT_MIN
         safe = aa if nz else one
-        ct = nz and (len_s / safe > _FLT_MIN) and (len_t / safe > _FLT_MIN)
+        contrib[f] = nz and (len_s / safe > _FLT_MIN) and (len_t / safe > _FLT_MIN)
         face_sign[f] = one if area > zero else -one
-        if not dg:
+
+
+@njit(cache=True, nogil=True)
+def split_faces(F, weld_id, deg, face_sign, contrib, gf, cw, gwa, og):
+    """The faces split by degeneracy: for the good faces (the first Fg rows) ``gf`` (F,)
+    int32 (original order), their welded corners ``cw`` (F, 3) int32, GWA flags ``gwa`` and
+    orientation ``og`` (F,) bool. Returns Fg and the degenerate faces' welded corners
+    (Fd, 3) int32."""
+    nF = F.shape[0]
+    Fg = 0
+    zero = np.float32(0.0)
+    for f in range(nF):
+        if not deg[f]:
             gf[Fg] = f
-            cw[Fg, 0], cw[Fg, 1], cw[Fg, 2] = weld_id[i0], weld_id[i1], weld_id[i2]
-            gwa[Fg] = not ct
-            og[Fg] = area > zero
+            cw[Fg, 0], cw[Fg, 1], cw[Fg, 2] = weld_id[F[f, 0]], weld_id[F[f, 1]], weld_id[F[f, 2]]
+            gwa[Fg] = not contrib[f]
+            og[Fg] = face_sign[f] > zero
             Fg += 1
     nd = nF - Fg
     cwd = np.empty((nd, 3), np.int32)
@@ -431,54 +447,47 @@ def contrib_targets(corner_group, contrib_faces, G, out):
             out[3 * i + k] = G if g < 0 else g
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _out_of(corner_out, c, G):
-    o = corner_out[c // 3, c % 3]
-    return G if o < 0 else o
-
-
 @njit(cache=True, nogil=True)
 def corner_pairs(corner_out, faces, corner_sign, G, rep, pair):
     """``_corner_pairs`` of the numpy builder by counting: writes ``pair`` (3F,) uint32;
     returns (pair_group, pair_vertex, pair_sign) (pairs beyond the groups numbered in sorted
-    key order). Scratch: ``rep`` (G + 1,) int32."""
-    n = 3 * corner_out.shape[0]
+    key order). Scratch: ``rep`` (G + 1,) int32. Arrays (F, 3), C-contiguous."""
+    out_f = corner_out.reshape(-1)
+    vert = faces.reshape(-1)
+    sign = corner_sign.reshape(-1)
+    n = out_f.shape[0]
     rep[:] = 0
-    for c in range(n):
-        rep[_out_of(corner_out, c, G)] = c           # the last corner of a group
-    n_other = 0
     vmax = 0
     for c in range(n):
-        o = _out_of(corner_out, c, G)
-        r = rep[o]
-        f, k = c // 3, c % 3
-        vmax = max(vmax, np.int64(faces[f, k]))
+        o = out_f[c]
+        o = G if o < 0 else o
+        rep[o] = c                                   # the last corner of a group
         pair[c] = o
-        if faces[f, k] != faces[r // 3, r % 3] or corner_sign[f, k] != corner_sign[r // 3, r % 3]:
+        vmax = max(vmax, vert[c])
+    n_other = 0
+    for c in range(n):
+        r = rep[pair[c]]
+        if vert[c] != vert[r] or sign[c] != sign[r]:
             n_other += 1
-    V2 = 2 * (vmax + 1)
+    V2 = 2 * (np.int64(vmax) + 1)
     keys = np.empty(n_other, np.int64)
-    j = 0
-    if n_other:
-        for c in range(n):
-            o = _out_of(corner_out, c, G)
-            r = rep[o]
-            f, k = c // 3, c % 3
-            if faces[f, k] != faces[r // 3, r % 3] or \
-                    corner_sign[f, k] != corner_sign[r // 3, r % 3]:
-                keys[j] = o * V2 + np.int64(faces[f, k]) * 2 + (1 if corner_sign[f, k] > 0
-                                                               else 0)
-                j += 1
-    uniq = np.unique(keys)
-    U = uniq.shape[0]
+    U = 0
+    uniq = keys
     if n_other:
         j = 0
         for c in range(n):
-            o = _out_of(corner_out, c, G)
+            o = pair[c]
             r = rep[o]
-            f, k = c // 3, c % 3
-            if faces[f, k] != faces[r // 3, r % 3] or \
-                    corner_sign[f, k] != corner_sign[r // 3, r % 3]:
+            if vert[c] != vert[r] or sign[c] != sign[r]:
+                keys[j] = np.int64(o) * V2 + np.int64(vert[c]) * 2 + (1 if sign[c] > 0 else 0)
+                j += 1
+        uniq = np.unique(keys)
+        U = uniq.shape[0]
+        j = 0
+        for c in range(n):
+            o = pair[c]
+            r = rep[o]
+            if vert[c] != vert[r] or sign[c] != sign[r]:
                 pair[c] = G + 1 + np.searchsorted(uniq, keys[j])
                 j += 1
     pg = np.empty(G + 1 + U, np.int64)
@@ -487,8 +496,8 @@ def corner_pairs(corner_out, faces, corner_sign, G, rep, pair):
     for g in range(G + 1):
         r = rep[g]
         pg[g] = g
-        pv[g] = faces[r // 3, r % 3]
-        ps[g] = corner_sign[r // 3, r % 3]
+        pv[g] = vert[r]
+        ps[g] = sign[r]
     for u in range(U):
         key = uniq[u]
         pg[G + 1 + u] = key // V2
