@@ -7,14 +7,28 @@ Usage::
     .venv/bin/python benchmarks/tangents.py --out DIR --repeats 9
     .venv/bin/python benchmarks/tangents.py --replot   # redraw the PNG from the CSV
 
-What is measured and printed (two tables), and written as ``tangents_speed_accuracy.csv`` +
+What is measured and printed (three tables), and written as ``tangents_speed_accuracy.csv`` +
 ``tangents_speed_accuracy.png`` into ``--out`` (default ``docs/img``; ``--quick``: a
 temporary directory unless ``--out`` is given):
+
+0. **End to end** (the headline; ``--first-call-only`` runs just this): the call a user
+   writes, ``corner_tangents(P, UV, F, normals=N)`` (``mikktspace``, topology built inside),
+   on tori of 10k, 100k and 1M triangles (``--quick``: 10k, 100k), interleaved rounds
+   (median) of: *new mesh* (topology cache cleared before each call, the compiled builder's
+   scratch buffers kept from the call before), *new mesh, cold scratch* (those freed too),
+   *cached* (the same arrays again: a content-keyed cache hit), *caller-held*
+   (``topology=``), *numpy topology* (the call as it was before the compiled builder:
+   ``MI_NORMALMAP_TOPOLOGY=numpy``) and *numpy* (the numpy baseline, ``backend="numpy"``,
+   numpy builder), each also as process CPU time; every result is compared with the
+   caller-held one (identical arrays; numpy: identical ``w``). At 1M (and with ``--quick``)
+   also the peak-RSS growth of a fresh process over two new-mesh calls (Numba's own import
+   excluded), and the first call in a fresh Python process (Numba's import and cache load
+   measured apart). Targets: new mesh <= 250 ms and >= 8x numpy at 1M; cached <= 35 ms.
 
 1. **Speed** on a torus of ``1000 x 500`` quads = 1,000,000 triangles (``--quick``:
    ``100 x 50``), in ``llvm_ad_rgb``, for every method of ``tangents.METHODS``:
 
-   * *prep*: ``TangentTopology.build`` (numpy: welding, orientation, MikkTSpace groups) and
+   * *prep*: ``TangentTopology.build`` (compiled: welding, orientation, MikkTSpace groups) and
      its ``sum_plan()`` (the gather tables of the Dr.Jit sums), median of the repeats; it is
      cached per mesh (``topology=``) and only ``mikktspace`` uses it, so it is reported
      apart;
@@ -425,20 +439,23 @@ def first_call(args: argparse.Namespace) -> list[dict]:
                                bool(np.array_equal(out[..., 3], ref[..., 3])))
         rounds = max(3, args.repeats // (3 if tris >= 10**6 else 1))
         times = {name: [] for name in calls}
+        cpu = {name: [] for name in calls}
         for _ in range(rounds):                         # interleaved: the load hits all alike
             for name, call in calls.items():
                 if name in ("numpy topology", "numpy") and tris >= 10**6 and len(times[name]) >= 3:
                     continue                            # seconds each: three suffice
                 if name == "cached":
                     new()                               # a hit on the mesh just built
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 call()
                 times[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.process_time() - c0)
         numpy_ms = 1e3 * statistics.median(times["numpy"])
         for name in calls:
             ms = 1e3 * statistics.median(times[name])
             rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
                              method=name, time_ms=ms, speedup_vs_numpy=numpy_ms / ms,
+                             device_ms=1e3 * statistics.median(cpu[name]),
                              note=("identical to the caller-held result" if identical[name]
                                    else "DIFFERS") if name != "numpy" else
                              f"same w as Dr.Jit: {identical[name]}"))
@@ -498,13 +515,16 @@ def _print_first_call(rows):
     print("\n== End to end: corner_tangents(P, UV, F, normals=N, method='mikktspace') on a "
           "torus, llvm_ad_rgb ==")
     head = (f"{'triangles':>10} {'call':<24} {'median ms':>10} {'vs numpy':>9} "
-            f"{'peak MB':>8}  note")
+            f"{'CPU ms':>8} {'peak MB':>8}  note")
     print(head)
     print("-" * len(head))
     for r in rows:
         mem = f"{r['peak_mem_mb']:.0f}" if "peak_mem_mb" in r else ""
+        cpu = f"{r['device_ms']:.1f}" if "device_ms" in r else ""
         print(f"{r['triangles']:>10,} {r['method']:<24} {r['time_ms']:>10.1f} "
-              f"{r['speedup_vs_numpy']:>8.1f}x {mem:>8}  {r['note']}")
+              f"{r['speedup_vs_numpy']:>8.1f}x {cpu:>8} {mem:>8}  {r['note']}")
+    print("  CPU ms: process CPU time per call (all threads; Dr.Jit runs 2), median: what the "
+          "call costs whatever the machine's load")
     for name, what in FIRST_CALL_CONFIGS.items():
         print(f"  {name}: {what}")
     big = [r for r in rows if r["triangles"] >= 10**6]
@@ -588,7 +608,7 @@ def speed(args: argparse.Namespace) -> list[dict]:
 def _print_speed(rows, prep, agree_deg, same_w, split_time, split_vertices, inputs):
     tris = inputs[2].shape[0]
     print(f"\n== Speed: torus, {tris:,} triangles, {inputs[0].shape[0]:,} vertices, llvm_ad_rgb ==")
-    print(f"topology (TangentTopology.build + sum_plan, numpy, cached per mesh): "
+    print(f"topology (TangentTopology.build + sum_plan, compiled builder, held per mesh): "
           f"{1e3 * prep:.0f} ms")
     head = (f"{'method':<11} {'warm ms':>9} {'device ms':>10} {'first ms':>9} "
             f"{'compile':>8} {'Mtri/s':>8} {'vs numpy':>9}  peak memory")
