@@ -16,10 +16,12 @@ steps and their names are explained there. What differs is only how each step is
   afterwards exactly as the numpy builder replays them;
 * **sum plan**: the fixed-width gather tables and the (group, vertex, sign) pairs by counting.
 
-Everything is single-threaded and allocates only the output arrays and a few O(n) scratch
-arrays. Functions are compiled on first use and cached on disk (``cache=True``), so only the
-first call after installing the package pays the compilation (seconds); a new process pays
-Numba's import and the cache load (~0.5 s, once).
+Every function is single-threaded and writes into buffers the caller allocates (outputs,
+and scratch kept between builds by :mod:`mi_normalmap._tangent_topology`); all release the
+GIL, so the builder runs the face flags on a second thread while welding. Functions are
+compiled on first use and cached on disk (``cache=True``), so only the first call after
+installing the package pays the compilation (tens of seconds on a busy 2-core machine); a
+new process pays Numba's import and the cache load once (0.8-2.7 s measured here, by load).
 
 Final home: ``mi_normalmap/tangents/topology_kernels.py``.
 """
@@ -30,7 +32,6 @@ from numba import njit
 
 F32 = np.float32
 _FLT_MIN = np.float32(np.finfo(np.float32).tiny)
-_EMPTY = np.int64(-1)
 
 
 # ---------------------------------------------------------------------------------------
@@ -265,15 +266,6 @@ def neighbors(cw, n_vertices, nb, start, ents):
 # ---------------------------------------------------------------------------------------
 # Groups (Build4RuleGroups / AssignRecur)
 # ---------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True, inline="always")
-def _index3(cw, t, vert):
-    if cw[t, 0] == vert:
-        return 0
-    if cw[t, 1] == vert:
-        return 1
-    return 2
-
-
 @njit(cache=True, nogil=True)
 def groups(cw, nb, gwa, orient, seq, asg, gor, stack):
     """Group of every corner of the good faces (3Fg,) int32 (-1: GWA corner no group
