@@ -7,14 +7,28 @@ Usage::
     .venv/bin/python benchmarks/tangents.py --out DIR --repeats 9
     .venv/bin/python benchmarks/tangents.py --replot   # redraw the PNG from the CSV
 
-What is measured and printed (two tables), and written as ``tangents_speed_accuracy.csv`` +
+What is measured and printed (three tables), and written as ``tangents_speed_accuracy.csv`` +
 ``tangents_speed_accuracy.png`` into ``--out`` (default ``docs/img``; ``--quick``: a
 temporary directory unless ``--out`` is given):
+
+0. **End to end** (the headline; ``--first-call-only`` runs just this): the call a user
+   writes, ``corner_tangents(P, UV, F, normals=N)`` (``mikktspace``, topology built inside),
+   on tori of 10k, 100k and 1M triangles (``--quick``: 10k, 100k), interleaved rounds
+   (median) of: *new mesh* (topology cache cleared before each call, the compiled builder's
+   scratch buffers kept from the call before), *new mesh, cold scratch* (those freed too),
+   *cached* (the same arrays again: a content-keyed cache hit), *caller-held*
+   (``topology=``), *numpy topology* (the call as it was before the compiled builder:
+   ``MI_NORMALMAP_TOPOLOGY=numpy``) and *numpy* (the numpy baseline, ``backend="numpy"``,
+   numpy builder), each also as process CPU time; every result is compared with the
+   caller-held one (identical arrays; numpy: identical ``w``). At 1M (and with ``--quick``)
+   also the peak-RSS growth of a fresh process over two new-mesh calls (Numba's own import
+   excluded), and the first call in a fresh Python process (Numba's import and cache load
+   measured apart). Targets: new mesh <= 250 ms and >= 8x numpy at 1M; cached <= 35 ms.
 
 1. **Speed** on a torus of ``1000 x 500`` quads = 1,000,000 triangles (``--quick``:
    ``100 x 50``), in ``llvm_ad_rgb``, for every method of ``tangents.METHODS``:
 
-   * *prep*: ``TangentTopology.build`` (numpy: welding, orientation, MikkTSpace groups) and
+   * *prep*: ``TangentTopology.build`` (compiled: welding, orientation, MikkTSpace groups) and
      its ``sum_plan()`` (the gather tables of the Dr.Jit sums), median of the repeats; it is
      cached per mesh (``topology=``) and only ``mikktspace`` uses it, so it is reported
      apart;
@@ -267,10 +281,17 @@ def _memory_child(method: str, inputs_path: str) -> None:
     mi_normalmap.set_variant("llvm_ad_rgb")
     with np.load(inputs_path) as z:
         inputs = tuple(z[k] for k in ("positions", "uvs", "faces", "normals"))
+    if method in ("numpy", "mikktspace-numpy-topology"):
+        os.environ["MI_NORMALMAP_TOPOLOGY"] = "numpy"
     kwargs = (dict(method="mikktspace", backend="numpy") if method == "numpy"
+              else dict(method="mikktspace") if method == "mikktspace-numpy-topology"
               else dict(method=method))
+    from mi_normalmap.tangents import topology as TT
+
+    TT.numba_available()                          # Numba's own memory is not the call's
     before = _peak_rss_mb()
     for _ in range(2):
+        tangents.clear_topology_cache()           # a new mesh each time
         tangents.corner_tangents(*inputs, **kwargs)
     print(json.dumps({"delta_mb": _peak_rss_mb() - before}))
 
@@ -359,6 +380,164 @@ def kernel_profile(call, repeats: int, V: int, F: int, method: str) -> list[dict
     return rows
 
 
+#: Torus sizes of the end-to-end first-call section: 10k, 100k and 1M triangles.
+FIRST_CALL_TORI = ((100, 50), (250, 200), (1000, 500))
+QUICK_FIRST_CALL_TORI = ((100, 50), (250, 200))
+#: The configurations of the first-call section, in the order they are timed each round.
+FIRST_CALL_CONFIGS = {
+    "new mesh": "corner_tangents(P, UV, F, normals=N) on a mesh it has not seen "
+                "(topology cache cleared; the builder's scratch buffers kept)",
+    "new mesh, cold scratch": "the same with the scratch buffers freed too (every buffer "
+                              "first-touched, as in a fresh process)",
+    "cached": "the same call again on the same arrays (topology from the content-keyed cache)",
+    "caller-held": "corner_tangents(..., topology=topo) with a TangentTopology built before",
+    "numpy topology": "the call before the compiled builder: topology by the numpy builder "
+                      "(MI_NORMALMAP_TOPOLOGY=numpy), math in Dr.Jit",
+    "numpy": "the numpy baseline: backend='numpy' with the numpy builder, end to end",
+}
+
+
+def first_call(args: argparse.Namespace) -> list[dict]:
+    """Section 0: the call a user writes on a new mesh, end to end (module docstring)."""
+    from mi_normalmap.tangents import topology as TT
+    from mi_normalmap import tangents
+
+    if not TT.numba_available():
+        print("\n(first-call section skipped: Numba not importable)")
+        return []
+    rows = []
+    for nu, nv in (QUICK_FIRST_CALL_TORI if args.quick else FIRST_CALL_TORI):
+        inputs = as_inputs(torus(nu, nv))
+        tris = inputs[2].shape[0]
+        topo = tangents.TangentTopology.build(*inputs)
+        ref = tangents.corner_tangents(*inputs, topology=topo)
+
+        def new(cold=False):
+            if cold:
+                tangents.clear_topology_cache()
+            else:
+                TT._CACHE.clear()
+            return tangents.corner_tangents(*inputs)
+
+        def numpy_topology(backend=None):
+            TT._CACHE.clear()
+            os.environ["MI_NORMALMAP_TOPOLOGY"] = "numpy"
+            try:
+                return tangents.corner_tangents(*inputs, backend=backend)
+            finally:
+                del os.environ["MI_NORMALMAP_TOPOLOGY"]
+
+        calls = {"new mesh": new, "new mesh, cold scratch": lambda: new(cold=True),
+                 "cached": lambda: tangents.corner_tangents(*inputs),
+                 "caller-held": lambda: tangents.corner_tangents(*inputs, topology=topo),
+                 "numpy topology": numpy_topology,
+                 "numpy": lambda: numpy_topology("numpy")}
+        identical = {}
+        for name, call in calls.items():               # warm-up: kernels, Numba, caches
+            out = call()
+            identical[name] = (bool(np.array_equal(out, ref)) if name != "numpy" else
+                               bool(np.array_equal(out[..., 3], ref[..., 3])))
+        rounds = max(3, args.repeats // (3 if tris >= 10**6 else 1))
+        times = {name: [] for name in calls}
+        cpu = {name: [] for name in calls}
+        for _ in range(rounds):                         # interleaved: the load hits all alike
+            for name, call in calls.items():
+                if name in ("numpy topology", "numpy") and tris >= 10**6 and len(times[name]) >= 3:
+                    continue                            # seconds each: three suffice
+                if name == "cached":
+                    new()                               # a hit on the mesh just built
+                c0, t0 = time.process_time(), time.perf_counter()
+                call()
+                times[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.process_time() - c0)
+        numpy_ms = 1e3 * statistics.median(times["numpy"])
+        for name in calls:
+            ms = 1e3 * statistics.median(times[name])
+            rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
+                             method=name, time_ms=ms, speedup_vs_numpy=numpy_ms / ms,
+                             device_ms=1e3 * statistics.median(cpu[name]),
+                             note=("identical to the caller-held result" if identical[name]
+                                   else "DIFFERS") if name != "numpy" else
+                             f"same w as Dr.Jit: {identical[name]}"))
+        if tris >= 10**6 or args.quick:
+            path = Path(tempfile.mkdtemp(prefix="tangents_bench_")) / "torus.npz"
+            np.savez(path, **dict(zip(("positions", "uvs", "faces", "normals"), inputs)))
+            for r in rows[-len(calls):]:
+                kind = {"new mesh": "mikktspace", "numpy topology": "mikktspace-numpy-topology",
+                        "numpy": "numpy"}.get(r["method"])
+                if kind:
+                    r["peak_mem_mb"] = _child_rss(path, kind)
+                    r["mem_kind"] = "peak RSS (VmHWM) growth, fresh process, 2 calls"
+            fresh = _fresh_process(path)
+            rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
+                             method="fresh process", time_ms=fresh["first_ms"],
+                             speedup_vs_numpy=numpy_ms / fresh["first_ms"],
+                             note=f"first call in a new Python process (Numba import and "
+                                  f"cache load {fresh['numba_ms']:.0f} ms included; imports "
+                                  f"+ set_variant before it: {fresh['import_ms']:.0f} ms)"))
+    _print_first_call(rows)
+    return rows
+
+
+def _fresh_process(inputs_path: Path) -> dict:
+    """Times, in a new Python process: imports + set_variant, the Numba import and cache
+    load, and the first ``corner_tangents`` call on the mesh of ``inputs_path``."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--_fresh-child",
+           "--_inputs", str(inputs_path)]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _fresh_child(inputs_path: str) -> None:
+    t0 = time.perf_counter()
+    import mi_normalmap
+    from mi_normalmap import tangents
+
+    mi_normalmap.set_variant("llvm_ad_rgb")
+    import_ms = 1e3 * (time.perf_counter() - t0)
+    with np.load(inputs_path) as z:
+        inputs = tuple(z[k] for k in ("positions", "uvs", "faces", "normals"))
+    t0 = time.perf_counter()
+    tangents.corner_tangents(*inputs)
+    first_ms = 1e3 * (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    import numba  # noqa: F401  (already imported by the call: measured in a third process)
+    code = ("import time; t=time.perf_counter(); import numba; "
+            "from mi_normalmap.tangents import topology_kernels as k; "
+            "k.weld, k.tri_flags, k.neighbors, k.groups, k.outputs; "
+            "print(1e3*(time.perf_counter()-t))")
+    numba_ms = float(subprocess.run([sys.executable, "-c", code], capture_output=True,
+                                    text=True, check=True).stdout.split()[-1])
+    print(json.dumps({"import_ms": import_ms, "first_ms": first_ms, "numba_ms": numba_ms}))
+
+
+def _print_first_call(rows):
+    print("\n== End to end: corner_tangents(P, UV, F, normals=N, method='mikktspace') on a "
+          "torus, llvm_ad_rgb ==")
+    head = (f"{'triangles':>10} {'call':<24} {'median ms':>10} {'vs numpy':>9} "
+            f"{'CPU ms':>8} {'peak MB':>8}  note")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        mem = f"{r['peak_mem_mb']:.0f}" if "peak_mem_mb" in r else ""
+        cpu = f"{r['device_ms']:.1f}" if "device_ms" in r else ""
+        print(f"{r['triangles']:>10,} {r['method']:<24} {r['time_ms']:>10.1f} "
+              f"{r['speedup_vs_numpy']:>8.1f}x {cpu:>8} {mem:>8}  {r['note']}")
+    print("  CPU ms: process CPU time per call (all threads; Dr.Jit runs 2), median: what the "
+          "call costs whatever the machine's load")
+    for name, what in FIRST_CALL_CONFIGS.items():
+        print(f"  {name}: {what}")
+    big = [r for r in rows if r["triangles"] >= 10**6]
+    if big:
+        get = {r["method"]: r for r in big}
+        new, cached = get["new mesh"], get["cached"]
+        print(f"targets (1M): new mesh <= 250 ms: {'PASS' if new['time_ms'] <= 250 else 'FAIL'}"
+              f" ({new['time_ms']:.0f} ms); >= 8x numpy: "
+              f"{'PASS' if new['speedup_vs_numpy'] >= 8 else 'FAIL'} "
+              f"({new['speedup_vs_numpy']:.1f}x); cached <= 35 ms: "
+              f"{'PASS' if cached['time_ms'] <= 35 else 'FAIL'} ({cached['time_ms']:.1f} ms)")
+
+
 def speed(args: argparse.Namespace) -> list[dict]:
     """Section 1: the big torus (see the module docstring)."""
     import drjit as dr  # noqa: F401  (imported after DRJIT_CACHE_DIR is set)
@@ -429,7 +608,7 @@ def speed(args: argparse.Namespace) -> list[dict]:
 def _print_speed(rows, prep, agree_deg, same_w, split_time, split_vertices, inputs):
     tris = inputs[2].shape[0]
     print(f"\n== Speed: torus, {tris:,} triangles, {inputs[0].shape[0]:,} vertices, llvm_ad_rgb ==")
-    print(f"topology (TangentTopology.build + sum_plan, numpy, cached per mesh): "
+    print(f"topology (TangentTopology.build + sum_plan, compiled builder, held per mesh): "
           f"{1e3 * prep:.0f} ms")
     head = (f"{'method':<11} {'warm ms':>9} {'device ms':>10} {'first ms':>9} "
             f"{'compile':>8} {'Mtri/s':>8} {'vs numpy':>9}  peak memory")
@@ -536,7 +715,11 @@ def plot(rows: list[dict], path: Path) -> None:
     colors = dict(zip(methods + ["numpy"], plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     kernel_rows = [r for r in rows if r["section"] == "kernels"]
     meta = [r for r in rows if r["section"] == "meta"]
-    fig, axes = plt.subplots(2, 3, figsize=(18, 9.5))
+    first_rows = [r for r in rows if r["section"] == "first_call"]
+    fig, axes = plt.subplots(2, 4, figsize=(24, 9.5))
+    _plot_first_call(axes[0, 0], first_rows)
+    _plot_first_call_table(axes[1, 0], first_rows)
+    axes = np.concatenate([axes[:, 1:3], axes[:, 3:]], axis=1)    # the panels as before
 
     ax = axes[0, 0]
     names = [r["method"] for r in speed_rows]
@@ -604,6 +787,50 @@ def plot(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def _plot_first_call(ax, rows):
+    """The headline: the end-to-end first call on a new mesh, per size, against numpy."""
+    if not rows:
+        ax.axis("off")
+        return
+    shown = ["new mesh", "cached", "caller-held", "numpy topology", "numpy"]
+    sizes = sorted({int(r["triangles"]) for r in rows})
+    width = 0.8 / len(shown)
+    cmap = ["tab:red", "tab:orange", "tab:olive", "tab:gray", "tab:blue"]
+    for j, name in enumerate(shown):
+        ys = []
+        for n in sizes:
+            r = next((r for r in rows if int(r["triangles"]) == n and r["method"] == name), None)
+            ys.append(r["time_ms"] if r else np.nan)
+        bars = ax.bar(np.arange(len(sizes)) + (j - len(shown) / 2 + 0.5) * width, ys, width,
+                      color=cmap[j], label=name)
+        for b, n in zip(bars, sizes):
+            r = next((r for r in rows if int(r["triangles"]) == n and r["method"] == name), None)
+            if r and name in ("new mesh", "cached"):
+                ax.annotate(f"{r['time_ms']:.0f}\n{r['speedup_vs_numpy']:.0f}x",
+                            (b.get_x() + b.get_width() / 2, b.get_height()), ha="center",
+                            va="bottom", fontsize=7)
+    ax.axhline(250, color="k", ls=":", lw=1, label="target 250 ms (1M, new mesh)")
+    ax.axhline(35, color="k", ls="--", lw=0.8, label="target 35 ms (1M, cached)")
+    ax.set_xticks(range(len(sizes)), [f"{n:,}" for n in sizes])
+    ax.set_xlabel("triangles (torus)")
+    ax.set_yscale("log")
+    ax.set_ylabel("ms per call, end to end (median, log)")
+    ax.set_title("corner_tangents(P, UV, F, normals=N), mikktspace: first call on a new mesh\n"
+                 "(labels: ms, x faster than the numpy baseline in the same run)", fontsize=10)
+    ax.legend(fontsize=7, loc="upper left")
+
+
+def _plot_first_call_table(ax, rows):
+    ax.axis("off")
+    lines = ["End to end, mikktspace (median ms, x numpy, peak MB)", ""]
+    for r in rows:
+        mem = r.get("peak_mem_mb")
+        mem = f" {mem:.0f} MB" if isinstance(mem, float) and mem == mem else ""
+        lines.append(f"{int(r['triangles']):>9,} {r['method']:<22} {r['time_ms']:8.1f} "
+                     f"{r['speedup_vs_numpy']:6.1f}x{mem}")
+    ax.text(0, 1, "\n".join(lines), va="top", family="monospace", fontsize=7.5)
+
+
 def _plot_kernels(ax, kernel_rows, methods, plt):
     """Stacked horizontal bars: a warm call of each method, kernel by kernel, plus the rest."""
     shades = plt.get_cmap("tab20c").colors
@@ -657,6 +884,10 @@ def _parse(argv):
                     help="only redraw the PNG from the CSV already in --out (no measurements)")
     ap.add_argument("--_memory-child", dest="memory_child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--_inputs", dest="inputs", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--_fresh-child", dest="fresh_child", action="store_true",
+                    help=argparse.SUPPRESS)
+    ap.add_argument("--first-call-only", action="store_true",
+                    help="only the end-to-end first-call section (printed, no CSV/PNG)")
     args = ap.parse_args(argv)
     args.repeats = args.repeats or (5 if args.quick else 15)
     if args.repeats < 3:
@@ -670,6 +901,9 @@ def main(argv=None) -> int:
     args = _parse(argv)
     if args.memory_child is not None:
         _memory_child(args.memory_child, args.inputs)
+        return 0
+    if args.fresh_child:
+        _fresh_child(args.inputs)
         return 0
     out = args.out or (Path(tempfile.mkdtemp(prefix="tangents_bench_")) if args.quick
                        else ROOT / "docs" / "img")
@@ -685,7 +919,13 @@ def main(argv=None) -> int:
 
     mi_normalmap.set_variant("llvm_ad_rgb")
     load = os.getloadavg()[0]
-    rows = speed(args)
+    if args.first_call_only:
+        first_call(args)
+        print(f"load average {load:.2f} before / {os.getloadavg()[0]:.2f} after, "
+              f"{os.cpu_count()} CPUs (shared machine)")
+        return 0
+    rows = first_call(args)
+    rows += speed(args)
     rows.append(dict(section="meta", note=f"load average {load:.2f} before / "
                      f"{os.getloadavg()[0]:.2f} after the speed runs, {os.cpu_count()} CPUs "
                      f"(shared machine)"))

@@ -10,6 +10,8 @@
 * :func:`one_line`: an exception (or any text) as one line of text, for the command line.
 * :func:`as_image`, :func:`channels3`: the check and the view shared by the image modules.
 * :func:`shipped_scenes_dir`: where the shipped scenes are (checkout or installed wheel).
+* :func:`stage`, :func:`recording`, :func:`format_times`: wall time per named stage of a
+  command (parse, tangents, split, write), printed by ``--timings``.
 
 Imports nothing of the package and nothing of Mitsuba.
 """
@@ -23,6 +25,7 @@ import re
 import secrets
 import stat
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -30,7 +33,8 @@ import numpy as np
 
 __all__ = ["ArgumentTypeError", "Checks", "as_image", "atomic_write", "available_memory",
            "channels3", "check_choice", "check_integer", "check_writable",
-           "clean_stale_temporaries", "first_index", "one_line", "shipped_scenes_dir"]
+           "clean_stale_temporaries", "first_index", "format_times", "one_line", "recording",
+           "shipped_scenes_dir", "stage"]
 
 
 def one_line(error, *, with_type: bool = False) -> str:
@@ -384,3 +388,41 @@ def shipped_scenes_dir() -> Path:
     if (checkout / "brickwall.xml").is_file():
         return checkout
     return package / "scenes_data"
+
+
+# ---------------------------------------------------------------------------------------
+# Stage timings (``--timings``)
+# ---------------------------------------------------------------------------------------
+_ACTIVE: list[dict] = []
+
+
+@contextmanager
+def recording():
+    """Wall time per named stage of a command: record the stages run inside the block into the yielded dict (name -> seconds)."""
+    times: dict[str, float] = {}
+    _ACTIVE.append(times)
+    try:
+        yield times
+    finally:
+        _ACTIVE.remove(times)
+
+
+@contextmanager
+def stage(name: str):
+    """Add the block's wall time to stage ``name`` of every open recording."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        dt = time.perf_counter() - t0
+        for times in _ACTIVE:
+            times[name] = times.get(name, 0.0) + dt
+
+
+def format_times(times: dict, total: float | None = None) -> str:
+    """``"parse 1.23 s, tangents 0.25 s, ... (total 2.0 s)"``."""
+    parts = [f"{k} {v:.3f} s" for k, v in times.items()]
+    if total is not None:
+        parts.append(f"other {max(total - sum(times.values()), 0.0):.3f} s")
+        return ", ".join(parts) + f" (total {total:.3f} s)"
+    return ", ".join(parts)

@@ -43,7 +43,7 @@ What a primitive becomes
 * **Sensor and emitters**: the first camera of the scene (``yfov`` -> ``fov`` on the y axis,
   ``aspectRatio`` -> the film's width) and ``KHR_lights_punctual`` lights (point, spot,
   directional; intensities in cd / lux used as W/sr / W/m^2, colour times intensity); a scene
-  without them gets :func:`mi_normalmap.models.default_view`. Keys ``camera``, ``light``,
+  without them gets :func:`mi_normalmap.assets.obj.default_view`. Keys ``camera``, ``light``,
   ``light_1``, ... so that a caller can replace them. ``emissiveFactor``/``emissiveTexture``
   and ``occlusionTexture`` are not rendered.
 

@@ -59,7 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._util import check_integer
+from .._util import check_integer, stage
 from ..io import obj as objio
 from ..io.mtl import MtlMaterial, MtlTexture, parse_mtl
 from ..io.validate import check_image
@@ -197,12 +197,14 @@ def read_model(path, *, split_objects: bool = False) -> Model:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(2, f"no such OBJ file: {path}", str(path))
-    data = objio.parse_obj(path, flip_v=True)
-    materials = _materials(path, data)
+    with stage("parse"):
+        data = objio.parse_obj(path, flip_v=True)
+        materials = _materials(path, data)
     positions, faces, uvs = data.positions, data.faces, data.uvs
     normals = data.normals
     if normals is None:
-        normals = np.asarray(vertex_normals(positions, faces), dtype=np.float32)
+        with stage("tangents"):
+            normals = np.asarray(vertex_normals(positions, faces), dtype=np.float32)
     needs_tangents = any(materials[m].normal is not None for m in data.materials)
     corner = None
     if needs_tangents:
@@ -211,14 +213,16 @@ def read_model(path, *, split_objects: bool = False) -> Model:
             raise ValueError(f"{path}: material {name!r} has a normal map "
                              f"({materials[name].normal.where}) but the faces have no texture "
                              "coordinates (vt)")
-        corner = corner_tangents(positions, uvs, faces, normals, method="mikktspace")
+        with stage("tangents"):
+            corner = corner_tangents(positions, uvs, faces, normals, method="mikktspace")
 
     # Part of each face: (group, material) pairs numbered in order of first appearance.
     material = data.face_material.astype(np.int64) + 1                 # (F,), 0 = none
     if split_objects:
         # Groups in sorted order of their names, as np.unique numbers them.
-        names, rank = np.unique(np.asarray(data.groups), return_inverse=True)
-        group = rank.reshape(-1)[data.face_group]                       # (F,)
+        face_group, groups = data.groups_per_face()
+        names, rank = np.unique(np.asarray(groups), return_inverse=True)
+        group = rank.reshape(-1)[face_group]                            # (F,)
     else:
         names, group = None, np.zeros(len(faces), np.int64)
     key = group * (len(data.materials) + 1) + material
@@ -234,10 +238,11 @@ def read_model(path, *, split_objects: bool = False) -> Model:
         grp = None if names is None else str(names[group[f0]])
         mat_name = mat.name if mat is not None else DEFAULT_MATERIAL
         name = _identifier(mat_name if grp is None else f"{grp}_{mat_name}", taken)
-        mesh = _submesh(positions, faces[mask], uvs, normals)
-        tangents = tsign = None
-        if mat is not None and mat.normal is not None:
-            mesh, tangents, tsign = split_vertices(mesh, corner[mask])
+        with stage("split"):
+            mesh = _submesh(positions, faces[mask], uvs, normals)
+            tangents = tsign = None
+            if mat is not None and mat.normal is not None:
+                mesh, tangents, tsign = split_vertices(mesh, corner[mask])
         parts.append(ModelPart(name, mat, mesh, tangents, tsign, grp))
     bounds = np.stack([positions.min(axis=0), positions.max(axis=0)]).astype(np.float64)
     return Model(path, tuple(parts), bounds)
@@ -506,7 +511,8 @@ def write_scene_xml(obj_path, xml_path, *, split_objects: bool = False,
     plys = []
     for part in model.parts:
         ply = mesh_dir / f"{xml_path.stem}_{part.name}.ply"
-        write_ply(ply, part.mesh, part.tangents, part.tsign)
+        with stage("write"):
+            write_ply(ply, part.mesh, part.tangents, part.tsign)
         plys.append(ply)
     scene = _plain_scene(model, view or default_view(model.bounds), plys, xml_dir,
                          int(width), int(height), int(spp))

@@ -22,10 +22,14 @@ their ``(v, vt, vn)`` triple (for a file written with ``f a/a/a`` that is the fi
 UV orientation: values are returned as written unless ``flip_v=True`` (``v -> 1 - v``), which
 is what Mitsuba's ``obj`` plugin does by default (``flip_tex_coords=true``).
 
-Speed: one Python pass sorts the statements; numbers are then parsed in bulk by numpy, and so
-are the face corners when every corner has the same format (what exporters write; about 5 s
-per million triangles here). Files that mix corner formats, or hold an invalid index, take
-the corner-by-corner path, which also produces the error messages.
+Speed: with Numba installed, a compiled scanner (:mod:`mi_normalmap.io._obj_scan`) reads the
+file's bytes in one pass (about 1.3 s per million triangles here, in a warm process, against
+10-35 s for the Python path) and gives exactly what the Python path gives; files with
+anything it does not reproduce bit for bit (non-ASCII bytes, line continuations, any error)
+take the Python path. There, one Python pass sorts the statements; numbers are then parsed
+in bulk by numpy, and so are the face corners when every corner has the same format. Files
+that mix corner formats, or hold an invalid index, take the corner-by-corner path, which also
+produces the error messages.
 """
 from __future__ import annotations
 
@@ -61,10 +65,9 @@ class ObjData:
         polygon: (F,) int64 index of the ``f`` statement each triangle comes from.
         skipped: statement keyword -> how many such statements were ignored (``o`` and ``g``
             included: they name groups but do not change the geometry).
-        face_group: (F,) int32 index into ``groups`` of the ``o``/``g`` group of each triangle.
-        groups: group names in order of first use: ``"OBJECT.GROUP"`` from the last ``o`` and
-            ``g`` statements before the face (either part omitted when absent; ``"default"``
-            when both are).
+        face_group, groups: see :meth:`groups_per_face`, which fills them in when the fast
+            (compiled) scan left them ``None``.
+        source_path: the file read.
     """
 
     positions: np.ndarray
@@ -78,7 +81,20 @@ class ObjData:
     polygon: np.ndarray
     skipped: dict[str, int] = field(default_factory=dict)
     face_group: np.ndarray | None = None
-    groups: tuple[str, ...] = ("default",)
+    groups: tuple[str, ...] | None = None
+    source_path: Path | None = None
+
+    def groups_per_face(self) -> tuple[np.ndarray, tuple[str, ...]]:
+        """``(face_group, groups)``: (F,) int32 index into ``groups`` of the ``o``/``g`` group
+        of each triangle, and the group names in order of first use, ``"OBJECT.GROUP"`` from
+        the last ``o`` and ``g`` statements before the face (either part omitted when absent;
+        ``"default"`` when both are). The compiled scan does not track groups; for a file it
+        read that has ``o``/``g`` statements they are read here, once, from the file."""
+        if self.face_group is None:
+            per_f, names = _scan_groups(self.source_path)
+            object.__setattr__(self, "face_group", per_f[self.polygon])
+            object.__setattr__(self, "groups", names)
+        return self.face_group, self.groups
 
 
 class _Scan:
@@ -130,6 +146,25 @@ class _Scan:
         """The error for statement ``i`` of ``kind``, naming file, line and its text."""
         text = f"{kind} {self.rest[kind][i]}".strip()[:80]
         return ValueError(f"{self.source}:{self.line[kind][i]}: {why} (line: {text!r})")
+
+
+def _scan_groups(path: Path) -> tuple[np.ndarray, tuple[str, ...]]:
+    """The ``o``/``g`` group of every ``f`` statement of ``path`` (index per statement) and the
+    group names in order of first use (see :meth:`ObjData.groups_per_face`)."""
+    obj = grp = ""
+    names: dict[str, int] = {}
+    per_f: list[int] = []
+    for _, line in _logical_lines(path.read_text(encoding="utf-8", errors="replace")):
+        key, _, tail = line.partition(" ")
+        key = key.split("\t", 1)[0]
+        if key == "f":
+            name = ".".join(x for x in (obj, grp) if x) or "default"
+            per_f.append(names.setdefault(name, len(names)))
+        elif key == "o":
+            obj, grp = line[1:].strip(), ""
+        elif key == "g":
+            grp = " ".join(line[1:].split())
+    return np.asarray(per_f, np.int32), tuple(names) or ("default",)
 
 
 def _fromstring(text: str, dtype, count: int) -> np.ndarray | None:
@@ -295,15 +330,25 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
             normal referenced by a face; the message names the file and line.
     """
     path = Path(path)
-    scan = _Scan(str(path), path.read_text(encoding="utf-8", errors="replace"))
-    pools = {"v": _numbers(scan, "v", 3, 3), "vt": _numbers(scan, "vt", 1, 2),
-             "vn": _numbers(scan, "vn", 3, 3)}
-    if not scan.rest["f"]:
-        raise ValueError(f"{path}: the OBJ file has no faces ('f' statements)")
-    fast = _corners_fast(scan)
-    corners, sizes = fast if fast is not None else _corners_slow(scan)       # (C, 3), (P,)
-    for col, kind in enumerate(("v", "vt", "vn")):
-        _check_range(scan, sizes, corners[:, col], len(pools[kind]), kind)
+    scanned = _compiled_scan(path)
+    face_group, groups = None, None              # the compiled scan leaves groups to later
+    if scanned is not None:
+        pools, corners, sizes, face_material, materials, mtllibs, skipped = scanned
+        if "o" not in skipped and "g" not in skipped:
+            face_group, groups = np.zeros(len(sizes), np.int32), ("default",)
+    else:
+        scan = _Scan(str(path), path.read_text(encoding="utf-8", errors="replace"))
+        pools = {"v": _numbers(scan, "v", 3, 3), "vt": _numbers(scan, "vt", 1, 2),
+                 "vn": _numbers(scan, "vn", 3, 3)}
+        if not scan.rest["f"]:
+            raise ValueError(f"{path}: the OBJ file has no faces ('f' statements)")
+        fast = _corners_fast(scan)
+        corners, sizes = fast if fast is not None else _corners_slow(scan)   # (C, 3), (P,)
+        for col, kind in enumerate(("v", "vt", "vn")):
+            _check_range(scan, sizes, corners[:, col], len(pools[kind]), kind)
+        face_material = np.asarray(scan.material, np.int32)
+        materials, mtllibs, skipped = tuple(scan.materials), tuple(scan.mtllibs), scan.skipped
+        face_group, groups = np.asarray(scan.group, np.int32), tuple(scan.groups) or ("default",)
 
     has_vt, has_vn = corners[:, 1] >= 0, corners[:, 2] >= 0
     if has_vt.any() and not has_vt.all():
@@ -344,11 +389,33 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
         bad = int(np.flatnonzero(~np.all(np.isfinite(positions), axis=1))[0])
         raise ValueError(f"{path}: vertex position v {int(source[bad, 0]) + 1} is not finite")
     return ObjData(positions=positions, faces=faces, uvs=uvs, normals=normals,
-                   face_material=np.asarray(scan.material, np.int32)[polygon],
-                   materials=tuple(scan.materials), mtllibs=tuple(scan.mtllibs),
-                   vertex_source=source, polygon=polygon, skipped=dict(scan.skipped),
-                   face_group=np.asarray(scan.group, np.int32)[polygon],
-                   groups=tuple(scan.groups) or ("default",))
+                   face_material=face_material[polygon],
+                   materials=materials, mtllibs=mtllibs,
+                   vertex_source=source, polygon=polygon, skipped=dict(skipped),
+                   face_group=None if face_group is None else face_group[polygon],
+                   groups=groups, source_path=path)
+
+
+def _compiled_scan(path: Path):
+    """The compiled scanner's result for ``path`` (:mod:`._obj_scan`, when Numba imports),
+    as (pools, corners, sizes, face_material, materials, mtllibs, skipped); None where the
+    Python path decides (unusual syntax, any error: it writes the message)."""
+    try:
+        from . import _obj_scan
+    except ImportError:                       # Numba missing
+        return None
+    res = _obj_scan.scan_obj(path.read_bytes())
+    if res is None:
+        return None
+    v, vt, vn, corners, sizes, face_material, materials, mtllibs, skipped = res
+    pools = {"v": v, "vt": vt, "vn": vn}
+    if not len(sizes):
+        return None
+    for col, kind in enumerate(("v", "vt", "vn")):
+        if corners.size and int(corners[:, col].max()) >= len(pools[kind]):
+            return None                       # out of range: the Python path names it
+    return (pools, corners, sizes, face_material.astype(np.int32), materials,
+            tuple(mtllibs), skipped)
 
 
 def write_obj_arrays(path, positions: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None = None,

@@ -4,7 +4,9 @@
   differentiable), ``per_face``, ``vertex_normals``, ``coordinate_system``, ``gram_schmidt``;
   methods ``per_face``, ``mitsuba``, ``average``, ``mikktspace``.
 * :mod:`.frames`: Mitsuba's own ``sh_frame`` (``mitsuba_frame``, ``mitsuba_shape_frame``).
-* :mod:`.topology`: MikkTSpace welding and groups (``TangentTopology``, ``build_topology``).
+* :mod:`.topology`: MikkTSpace welding and groups (``TangentTopology``, ``build_topology``),
+  a content-keyed cache of built topologies (``clear_topology_cache``); compiled with Numba
+  in :mod:`.topology_kernels` (the numpy builder stays as reference and fallback).
 * :mod:`.kernels`, :mod:`.backend`, :mod:`.inputs`: the kernels, the backend choice and
   aligned buffers, the input checks. :mod:`.numpy_baseline`: the same math in plain numpy.
 
@@ -25,7 +27,7 @@ _WHERE = {
                      "gram_schmidt", "per_face", "vertex_normals"), "api"),
     **dict.fromkeys(("BACKENDS", "resolve_backend"), "backend"),
     **dict.fromkeys(("SHAPES", "mitsuba_frame", "mitsuba_shape_frame"), "frames"),
-    **dict.fromkeys(("TangentTopology", "build_topology"), "topology"),
+    **dict.fromkeys(("TangentTopology", "build_topology", "clear_topology_cache"), "topology"),
 }
 
 __all__ = ["METHODS", *sorted(_WHERE)]

@@ -28,14 +28,16 @@ import numpy as np
 from . import METHODS  # defined by the package, without Dr.Jit
 from . import numpy_baseline as _np
 from .backend import _is_jit, _jit, _types, _wrap, resolve_backend
-from .inputs import check_arrays, check_mesh, same_faces, unit_normals
+from .inputs import check_arrays, check_mesh, same_faces
 from .kernels import (_as_vec_dr, _check_finite_dr, _coordinate_system_dr, _device_topology,
                       _faces_dr, _finite_rows, _gram_schmidt_dr, _per_face_dr, _require_nonzero,
                       _same_faces_dr, _tangents_dr, _unit_normals_dr, _vertex_normals_dr)
-from .topology import TangentTopology, build_topology
+from .topology import (TangentTopology, build_topology, cache_get, cache_put,
+                       clear_topology_cache, topology_key)
 
 __all__ = [
     "METHODS",
+    "clear_topology_cache",
     "coordinate_system",
     "corner_tangents",
     "corner_tangents_dr",
@@ -235,13 +237,26 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
         if method == "mikktspace":
             topology = _topology_for(topology, P, UV, F, N, where)
         return _np.corner_tangents(P, UV, F, N, method, topology)
+    # A mesh seen before (same content: topology_key) takes its topology from the cache.
+    key, cached = None, False
+    if method == "mikktspace" and topology is None:
+        arrays = check_arrays(positions, uvs, faces, normals, where=where, finite=False,
+                              face_range=False)
+        if len(arrays[2]):
+            key = topology_key(*arrays)
+            topology = cache_get(key)
+            cached = topology is not None
     # isfinite on the device (deferred: read at the end) unless a topology is built here;
     # with a topology also the faces: the kernels index with the topology's, and checked
-    # against it on the device they are in range iff they equal it
+    # against it on the device they are in range iff they equal it (a cached topology was
+    # built from these very faces, checked then)
     on_device = method != "mikktspace" or topology is not None
-    reuse = method == "mikktspace" and topology is not None
-    P, UV, F, N = check_arrays(positions, uvs, faces, normals, where=where,
-                               finite=not on_device, face_range=not reuse)
+    reuse = method == "mikktspace" and topology is not None and not cached
+    if cached:
+        P, UV, F, N = arrays
+    else:
+        P, UV, F, N = check_arrays(positions, uvs, faces, normals, where=where,
+                                   finite=not on_device, face_range=not reuse)
     if len(F) == 0:
         return np.zeros((0, 3, 4), np.float32)
     V = len(P)
@@ -256,8 +271,12 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
     finite = _finite_rows(ty, V, Pd, UVd) if on_device else None
     if method == "mikktspace":
         if topology is None:
-            Nh = unit_normals(N, where) if N is not None else _np.vertex_normals(P, F)
-            topology = build_topology(P, UV, F, Nh)
+            if N is None:
+                topology = build_topology(P, UV, F, _np.vertex_normals(P, F))
+            else:                                    # normalised inside (compiled)
+                topology = build_topology(P, UV, F, N, unit=False, where=where)
+            if key is not None:
+                cache_put(key, topology)
         fi = _device_topology(ty, topology)["fi"]
         if reuse:
             same = _same_faces_dr(ty, view(ty.UInt32, F, anywhere=True), fi)

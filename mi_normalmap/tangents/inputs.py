@@ -128,7 +128,7 @@ def check_arrays(positions, uvs, faces, normals, *, where: str, finite: bool = T
 
 
 def unit_normals(N, where: str) -> np.ndarray:
-    """(V, 3) float32 ``N`` normalised (:func:`~._tangents_numpy.normalize`).
+    """(V, 3) float32 ``N`` normalised (:func:`~.numpy_baseline.normalize`).
 
     Raises:
         ValueError: a zero-length row.

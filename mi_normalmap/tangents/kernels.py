@@ -10,7 +10,7 @@ import drjit as dr
 import numpy as np
 
 from . import numpy_baseline as _np
-from .backend import _is_jit, _read_anywhere, _up
+from .backend import _is_jit, _read_anywhere, _up, _wrap
 from .inputs import to_numpy, zero_normal_message
 from .topology import SENTINEL, TangentTopology
 
@@ -53,7 +53,7 @@ def _normalize(ty, v):
 
 def _normalize_exact(ty, v):
     """:func:`_normalize` with the numpy baseline's arithmetic (``x x + y y + z z`` without
-    fused multiply-adds): bit-identical to :func:`~._tangents_numpy.normalize`, so that
+    fused multiply-adds): bit-identical to :func:`~.numpy_baseline.normalize`, so that
     normals normalised on the device equal the ones :class:`TangentTopology` welded."""
     m = _max3(v)
     ok = m > _FLT_MIN
@@ -395,12 +395,16 @@ def _device_topology(ty, topo: TangentTopology) -> dict:
     if dev is None:
         fc = topo.contrib_faces
         plan = topo.sum_plan()
+        # the topology's own arrays, wrapped where they are aligned uint32 (the compiled
+        # builder allocates them so): private to the topology, never written after the build
+        own = lambda T, a: _wrap(T, a.view(np.uint32) if a.dtype == np.int32 else a,  # noqa
+                                 copy=False)
         dev = {
-            "fi": _up(ty.UInt32, topo.faces.view(np.uint32)),
-            "contrib": _up(ty.UInt32, fc.view(np.uint32)),
+            "fi": own(ty.UInt32, topo.faces),
+            "contrib": own(ty.UInt32, fc),
             "fsign": _up(ty.Float, topo.face_sign[fc]),
-            "tables": [[_up(ty.UInt32, row) for row in table] for table in plan.tables],
-            "pair": _up(ty.UInt32, plan.pair),
+            "tables": [[own(ty.UInt32, row) for row in table] for table in plan.tables],
+            "pair": own(ty.UInt32, plan.pair),
             "pair_group": _up(ty.UInt32, plan.pair_group),
             "pair_vertex": _up(ty.UInt32, plan.pair_vertex),
             "pair_sign": _up(ty.Float, plan.pair_sign),

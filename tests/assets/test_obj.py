@@ -1,4 +1,4 @@
-"""Tests of mi_normalmap.mtlio, mi_normalmap.models and mi_normalmap.sample_model: MTL parsing,
+"""Tests of mi_normalmap.io.mtl, mi_normalmap.assets.obj and mi_normalmap.scenes.barrel: MTL parsing,
 OBJ + MTL -> Mitsuba scenes with tangents, the XML conversion and the shipped sample model."""
 from __future__ import annotations
 
