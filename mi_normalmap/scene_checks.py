@@ -129,12 +129,16 @@ def _collect(walk: _Walk, root: ET.Element, depth: int) -> list[tuple[ET.Element
     return out
 
 
-def _check_mesh(walk: _Walk, shape: ET.Element, origin: Path) -> None:
-    fn = walk.prop(shape, "filename")
+def _filename(walk: _Walk, el: ET.Element) -> Path | None:
+    """The file named by ``el``'s ``filename`` property, resolved as Mitsuba would, or None
+    (no such property, an empty value, or not found: Mitsuba reports those itself)."""
+    fn = walk.prop(el, "filename")
     name = walk.value(fn) if fn is not None else None
-    if not name:
-        return
-    found = walk.resolve(name)
+    return walk.resolve(name) if name else None
+
+
+def _check_mesh(walk: _Walk, shape: ET.Element, origin: Path) -> None:
+    found = _filename(walk, shape)
     if found is None:
         return
     index = 0
@@ -164,11 +168,7 @@ def _bitmap_of(walk: _Walk, el: ET.Element | None) -> ET.Element | None:
 
 
 def _check_bitmap(walk: _Walk, tex: ET.Element, origin: Path, normal_map_of: str | None):
-    fn = walk.prop(tex, "filename")
-    name = walk.value(fn) if fn is not None else None
-    if not name:
-        return
-    found = walk.resolve(name)
+    found = _filename(walk, tex)
     if found is None:
         return
     try:

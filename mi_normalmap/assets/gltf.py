@@ -52,7 +52,6 @@ registered; :func:`read_gltf_model` and :func:`write_gltf_scene_xml` need neithe
 """
 from __future__ import annotations
 
-import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,7 +68,7 @@ from ..meshes import SIGN_TOL, TriMesh, split_vertices, to_mitsuba, transform_me
 from ..render import mitsuba_values
 from ..tangents import corner_tangents
 from ..variant import require_variant
-from .obj import _check_film, default_view
+from .obj import _check_film, _identifier, default_view
 
 __all__ = [
     "TANGENT_MODES",
@@ -133,17 +132,6 @@ class GltfModel:
 # ---------------------------------------------------------------------------------------
 # Geometry
 # ---------------------------------------------------------------------------------------
-def _identifier(name: str, taken: set[str]) -> str:
-    ident = re.sub(r"[^A-Za-z0-9_]", "_", name) or "part"
-    if ident[0].isdigit():
-        ident = "_" + ident
-    base, k = ident, 2
-    while ident in taken:
-        ident, k = f"{base}_{k}", k + 1
-    taken.add(ident)
-    return ident
-
-
 def _flat(positions, faces, uvs, tangents):
     """Unweld: one vertex per corner, each with its face's unit normal (glTF flat normals)."""
     idx = faces.reshape(-1)
