@@ -186,7 +186,9 @@ def test_tangents_timings_name_every_stage(tmp_path, capsys):
                  if not p.startswith("other"))
     assert set(parts) == {"parse", "tangents", "split", "write"}
     total = float(line.rsplit("(total ", 1)[1].split()[0])
-    assert sum(float(v) for v in parts.values()) <= total + 1e-3
+    # every figure is printed rounded to 1 ms: the printed parts and total may each be off
+    # by half of it, so their sum may exceed the total by (parts + 1) / 2 ms at most
+    assert sum(float(v) for v in parts.values()) <= total + (len(parts) + 1) * 0.5e-3
 
 
 def test_sweep_verb_renders_each_value_and_resumes(scene_file, tmp_path, capsys):
