@@ -315,17 +315,17 @@ def _cmd_recover(args: argparse.Namespace) -> int:
         raise UserError(f"-o {out}: the output must be an .exr file (a .png is written beside it)")
     if not out.parent.is_dir():
         raise UserError(f"-o {out}: the output folder {out.parent} does not exist")
+    _writable(out, "-o")
     if args.time_limit is not None and not args.time_limit > 0:
         raise UserError(f"--time-limit {args.time_limit}: must be a positive number of seconds")
     if args.spp < 1:
         raise UserError(f"--spp {args.spp}: must be a positive integer")
-    if not Path(args.scene).is_file():
-        raise UserError(f"scene file not found: {args.scene}")
+    scene = _scene_file(args.scene)
     _activate(args.variant)
     from . import recover
 
     deadline = None if args.time_limit is None else start + args.time_limit - 1.0
-    problem = recover.load_problem(args.scene, args.images, args.lights)
+    problem = recover.load_problem(scene, args.images, args.lights)
     truth = None
     if args.truth:
         truth = recover.read_map(args.truth, problem.map_size, "--truth")
