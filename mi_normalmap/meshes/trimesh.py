@@ -26,6 +26,7 @@ Conventions
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -117,6 +118,17 @@ class TriMesh:
         if self.normals is not None:
             object.__setattr__(self, "normals",
                                _float_array("TriMesh", "normals", self.normals, 3, nv))
+
+    @classmethod
+    def _checked(cls, positions, faces, uvs=None, normals=None) -> "TriMesh":
+        """A TriMesh of arrays already known to be valid (made from a validated mesh: float32
+        and uint32, C-contiguous, right shapes, finite, indices in range): no checks, no
+        copies. For code in this package that derives one mesh from another."""
+        mesh = object.__new__(cls)
+        for name, value in (("positions", positions), ("faces", faces), ("uvs", uvs),
+                            ("normals", normals)):
+            object.__setattr__(mesh, name, value)
+        return mesh
 
     @property
     def vertex_count(self) -> int:
@@ -241,6 +253,30 @@ def _check_corner_tangents(corner_tangents, face_count: int) -> tuple[np.ndarray
     return t / length[:, None], np.ascontiguousarray(w)
 
 
+def _split_args(mesh, angle_tol_deg) -> np.float32:
+    """Checked arguments of :func:`split_vertices`: the float32 squared chord of the tolerance."""
+    if not isinstance(mesh, TriMesh):
+        raise TypeError(f"split_vertices: mesh must be a TriMesh, got {type(mesh).__name__}")
+    tol = float(angle_tol_deg)
+    if not (np.isfinite(tol) and 0.0 <= tol < 180.0):
+        raise ValueError(f"split_vertices: angle_tol_deg = {angle_tol_deg!r}; accepted: "
+                         "0 <= angle_tol_deg < 180")
+    # Unit vectors a, b are within angle t of each other iff |a - b| <= 2 sin(t / 2); the
+    # chord stays accurate for small angles, where 1 - cos(t) underflows float32.
+    return np.float32((2.0 * np.sin(np.radians(tol) / 2.0)) ** 2)
+
+
+def _split_kernels():
+    """:mod:`._split_kernels` when Numba imports and ``MI_NORMALMAP_SPLIT`` is not ``numpy``."""
+    if os.environ.get("MI_NORMALMAP_SPLIT", "").lower() == "numpy":
+        return None
+    try:
+        from . import _split_kernels
+    except ImportError:                                  # Numba missing
+        return None
+    return _split_kernels
+
+
 def split_vertices(mesh: TriMesh, corner_tangents, *, angle_tol_deg: float = ANGLE_TOL_DEG,
                    return_source: bool = False):
     """Split vertices whose corners disagree on the tangent frame, so tangents become per vertex.
@@ -260,8 +296,10 @@ def split_vertices(mesh: TriMesh, corner_tangents, *, angle_tol_deg: float = ANG
     (:func:`mi_normalmap.tangents.vertex_normals`) *before* splitting, because normals that
     Mitsuba recomputed on the split mesh would differ on both sides of every split.
 
-    Vectorised: one pass over the remaining corners per round; the number of rounds is the
-    largest number of clusters at one vertex.
+    Compiled (Numba, :mod:`mi_normalmap.meshes._split_kernels`): one pass in corner order,
+    O(corners) for meshes whose vertices have few clusters (no sort; a mesh that needs no
+    split costs one comparison per corner). Without Numba a vectorised numpy version with
+    the same result runs (one pass over the remaining corners per round).
 
     Args:
         mesh: the mesh the tangents were computed on.
@@ -282,16 +320,53 @@ def split_vertices(mesh: TriMesh, corner_tangents, *, angle_tol_deg: float = ANG
         ValueError: ``corner_tangents`` has the wrong shape, a non-finite value, a zero
             tangent or a sign other than +-1, or ``angle_tol_deg`` is negative or not finite.
     """
-    if not isinstance(mesh, TriMesh):
-        raise TypeError(f"split_vertices: mesh must be a TriMesh, got {type(mesh).__name__}")
-    tol = float(angle_tol_deg)
-    if not (np.isfinite(tol) and 0.0 <= tol < 180.0):
-        raise ValueError(f"split_vertices: angle_tol_deg = {angle_tol_deg!r}; accepted: "
-                         "0 <= angle_tol_deg < 180")
+    k = _split_kernels()
+    if k is None:
+        return _split_vertices_numpy(mesh, corner_tangents, angle_tol_deg=angle_tol_deg,
+                                     return_source=return_source)
+    max_chord2 = _split_args(mesh, angle_tol_deg)
+    ct = np.asarray(corner_tangents, dtype=np.float32)
+    if ct.shape != (mesh.face_count, 3, 4):
+        _check_corner_tangents(ct, mesh.face_count)                  # raises, naming the shape
+    ct = np.ascontiguousarray(ct).reshape(-1, 4)
+    n_corners, nv = ct.shape[0], mesh.vertex_count
+    tangent = np.empty((n_corners, 3), np.float32)
+    w = np.empty(n_corners, np.float32)
+    if k.unit_tangents(ct, tangent, w) != k.OK:        # numpy's checks name the corner
+        tangent, w = _check_corner_tangents(ct.reshape(-1, 3, 4), mesh.face_count)
+    corner_vertex = mesh.faces.reshape(-1)
+    ref_of_corner = np.empty(n_corners, np.int64)
+    first_ref = np.empty(nv, np.int64)
+    next_ref = np.empty(n_corners, np.int64)
+    most = k.cluster_corners(corner_vertex, tangent, w, nv, max_chord2, ref_of_corner,
+                             first_ref, next_ref, np.empty(nv, np.int64))
+    normals = _mesh_normals(mesh)
+    labels, source, ref_corner, out_tangent, out_sign = k.number_clusters(
+        corner_vertex, tangent, w, nv, most, ref_of_corner, first_ref, next_ref)
+    if most <= 1:                   # no vertex splits: the same vertices, faces and order
+        positions, out_normals = mesh.positions.copy(), normals.copy()
+        uvs = None if mesh.uvs is None else mesh.uvs.copy()
+    else:
+        positions, out_normals = mesh.positions[source], normals[source]
+        uvs = None if mesh.uvs is None else mesh.uvs[source]
+    unused = np.flatnonzero(ref_corner < 0)
+    if unused.size:                                      # vertices no face uses
+        out_tangent[unused] = _coordinate_tangent(out_normals[unused])
+    out = TriMesh._checked(positions, labels.reshape(-1, 3), uvs, out_normals)
+    if return_source:
+        return out, out_tangent, out_sign, source
+    return out, out_tangent, out_sign
+
+
+def _split_vertices_numpy(mesh: TriMesh, corner_tangents, *,
+                          angle_tol_deg: float = ANGLE_TOL_DEG, return_source: bool = False):
+    """:func:`split_vertices` in vectorised numpy (without Numba; the tests' reference).
+
+    Works in rounds: one pass over the remaining corners per round; the number of rounds is
+    the largest number of clusters at one vertex.
+    """
+    max_chord2 = _split_args(mesh, angle_tol_deg)
     tangent, w = _check_corner_tangents(corner_tangents, mesh.face_count)
-    # Unit vectors a, b are within angle t of each other iff |a - b| <= 2 sin(t / 2); the
-    # chord stays accurate for small angles, where 1 - cos(t) underflows float32.
-    max_chord2 = np.float32((2.0 * np.sin(np.radians(tol) / 2.0)) ** 2)
     nv = mesh.vertex_count
     corner_vertex = mesh.faces.reshape(-1).astype(np.int64)          # (C,)
     # Work in "sorted space": corners grouped by vertex, in corner order within a vertex.

@@ -1,0 +1,190 @@
+"""Compiled (Numba) loops of :func:`mi_normalmap.meshes.split_vertices`: the fast path.
+
+Same result, array for array and bit for bit, as the vectorised numpy version kept in
+:mod:`mi_normalmap.meshes.trimesh` (``_split_vertices_numpy``, the reference the tests compare
+against). The numpy version finds the clusters of every vertex in rounds over corners sorted
+by vertex; here one pass in corner order does it, without a sort:
+
+* a corner joins the first cluster of its vertex (in order of creation) whose reference
+  corner has the same sign ``w`` and a tangent within the chord tolerance; if there is none,
+  the corner starts a new cluster and is its reference. This is the greedy rule of the
+  numpy rounds: cluster ``k`` of a vertex is the one made in round ``k``, and its reference
+  is the first corner (in corner order) that matches none of the clusters before it.
+* clusters are kept as a linked list of reference corners per vertex (most vertices have one;
+  a UV seam gives two), so the pass is O(corners x clusters per vertex);
+* output vertices are then numbered as the numpy rounds number them: cluster 0 of vertex
+  ``i`` keeps ``i``, cluster ``k >= 1`` comes after all clusters of rounds below ``k``, in
+  order of vertex index (one counting pass).
+
+The float32 arithmetic is the numpy code's, in the same order: the tangent length
+``sqrt((x*x + y*y) + z*z)`` and the squared chord ``(dx*dx + dy*dy) + dz*dz`` as numpy's
+``einsum`` sums three products, divisions and comparisons in float32, no fused multiply-add.
+Functions are compiled on first use and cached on disk (``cache=True``); they release the GIL.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: :func:`unit_tangents` status: every corner is valid.
+OK = 0
+#: :func:`unit_tangents` status: some corner is not (the numpy checks then name it).
+INVALID = 1
+
+
+@njit(cache=True, nogil=True)
+def unit_tangents(ct, t_out, w_out):
+    """Validate and normalise (C, 4) float32 corner tangents ``ct`` (C-contiguous) into
+    ``t_out`` (C, 3) and ``w_out`` (C,), as ``_check_corner_tangents`` does. Returns ``OK``, or
+    ``INVALID`` at the first non-finite value, sign other than +-1, or zero/infinite length."""
+    C = ct.shape[0]
+    for c in range(C):
+        x, y, z, w = ct[c, 0], ct[c, 1], ct[c, 2], ct[c, 3]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z) and np.isfinite(w)):
+            return INVALID
+        if w != np.float32(1.0) and w != np.float32(-1.0):
+            return INVALID
+        length = np.sqrt((x * x + y * y) + z * z)
+        if not (length > np.float32(0.0)) or not np.isfinite(length):
+            return INVALID
+        t_out[c, 0] = x / length
+        t_out[c, 1] = y / length
+        t_out[c, 2] = z / length
+        w_out[c] = w
+    return OK
+
+
+@njit(cache=True, nogil=True)
+def cluster_corners(corner_vertex, t, w, nv, max_chord2, ref_of_corner, first_ref, next_ref,
+                    last_ref):
+    """Greedy clusters of the corners of each vertex, in one pass in corner order.
+
+    Args:
+        corner_vertex: (C,) vertex of each corner (the faces, flattened).
+        t, w: (C, 3) float32 unit tangents and (C,) float32 signs.
+        nv: vertex count.
+        max_chord2: float32 squared chord of the angle tolerance.
+        ref_of_corner: (C,) int64 out: the reference corner of each corner's cluster.
+        first_ref: (nv,) int64 out: reference corner of cluster 0 per vertex, -1 if unused.
+        next_ref: (C,) int64 out: at a reference corner, the reference of the vertex's next
+            cluster (-1 after the last).
+        last_ref: (nv,) int64 scratch.
+
+    Returns:
+        The largest number of clusters at one vertex.
+    """
+    C = corner_vertex.shape[0]
+    for v in range(nv):
+        first_ref[v] = -1
+    most = 0
+    for c in range(C):
+        v = corner_vertex[c]
+        r = first_ref[v]
+        if r < 0:
+            first_ref[v] = c
+            last_ref[v] = c
+            next_ref[c] = -1
+            ref_of_corner[c] = c
+            if most < 1:
+                most = 1
+            continue
+        tx, ty, tz, wc = t[c, 0], t[c, 1], t[c, 2], w[c]
+        found = -1
+        k = 0
+        while r >= 0:
+            k += 1
+            if w[r] == wc:
+                dx = tx - t[r, 0]
+                dy = ty - t[r, 1]
+                dz = tz - t[r, 2]
+                if (dx * dx + dy * dy) + dz * dz <= max_chord2:
+                    found = r
+                    break
+            r = next_ref[r]
+        if found < 0:                              # a new cluster, number k of the vertex
+            next_ref[c] = -1
+            next_ref[last_ref[v]] = c
+            last_ref[v] = c
+            found = c
+            if most < k + 1:
+                most = k + 1
+        ref_of_corner[c] = found
+    return most
+
+
+@njit(cache=True, nogil=True)
+def number_clusters(corner_vertex, t, w, nv, most, ref_of_corner, first_ref, next_ref):
+    """Output vertex of every cluster, numbered as the numpy rounds number them.
+
+    Returns:
+        ``(labels, source, ref_corner, tangent, sign)``: (C,) uint32 output vertex of each
+        corner; (V',) int64 original vertex of each output vertex; (V',) int64 reference
+        corner of each output vertex (-1 for a vertex no face uses); (V', 3) float32 tangent
+        and (V',) float32 sign of each output vertex's reference corner (unused vertices:
+        zeros and +1, the caller fills in their tangent).
+    """
+    C = corner_vertex.shape[0]
+    if most <= 1:                                   # no splits: labels are the vertices
+        labels = np.empty(C, np.uint32)
+        for c in range(C):
+            labels[c] = corner_vertex[c]
+        source = np.arange(nv)
+        tangent = np.zeros((nv, 3), np.float32)
+        sign = np.ones(nv, np.float32)
+        for i in range(nv):
+            r = first_ref[i]
+            if r >= 0:
+                tangent[i, 0] = t[r, 0]
+                tangent[i, 1] = t[r, 1]
+                tangent[i, 2] = t[r, 2]
+                sign[i] = w[r]
+        return labels, source, first_ref.copy(), tangent, sign
+    count = np.zeros(most + 2, np.int64)            # clusters made in round k (k >= 1)
+    for v in range(nv):
+        r = first_ref[v]
+        if r < 0:
+            continue
+        r = next_ref[r]
+        k = 1
+        while r >= 0:
+            count[k] += 1
+            r = next_ref[r]
+            k += 1
+    start = np.zeros(most + 2, np.int64)
+    total = nv
+    for k in range(1, most + 1):
+        start[k] = total
+        total += count[k]
+    source = np.empty(total, np.int64)
+    ref_corner = np.full(total, -1, np.int64)
+    label_of_ref = np.empty(C, np.int64)            # set at reference corners only
+    for v in range(nv):
+        source[v] = v
+        r = first_ref[v]
+        if r < 0:
+            continue
+        ref_corner[v] = r
+        label_of_ref[r] = v
+        r = next_ref[r]
+        k = 1
+        while r >= 0:
+            lab = start[k]
+            start[k] += 1
+            source[lab] = v
+            ref_corner[lab] = r
+            label_of_ref[r] = lab
+            r = next_ref[r]
+            k += 1
+    labels = np.empty(C, np.uint32)
+    for c in range(C):
+        labels[c] = label_of_ref[ref_of_corner[c]]
+    tangent = np.zeros((total, 3), np.float32)
+    sign = np.ones(total, np.float32)
+    for i in range(total):
+        r = ref_corner[i]
+        if r >= 0:
+            tangent[i, 0] = t[r, 0]
+            tangent[i, 1] = t[r, 1]
+            tangent[i, 2] = t[r, 2]
+            sign[i] = w[r]
+    return labels, source, ref_corner, tangent, sign
