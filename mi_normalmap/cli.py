@@ -25,6 +25,7 @@ work is listed in docs/validation.md.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -231,7 +232,16 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _probe_early() -> None:
+    """Start the backend probe (a child process that loads Dr.Jit, ~1 s) on a thread, so that
+    it runs while the command imports and reads its input instead of before its tangents."""
+    from .variant import probe_in_background
+
+    probe_in_background()
+
+
 def _cmd_tangents(args: argparse.Namespace) -> int:
+    _probe_early()
     from . import meshes
 
     _writable(Path(args.output), "-o")
@@ -268,7 +278,15 @@ def _cmd_convert(args: argparse.Namespace) -> int:
                         f"{args.width}, {args.height}")
     if Path(args.model).suffix.lower() in (".gltf", ".glb"):
         return _convert_gltf(args, out)
-    _activate(args.variant)
+    # Writing the XML and PLY files needs no Mitsuba variant: the tangents run as in
+    # `tangents` (Dr.Jit's LLVM backend when it works, else numpy), unless a variant is
+    # asked for (--variant or $MI_NORMALMAP_VARIANT), whose backend then runs them.
+    from .variant import ENV_VAR
+
+    if args.variant is not None or os.environ.get(ENV_VAR):
+        _activate(args.variant)
+    else:
+        _probe_early()
     from .assets import obj as models
 
     from ._util import format_times, recording
@@ -540,7 +558,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--width", type=int, default=256)
     v.add_argument("--height", type=int, default=256)
     v.add_argument("--spp", type=int, default=16)
-    v.add_argument("--variant", default=None)
+    v.add_argument("--variant", default=None,
+                   help="OBJ: compute the tangents with this Mitsuba variant's backend "
+                        "(default: Dr.Jit's LLVM backend when it works, else numpy, as "
+                        "`tangents` does; $MI_NORMALMAP_VARIANT is honoured)")
     v.add_argument("--timings", action="store_true",
                    help="print the wall time of each stage (parse, tangents, split, write)")
     v.set_defaults(func=_cmd_convert)

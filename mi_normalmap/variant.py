@@ -24,6 +24,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -31,6 +32,7 @@ __all__ = [
     "BackendStatus",
     "LLVM_FIX",
     "probe_backends",
+    "probe_in_background",
     "set_variant",
     "current_variant",
     "require_variant",
@@ -90,12 +92,34 @@ class BackendStatus:
 _cached: BackendStatus | None = None
 
 
+_probe_lock = threading.Lock()
+
+
+def probe_in_background() -> threading.Thread:
+    """Start :func:`probe_backends` on a thread and return it (already started).
+
+    The probe is a child process that waits for Dr.Jit to load (about a second); a command
+    that will need it can start it first and read files meanwhile: the later
+    :func:`probe_backends` call (from :func:`set_variant` or the tangent backend's choice)
+    waits for this one instead of starting a second child.
+    """
+    thread = threading.Thread(target=probe_backends, name="mi_normalmap-probe", daemon=True)
+    thread.start()
+    return thread
+
+
 def probe_backends(refresh: bool = False, timeout: float = 120.0) -> BackendStatus:
     """Test Dr.Jit's CUDA and LLVM backends in a child process (cached per process).
 
     Never raises for a broken backend and never lets an abort reach the caller: a child
-    that dies or hangs yields ``llvm_ok=False`` with a message naming the fix.
+    that dies or hangs yields ``llvm_ok=False`` with a message naming the fix. Thread-safe:
+    a call made while another thread probes waits for that probe's result.
     """
+    with _probe_lock:
+        return _probe(refresh, timeout)
+
+
+def _probe(refresh: bool, timeout: float) -> BackendStatus:
     global _cached
     if _cached is not None and not refresh:
         return _cached

@@ -170,9 +170,19 @@ def _materials(path: Path, data: objio.ObjData) -> dict[str, MtlMaterial]:
 
 
 def _submesh(positions, faces, uvs, normals) -> TriMesh:
-    """The compact mesh of ``faces``: vertices no face uses are dropped, order kept."""
-    used, remap = np.unique(faces, return_inverse=True)
-    return TriMesh(positions[used], remap.reshape(-1, 3),
+    """The compact mesh of ``faces``: vertices no face uses are dropped, order kept.
+
+    The kept vertices are renumbered by rank (``np.unique(faces, return_inverse=True)``,
+    computed by marking instead of sorting: O(F + V)); when every vertex is used, the arrays
+    are the model's own."""
+    flat = faces.reshape(-1)
+    mark = np.zeros(len(positions), bool)
+    mark[flat] = True
+    if mark.all():
+        return TriMesh(positions, faces, uvs, normals)
+    used = np.flatnonzero(mark)
+    rank = np.cumsum(mark, dtype=np.int64) - 1
+    return TriMesh(positions[used], rank[flat].reshape(-1, 3),
                    None if uvs is None else uvs[used], normals[used])
 
 

@@ -332,3 +332,63 @@ def scan_obj(data: bytes):
         key = text(r)
         counts[key] = counts.get(key, 0) + 1
     return (v, vt, vn, corners, sizes, polygon_material, tuple(materials), mtllibs, counts)
+
+
+@njit(cache=True, nogil=True)
+def weld(corners, n_v, vt_span, vn_span):
+    """``np.unique(corners, axis=0, return_inverse=True)`` for (C, 3) int64 ``(v, vt, vn)``
+    corners (``0 <= v < n_v``; ``-1 <= vt < vt_span - 1``, ``-1 <= vn < vn_span - 1``) without a
+    global sort: corners are bucketed by ``v`` (a stable counting sort) and each bucket's
+    distinct ``(vt, vn)`` are sorted in place (a bucket is the few corners of one position).
+
+    Returns ``(first, inverse)``: (V,) int64 index of a corner with each unique row, rows in
+    lexicographic order, and (C,) int64 the unique row of every corner."""
+    C = corners.shape[0]
+    start = np.zeros(n_v + 1, np.int64)
+    for c in range(C):
+        start[corners[c, 0] + 1] += 1
+    for v in range(n_v):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    order = np.empty(C, np.int64)
+    for c in range(C):
+        v = corners[c, 0]
+        order[fill[v]] = c
+        fill[v] += 1
+    inverse = np.empty(C, np.int64)
+    first = np.empty(C, np.int64)
+    key = np.empty(0, np.int64)
+    n = 0
+    for v in range(n_v):
+        a, b = start[v], start[v + 1]
+        if a == b:
+            continue
+        c0 = order[a]
+        same = True
+        for j in range(a + 1, b):
+            c = order[j]
+            if corners[c, 1] != corners[c0, 1] or corners[c, 2] != corners[c0, 2]:
+                same = False
+                break
+        if same:                                  # one (vt, vn) at this position (f a/a/a)
+            first[n] = c0
+            for j in range(a, b):
+                inverse[order[j]] = n
+            n += 1
+            continue
+        m = b - a
+        if key.shape[0] < m:
+            key = np.empty(2 * m, np.int64)
+        for j in range(m):
+            c = order[a + j]
+            key[j] = (corners[c, 1] + 1) * vn_span + corners[c, 2] + 1
+        rank = np.argsort(key[:m], kind="mergesort")
+        prev = -1
+        for j in range(m):
+            c = order[a + rank[j]]
+            if j == 0 or key[rank[j]] != prev:
+                prev = key[rank[j]]
+                first[n] = c
+                n += 1
+            inverse[c] = n - 1
+    return first[:n], inverse

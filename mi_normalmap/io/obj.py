@@ -291,10 +291,14 @@ def _logical_lines(text: str):
         yield start, pending
 
 
-def _unique_rows(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``np.unique(corners, axis=0, return_inverse=True)`` for (C, 3) indices >= -1, through
-    one int64 key per row when it fits (a 1-D sort, ~10x faster than ``axis=0``)."""
+def _unique_rows(corners: np.ndarray, compiled=None) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(corners, axis=0, return_inverse=True)`` for (C, 3) indices >= -1 (column 0
+    >= 0): with ``compiled`` (:mod:`._obj_scan`), its O(C) ``weld``; else through one int64
+    key per row when it fits (a 1-D sort, ~10x faster than ``axis=0``)."""
     span = corners.max(axis=0) + 2                                  # values -1 .. max
+    if compiled is not None and float(span[1]) * float(span[2]) < 2.0**62:
+        first, inverse = compiled.weld(corners, int(span[0]) - 1, int(span[1]), int(span[2]))
+        return corners[first], inverse
     if float(span[0]) * float(span[1]) * float(span[2]) < 2.0**62:
         key = ((corners[:, 0] + 1) * span[1] + corners[:, 1] + 1) * span[2] + corners[:, 2] + 1
         _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
@@ -363,7 +367,7 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
     # Weld corners with equal (v, vt, vn). Vertices are numbered in lexicographic order of
     # their (v, vt, vn) triple: for files with shared indices (f a/a/a) that is the file's v
     # order, so writing and reading back keeps the vertex order.
-    source, vertex_of_corner = _unique_rows(corners)                    # (V, 3), (C,)
+    source, vertex_of_corner = _unique_rows(corners, _compiled())       # (V, 3), (C,)
 
     tri_corners, polygon = fan_triangulate(sizes)
     faces = vertex_of_corner[tri_corners]
@@ -396,13 +400,21 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
                    groups=groups, source_path=path)
 
 
+def _compiled():
+    """:mod:`._obj_scan` when Numba imports, else None."""
+    try:
+        from . import _obj_scan
+    except ImportError:                       # Numba missing
+        return None
+    return _obj_scan
+
+
 def _compiled_scan(path: Path):
     """The compiled scanner's result for ``path`` (:mod:`._obj_scan`, when Numba imports),
     as (pools, corners, sizes, face_material, materials, mtllibs, skipped); None where the
     Python path decides (unusual syntax, any error: it writes the message)."""
-    try:
-        from . import _obj_scan
-    except ImportError:                       # Numba missing
+    _obj_scan = _compiled()
+    if _obj_scan is None:
         return None
     res = _obj_scan.scan_obj(path.read_bytes())
     if res is None:

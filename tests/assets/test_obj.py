@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mi_normalmap import textures as maps
 
@@ -587,3 +589,24 @@ def test_model_xml_renders_from_the_command_line_defaults(llvm, tmp_path):
     result = render.render_to_files(SCENES / "model.xml", tmp_path / "m.exr", progress=False,
                                     params={"width": 24, "height": 24, "spp": 2})
     assert np.isfinite(result.image).all() and result.image.max() > 0.05
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 40), st.integers(0, 2**32 - 1))
+def test_submesh_renumbers_like_np_unique(nv, nf, seed):
+    """A part's compact mesh keeps the used vertices in order, renumbered by rank: exactly
+    what ``np.unique(faces, return_inverse=True)`` gives (all vertices used or not)."""
+    from mi_normalmap.assets.obj import _submesh
+
+    rng = np.random.default_rng(seed)
+    faces = rng.integers(0, nv, (nf, 3))
+    P, UV, N = rng.normal(size=(nv, 3)), rng.random((nv, 2)), rng.normal(size=(nv, 3))
+    used, remap = np.unique(faces, return_inverse=True)
+    for uvs in (UV, None):
+        mesh = _submesh(P.astype(np.float32), faces, None if uvs is None else
+                        uvs.astype(np.float32), N.astype(np.float32))
+        np.testing.assert_array_equal(mesh.faces, remap.reshape(-1, 3))
+        np.testing.assert_array_equal(mesh.positions, P.astype(np.float32)[used])
+        np.testing.assert_array_equal(mesh.normals, N.astype(np.float32)[used])
+        if uvs is not None:
+            np.testing.assert_array_equal(mesh.uvs, UV.astype(np.float32)[used])

@@ -133,3 +133,29 @@ def test_non_ascii_and_continuations_take_the_python_path(tmp_path):
         path.write_bytes(text.encode())
         assert objio._compiled_scan(path) is None
         assert_same(path)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 300), st.integers(1, 30), st.integers(0, 6), st.integers(0, 6),
+       st.integers(0, 2**32 - 1))
+def test_compiled_weld_equals_np_unique(n_corners, n_v, n_vt, n_vn, seed):
+    """The compiled welding (buckets by v, sorted (vt, vn) inside) numbers the unique
+    (v, vt, vn) rows as ``np.unique(axis=0)`` does, with the same inverse; corners without vt
+    or vn (-1) and positions with one or many (vt, vn) both occur."""
+    from mi_normalmap.io import _obj_scan
+    from mi_normalmap.io.obj import _unique_rows
+
+    rng = np.random.default_rng(seed)
+    v = rng.integers(0, n_v, n_corners)
+    vt = rng.integers(-1, n_vt, n_corners) if n_vt else np.full(n_corners, -1)
+    vn = rng.integers(-1, n_vn, n_corners) if n_vn else np.full(n_corners, -1)
+    if rng.random() < 0.3:                          # f a/a/a: one (vt, vn) per position
+        vt, vn = v.copy(), v.copy()
+    corners = np.stack([v, vt, vn], 1).astype(np.int64)
+    rows, inverse = np.unique(corners, axis=0, return_inverse=True)
+    got_rows, got_inverse = _unique_rows(corners, _obj_scan)
+    np.testing.assert_array_equal(got_rows, rows)
+    np.testing.assert_array_equal(got_inverse, inverse.reshape(-1))
+    key_rows, key_inverse = _unique_rows(corners)   # the numpy path (without Numba)
+    np.testing.assert_array_equal(key_rows, rows)
+    np.testing.assert_array_equal(key_inverse, inverse.reshape(-1))
