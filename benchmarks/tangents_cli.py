@@ -17,10 +17,17 @@ new process, as a user runs it, ``--repeats`` times (median), with ``--timings``
 
 Printed per command: the whole command's wall time (process start to exit), and the stages
 it reports: *parse* (reading the mesh; OBJ: the MTL too), *tangents* (``corner_tangents``,
-MikkTSpace topology included), *split* (``split_vertices``), *write* (PLY / XML), *other*
-(within the command: argument checks, variant set-up) and *startup* (the rest of the wall
-time: Python, imports of Mitsuba / Dr.Jit / Numba). Target: the whole command <= 2x the
-tangent time, i.e. parsing must not dominate.
+MikkTSpace topology included), *split* (``split_vertices``; ``convert``: the parts' compact
+meshes too), *write* (PLY / XML), *other* (within the command: argument checks, the rest)
+and *startup* (the rest of the wall time: Python, imports of numpy / Dr.Jit, argument
+parsing). The first stage that runs compiled code (OBJ: parse, PLY: tangents) also pays
+Numba's start (its import and the load of the cached kernels). Target: the whole command <=
+2x the tangent time, i.e. parsing must not dominate.
+
+Then, where the start-up goes (one more process per command, ``python -X importtime``):
+the import time by top-level package (self times summed), and, in a separate process,
+Numba's start: ``import numba`` and the first call of a cached kernel (its compiler
+context and the cache load), which the command pays in its first compiled stage.
 """
 from __future__ import annotations
 
@@ -87,6 +94,49 @@ def run(args: list[str]) -> tuple[float, dict, str]:
     return wall, stages, res.stdout
 
 
+def import_times(args: list[str]) -> dict[str, float]:
+    """Seconds of import by top-level package (self times of ``-X importtime``) for one run
+    of the command, and the process's wall time."""
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, "-X", "importtime", "-c", CLI, *map(str, args)],
+                         capture_output=True, text=True, cwd=ROOT)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise SystemExit(f"{' '.join(map(str, args))} failed:\n{res.stderr}")
+    out: dict[str, float] = {}
+    for line in res.stderr.splitlines():
+        if not line.startswith("import time:") or "[us]" in line:
+            continue
+        self_us, _, name = line.removeprefix("import time:").split("|")
+        root = name.strip().split(".")[0]
+        out[root] = out.get(root, 0.0) + int(self_us) * 1e-6
+    out["(wall)"] = wall
+    return out
+
+
+_NUMBA_START = """
+import time
+t0 = time.perf_counter()
+import numpy as np
+t1 = time.perf_counter()
+import numba
+t2 = time.perf_counter()
+from mi_normalmap.meshes import TriMesh, split_vertices
+t3 = time.perf_counter()
+split_vertices(TriMesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], None, [[0, 0, 1]] * 3),
+               np.r_[1.0, 0, 0, 1] * np.ones((1, 3, 4)))
+t4 = time.perf_counter()
+print(t1 - t0, t2 - t1, t4 - t3)
+"""
+
+
+def numba_start() -> tuple[float, float, float]:
+    """(numpy import, ``import numba``, first call of a cached kernel) in a new process."""
+    res = subprocess.run([sys.executable, "-c", _NUMBA_START], capture_output=True,
+                         text=True, cwd=ROOT, check=True)
+    return tuple(float(x) for x in res.stdout.split())
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="10k triangles")
@@ -126,6 +176,25 @@ def main(argv=None) -> int:
           "time (interpreter, imports)")
     print(f"target: whole command <= 2x the tangent time; load average {load:.2f} before / "
           f"{os.getloadavg()[0]:.2f} after, {os.cpu_count()} CPUs (shared machine)")
+
+    print("\n== start-up: import seconds by top-level package (-X importtime self times, "
+          "one run each) ==")
+    roots = ["numpy", "drjit", "numba", "llvmlite", "mitsuba", "mi_normalmap"]
+    imports = {name: import_times(cmd) for name, cmd in commands.items()}
+    print(f"{'command':<22} " + " ".join(f"{r:>12}" for r in roots)
+          + f" {'other':>8} {'all':>7}")
+    for name, t in imports.items():
+        total = sum(v for k, v in t.items() if k != "(wall)")
+        other = total - sum(t.get(r, 0.0) for r in roots)
+        print(f"{name:<22} " + " ".join(f"{t.get(r, 0.0):>12.3f}" for r in roots)
+              + f" {other:>8.3f} {total:>7.3f}")
+    starts = [numba_start() for _ in range(max(args.repeats, 1))]
+    med = [statistics.median(x[i] for x in starts) for i in range(3)]
+    print(f"Numba's start in a new process (median of {len(starts)}): import numpy "
+          f"{med[0]:.3f} s, import numba {med[1]:.3f} s, first call of a cached kernel "
+          f"(compiler context + cache load) {med[2]:.3f} s")
+    print("(mitsuba is imported only when a variant is asked for: convert --variant, "
+          "$MI_NORMALMAP_VARIANT)")
     return 0
 
 

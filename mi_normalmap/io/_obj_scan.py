@@ -150,11 +150,16 @@ def scan(data, pow10):
     the rest of each ``mtllib`` line, skipped (S, 2) i8 ranges of the skipped keywords.
     """
     n = data.shape[0]
-    # Upper bounds: one statement per line.
+    # Upper bounds: one statement per line. One branch-free pass (it vectorises) counts the
+    # lines and finds any byte the scan does not reproduce.
     lines = 1
+    odd = 0
     for i in range(n):
-        if data[i] == 10 or data[i] == 13 or data[i] == 11 or data[i] == 12:
-            lines += 1
+        c = np.int32(data[i])
+        eol = np.int32(c == 10) | np.int32(c == 13) | np.int32(c == 11) | np.int32(c == 12)
+        lines += eol
+        odd |= np.int32(c >= 127) | (np.int32(c < 32) & ~(eol | np.int32(c == 9))) \
+            | np.int32(c == 92)                                             # (92: '\\')
     v = np.empty((lines, 3), np.float64)
     vt = np.empty((lines, 2), np.float64)
     vn = np.empty((lines, 3), np.float64)
@@ -172,10 +177,8 @@ def scan(data, pow10):
     i = 0
     bad = (0, v[:0], vt[:0], vn[:0], corners[:0], sizes[:0], poly_mtl[:0], usemtl[:0],
            mtllib[:0], skipped[:0], defer[:0])
-    for i in range(n):                           # printable ASCII, tab and line ends only
-        c = data[i]
-        if c >= 127 or (c < 32 and not (c == 9 or _is_eol(c))) or c == 92:   # (92: '\\')
-            return (GIVE_UP,) + bad[1:]
+    if odd:                                      # printable ASCII, tab and line ends only
+        return (GIVE_UP,) + bad[1:]
     i = 0
     while i < n:
         i = _skip_space(data, i, n)

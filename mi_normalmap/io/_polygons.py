@@ -22,6 +22,9 @@ def fan_triangulate(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ``T = sum(counts - 2)``, and (T,) int64 index of the polygon each triangle came from.
     """
     counts = np.asarray(counts, dtype=np.int64)
+    if counts.size and counts.min() == 3 and counts.max() == 3:     # triangles already
+        polygon = np.arange(counts.size, dtype=np.int64)
+        return np.arange(3 * counts.size, dtype=np.int64).reshape(-1, 3), polygon
     starts = np.cumsum(counts) - counts                       # (P,)
     per_poly = counts - 2                                     # triangles per polygon
     polygon = np.repeat(np.arange(counts.size, dtype=np.int64), per_poly)   # (T,)

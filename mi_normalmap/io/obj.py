@@ -423,8 +423,9 @@ def _compiled_scan(path: Path):
     pools = {"v": v, "vt": vt, "vn": vn}
     if not len(sizes):
         return None
+    top = corners.max(axis=0) if corners.size else np.full(3, -1)
     for col, kind in enumerate(("v", "vt", "vn")):
-        if corners.size and int(corners[:, col].max()) >= len(pools[kind]):
+        if int(top[col]) >= len(pools[kind]):
             return None                       # out of range: the Python path names it
     return (pools, corners, sizes, face_material.astype(np.int32), materials,
             tuple(mtllibs), skipped)

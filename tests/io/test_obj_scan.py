@@ -159,3 +159,15 @@ def test_compiled_weld_equals_np_unique(n_corners, n_v, n_vt, n_vn, seed):
     key_rows, key_inverse = _unique_rows(corners)   # the numpy path (without Numba)
     np.testing.assert_array_equal(key_rows, rows)
     np.testing.assert_array_equal(key_inverse, inverse.reshape(-1))
+
+
+def test_fan_triangulation_of_triangles_is_the_general_one():
+    """Triangles only (the quick return) give what the general fans give for the same
+    polygons followed by a quad."""
+    from mi_normalmap.io._polygons import fan_triangulate
+
+    quick, polygon = fan_triangulate(np.full(7, 3))
+    general, general_polygon = fan_triangulate(np.r_[np.full(7, 3), 4])
+    np.testing.assert_array_equal(quick, general[:7])
+    np.testing.assert_array_equal(polygon, general_polygon[:7])
+    assert quick.dtype == polygon.dtype == np.int64
