@@ -236,13 +236,16 @@ def read_model(path, *, split_objects: bool = False) -> Model:
     else:
         names, group = None, np.zeros(len(faces), np.int64)
     key = group * (len(data.materials) + 1) + material
-    _, first, part_of_face = np.unique(key, return_index=True, return_inverse=True)
-    part_of_face = part_of_face.reshape(-1)
+    if key.min() == key.max():                      # one part (no sort needed)
+        first, part_of_face = np.zeros(1, np.int64), None
+    else:
+        _, first, part_of_face = np.unique(key, return_index=True, return_inverse=True)
+        part_of_face = part_of_face.reshape(-1)
 
     taken: set[str] = set()
     parts = []
     for label in np.argsort(first, kind="stable"):
-        mask = part_of_face == label
+        mask = slice(None) if part_of_face is None else part_of_face == label
         f0 = int(first[label])
         mat = materials[data.materials[material[f0] - 1]] if material[f0] > 0 else None
         grp = None if names is None else str(names[group[f0]])
