@@ -267,3 +267,25 @@ def test_convert_verb_writes_a_renderable_scene(tmp_path, capsys):
     assert image.shape == (16, 16, 3) and np.isfinite(image).all() and image.max() > 0
     code, _, err = _run(["convert", obj, "-o", tmp_path / "b.obj"], capsys)
     _assert_user_error(code, err, "b.obj", ".xml")
+
+
+def test_convert_without_a_variant_writes_what_a_variant_writes(tmp_path):
+    """convert without --variant imports no Mitsuba (its files need none) and writes the
+    same PLY bytes as with the LLVM variant active: the tangents run on the same backend."""
+    from mi_normalmap.scenes import brickwall as scenes
+
+    obj = scenes.SCENES_DIR / "models" / "barrel.obj"
+    code = ("import sys; from mi_normalmap.cli import main; rc = main(sys.argv[1:]); "
+            "print('mitsuba imported:', 'mitsuba' in sys.modules); sys.exit(rc)")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "MI_NORMALMAP_VARIANT"}
+    outs = {}
+    for name, extra in (("plain", []), ("llvm", ["--variant", "llvm_ad_rgb"])):
+        folder = tmp_path / name
+        folder.mkdir()
+        res = subprocess.run([sys.executable, "-c", code, "convert", str(obj), "-o",
+                              str(folder / "barrel.xml"), *extra], capture_output=True,
+                             text=True, env=env)
+        assert res.returncode == 0, res.stderr
+        assert f"mitsuba imported: {name == 'llvm'}" in res.stdout
+        outs[name] = {p.name: p.read_bytes() for p in sorted(folder.glob("*.ply"))}
+    assert outs["plain"] and outs["plain"] == outs["llvm"]

@@ -162,3 +162,31 @@ def test_functions_that_need_a_variant_say_so_by_name():
     for line, name in zip(lines, ("to_mitsuba", "render", "mi_normalmap.register()")):
         assert line.startswith(name) and "no Mitsuba variant is active" in line, line
         assert "mi_normalmap.set_variant()" in line
+
+
+def test_background_probe_is_shared_with_later_calls(monkeypatch):
+    """probe_in_background() runs the child once: a probe_backends() call made meanwhile
+    waits for it and returns its result instead of starting a second child."""
+    import json
+    import threading
+    import time
+
+    calls = []
+    release = threading.Event()
+
+    def fake_run(*args, **kwargs):
+        calls.append(args)
+        release.wait(5)
+        out = json.dumps({"llvm_ok": True, "llvm_version": [19, 1, 7], "cuda_ok": False})
+        return subprocess.CompletedProcess(args, 0, stdout=out + "\n", stderr="")
+
+    monkeypatch.setattr(V, "_cached", None)
+    monkeypatch.setattr(V.subprocess, "run", fake_run)
+    thread = V.probe_in_background()
+    while not calls:
+        time.sleep(0.001)
+    threading.Timer(0.05, release.set).start()
+    status = V.probe_backends()
+    thread.join(5)
+    assert len(calls) == 1 and status.llvm_ok and status.llvm_version == (19, 1, 7)
+    assert V.probe_backends() is status
