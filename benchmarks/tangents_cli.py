@@ -5,6 +5,7 @@ Usage::
     .venv/bin/python benchmarks/tangents_cli.py            # 1M-triangle torus (1000 x 500)
     .venv/bin/python benchmarks/tangents_cli.py --quick    # 10k triangles
     .venv/bin/python benchmarks/tangents_cli.py --repeats 3
+    .venv/bin/python benchmarks/tangents_cli.py --split-only   # split_vertices, in-process
 
 The torus of ``benchmarks/tangents.py`` (seam-duplicated vertices, analytic normals) is
 written once as an OBJ (``v``/``vt``/``vn``, ``f a/a/a``, ``%.9g``, with an MTL whose
@@ -27,7 +28,9 @@ Numba's start (its import and the load of the cached kernels). Target: the whole
 Then, where the start-up goes (one more process per command, ``python -X importtime``):
 the import time by top-level package (self times summed), and, in a separate process,
 Numba's start: ``import numba`` and the first call of a cached kernel (its compiler
-context and the cache load), which the command pays in its first compiled stage.
+context and the cache load), which the command pays in its first compiled stage. Last,
+``split_vertices`` in-process, compiled against the numpy version it replaced (kept as the
+reference), with a check that both give identical arrays.
 """
 from __future__ import annotations
 
@@ -137,13 +140,56 @@ def numba_start() -> tuple[float, float, float]:
     return tuple(float(x) for x in res.stdout.split())
 
 
+def split_speed(ply: Path, repeats: int) -> None:
+    """``split_vertices`` in this process, compiled vs the numpy version it replaced (kept as
+    the reference), interleaved, on the torus (MikkTSpace tangents: no vertex splits, the
+    CLI's case) and on the torus with a random tangent per face (every corner its own
+    vertex: the worst case). Checks that both give identical arrays."""
+    from mi_normalmap import meshes
+    from mi_normalmap.meshes import trimesh
+
+    mesh = meshes.read_ply(ply)
+    from mi_normalmap.tangents import corner_tangents
+
+    corner = np.asarray(corner_tangents(
+        mesh.positions, mesh.uvs, mesh.faces, mesh.normals, method="mikktspace"), np.float32)
+    rng = np.random.default_rng(0)
+    worst = np.ones_like(corner)
+    worst[..., :3] = rng.normal(size=(corner.shape[0], 1, 3))
+    print(f"\n== split_vertices in-process, {mesh.face_count:,} triangles, median of "
+          f"{repeats} interleaved rounds (first compiled call excluded) ==")
+    for label, ct in (("torus, MikkTSpace tangents (no split)", corner),
+                      ("torus, one random tangent per face (all split)", worst)):
+        new = meshes.split_vertices(mesh, ct, return_source=True)
+        ref = trimesh._split_vertices_numpy(mesh, ct, return_source=True)
+        same = all(np.array_equal(a, b) for a, b in
+                   zip((new[0].positions, new[0].faces, new[0].uvs, new[0].normals, *new[1:]),
+                       (ref[0].positions, ref[0].faces, ref[0].uvs, ref[0].normals, *ref[1:])))
+        times = {"compiled": [], "numpy": []}
+        for _ in range(repeats):
+            for name, fn in (("compiled", meshes.split_vertices),
+                             ("numpy", trimesh._split_vertices_numpy)):
+                t0 = time.perf_counter()
+                fn(mesh, ct)
+                times[name].append(time.perf_counter() - t0)
+        c, n = (statistics.median(times[k]) for k in ("compiled", "numpy"))
+        print(f"{label:<48} compiled {c * 1e3:7.0f} ms   numpy {n * 1e3:7.0f} ms   "
+              f"{n / c:5.1f}x   vertices {mesh.vertex_count:,} -> {new[0].vertex_count:,}"
+              f"   identical: {same}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="10k triangles")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cache", type=Path, default=Path("/tmp/mi_normalmap_bench"))
+    ap.add_argument("--split-only", action="store_true",
+                    help="only the in-process split_vertices comparison")
     args = ap.parse_args(argv)
     obj, ply, tris = make_files(args.cache, (100, 50) if args.quick else bench.FULL_TORUS)
+    if args.split_only:
+        split_speed(ply, args.repeats)
+        return 0
     out = obj.parent / "out"
     out.mkdir(exist_ok=True)
     commands = {
@@ -195,6 +241,7 @@ def main(argv=None) -> int:
           f"(compiler context + cache load) {med[2]:.3f} s")
     print("(mitsuba is imported only when a variant is asked for: convert --variant, "
           "$MI_NORMALMAP_VARIANT)")
+    split_speed(ply, args.repeats)
     return 0
 
 
