@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -84,16 +85,20 @@ def make_files(cache: Path, torus_size) -> tuple[Path, Path, int]:
 
 def run(args: list[str]) -> tuple[float, dict, str]:
     """Wall time of one CLI process and the stages its ``--timings`` line reports."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     res = subprocess.run([sys.executable, "-c", CLI, *map(str, args), "--timings"],
                          capture_output=True, text=True, cwd=ROOT)
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if res.returncode != 0:
         raise SystemExit(f"{' '.join(map(str, args))} failed:\n{res.stderr}")
     line = next(x for x in res.stdout.splitlines() if x.startswith("timings: "))
     body, total = line.removeprefix("timings: ").rsplit(" (total ", 1)
     stages = {p.split()[0]: float(p.split()[1]) for p in body.split(", ")}
     stages["command"] = float(total.split()[0])
+    # CPU seconds of the process and its children (the backend probe), all threads
+    stages["cpu"] = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     return wall, stages, res.stdout
 
 
@@ -208,18 +213,20 @@ def main(argv=None) -> int:
           f"one process each ==")
     keys = ["parse", "tangents", "split", "write", "other"]
     head = (f"{'command':<22} {'wall s':>7} " + " ".join(f"{k:>9}" for k in keys)
-            + f" {'startup':>8} {'wall/tangents':>14}")
+            + f" {'startup':>8} {'wall/tangents':>14} {'cpu s':>7}")
     print(head)
     print("-" * len(head))
     for name, runs in results.items():
         wall = statistics.median(w for w, _ in runs)
-        med = {k: statistics.median(s.get(k, 0.0) for _, s in runs) for k in keys + ["command"]}
+        med = {k: statistics.median(s.get(k, 0.0) for _, s in runs)
+               for k in keys + ["command", "cpu"]}
         startup = wall - med["command"]
         ratio = wall / med["tangents"] if med["tangents"] else float("nan")
         print(f"{name:<22} {wall:>7.2f} " + " ".join(f"{med[k]:>9.3f}" for k in keys)
-              + f" {startup:>8.2f} {ratio:>13.1f}x")
+              + f" {startup:>8.2f} {ratio:>13.1f}x {med['cpu']:>7.2f}")
     print("stages in seconds (the command's --timings); startup = wall - the command's own "
-          "time (interpreter, imports)")
+          "time (interpreter, imports); cpu s = CPU time of the process and its children, "
+          "all threads (less sensitive to a loaded machine than wall times)")
     print(f"target: whole command <= 2x the tangent time; load average {load:.2f} before / "
           f"{os.getloadavg()[0]:.2f} after, {os.cpu_count()} CPUs (shared machine)")
 
