@@ -170,9 +170,19 @@ def _materials(path: Path, data: objio.ObjData) -> dict[str, MtlMaterial]:
 
 
 def _submesh(positions, faces, uvs, normals) -> TriMesh:
-    """The compact mesh of ``faces``: vertices no face uses are dropped, order kept."""
-    used, remap = np.unique(faces, return_inverse=True)
-    return TriMesh(positions[used], remap.reshape(-1, 3),
+    """The compact mesh of ``faces``: vertices no face uses are dropped, order kept.
+
+    The kept vertices are renumbered by rank (``np.unique(faces, return_inverse=True)``,
+    computed by marking instead of sorting: O(F + V)); when every vertex is used, the arrays
+    are the model's own."""
+    flat = faces.reshape(-1)
+    mark = np.zeros(len(positions), bool)
+    mark[flat] = True
+    if mark.all():
+        return TriMesh(positions, faces, uvs, normals)
+    used = np.flatnonzero(mark)
+    rank = np.cumsum(mark, dtype=np.int64) - 1
+    return TriMesh(positions[used], rank[flat].reshape(-1, 3),
                    None if uvs is None else uvs[used], normals[used])
 
 
@@ -226,13 +236,16 @@ def read_model(path, *, split_objects: bool = False) -> Model:
     else:
         names, group = None, np.zeros(len(faces), np.int64)
     key = group * (len(data.materials) + 1) + material
-    _, first, part_of_face = np.unique(key, return_index=True, return_inverse=True)
-    part_of_face = part_of_face.reshape(-1)
+    if key.min() == key.max():                      # one part (no sort needed)
+        first, part_of_face = np.zeros(1, np.int64), None
+    else:
+        _, first, part_of_face = np.unique(key, return_index=True, return_inverse=True)
+        part_of_face = part_of_face.reshape(-1)
 
     taken: set[str] = set()
     parts = []
     for label in np.argsort(first, kind="stable"):
-        mask = part_of_face == label
+        mask = slice(None) if part_of_face is None else part_of_face == label
         f0 = int(first[label])
         mat = materials[data.materials[material[f0] - 1]] if material[f0] > 0 else None
         grp = None if names is None else str(names[group[f0]])
