@@ -321,17 +321,32 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     if args.spp < 1:
         raise UserError(f"--spp {args.spp}: must be a positive integer")
     scene = _scene_file(args.scene)
+    from .recover.unknowns import parse_unknowns
+
+    try:
+        unknowns = parse_unknowns(args.recover)
+    except ValueError as exc:
+        raise UserError(f"--recover {args.recover}: {exc}") from None
     _activate(args.variant)
     from . import recover
 
     deadline = None if args.time_limit is None else start + args.time_limit - 1.0
     problem = recover.load_problem(scene, args.images, args.lights)
+    if unknowns:
+        from .recover.unknowns import resolve_unknowns
+
+        try:
+            resolve_unknowns(problem.params, unknowns)
+        except ValueError as exc:
+            raise UserError(f"--recover {args.recover}: {exc}") from None
     truth = None
     if args.truth:
         truth = recover.read_map(args.truth, problem.map_size, "--truth")
     result = recover.recover_normal_map(problem, init=args.init, truth=truth, spp=args.spp,
                                         deadline=deadline, checkpoint=args.checkpoint,
-                                        progress=not args.quiet, seed=args.seed)
+                                        progress=not args.quiet, seed=args.seed,
+                                        unknowns=unknowns,
+                                        parametrisation=args.parametrisation)
     paths = result.write(out, png_bits=args.png_bits)
     line = (f"{paths[0]} ({problem.map_size[1]}x{problem.map_size[0]}, "
             f"{result.timings['iterations']} iterations, {result.stopped}, "
@@ -340,6 +355,10 @@ def _cmd_recover(args: argparse.Namespace) -> int:
         err = result.error_deg(truth)
         line += (f"; angular error mean {float(err.mean()):.2f} deg, "
                  f"p95 {float(sorted(err.ravel())[int(0.95 * (err.size - 1))]):.2f} deg")
+    for k, v in result.scalars().items():
+        line += f"; {k} {v if not isinstance(v, list) else [round(x, 4) for x in v]}"
+    if result.albedo is not None:
+        line += f"; albedo {paths[2]}"
     print(line)
     return 0
 
@@ -590,6 +609,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="starting map (default auto: photometric stereo for a diffuse "
                          "material, else a grid search with the scene's own BSDF)")
     rc.add_argument("--spp", type=int, default=4)
+    rc.add_argument("--recover", default=None, metavar="NAMES",
+                    help="also recover these nested-BSDF parameters, comma-separated: albedo "
+                         "(per texel: needs a float bitmap reflectance), specular, exponent "
+                         "(global constants); written beside the map (_albedo.exr/.png, .json)")
+    rc.add_argument("--parametrisation", default="slopes", choices=["slopes", "vector", "height"],
+                    help="the normals' variables (default slopes; see docs/recovery.md)")
     rc.add_argument("--png-bits", dest="png_bits", type=int, default=8, choices=[8, 16])
     rc.add_argument("--seed", type=int, default=0)
     rc.add_argument("--variant", default=None)

@@ -224,6 +224,17 @@ TOL = SimpleNamespace(
     # normal's error is float32 rounding of the radiances (~1e-7 relative) over the
     # conditioning of the 6 x 3 system (~10): 1e-6 rad = 6e-5 deg; x20 margin.
     ps_analytic_deg=2e-3,
+    # joint unknowns (24 x 24 Blinn-Phong quad, direct data at 64 spp, 80 iterations from a
+    # flat map, ks 0.15, p 16, grey albedo): measured ks 0.290 (3 %), p 29.9 (7 %), albedo
+    # median |error| 0.035; the margins cover the Monte Carlo noise of the loop's renders.
+    joint_specular_rel=0.10,
+    joint_exponent_rel=0.15,
+    joint_albedo_median=0.06,
+    # vertex positions -> MikkTSpace tangents -> render (torus, |direction| ~ 1 per
+    # coordinate): measured FD 95.798 at 3e-4 and 95.804 at 1e-4 vs AD 95.790 (1e-4
+    # relative); at 1e-3 the step crosses a flip decision of some texel's perturbed normal
+    # (a discontinuity of the render; FD -416). 2e-4 sits between.
+    mesh_fd_step_positions=2e-4,
     # --- glTF assets -------------------------------------------------------------------
     # A render with the file's tangents vs one with ours (same seed): the specified 1e-4.
     gltf_render_parity=1e-4,

@@ -2,11 +2,16 @@
 
 :func:`recover_normal_map` owns the whole loop:
 
-* **Unknown**: per-texel slopes ``(sx, sy)`` with ``n = normalize(-sx, -sy, 1)`` in map space
-  (the texel's raw ``(2 r - 1, 2 g - 1, 2 b - 1)`` frame). Every value is a valid,
-  front-facing unit normal, no projection step is needed, and a flat map is ``s = 0``
-  (``docs/recovery.md`` says why not an unnormalised vector or a height). The texels written are
-  ``rgb = n * 0.5 + 0.5``, which the plugin decodes back to ``n`` (times ``strength`` on x, y).
+* **Unknown**: by default per-texel slopes ``(sx, sy)`` with ``n = normalize(-sx, -sy, 1)``
+  in map space (the texel's raw ``(2 r - 1, 2 g - 1, 2 b - 1)`` frame). Every value is a
+  valid, front-facing unit normal, no projection step is needed, and a flat map is ``s = 0``.
+  ``parametrisation="vector"`` (an unnormalised 3-vector the forward pass normalises) and
+  ``"height"`` (a height per texel corner) are the alternatives (:mod:`.normals`; measured in
+  ``docs/recovery.md``). The texels written are ``rgb = n * 0.5 + 0.5``, which the plugin
+  decodes back to ``n`` (times ``strength`` on x, y).
+* **Joint unknowns** (optional, ``unknowns=``): the nested BSDF's per-texel albedo, global
+  specular reflectance and exponent, optimised with the map through valid-by-construction
+  transforms (sigmoid, softplus, exp: :mod:`.unknowns`), from the scene's values.
 * **Coarse to fine**: the slopes live on a grid ``levels[i]`` texels wide, bilinearly
   upsampled (a fixed linear map, differentiated by Dr.Jit) to the map's resolution; each level
   starts from the previous one's result. Low levels move whole bevels at once, past the
@@ -45,9 +50,11 @@ from ..io.png import write_png
 from ..textures.encoding import decode_normals, quantize
 from .maps import angular_error_deg, rgb_channels, rgb_from_slopes, slopes_from_rgb
 from .multilight import render_lights
+from .normals import PARAMETRISATIONS, parametrisation as _parametrisation
+from .unknowns import UNKNOWNS, resolve_unknowns
 
 __all__ = ["Result", "recover_normal_map", "default_levels", "slopes_from_rgb",
-           "rgb_from_slopes", "angular_error_deg"]
+           "rgb_from_slopes", "angular_error_deg", "PARAMETRISATIONS", "UNKNOWNS"]
 
 LOSSES = ("huber", "l2")
 
@@ -115,6 +122,12 @@ class Result:
         timings: ``setup_s`` (loading, compiling excluded), ``init_s``, ``optimise_s``,
             ``total_s``, ``iterations``, ``per_iteration_s`` (median, first 2 excluded).
         stopped: ``"converged"``, ``"iterations"`` or ``"time_limit"``.
+        albedo: with ``"albedo"`` among the unknowns, the recovered linear albedo
+            ``(H_a, W_a, C)`` float32 in (0, 1) (the albedo bitmap's resolution), else None.
+        specular: with ``"specular"``, the specular reflectance ``(C,)`` (C = 1 grey or 3
+            RGB, as the scene holds it), else None.
+        exponent: with ``"exponent"``, the Blinn-Phong exponent (float), else None.
+        parametrisation: the normals' parametrisation used.
     """
 
     rgb: np.ndarray
@@ -123,6 +136,19 @@ class Result:
     history: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
     stopped: str = "iterations"
+    albedo: np.ndarray | None = None
+    specular: np.ndarray | None = None
+    exponent: float | None = None
+    parametrisation: str = "slopes"
+
+    def scalars(self) -> dict:
+        """The recovered global unknowns, JSON-ready (empty without any)."""
+        out = {}
+        if self.specular is not None:
+            out["specular_reflectance"] = [float(v) for v in np.ravel(self.specular)]
+        if self.exponent is not None:
+            out["exponent"] = float(self.exponent)
+        return out
 
     def normals(self) -> np.ndarray:
         """Unit tangent-space normals ``(H, W, 3)``, OpenGL frame (``+y`` up the picture)."""
@@ -134,15 +160,43 @@ class Result:
 
     def write(self, path, *, png_bits: int = 8) -> list[Path]:
         """Write ``path`` (``.exr``, RGB ``n * 0.5 + 0.5``) and a PNG beside it (8 or 16-bit
-        raw codes, :func:`mi_normalmap.textures.quantize`); atomic. Returns the paths."""
+        raw codes, :func:`mi_normalmap.textures.quantize`); atomic. Returns the paths.
+
+        With joint unknowns also: the albedo as ``<stem>_albedo.exr`` (linear) and
+        ``<stem>_albedo.png`` (8-bit sRGB-encoded, for viewing or for a ``bitmap`` with
+        ``raw=false``); the global values in the map EXR's header (``specular_reflectance``,
+        ``exponent``) and, with the file names, in ``<stem>.json``."""
         path = Path(path)
         rgb = np.clip(self.rgb, 0.0, 1.0).astype(np.float32)
-        exr = write_exr(path, rgb, metadata={"convention": self.convention,
-                                             "encoding": "n * 0.5 + 0.5 (raw)"})
+        meta = {"convention": self.convention, "encoding": "n * 0.5 + 0.5 (raw)"}
+        scalars = self.scalars()
+        for k, v in scalars.items():
+            meta[k] = json.dumps(v)
+        exr = write_exr(path, rgb, metadata=meta)
         png = path.with_suffix(".png")
         codes = quantize(rgb, png_bits)
         write_png(png, codes)
-        return [exr, png]
+        written = [exr, png]
+        if self.albedo is None and not scalars:
+            return written
+        info = {"normal_map": exr.name, "convention": self.convention,
+                "parametrisation": self.parametrisation, **scalars}
+        if self.albedo is not None:
+            from ..images import to_srgb8
+
+            albedo = np.clip(np.asarray(self.albedo, np.float32), 0.0, 1.0)
+            a_exr = write_exr(path.with_name(path.stem + "_albedo.exr"), albedo,
+                              metadata={"encoding": "linear albedo"})
+            a_png = path.with_name(path.stem + "_albedo.png")
+            write_png(a_png, to_srgb8(albedo if albedo.shape[2] != 1 else albedo[..., 0]))
+            info["albedo"] = {"exr": a_exr.name, "exr_encoding": "linear",
+                              "png": a_png.name, "png_encoding": "sRGB, 8-bit"}
+            written += [a_exr, a_png]
+        side = path.with_suffix(".json")
+        text = json.dumps(info, indent=2) + "\n"
+        atomic_write(side, lambda f: f.write(text.encode()))
+        written.append(side)
+        return written
 
 
 # ---------------------------------------------------------------------------------------
@@ -185,9 +239,9 @@ class _Adam:
 
 
 class _Upsample:
-    """Bilinear ``(h, w, 2)`` -> ``(H, W, 2)`` as gathers (differentiable), flat arrays."""
+    """Bilinear ``(h, w, C)`` -> ``(H, W, C)`` as gathers (differentiable), flat arrays."""
 
-    def __init__(self, mi, dr, src: tuple[int, int], dst: tuple[int, int]):
+    def __init__(self, mi, dr, src: tuple[int, int], dst: tuple[int, int], channels: int = 2):
         self.mi, self.dr = mi, dr
         self.identity = src == dst
         if self.identity:
@@ -199,8 +253,9 @@ class _Upsample:
             for b in range(2):
                 weight = (wy[a][:, None] * wx[b][None, :]).ravel()
                 index = (iy[a][:, None] * src[1] + ix[b][None, :]).ravel()
-                idx2 = np.stack([index * 2, index * 2 + 1], axis=1).ravel()
-                w2 = np.repeat(weight, 2)
+                idx2 = np.stack([index * channels + c for c in range(channels)],
+                                axis=1).ravel()
+                w2 = np.repeat(weight, channels)
                 self.terms.append((mi.UInt32(idx2.astype(np.uint32)),
                                    mi.Float(w2.astype(np.float32))))
 
@@ -214,13 +269,13 @@ class _Upsample:
         return out
 
 
-def _texels(mi, dr, slopes_flat, n_texels: int, channels: int):
-    """Flat slopes (2 per texel) -> the bitmap's flat data (``channels`` per texel)."""
+def _texels(mi, dr, param, x_flat, map_size, channels: int):
+    """Flat parameters at the map's grid (:mod:`.normals`) -> the bitmap's flat data
+    (``channels`` per texel, RGB ``n * 0.5 + 0.5``)."""
+    n_texels = map_size[0] * map_size[1]
     i = dr.arange(mi.UInt32, n_texels)
-    sx = dr.gather(mi.Float, slopes_flat, 2 * i)
-    sy = dr.gather(mi.Float, slopes_flat, 2 * i + 1)
-    inv = dr.rsqrt(sx * sx + sy * sy + 1.0)
-    comps = [0.5 - 0.5 * sx * inv, 0.5 - 0.5 * sy * inv, 0.5 + 0.5 * inv]
+    nx, ny, nz = param.normals_dr(mi, dr, x_flat, map_size)
+    comps = [0.5 + 0.5 * nx, 0.5 + 0.5 * ny, 0.5 + 0.5 * nz]
     if channels == 4:
         comps.append(dr.full(mi.Float, 1.0, n_texels))
     out = dr.zeros(mi.Float, n_texels * channels)
@@ -243,8 +298,10 @@ def _loss_grad(dr, mi, image, target, kind: str, delta: float, n: int):
 # ---------------------------------------------------------------------------------------
 # The loop
 # ---------------------------------------------------------------------------------------
-def _fingerprint(problem, levels, spp) -> str:
+def _fingerprint(problem, levels, spp, param_name="slopes", unknowns=()) -> str:
     h = hashlib.sha1()
+    if param_name != "slopes" or unknowns:        # (older checkpoints stay valid)
+        h.update(json.dumps([param_name, list(unknowns)]).encode())
     h.update(np.ascontiguousarray(problem.targets).tobytes())
     h.update(json.dumps([[list(l.position), list(l.intensity)] for l in problem.lights]).encode())
     h.update(json.dumps([list(problem.map_size), [list(l) for l in levels], spp]).encode())
@@ -276,7 +333,8 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                        deadline: float | None = None, checkpoint=None,
                        checkpoint_every: int = 20, progress: bool = False,
                        sampler: str = "stratified", init_share: float = 2.0 / 3.0,
-                       callback=None) -> Result:
+                       callback=None, unknowns=(), parametrisation: str = "slopes",
+                       unknowns_lr: float | None = None) -> Result:
     """Recover the surface's normal map from the problem's images (see the module docstring).
 
     Args:
@@ -310,6 +368,17 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         init_share: with a time limit, the largest fraction of it the ``"search"`` start may
             use (the rest is gradient descent's).
         callback: ``callback(iteration, rgb, record)`` after each iteration.
+        unknowns: the nested BSDF's parameters to recover with the map, any of
+            ``"albedo"`` (per texel: the scene's ``diffuse_reflectance``/``reflectance``
+            must be a float ``bitmap``, whose resolution and texels are the albedo's size and
+            start), ``"specular"`` (a constant ``specular_reflectance``) and ``"exponent"``
+            (a constant ``exponent``), as a sequence or a comma-separated string.
+            ``ValueError`` for a name the BSDF does not have. Valid by construction:
+            ``sigmoid``, ``softplus``, ``exp`` of the optimised variables (:mod:`.unknowns`).
+        parametrisation: the normals' variables, ``"slopes"`` (default), ``"vector"`` or
+            ``"height"`` (:mod:`.normals`).
+        unknowns_lr: Adam's step on the joint unknowns' variables (default ``lr``), decayed
+            as ``lr``.
 
     Returns:
         :class:`Result`.
@@ -326,6 +395,9 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     if isinstance(spp, bool) or not isinstance(spp, int) or spp < 1:
         raise ValueError(f"recover_normal_map: spp must be a positive integer; got {spp!r}")
     map_size = tuple(problem.map_size)
+    param = _parametrisation(parametrisation, problem.convention)
+    extra = resolve_unknowns(problem.params, unknowns)
+    extra_lr = lr if unknowns_lr is None else float(unknowns_lr)
     if isinstance(init, str) and init == "auto":
         init = _auto_init(problem)
     if levels is None:
@@ -354,7 +426,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     target = mi.TensorXf(target_np)
     n_values = target_np.size
     delta = huber_delta * max(float(target_np.mean()), 1e-8)
-    fingerprint = _fingerprint(problem, levels, spp)
+    fingerprint = _fingerprint(problem, levels, spp, param.name, [u.name for u in extra])
     if sampler not in ("stratified", "independent", "scene"):
         raise ValueError(f"recover_normal_map: sampler={sampler!r}; accepted: 'stratified', "
                          f"'independent', 'scene'")
@@ -381,6 +453,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         best_rgb = state["best_rgb"]
         best_loss = float(state["best_loss"])
         elapsed_before = float(state["elapsed"])
+        best_extra = {u.name: state[f"best_{u.name}"] for u in extra}
     else:
         if isinstance(init, str) and init == "search":
             from .photometric import pixel_geometry
@@ -412,7 +485,14 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         level_index, level_iter, global_iter = 0, 0, 0
         best_rgb, best_loss = init_rgb, math.inf
         elapsed_before = 0.0
+        best_extra = {u.name: u.current(params) for u in extra}
     init_s = time.monotonic() - t_init
+    # the joint unknowns: one Adam each for the whole run (all levels)
+    extra_opt = {}
+    for u in extra:
+        extra_opt[u.name] = _Adam(mi, dr, u.z_of(u.current(params)), extra_lr)
+        if state is not None:
+            extra_opt[u.name].load({k: state[f"u_{u.name}_{k}"] for k in "xmvt"})
 
     bar = None
     if progress:
@@ -422,12 +502,14 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                    dynamic_ncols=True, leave=True)
     stopped = "iterations"
     per_iter: list[float] = []
-    full_slopes = slopes_from_rgb(init_rgb)
+    full_grid = param.grid(map_size)
+    full_x = param.from_rgb(init_rgb)
     opt, li, it = None, level_index, 0
     for li in range(level_index, len(levels)):
         size = levels[li]
-        up = _Upsample(mi, dr, size, map_size)
-        opt = _Adam(mi, dr, _resample(full_slopes, size), lr)
+        grid = param.grid(size)
+        up = _Upsample(mi, dr, grid, full_grid, param.channels)
+        opt = _Adam(mi, dr, _resample(full_x, grid), lr)
         start_iter = 0
         level_t0 = time.monotonic()
         if state is not None and li == level_index:
@@ -447,8 +529,11 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
             t_it = time.monotonic()
             x = opt.x
             dr.enable_grad(x)
-            data = _texels(mi, dr, up(x), n_texels, channels)
+            data = _texels(mi, dr, param, up(x), map_size, channels)
             params["normalmap.data"] = mi.TensorXf(data, (map_size[0], map_size[1], channels))
+            for u in extra:
+                dr.enable_grad(extra_opt[u.name].x)
+                u.apply(mi, dr, params, extra_opt[u.name].x)
             params.update()
             s = 2 * (global_iter + seed * 100003)
             with dr.suspend_grad():
@@ -461,8 +546,14 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
             dr.backward(dr.sum(image.array * g.array))
             grad = dr.grad(x)
             grad = dr.select(dr.isfinite(grad), grad, 0.0)
+            extra_grad = {}
+            for u in extra:
+                g_u = dr.grad(extra_opt[u.name].x)
+                extra_grad[u.name] = dr.select(dr.isfinite(g_u), g_u, 0.0)
             loss_value = float(value.array[0])
-            current = np.array(dr.detach(x)).reshape(size + (2,))
+            current = np.array(dr.detach(x)).reshape(grid + (param.channels,))
+            extra_now = {u.name: u.value_of(np.array(extra_opt[u.name].x)).reshape(u.shape)
+                         for u in extra}
             # exponential decay to lr * lr_decay over each level's budget: its iterations, or
             # on the last level the time left until the deadline, whichever ends first
             frac = it / max(iters[li] - 1, 1)
@@ -470,18 +561,26 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                 frac = max(frac, (time.monotonic() - level_t0) / max(deadline - level_t0, 1e-3))
             opt.step(grad, lr * lr_decay ** min(frac, 1.0))
             dr.disable_grad(x)
+            for u in extra:
+                o = extra_opt[u.name]
+                o.step(extra_grad[u.name], extra_lr * lr_decay ** min(frac, 1.0))
+                dr.disable_grad(o.x)
             per_iter.append(time.monotonic() - t_it)
-            rgb_now = rgb_from_slopes(_resample(current, map_size)) if size != map_size \
-                else rgb_from_slopes(current)
+            rgb_now = param.to_rgb(_resample(current, full_grid)) if size != map_size \
+                else param.to_rgb(current)
             record = {"iteration": global_iter, "level": int(size[0]),
                       "time_s": elapsed_before + time.monotonic() - t0, "loss": loss_value}
+            if "specular" in extra_now:
+                record["specular"] = [float(v) for v in extra_now["specular"]]
+            if "exponent" in extra_now:
+                record["exponent"] = float(extra_now["exponent"][0])
             if truth is not None:
                 err = angular_error_deg(rgb_now, truth)
                 record["mean_deg"] = float(err.mean())
                 record["p95_deg"] = float(np.percentile(err, 95))
             history.append(record)
             if loss_value < best_loss:
-                best_loss, best_rgb = loss_value, rgb_now
+                best_loss, best_rgb, best_extra = loss_value, rgb_now, extra_now
             if callback is not None:
                 callback(global_iter, rgb_now, record)
             if bar is not None:
@@ -504,8 +603,9 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
             if ckpt is not None and global_iter % checkpoint_every == 0:
                 _save_checkpoint(ckpt, _payload(fingerprint, init_rgb, history, li, it,
                                                 global_iter, opt, best_rgb, best_loss,
-                                                elapsed_before + time.monotonic() - t0))
-        full_slopes = _resample(np.array(opt.x).reshape(size + (2,)), map_size)
+                                                elapsed_before + time.monotonic() - t0,
+                                                extra_opt, best_extra))
+        full_x = _resample(np.array(opt.x).reshape(grid + (param.channels,)), full_grid)
         if stopped == "time_limit":
             break
         if li < len(levels) - 1:
@@ -515,15 +615,18 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     if bar is not None:
         bar.close()
     if not math.isfinite(best_loss):            # no iteration ran (resumed a finished run)
-        best_rgb = best_rgb if state is not None else rgb_from_slopes(full_slopes)
+        best_rgb = best_rgb if state is not None else param.to_rgb(full_x)
     if ckpt is not None and opt is not None:
         done = stopped != "time_limit"
         _save_checkpoint(ckpt, _payload(fingerprint, init_rgb, history,
                                         len(levels) if done else li, it, global_iter, opt,
                                         best_rgb, best_loss,
-                                        elapsed_before + time.monotonic() - t0))
+                                        elapsed_before + time.monotonic() - t0,
+                                        extra_opt, best_extra))
     # leave the scene holding the result
     params["normalmap.data"] = mi.TensorXf(rgb_channels(best_rgb, channels))
+    for u in extra:
+        u.apply(mi, dr, params, mi.Float(u.z_of(best_extra[u.name]).ravel()))
     params.update()
     if len(per_iter) > 2:
         _FIRST_ITERATION_S[0] = 2.0 * float(np.median(per_iter[2:]))
@@ -532,15 +635,23 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                "iterations": len(per_iter),
                "per_iteration_s": float(np.median(per_iter[2:])) if len(per_iter) > 2
                else (float(np.median(per_iter)) if per_iter else float("nan"))}
+    found = {u.name: np.asarray(best_extra[u.name], np.float32) for u in extra}
     return Result(rgb=np.asarray(best_rgb, np.float32), convention=problem.convention,
                   initial_rgb=np.asarray(init_rgb, np.float32), history=history,
-                  timings=timings, stopped=stopped)
+                  timings=timings, stopped=stopped, albedo=found.get("albedo"),
+                  specular=found.get("specular"),
+                  exponent=float(found["exponent"][0]) if "exponent" in found else None,
+                  parametrisation=param.name)
 
 
 def _payload(fingerprint, init_rgb, history, level_index, level_iter, global_iter, opt,
-             best_rgb, best_loss, elapsed) -> dict:
+             best_rgb, best_loss, elapsed, extra_opt=None, best_extra=None) -> dict:
     st = opt.state()
-    return {"fingerprint": np.array(fingerprint), "init_rgb": init_rgb,
+    more = {}
+    for name, o in (extra_opt or {}).items():
+        more.update({f"u_{name}_{k}": v for k, v in o.state().items()})
+        more[f"best_{name}"] = np.asarray(best_extra[name])
+    return {**more, "fingerprint": np.array(fingerprint), "init_rgb": init_rgb,
             "history": np.array(json.dumps(history)), "level_index": np.array(level_index),
             "level_iter": np.array(level_iter), "global_iter": np.array(global_iter),
             "x": st["x"], "m": st["m"], "v": st["v"], "t": st["t"],
