@@ -4,8 +4,8 @@ Set-up (:mod:`mi_normalmap.recover.mesh`): the chapter's low-poly torus (24 x 10
 map tiled 4 x 1) built in memory with per-vertex MikkTSpace tangents as ``vertex_tangent`` /
 ``vertex_tsign``, which ``tangentnormalmap`` (``tangents="auto"``) reads; a 45-degree
 perspective camera from above and in front, ``--size`` (128) pixels square; 6 point lights
-scattered above (irregular azimuths, elevations 35 to 65 degrees); the truth is the 64 x 64
-brick map (``maps.brick_wall(64)``, OpenGL) around ``diffuse`` (albedo 0.5) or
+scattered above (irregular azimuths, elevations 35 to 65 degrees); the truth is the 32 x 32
+brick map (``maps.brick_wall(32)``, OpenGL) around ``diffuse`` (albedo 0.5) or
 ``blinnphong`` (``ks 0.3, p 32``). Images by Mitsuba's ``direct`` at ``--data-spp`` (64),
 always with the per-vertex frames.
 
@@ -13,8 +13,9 @@ Each method is run on the same images twice: with the problem's scene read throu
 per-vertex frames (right) and through per-face frames (``tangents="face"``: the wrong
 geometry), to show that the frames matter. Methods: ``ps``, ``ps_robust`` (photometric
 stereo in texture space), ``gd`` (``recover_normal_map``'s default, ``init="auto"``, for
-``--budget`` / ``--budget-glossy`` seconds). Errors: mean / p95 degrees over the texels some
-pixel sees.
+``--budget`` / ``--budget-glossy`` seconds, after an untimed 2-iteration warm-up call on the
+same problem that compiles its kernels). Errors: mean / median / p95 degrees over the texels
+some pixel sees.
 
 Prints the table, writes ``docs/img/recovery_mesh.csv`` and ``docs/img/recovery_mesh.png``
 (an image, the truth, the results and their error maps). Run:
@@ -48,17 +49,22 @@ def run(method, problem, truth, seen, budget):
         rgb, _ = photometric_stereo(problem, robust=method == "ps_robust")
         iters = 0
     else:
+        recover_normal_map(problem, init="flat", levels=[problem.map_size], iterations=2)
+        t = time.monotonic()
         result = recover_normal_map(problem, truth=truth, time_limit=budget)
         rgb, iters = result.rgb, result.timings["iterations"]
     dt = time.monotonic() - t
     e = angular_error_deg(rgb, truth)[seen]
-    return rgb, dt, iters, float(e.mean()), float(np.percentile(e, 95))
+    return rgb, dt, iters, float(e.mean()), float(np.median(e)), float(np.percentile(e, 95))
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", type=int, default=128, help="film width and height (default 128)")
-    ap.add_argument("--map", type=int, default=64, help="map width and height (default 64)")
+    ap.add_argument("--map", type=int, default=32, help="map width and height (default 32: "
+                    "about 2 pixels per texel where the torus faces the camera)")
+    ap.add_argument("--segments", type=int, default=24, help="torus quads around (24)")
+    ap.add_argument("--sides", type=int, default=10, help="torus quads around the tube (10)")
     ap.add_argument("--data-spp", type=int, default=64)
     ap.add_argument("--budget", type=float, default=30.0, help="gd seconds, diffuse (30)")
     ap.add_argument("--budget-glossy", dest="budget_glossy", type=float, default=60.0,
@@ -68,7 +74,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "docs" / "img"))
     args = ap.parse_args(argv)
     if args.quick:
-        args.size, args.map, args.data_spp, args.budget, args.budget_glossy = 64, 32, 16, 10, 12
+        args.size, args.map, args.data_spp, args.budget, args.budget_glossy = 64, 16, 16, 10, 12
     import mi_normalmap
 
     mi_normalmap.set_variant("llvm_ad_rgb")
@@ -80,33 +86,37 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     truth = maps.brick_wall(args.map).normal_rgb("opengl")
-    print(f"# torus, {args.size}^2 images, {args.map}^2 map, 6 lights; {load()}", flush=True)
+    print(f"# torus {args.segments} x {args.sides} quads, {args.size}^2 images, {args.map}^2 "
+          f"map, 6 lights; {load()}", flush=True)
     print(f"{'data':10s} {'frames':7s} {'method':10s} {'wall s':>7s} {'iters':>5s} "
-          f"{'mean':>6s} {'p95':>6s}  (deg, over the texels seen)", flush=True)
+          f"{'mean':>6s} {'median':>6s} {'p95':>6s}  (deg, over the texels seen)", flush=True)
     rows, shown = [], {}
     t0 = time.monotonic()
     for data in args.data.split(","):
         t = time.monotonic()
+        geo = dict(segments=args.segments, sides=args.sides)
         right, targets = torus_problem(truth, size=args.size, material=data,
-                                       data_spp=args.data_spp)
+                                       data_spp=args.data_spp, **geo)
         print(f"# {data}: data rendered by direct in {time.monotonic() - t:.1f} s", flush=True)
         seen = seen_texels(right)
         print(f"# texels seen: {seen.mean() * 100:.1f} %", flush=True)
         budget = args.budget if data == "diffuse" else args.budget_glossy
         for frames in ("vertex", "face"):
             problem = right if frames == "vertex" else torus_problem(
-                truth, size=args.size, material=data, tangents="face", targets=targets)[0]
+                truth, size=args.size, material=data, tangents="face", targets=targets,
+                **geo)[0]
             for method in ("ps", "ps_robust", "gd"):
-                rgb, dt, iters, mean, p95 = run(method, problem, truth, seen, budget)
+                rgb, dt, iters, mean, med, p95 = run(method, problem, truth, seen, budget)
                 print(f"{data:10s} {frames:7s} {method:10s} {dt:7.2f} {iters:5d} {mean:6.2f} "
-                      f"{p95:6.2f}   ({load()})", flush=True)
-                rows.append((data, frames, method, dt, iters, mean, p95))
+                      f"{med:6.2f} {p95:6.2f}   ({load()})", flush=True)
+                rows.append((data, frames, method, dt, iters, mean, med, p95))
                 if method == "gd":
                     shown[(data, frames)] = rgb
         shown[(data, "image")] = targets[0]
     with open(out / "recovery_mesh.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["data", "frames", "method", "wall_s", "iterations", "mean_deg", "p95_deg"])
+        w.writerow(["data", "frames", "method", "wall_s", "iterations", "mean_deg",
+                    "median_deg", "p95_deg"])
         w.writerows(rows)
     _figure(shown, truth, seen, out / "recovery_mesh.png", args.data.split(","))
     print(f"# total {time.monotonic() - t0:.0f} s ({load()})", flush=True)

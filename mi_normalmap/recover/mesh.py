@@ -26,12 +26,12 @@ __all__ = ["torus_lights", "torus_scene", "render_direct_torus", "torus_problem"
 _MESH = {}
 
 
-def _torus_mesh():
-    if "torus" not in _MESH:
+def _torus_mesh(segments: int = 24, sides: int = 10):
+    if (segments, sides) not in _MESH:
         from ..scenes.meshes import torus, with_tangents
 
-        _MESH["torus"] = with_tangents(torus())
-    return _MESH["torus"]
+        _MESH[(segments, sides)] = with_tangents(torus(segments=segments, sides=sides))
+    return _MESH[(segments, sides)]
 
 
 def torus_lights(count: int = 6, seed: int = 1, intensity: float = 15.0) -> list[PointLight]:
@@ -50,16 +50,17 @@ def torus_lights(count: int = 6, seed: int = 1, intensity: float = 15.0) -> list
 
 def torus_scene(rgb, *, tangents: str = "auto", material: str = "blinnphong", albedo=0.5,
                 specular: float = 0.3, exponent: float = 32.0, size: int = 128,
-                convention: str = "opengl", emitters=()):
+                convention: str = "opengl", emitters=(), segments: int = 24, sides: int = 10):
     """An ``mi.Scene``: the torus (``tangentnormalmap`` over ``rgb``, ``(H, W, 3)`` raw map
     in ``convention``, around ``blinnphong`` or ``diffuse`` with ``albedo``), a 45-degree
-    perspective camera (``size`` pixels square, box filter) and ``emitters`` (dicts)."""
+    perspective camera (``size`` pixels square, box filter) and ``emitters`` (dicts).
+    ``segments`` x ``sides``: the torus's quads (the chapter's 24 x 10 by default)."""
     import mitsuba as mi
 
     from ..meshes import to_mitsuba
     from .synthetic import load
 
-    mesh, tangent, tsign = _torus_mesh()
+    mesh, tangent, tsign = _torus_mesh(segments, sides)
     kd = {"type": "rgb", "value": [float(albedo)] * 3} if np.ndim(albedo) == 0 else \
         {"type": "bitmap", "data": np.asarray(albedo, np.float32), "raw": True}
     if material == "blinnphong":

@@ -155,3 +155,39 @@ def test_time_limit_bounds_the_command(dataset, capsys):
     assert code == 0, err
     assert time.monotonic() - t < 6.0
     assert (dataset / "map.exr").exists()
+
+
+@pytest.mark.parametrize("names, needles", [
+    ("albedo,colour", ["--recover albedo,colour", "'colour' is not a recoverable parameter",
+                       "accepted: albedo, specular, exponent"]),
+    ("specular", ["--recover specular", "no specular_reflectance parameter",
+                  "accepted for this scene: none"]),
+    ("albedo", ["'albedo' is per texel", "constant; accepted: a bitmap"]),
+])
+def test_recover_unknowns_refused(dataset, capsys, names, needles):
+    """An unknown name, or one the scene's BSDF does not have (its diffuse reflectance is a
+    constant, it has no specular reflectance): one line, exit 2, before any work."""
+    code, _, err = _run(capsys, *_args(dataset, "--recover", names))
+    _one_line_error(code, err, *needles)
+    assert not (dataset / "map.exr").exists()
+
+
+def test_recover_albedo_writes_it_beside_the_map(dataset, capsys):
+    """With a float bitmap reflectance, ``--recover albedo`` writes map_albedo.exr (linear),
+    map_albedo.png (sRGB) and map.json; the data's albedo (0.5) stays within 0.1."""
+    from mi_normalmap.io.exr import read_exr, write_exr
+
+    write_exr(dataset / "grey.exr", np.full((SIZE, SIZE, 3), 0.5, np.float32))
+    xml = (dataset / "scene.xml").read_text().replace(
+        '<rgb name="reflectance" value="0.5"/>',
+        '<texture name="reflectance" type="bitmap"><string name="filename" value="grey.exr"/>'
+        '<boolean name="raw" value="true"/></texture>')
+    (dataset / "scene.xml").write_text(xml)
+    code, out, err = _run(capsys, *_args(dataset, "--recover", "albedo", "--time-limit", "12"))
+    assert code == 0, err
+    assert "map_albedo.exr" in out
+    albedo, _ = read_exr(dataset / "map_albedo.exr")
+    assert albedo.shape == (SIZE, SIZE, 3) and np.abs(np.median(albedo) - 0.5) < 0.1
+    assert (dataset / "map_albedo.png").exists()
+    side = json.loads((dataset / "map.json").read_text())
+    assert side["albedo"]["exr"] == "map_albedo.exr" and side["convention"] == "directx"
