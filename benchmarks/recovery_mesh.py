@@ -12,9 +12,11 @@ always with the per-vertex frames.
 Each method is run on the same images twice: with the problem's scene read through the
 per-vertex frames (right) and through per-face frames (``tangents="face"``: the wrong
 geometry), to show that the frames matter. Methods: ``ps``, ``ps_robust`` (photometric
-stereo in texture space), ``gd`` (``recover_normal_map``'s default, ``init="auto"``, for
-``--budget`` / ``--budget-glossy`` seconds, after an untimed 2-iteration warm-up call on the
-same problem that compiles its kernels). Errors: mean / median / p95 degrees over the texels
+stereo in texture space), ``gd`` (``recover_normal_map``'s default, ``init="auto"``: photometric stereo on
+diffuse data, the search on glossy data, then ``--iterations`` (80) iterations, after an
+untimed 2-iteration warm-up call on the same problem that compiles the loop's kernels; an
+iteration budget, not a time budget, so that both frames get the same work on a loaded
+machine: the first glossy run's time includes the search's kernel compilation). Errors: mean / median / p95 degrees over the texels
 some pixel sees.
 
 Prints the table, writes ``docs/img/recovery_mesh.csv`` and ``docs/img/recovery_mesh.png``
@@ -41,7 +43,7 @@ def load() -> str:
     return f"load average {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} cores"
 
 
-def run(method, problem, truth, seen, budget):
+def run(method, problem, truth, seen, iterations):
     from mi_normalmap.recover import angular_error_deg, photometric_stereo, recover_normal_map
 
     t = time.monotonic()
@@ -51,7 +53,8 @@ def run(method, problem, truth, seen, budget):
     else:
         recover_normal_map(problem, init="flat", levels=[problem.map_size], iterations=2)
         t = time.monotonic()
-        result = recover_normal_map(problem, truth=truth, time_limit=budget)
+        result = recover_normal_map(problem, truth=truth, iterations=iterations,
+                                    patience=10 ** 9)
         rgb, iters = result.rgb, result.timings["iterations"]
     dt = time.monotonic() - t
     e = angular_error_deg(rgb, truth)[seen]
@@ -66,15 +69,14 @@ def main(argv=None) -> int:
     ap.add_argument("--segments", type=int, default=24, help="torus quads around (24)")
     ap.add_argument("--sides", type=int, default=10, help="torus quads around the tube (10)")
     ap.add_argument("--data-spp", type=int, default=64)
-    ap.add_argument("--budget", type=float, default=30.0, help="gd seconds, diffuse (30)")
-    ap.add_argument("--budget-glossy", dest="budget_glossy", type=float, default=60.0,
-                    help="gd seconds, Blinn-Phong (60)")
+    ap.add_argument("--iterations", type=int, default=80,
+                    help="gd iterations after its start (default 80)")
     ap.add_argument("--data", default="diffuse,blinnphong")
     ap.add_argument("--quick", action="store_true", help="small and short, for a smoke run")
     ap.add_argument("--out", default=str(ROOT / "docs" / "img"))
     args = ap.parse_args(argv)
     if args.quick:
-        args.size, args.map, args.data_spp, args.budget, args.budget_glossy = 64, 16, 16, 10, 12
+        args.size, args.map, args.data_spp, args.iterations = 64, 16, 16, 10
     import mi_normalmap
 
     mi_normalmap.set_variant("llvm_ad_rgb")
@@ -100,13 +102,12 @@ def main(argv=None) -> int:
         print(f"# {data}: data rendered by direct in {time.monotonic() - t:.1f} s", flush=True)
         seen = seen_texels(right)
         print(f"# texels seen: {seen.mean() * 100:.1f} %", flush=True)
-        budget = args.budget if data == "diffuse" else args.budget_glossy
         for frames in ("vertex", "face"):
             problem = right if frames == "vertex" else torus_problem(
                 truth, size=args.size, material=data, tangents="face", targets=targets,
                 **geo)[0]
             for method in ("ps", "ps_robust", "gd"):
-                rgb, dt, iters, mean, med, p95 = run(method, problem, truth, seen, budget)
+                rgb, dt, iters, mean, med, p95 = run(method, problem, truth, seen, args.iterations)
                 print(f"{data:10s} {frames:7s} {method:10s} {dt:7.2f} {iters:5d} {mean:6.2f} "
                       f"{med:6.2f} {p95:6.2f}   ({load()})", flush=True)
                 rows.append((data, frames, method, dt, iters, mean, med, p95))
