@@ -10,14 +10,15 @@ degrees elevation, images by Mitsuba's ``direct`` at ``--data-spp`` (64) from th
    the per-texel grid search (:func:`~mi_normalmap.recover.search_normals`, computed once,
    its time not counted). Error (mean / p95 degrees) against wall time.
 2. **Joint unknowns** on Blinn-Phong data whose albedo is the brick texture: the scene starts
-   from a grey albedo (0.5), ``ks = 0.15`` and ``p = 16``; the default recovery
-   (``init="auto"``) with ``unknowns=("albedo", "specular", "exponent")`` against the same
-   recovery told the true values, each for ``--budget-joint`` seconds; and on diffuse data
-   ``unknowns=("albedo",)``.
+   from a grey albedo (0.5), ``ks = 0.15`` and ``p = 16``; the search start (made with those
+   wrong values) then ``--joint-iterations`` (100) iterations with
+   ``unknowns=("albedo", "specular", "exponent")``, against the same recovery told the true
+   values; on diffuse data ``unknowns=("albedo",)`` from robust photometric stereo. An
+   iteration budget, not a time budget: on a loaded machine a time budget gives unequal work.
 
 Prints every figure, writes ``docs/img/recovery_params.csv`` / ``.png`` (error against time
 per parametrisation) and ``docs/img/recovery_joint.png`` (truth / recovered albedo). Run:
-``python benchmarks/recovery_unknowns.py`` (about 8 minutes on 2 free cores; ``--only
+``python benchmarks/recovery_unknowns.py`` (about 6 minutes on 2 free cores; ``--only
 params`` or ``--only joint``; ``--quick`` for a smoke run). Report the load (printed).
 """
 from __future__ import annotations
@@ -70,7 +71,7 @@ def _curve(result, truth):
 def parametrisations(args, out: Path) -> list:
     from mi_normalmap.recover import angular_error_deg, recover_normal_map, search_normals
 
-    rows = []
+    rows, histories = [], {}
     print(f"# parametrisations, {args.budget:.0f} s of gradient descent each", flush=True)
     print(f"{'data':10s} {'param':7s} {'start':>9s} {'iters':>6s} {'s/iter':>7s} "
           f"{'mean':>6s} {'p95':>6s}  (deg)", flush=True)
@@ -96,6 +97,14 @@ def parametrisations(args, out: Path) -> list:
                   f"{result.timings['per_iteration_s']:7.3f} {e.mean():6.2f} "
                   f"{np.percentile(e, 95):6.2f}   ({load()})", flush=True)
             rows += [(data, name, t, m, p) for t, m, p in curve]
+            histories[(data, name)] = result.history
+        # time budgets on a loaded machine give unequal iteration counts: compare at the
+        # smallest count too (an iteration costs the same in every parametrisation)
+        k = min(len(histories[(data, n)]) for n in PARAMS)
+        if k:
+            line = ", ".join(f"{n} {histories[(data, n)][k - 1]['mean_deg']:.2f} / "
+                             f"{histories[(data, n)][k - 1]['p95_deg']:.2f}" for n in PARAMS)
+            print(f"{data:10s} at iteration {k}: {line} (mean / p95 deg)", flush=True)
     with open(out / "recovery_params.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["data", "parametrisation", "time_s", "mean_deg", "p95_deg"])
@@ -128,11 +137,11 @@ def _chart(rows, path):
 
 
 def joint(args, out: Path):
-    from mi_normalmap.recover import angular_error_deg, recover_normal_map
+    from mi_normalmap.recover import angular_error_deg, recover_normal_map, search_normals
 
-    print(f"# joint unknowns ({args.budget_joint:.0f} s Blinn-Phong, "
-          f"{args.budget_joint / 2:.0f} s diffuse; true ks 0.3, p 32, the brick albedo)",
-          flush=True)
+    n_it = args.joint_iterations
+    print(f"# joint unknowns ({n_it} iterations after the start; true ks 0.3, p 32, the brick "
+          f"albedo)", flush=True)
     cases = [
         ("blinnphong", "known", (), None),
         ("blinnphong", "joint", ("albedo", "specular", "exponent"),
@@ -141,27 +150,29 @@ def joint(args, out: Path):
         ("diffuse", "joint", ("albedo",), {}),
     ]
     pictures = {}
+    if args.skip_known:
+        cases = [c for c in cases if c[1] != "known"]
     for data, label, unknowns, start in cases:
-        grey = None
-        if start is not None:
-            grey = np.full((128, 128, 3), 0.5, np.float32)
+        grey = None if start is None else np.full((128, 128, 3), 0.5, np.float32)
         problem, truth, kd = setup(data, args.data_spp,
                                    start=None if start is None else {**start, "albedo": grey})
-        if start is not None:            # the data's albedo is the brick texture, not grey
-            problem_albedo_truth = kd
-        budget = args.budget_joint if data == "blinnphong" else args.budget_joint / 2
         t = time.monotonic()
-        result = recover_normal_map(problem, truth=truth, time_limit=budget, unknowns=unknowns)
+        # the start: the search with the scene's (for "joint": wrong) parameters on glossy
+        # data, robust photometric stereo on diffuse data (as init="auto"), then a fixed
+        # iteration budget: time budgets on a loaded machine would give unequal work
+        init = search_normals(problem) if data == "blinnphong" else "photometric"
+        result = recover_normal_map(problem, init=init, truth=truth, iterations=n_it,
+                                    patience=10 ** 9, unknowns=unknowns)
         dt = time.monotonic() - t
         e = angular_error_deg(result.rgb, truth)
         line = (f"{data:10s} {label:6s} {dt:6.1f} s  {result.timings['iterations']:4d} it  "
                 f"normals mean {e.mean():5.2f} p95 {np.percentile(e, 95):6.2f} deg")
         if result.albedo is not None:
-            err = np.abs(result.albedo - problem_albedo_truth)
-            start_err = np.abs(0.5 - problem_albedo_truth)
+            err = np.abs(result.albedo - kd)
+            start_err = np.abs(0.5 - kd)
             line += (f"  albedo |err| mean {err.mean():.4f} median {np.median(err):.4f} "
                      f"p95 {np.percentile(err, 95):.4f} (start mean {start_err.mean():.4f})")
-            pictures[data] = (problem_albedo_truth, result.albedo)
+            pictures[data] = (kd, result.albedo)
         if result.specular is not None:
             line += f"  ks {float(result.specular[0]):.4f} (0.3, from 0.15)"
         if result.exponent is not None:
@@ -196,15 +207,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--budget", type=float, default=30.0,
                     help="seconds of gradient descent per parametrisation (default 30)")
-    ap.add_argument("--budget-joint", dest="budget_joint", type=float, default=60.0,
-                    help="seconds per Blinn-Phong joint run (diffuse: half; default 60)")
+    ap.add_argument("--joint-iterations", dest="joint_iterations", type=int, default=100,
+                    help="iterations of each joint-unknowns run after its start (100)")
     ap.add_argument("--data-spp", type=int, default=64)
+    ap.add_argument("--skip-known", dest="skip_known", action="store_true",
+                    help="joint part: only the runs with unknowns")
     ap.add_argument("--only", choices=["params", "joint"], default=None)
     ap.add_argument("--quick", action="store_true", help="5 s budgets, for a smoke run")
     ap.add_argument("--out", default=str(ROOT / "docs" / "img"))
     args = ap.parse_args(argv)
     if args.quick:
-        args.budget, args.budget_joint, args.data_spp = 12.0, 16.0, 16
+        args.budget, args.joint_iterations, args.data_spp = 12.0, 5, 16
     import mi_normalmap
 
     mi_normalmap.set_variant("llvm_ad_rgb")

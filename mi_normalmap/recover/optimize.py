@@ -315,6 +315,26 @@ def _save_checkpoint(path: Path, payload: dict) -> None:
     atomic_write(path, lambda f: f.write(buf.getvalue()))
 
 
+def _rescale_albedo(mi, dr, problem, u, target_np, spp, sampler_obj, seed) -> None:
+    """Scale the scene's albedo (the joint unknown's start) per channel by the ratio of the
+    targets' total to one render's with the scene as it is (its placeholder map): a start
+    far too bright or too dark would otherwise be fitted by tilting texels away from (or
+    towards) the lights faster than the albedo moves, and the map would not come back."""
+    with dr.suspend_grad():
+        img = np.array(render_lights(problem.scene, problem.lights, spp=spp,
+                                     seed=seed * 100003 + 99991, bsdf=problem.bsdf,
+                                     sampler=sampler_obj), np.float64)
+    k = len(problem.lights)
+    rendered = img.reshape(-1, k, 3).sum(axis=(0, 1))
+    wanted = np.asarray(target_np, np.float64).reshape(-1, k, 3).sum(axis=(0, 1))
+    ratio = np.where(rendered > 0, wanted / np.maximum(rendered, 1e-30), 1.0)
+    albedo = u.current(problem.params)
+    ratio = ratio if albedo.shape[-1] == 3 else np.full(albedo.shape[-1], ratio.mean())
+    albedo = np.clip(albedo * ratio, 0.01, 0.99).astype(np.float32)
+    problem.params[u.key] = mi.TensorXf(albedo)
+    problem.params.update()
+
+
 def _auto_init(problem) -> str:
     """``"photometric"`` for a purely diffuse nested BSDF (the Lambertian model holds and is
     fast), else ``"search"``."""
@@ -375,6 +395,9 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
             (a constant ``exponent``), as a sequence or a comma-separated string.
             ``ValueError`` for a name the BSDF does not have. Valid by construction:
             ``sigmoid``, ``softplus``, ``exp`` of the optimised variables (:mod:`.unknowns`).
+            The albedo's start is the scene's, scaled per channel so that one render with
+            the scene's placeholder map has the targets' total (before the map's start is
+            computed; not on a resume).
         parametrisation: the normals' variables, ``"slopes"`` (default), ``"vector"`` or
             ``"height"`` (:mod:`.normals`).
         unknowns_lr: Adam's step on the joint unknowns' variables (default ``lr``), decayed
@@ -444,6 +467,10 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                              f"(images, lights, map size, levels or spp differ); delete it or "
                              f"choose another --checkpoint path")
     t_init = time.monotonic()
+    if state is None:
+        for u in extra:
+            if u.name == "albedo":
+                _rescale_albedo(mi, dr, problem, u, target_np, spp, sampler_obj, seed)
     if state is not None:
         init_rgb = state["init_rgb"]
         history = json.loads(str(state["history"]))
