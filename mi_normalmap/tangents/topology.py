@@ -529,19 +529,31 @@ def sum_plan_numpy(topo: TangentTopology) -> SumPlan:
 # The compiled fast path (Numba) and the dispatch
 # ---------------------------------------------------------------------------------------
 _NUMBA = None
+#: ``impl="auto"`` on a mesh below this many faces, while the compiled builder is not loaded
+#: yet, uses the numpy builder: loading Numba and the compiled functions costs a new
+#: process ~0.5-1 s (more under load), the numpy builder ~2 us per face. Once the numpy
+#: builds of a process have cost :data:`NUMBA_LOAD_BUDGET_S` in all, or a bigger mesh
+#: came, the compiled builder is loaded and used from then on (identical arrays either way).
+LAZY_MAX_FACES = 250_000
+NUMBA_LOAD_BUDGET_S = 1.0
+_NUMPY_SPENT = [0.0]
 
 
 def numba_available() -> bool:
     """Whether the compiled topology builder (:mod:`.topology_kernels`) can be used:
-    Numba imports and ``MI_NORMALMAP_TOPOLOGY`` is not ``"numpy"``."""
+    Numba imports and ``MI_NORMALMAP_TOPOLOGY`` is not ``"numpy"`` (loads it)."""
     return _kernels() is not None
 
 
-def _kernels():
+def _kernels(load: bool = True):
+    """:mod:`.topology_kernels`, or None (Numba missing, ``MI_NORMALMAP_TOPOLOGY=numpy``,
+    or not loaded yet and ``load`` is False)."""
     global _NUMBA
     if os.environ.get("MI_NORMALMAP_TOPOLOGY", "").lower() == "numpy":
         return None
     if _NUMBA is None:
+        if not load:
+            return None
         try:
             from . import topology_kernels as kernels
         except ImportError:                    # Numba missing: the numpy builder
@@ -550,10 +562,16 @@ def _kernels():
     return _NUMBA or None
 
 
-def _impl(impl: str):
+def _impl(impl: str, n_faces: int | None = None):
+    """The compiled kernels module for ``impl``, or None for the numpy builder; ``auto`` on
+    ``n_faces`` faces follows :data:`LAZY_MAX_FACES` (None: any size, load)."""
     if impl not in ("auto", "numba", "numpy"):
         raise ValueError(f"impl={impl!r}; expected 'auto', 'numba' or 'numpy'")
-    k = None if impl == "numpy" else _kernels()
+    if impl == "numpy":
+        return None
+    load = (impl == "numba" or n_faces is None or n_faces >= LAZY_MAX_FACES
+            or _NUMPY_SPENT[0] >= NUMBA_LOAD_BUDGET_S)
+    k = _kernels(load)
     if impl == "numba" and k is None:
         raise ValueError("impl='numba' but Numba is not importable (pip install numba) or "
                          "MI_NORMALMAP_TOPOLOGY=numpy is set")
@@ -614,12 +632,12 @@ def fast_unit_normals(N, where: str) -> np.ndarray:
     """
     from .inputs import unit_normals
 
-    k = _kernels()
+    k = _kernels(load=False)
     if k is None or len(N) == 0:
         return unit_normals(N, where)
     N = np.ascontiguousarray(N, F32)
     out = np.empty(N.shape, F32)
-    if not k.unit_normals(N, out):
+    if not k.unit_normals(N, out, 0, len(N)):
         return unit_normals(N, where)           # raises, naming the row
     return out
 
@@ -632,8 +650,63 @@ def _faces_i32(F) -> np.ndarray:
     return F if F.dtype == np.int32 else F.astype(np.int32)
 
 
+#: Below this many faces the compiled builder runs on one thread (threads cost ~0.1 ms).
+PARALLEL_MIN_FACES = 1 << 16
+
+
+def _threads(n_faces: int, threads) -> int:
+    """Threads of the compiled builder: ``threads`` if given, else ``MI_NORMALMAP_TOPOLOGY_
+    THREADS``, else the usable cores (at most 4), one below :data:`PARALLEL_MIN_FACES`."""
+    if threads is None:
+        env = os.environ.get("MI_NORMALMAP_TOPOLOGY_THREADS", "")
+        if env.strip():
+            threads = int(env)
+        else:
+            if n_faces < PARALLEL_MIN_FACES:
+                return 1
+            try:
+                threads = len(os.sched_getaffinity(0))
+            except AttributeError:                  # (not on Linux)
+                threads = os.cpu_count() or 1
+            threads = min(threads, 4)
+    return max(1, int(threads))
+
+
+def _parallel(fn, arg_lists) -> list:
+    """``[fn(*args) for args in arg_lists]``, the first on this thread and the others on
+    threads of their own at the same time (the compiled functions release the GIL)."""
+    if len(arg_lists) == 1:
+        return [fn(*arg_lists[0])]
+    out = [None] * len(arg_lists)
+    errors = []
+
+    def run(i):
+        try:
+            out[i] = fn(*arg_lists[i])
+        except BaseException as e:          # noqa: BLE001  (re-raised on the caller's thread)
+            errors.append(e)
+
+    workers = [threading.Thread(target=run, args=(i,)) for i in range(1, len(arg_lists))]
+    for w in workers:
+        w.start()
+    try:
+        run(0)
+    finally:
+        for w in workers:
+            w.join()
+    if errors:
+        raise errors[0]
+    return out
+
+
+def _ranges(n: int, parts: int) -> list:
+    """``parts`` contiguous (lo, hi) ranges covering ``0..n``."""
+    cuts = [n * i // parts for i in range(parts + 1)]
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
 def build_topology(P, UV, F, N, *, impl: str = "auto", unit: bool = True,
-                   where: str = "build_topology") -> TangentTopology:
+                   where: str = "build_topology", threads: int | None = None) -> TangentTopology:
     """Build a :class:`TangentTopology` from validated float32 arrays (see the module doc).
 
     Args:
@@ -643,15 +716,20 @@ def build_topology(P, UV, F, N, *, impl: str = "auto", unit: bool = True,
             raises the ValueError of :func:`fast_unit_normals`, naming ``where``).
         impl: ``"auto"`` (compiled loops when Numba is there, else numpy), ``"numba"`` or
             ``"numpy"`` (:func:`build_topology_numpy`). Both give identical arrays.
+        threads: threads of the compiled builder (None: :func:`_threads`); any number gives
+            identical arrays.
     """
-    k = _impl(impl)
+    k = _impl(impl, len(F))
     if k is None or len(F) == 0 or len(P) == 0:
-        return build_topology_numpy(P, UV, F, N if unit else fast_unit_normals(N, where))
+        t0 = time.perf_counter()
+        topo = build_topology_numpy(P, UV, F, N if unit else fast_unit_normals(N, where))
+        _NUMPY_SPENT[0] += time.perf_counter() - t0
+        return topo
     with _SCRATCH.lock:
-        return _build_numba(k, P, UV, F, N, unit, where)
+        return _build_numba(k, P, UV, F, N, unit, where, _threads(len(F), threads))
 
 
-def _build_numba(k, P, UV, F, N, unit, where) -> TangentTopology:
+def _build_numba(k, P, UV, F, N, unit, where, nt) -> TangentTopology:
     S = _SCRATCH.get
     timings = {}
     t0 = time.perf_counter()
@@ -664,51 +742,79 @@ def _build_numba(k, P, UV, F, N, unit, where) -> TangentTopology:
     deg = np.empty(nF, np.bool_)
     face_sign = np.empty(nF, F32)
     contrib = S("contrib", nF, np.bool_)
-    # The face flags do not depend on the welding: computed at the same time on a second
-    # thread (the compiled functions release the GIL).
-    flags = threading.Thread(target=k.tri_flags,
-                             args=(P, UVc, Fi, has_uv, deg, face_sign, contrib))
-    flags.start()
-    try:
-        if not unit:
-            Nu = S("unit_normals", N.shape, F32)
-            if not k.unit_normals(N, Nu):
-                fast_unit_normals(N, where)     # raises, naming the row
-            N = Nu
-        size = 1 << max(1, int(2 * V - 1).bit_length())
-        weld = np.empty(V, np.int32)
-        n_welded = k.weld(P.view(np.uint32), N.view(np.uint32), UVc.view(np.uint32), has_uv,
-                          S("weld_table", size, np.int64), weld)
-    finally:
-        flags.join()
-    timings["weld"] = time.perf_counter() - t0          # (the flags ran alongside)
-
-    t0 = time.perf_counter()
-    gf, cw = S("gf", nF, np.int32), S("cw", (nF, 3), np.int32)
-    gwa, orient = S("gwa", nF, np.bool_), S("orient", nF, np.bool_)
-    Fg, cw_deg = k.split_faces(Fi, weld, deg, face_sign, contrib, gf, cw, gwa, orient)
-    gf, cw, gwa, orient = gf[:Fg], cw[:Fg], gwa[:Fg], orient[:Fg]
+    vr, fr = _ranges(V, nt), _ranges(nF, nt)
+    if not unit:
+        Nu = S("unit_normals", N.shape, F32)
+        if not all(_parallel(k.unit_normals, [(N, Nu, lo, hi) for lo, hi in vr])):
+            fast_unit_normals(N, where)     # raises, naming the row
+        N = Nu
+    good = _parallel(k.tri_flags, [(P, UVc, Fi, has_uv, deg, face_sign, contrib, lo, hi)
+                                   for lo, hi in fr])
     timings["flags"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    size = 1 << max(1, int(2 * V - 1).bit_length())
+    parts = 1 << (nt.bit_length() - 1)              # a power of two <= nt
+    while parts > 1 and size // parts < 2:
+        parts //= 2
+    weld = np.empty(V, np.int32)
+    table = S("weld_table", size, np.int64)
+    bits = (P.view(np.uint32), N.view(np.uint32), UVc.view(np.uint32), has_uv, table, weld)
+    _parallel(k.weld, [bits + (i, parts) for i in range(parts)])
+    n_welded = k.weld_ids(weld)
+    timings["weld"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    at = np.concatenate([[0], np.cumsum(good)]).tolist()
+    Fg = at[-1]
+    gf, cw = S("gf", nF, np.int32), S("cw", (nF, 3), np.int32)
+    gwa, orient = S("gwa", nF, np.bool_), S("orient", nF, np.bool_)
+    n_contrib = _parallel(k.split_faces, [(Fi, weld, deg, face_sign, contrib, gf, cw, gwa,
+                                           orient, lo, hi, at[i])
+                                          for i, (lo, hi) in enumerate(fr)])
+    cw_deg = k.degenerate_corners(Fi, weld, deg, nF - Fg) if Fg < nF else None
+    gf, cw, gwa, orient = gf[:Fg], cw[:Fg], gwa[:Fg], orient[:Fg]
+    timings["split"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
     nb = S("nb", (Fg, 3), np.int32)
-    k.neighbors(cw, n_welded, nb, S("start", n_welded + 1, np.int32),
-                S("edges", 3 * Fg, np.int64))
+    nb.fill(-1)
+    gr, wr = _ranges(Fg, nt), _ranges(n_welded, nt)
+    counts = S("edge_counts", (nt, n_welded), np.int32)
+    start = S("start", n_welded + 1, np.int32)
+    ents = S("edges", 3 * Fg, np.int64)
+    _parallel(k.edge_counts, [(cw, lo, hi, counts[i]) for i, (lo, hi) in enumerate(gr)])
+    k.bucket_starts(counts, start)
+    _parallel(k.fill_edges, [(cw, lo, hi, counts[i], ents) for i, (lo, hi) in enumerate(gr)])
+    _parallel(k.pair_edges, [(start, ents, lo, hi, nb) for lo, hi in wr])
     timings["neighbors"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     asg, gor = S("assigned", 3 * Fg, np.int32), S("group_orient", 3 * Fg, np.bool_)
-    n_groups, n_seq = k.groups(cw, nb, gwa, orient, S("seq", n_welded, np.bool_), asg, gor,
-                               S("stack", 6 * Fg + 2, np.int32))
+    asg.fill(-1)
+    seq = S("seq", n_welded, np.bool_)
+    any_gwa = k.seq_vertices(cw, gwa, seq)
+    stacks = S("stack", (nt, 2 * Fg + 2), np.int32)
+    n_seq = sum(_parallel(k.group_roots, [(cw, nb, gwa, orient, seq, asg, stacks[i], lo, hi)
+                                          for i, (lo, hi) in enumerate(wr)]))
+    n_groups = k.number_groups(asg, orient, gor)
+    if any_gwa:
+        n_groups = k.replay_groups(cw, nb, gwa, orient, seq, asg, gor, stacks[0], n_groups)
     timings["groups"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     corner_group = np.empty((nF, 3), np.int32)
     corner_out = np.empty((nF, 3), np.int32)
     corner_sign = np.empty((nF, 3), F32)
-    contrib = aligned_empty(Fg - int(np.count_nonzero(gwa)), np.int32)
-    k.outputs(gf, deg, cw, cw_deg, gwa, asg, gor[:n_groups], S("first", n_welded, np.int32),
-              corner_group, corner_out, corner_sign, contrib)
+    contrib = aligned_empty(sum(n_contrib), np.int32)
+    gor = gor[:n_groups]
+    # contributing faces before each range of good faces (split_faces counted per face range)
+    c_at = [0] + np.cumsum([np.count_nonzero(~gwa[lo:hi]) for lo, hi in gr]).tolist()
+    _parallel(k.outputs, [(gf, gwa, asg, gor, corner_group, corner_out, corner_sign, contrib,
+                           lo, hi, c_at[i]) for i, (lo, hi) in enumerate(gr)])
+    if cw_deg is not None:
+        k.degenerate_outputs(deg, cw, cw_deg, asg, gor, S("first", n_welded, np.int32),
+                             corner_group, corner_out, corner_sign)
     faces = aligned_empty((nF, 3), np.int32)
     faces[...] = Fi
     timings["outputs"] = time.perf_counter() - t0
@@ -719,10 +825,357 @@ def _build_numba(k, P, UV, F, N, unit, where) -> TangentTopology:
         n_groups=int(n_groups), n_sequential=int(n_seq), timings=timings)
 
 
-def sum_plan(topo: TangentTopology, *, impl: str = "auto") -> SumPlan:
+def sum_plan(topo: TangentTopology, *, impl: str = "auto", threads: int | None = None) -> SumPlan:
     """Build the :class:`SumPlan` of ``topo`` (compiled when Numba is there, else
-    :func:`sum_plan_numpy`; identical values; the compiled ``pair`` is uint32)."""
-    k = _impl(impl)
+    :func:`sum_plan_numpy`; identical values; the compiled ``pair`` is uint32). ``threads``:
+    as :func:`build_topology` (the gather tables and the pairs are built at once)."""
+    k = _impl(impl, topo.n_faces)
+    if k is None or topo.n_faces == 0:
+        return sum_plan_numpy(topo)
+    nt = _threads(topo.n_faces, threads)
+    with _SCRATCH.lock:
+        S = _SCRATCH.get
+        G = topo.n_groups
+        sentinel = np.uint32(SENTINEL)
+
+        def levels():
+            # the gather tables of the sums; the last one written straight into an aligned
+            # table with a column per group (the result when the pairs are the groups)
+            target = S("targets", 3 * len(topo.contrib_faces), np.int32)
+            k.contrib_targets(topo.corner_group, topo.contrib_faces, G, target)
+            counts = S("counts", G + 1, np.int32)
+            tables = []
+            while k.level_counts(target, counts) > SUM_WIDTH:   # groups of > SUM_WIDTH corners
+                table, target = k.chunk_level(target, counts, SUM_WIDTH, sentinel)
+                tables.append(table)
+            last = aligned_empty((SUM_WIDTH, G + 1), np.uint32, row_pad=16)
+            k.final_level(target, S("rank", G + 1, np.int32), last, sentinel)
+            return tables, last
+
+        def pairs():
+            pair = aligned_empty(3 * topo.n_faces, np.uint32)
+            return (pair, *k.corner_pairs(topo.corner_out, topo.faces, topo.corner_sign, G,
+                                          S("rep", G + 1, np.int32), pair))
+
+        if nt > 1:                                  # independent: on two threads at once
+            (tables, last), (pair, pg, pv, ps) = _parallel(lambda f: f(), [(levels,), (pairs,)])
+        else:
+            (tables, last), (pair, pg, pv, ps) = levels(), pairs()
+        if len(pg) == G + 1:                        # pairs 0..G are the groups themselves
+            last[:, G] = sentinel                   # the default frame sums nothing
+            table = last
+        else:
+            table = aligned_empty((SUM_WIDTH, len(pg)), np.uint32, row_pad=16)
+            k.pair_table(last, pg, G, sentinel, table)
+        tables.append(table)
+    return SumPlan(tables=tables, pair=pair, pair_group=pg, pair_vertex=pv, pair_sign=ps)
+
+
+# ---------------------------------------------------------------------------------------
+# The compiled fast path (Numba) and the dispatch
+# ---------------------------------------------------------------------------------------
+_NUMBA = None
+#: ``impl="auto"`` on a mesh below this many faces, while the compiled builder is not loaded
+#: yet, uses the numpy builder: loading Numba and the compiled functions costs a new
+#: process ~0.5-1 s (more under load), the numpy builder ~2 us per face. Once the numpy
+#: builds of a process have cost :data:`NUMBA_LOAD_BUDGET_S` in all, or a bigger mesh
+#: came, the compiled builder is loaded and used from then on (identical arrays either way).
+LAZY_MAX_FACES = 250_000
+NUMBA_LOAD_BUDGET_S = 1.0
+_NUMPY_SPENT = [0.0]
+
+
+def numba_available() -> bool:
+    """Whether the compiled topology builder (:mod:`.topology_kernels`) can be used:
+    Numba imports and ``MI_NORMALMAP_TOPOLOGY`` is not ``"numpy"`` (loads it)."""
+    return _kernels() is not None
+
+
+def _kernels(load: bool = True):
+    """:mod:`.topology_kernels`, or None (Numba missing, ``MI_NORMALMAP_TOPOLOGY=numpy``,
+    or not loaded yet and ``load`` is False)."""
+    global _NUMBA
+    if os.environ.get("MI_NORMALMAP_TOPOLOGY", "").lower() == "numpy":
+        return None
+    if _NUMBA is None:
+        if not load:
+            return None
+        try:
+            from . import topology_kernels as kernels
+        except ImportError:                    # Numba missing: the numpy builder
+            kernels = False
+        _NUMBA = kernels
+    return _NUMBA or None
+
+
+def _impl(impl: str, n_faces: int | None = None):
+    """The compiled kernels module for ``impl``, or None for the numpy builder; ``auto`` on
+    ``n_faces`` faces follows :data:`LAZY_MAX_FACES` (None: any size, load)."""
+    if impl not in ("auto", "numba", "numpy"):
+        raise ValueError(f"impl={impl!r}; expected 'auto', 'numba' or 'numpy'")
+    if impl == "numpy":
+        return None
+    load = (impl == "numba" or n_faces is None or n_faces >= LAZY_MAX_FACES
+            or _NUMPY_SPENT[0] >= NUMBA_LOAD_BUDGET_S)
+    k = _kernels(load)
+    if impl == "numba" and k is None:
+        raise ValueError("impl='numba' but Numba is not importable (pip install numba) or "
+                         "MI_NORMALMAP_TOPOLOGY=numpy is set")
+    return k
+
+
+def aligned_empty(shape, dtype, align: int = 64, row_pad: int = 1) -> np.ndarray:
+    """An uninitialised C-order array at an ``align``-byte aligned address (Dr.Jit's LLVM
+    backend can then wrap it without a copy; see ``tangents._wrap``). With ``row_pad`` > 1
+    the rows of a 2-D array are padded to a multiple of ``row_pad`` elements (a strided view,
+    so that every row starts aligned too)."""
+    shape = tuple(int(x) for x in np.atleast_1d(shape))
+    dtype = np.dtype(dtype)
+    cols = shape[-1]
+    padded = -(-cols // row_pad) * row_pad if len(shape) == 2 else cols
+    n = int(np.prod(shape[:-1], dtype=np.int64)) * padded
+    buf = np.empty(n * dtype.itemsize + align, np.uint8)
+    off = -buf.ctypes.data % align
+    out = buf[off:off + n * dtype.itemsize].view(dtype)
+    if len(shape) == 2:
+        return out.reshape(shape[0], padded)[:, :cols]
+    return out.reshape(shape)
+
+
+class _Scratch:
+    """Scratch buffers of the compiled builder, kept between builds (named, grown on
+    demand): a new mesh of a size seen before then allocates no fresh memory for them,
+    which on some systems (virtual machines) costs more than the computation (~1-2 ms per
+    MB of first-touched pages). Freed by :func:`clear_topology_cache`; guarded by a lock."""
+
+    def __init__(self):
+        self.bufs: dict = {}
+        self.lock = threading.Lock()
+
+    def get(self, name: str, shape, dtype) -> np.ndarray:
+        dtype = np.dtype(dtype)
+        shape = tuple(int(x) for x in np.atleast_1d(shape))
+        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        buf = self.bufs.get(name)
+        if buf is None or buf.nbytes < nbytes:
+            buf = np.empty(max(nbytes + nbytes // 8, 64), np.uint8)
+            self.bufs[name] = buf
+        return buf[:nbytes].view(dtype).reshape(shape)
+
+    def nbytes(self) -> int:
+        return sum(b.nbytes for b in self.bufs.values())
+
+
+_SCRATCH = _Scratch()
+
+
+def fast_unit_normals(N, where: str) -> np.ndarray:
+    """(V, 3) float32 normals normalised bit-identically to
+    :func:`~.inputs.unit_normals` (compiled when Numba is there).
+
+    Raises:
+        ValueError: a zero-length row (the message of ``unit_normals``).
+    """
+    from .inputs import unit_normals
+
+    k = _kernels(load=False)
+    if k is None or len(N) == 0:
+        return unit_normals(N, where)
+    N = np.ascontiguousarray(N, F32)
+    out = np.empty(N.shape, F32)
+    if not k.unit_normals(N, out, 0, len(N)):
+        return unit_normals(N, where)           # raises, naming the row
+    return out
+
+
+def _faces_i32(F) -> np.ndarray:
+    """(F, 3) validated indices as C-contiguous int32 (a view of uint32/int32 input)."""
+    F = np.ascontiguousarray(F)
+    if F.dtype == np.uint32:
+        return F.view(np.int32)
+    return F if F.dtype == np.int32 else F.astype(np.int32)
+
+
+#: Below this many faces the compiled builder runs on one thread (threads cost ~0.1 ms).
+PARALLEL_MIN_FACES = 1 << 16
+
+
+def _threads(n_faces: int, threads) -> int:
+    """Threads of the compiled builder: ``threads`` if given, else ``MI_NORMALMAP_TOPOLOGY_
+    THREADS``, else the usable cores (at most 4), one below :data:`PARALLEL_MIN_FACES`."""
+    if threads is None:
+        env = os.environ.get("MI_NORMALMAP_TOPOLOGY_THREADS", "")
+        if env.strip():
+            threads = int(env)
+        else:
+            if n_faces < PARALLEL_MIN_FACES:
+                return 1
+            try:
+                threads = len(os.sched_getaffinity(0))
+            except AttributeError:                  # (not on Linux)
+                threads = os.cpu_count() or 1
+            threads = min(threads, 4)
+    return max(1, int(threads))
+
+
+def _parallel(fn, arg_lists) -> list:
+    """``[fn(*args) for args in arg_lists]``, the first on this thread and the others on
+    threads of their own at the same time (the compiled functions release the GIL)."""
+    if len(arg_lists) == 1:
+        return [fn(*arg_lists[0])]
+    out = [None] * len(arg_lists)
+    errors = []
+
+    def run(i):
+        try:
+            out[i] = fn(*arg_lists[i])
+        except BaseException as e:          # noqa: BLE001  (re-raised on the caller's thread)
+            errors.append(e)
+
+    workers = [threading.Thread(target=run, args=(i,)) for i in range(1, len(arg_lists))]
+    for w in workers:
+        w.start()
+    try:
+        run(0)
+    finally:
+        for w in workers:
+            w.join()
+    if errors:
+        raise errors[0]
+    return out
+
+
+def _ranges(n: int, parts: int) -> list:
+    """``parts`` contiguous (lo, hi) ranges covering ``0..n``."""
+    cuts = [n * i // parts for i in range(parts + 1)]
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+def build_topology(P, UV, F, N, *, impl: str = "auto", unit: bool = True,
+                   where: str = "build_topology", threads: int | None = None) -> TangentTopology:
+    """Build a :class:`TangentTopology` from validated float32 arrays (see the module doc).
+
+    Args:
+        P: (V, 3) float32 positions. UV: (V, 2) float32 or None. F: (F, 3) integer faces.
+        N: (V, 3) float32 unit normals (the ones the tangent math will use), or with
+            ``unit=False`` finite normals as given, normalised here (a zero-length one
+            raises the ValueError of :func:`fast_unit_normals`, naming ``where``).
+        impl: ``"auto"`` (compiled loops when Numba is there, else numpy), ``"numba"`` or
+            ``"numpy"`` (:func:`build_topology_numpy`). Both give identical arrays.
+        threads: threads of the compiled builder (None: :func:`_threads`); any number gives
+            identical arrays.
+    """
+    k = _impl(impl, len(F))
+    if k is None or len(F) == 0 or len(P) == 0:
+        t0 = time.perf_counter()
+        topo = build_topology_numpy(P, UV, F, N if unit else fast_unit_normals(N, where))
+        _NUMPY_SPENT[0] += time.perf_counter() - t0
+        return topo
+    with _SCRATCH.lock:
+        return _build_numba(k, P, UV, F, N, unit, where, _threads(len(F), threads))
+
+
+def _build_numba(k, P, UV, F, N, unit, where, nt) -> TangentTopology:
+    S = _SCRATCH.get
+    timings = {}
+    t0 = time.perf_counter()
+    P = np.ascontiguousarray(P, F32)
+    N = np.ascontiguousarray(N, F32)
+    has_uv = UV is not None
+    UVc = np.ascontiguousarray(UV, F32) if has_uv else np.zeros((1, 2), F32)
+    Fi = _faces_i32(F)
+    V, nF = len(P), len(Fi)
+    deg = np.empty(nF, np.bool_)
+    face_sign = np.empty(nF, F32)
+    contrib = S("contrib", nF, np.bool_)
+    vr, fr = _ranges(V, nt), _ranges(nF, nt)
+    if not unit:
+        Nu = S("unit_normals", N.shape, F32)
+        if not all(_parallel(k.unit_normals, [(N, Nu, lo, hi) for lo, hi in vr])):
+            fast_unit_normals(N, where)     # raises, naming the row
+        N = Nu
+    good = _parallel(k.tri_flags, [(P, UVc, Fi, has_uv, deg, face_sign, contrib, lo, hi)
+                                   for lo, hi in fr])
+    timings["flags"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    size = 1 << max(1, int(2 * V - 1).bit_length())
+    parts = 1 << (nt.bit_length() - 1)              # a power of two <= nt
+    while parts > 1 and size // parts < 2:
+        parts //= 2
+    weld = np.empty(V, np.int32)
+    table = S("weld_table", size, np.int64)
+    bits = (P.view(np.uint32), N.view(np.uint32), UVc.view(np.uint32), has_uv, table, weld)
+    _parallel(k.weld, [bits + (i, parts) for i in range(parts)])
+    n_welded = k.weld_ids(weld)
+    timings["weld"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    at = np.concatenate([[0], np.cumsum(good)]).tolist()
+    Fg = at[-1]
+    gf, cw = S("gf", nF, np.int32), S("cw", (nF, 3), np.int32)
+    gwa, orient = S("gwa", nF, np.bool_), S("orient", nF, np.bool_)
+    n_contrib = _parallel(k.split_faces, [(Fi, weld, deg, face_sign, contrib, gf, cw, gwa,
+                                           orient, lo, hi, at[i])
+                                          for i, (lo, hi) in enumerate(fr)])
+    cw_deg = k.degenerate_corners(Fi, weld, deg, nF - Fg) if Fg < nF else None
+    gf, cw, gwa, orient = gf[:Fg], cw[:Fg], gwa[:Fg], orient[:Fg]
+    timings["split"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    nb = S("nb", (Fg, 3), np.int32)
+    nb.fill(-1)
+    gr, wr = _ranges(Fg, nt), _ranges(n_welded, nt)
+    counts = S("edge_counts", (nt, n_welded), np.int32)
+    start = S("start", n_welded + 1, np.int32)
+    ents = S("edges", 3 * Fg, np.int64)
+    _parallel(k.edge_counts, [(cw, lo, hi, counts[i]) for i, (lo, hi) in enumerate(gr)])
+    k.bucket_starts(counts, start)
+    _parallel(k.fill_edges, [(cw, lo, hi, counts[i], ents) for i, (lo, hi) in enumerate(gr)])
+    _parallel(k.pair_edges, [(start, ents, lo, hi, nb) for lo, hi in wr])
+    timings["neighbors"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    asg, gor = S("assigned", 3 * Fg, np.int32), S("group_orient", 3 * Fg, np.bool_)
+    asg.fill(-1)
+    seq = S("seq", n_welded, np.bool_)
+    any_gwa = k.seq_vertices(cw, gwa, seq)
+    stacks = S("stack", (nt, 2 * Fg + 2), np.int32)
+    n_seq = sum(_parallel(k.group_roots, [(cw, nb, gwa, orient, seq, asg, stacks[i], lo, hi)
+                                          for i, (lo, hi) in enumerate(wr)]))
+    n_groups = k.number_groups(asg, orient, gor)
+    if any_gwa:
+        n_groups = k.replay_groups(cw, nb, gwa, orient, seq, asg, gor, stacks[0], n_groups)
+    timings["groups"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    corner_group = np.empty((nF, 3), np.int32)
+    corner_out = np.empty((nF, 3), np.int32)
+    corner_sign = np.empty((nF, 3), F32)
+    contrib = aligned_empty(sum(n_contrib), np.int32)
+    gor = gor[:n_groups]
+    # contributing faces before each range of good faces (split_faces counted per face range)
+    c_at = [0] + np.cumsum([np.count_nonzero(~gwa[lo:hi]) for lo, hi in gr]).tolist()
+    _parallel(k.outputs, [(gf, gwa, asg, gor, corner_group, corner_out, corner_sign, contrib,
+                           lo, hi, c_at[i]) for i, (lo, hi) in enumerate(gr)])
+    if cw_deg is not None:
+        k.degenerate_outputs(deg, cw, cw_deg, asg, gor, S("first", n_welded, np.int32),
+                             corner_group, corner_out, corner_sign)
+    faces = aligned_empty((nF, 3), np.int32)
+    faces[...] = Fi
+    timings["outputs"] = time.perf_counter() - t0
+    return TangentTopology(
+        n_vertices=V, n_faces=nF, faces=faces, has_uvs=has_uv,
+        weld=weld, degenerate=deg, contrib_faces=contrib, face_sign=face_sign,
+        corner_group=corner_group, corner_out=corner_out, corner_sign=corner_sign,
+        n_groups=int(n_groups), n_sequential=int(n_seq), timings=timings)
+
+
+def sum_plan(topo: TangentTopology, *, impl: str = "auto", threads: int | None = None) -> SumPlan:
+    """Build the :class:`SumPlan` of ``topo`` (compiled when Numba is there, else
+    :func:`sum_plan_numpy`; identical values; the compiled ``pair`` is uint32). ``threads``:
+    as :func:`build_topology` (the gather tables and the pairs are built at once)."""
+    k = _impl(impl, topo.n_faces)
     if k is None or topo.n_faces == 0:
         return sum_plan_numpy(topo)
     with _SCRATCH.lock:
@@ -756,39 +1209,46 @@ CACHE_MAX_FACES = 4_000_000
 _CACHE: "OrderedDict[tuple, TangentTopology]" = OrderedDict()
 
 
+def _hash_array(k, a, lane: int) -> tuple:
+    """256-bit hash of the bytes of the C-contiguous ``a``: the compiled four-lane one
+    (``k``: :mod:`.topology_kernels`) or BLAKE2b (``k`` None)."""
+    b = a.reshape(-1).view(np.uint8)
+    if k is None:
+        import hashlib
+
+        return ("b2", hashlib.blake2b(b, digest_size=32).digest())
+    h = np.array([0x243F6A8885A308D3, 0x13198A2E03707344, 0xA4093822299F31D0,
+                  0x082EFA98EC4E6C89], np.uint64) ^ np.uint64(lane)
+    n8 = len(b) // 8
+    k.hash_words(b[:8 * n8].view(np.uint64), h)
+    tail = b[8 * n8:].tobytes()
+    return ("mx", int.from_bytes(tail, "little") if tail else -1) + tuple(int(x) for x in h)
+
+
 def topology_key(P, UV, F, N) -> tuple:
     """Key of a mesh for the topology cache: shapes, dtypes and a 256-bit content hash of
     the bytes of every array (positions, UVs, faces, normals as given, or None).
 
     The topology depends on the faces, on which float32 values are equal and on the UV
     orientation, so any change of any value gives another key. The hash is a fast
-    non-cryptographic one (four multiply-xorshift lanes, ~1 ms per 10 MB); a collision needs
-    two different meshes of the same shapes with equal 256-bit hashes.
+    non-cryptographic one (four multiply-xorshift lanes per array, ~1 ms per 10 MB, the
+    faces hashed on a second thread beside the other arrays) once the compiled builder is
+    loaded or for meshes of :data:`LAZY_MAX_FACES` faces and more, else BLAKE2b (which needs
+    no Numba; the two never give equal keys, so a mesh first seen before Numba was loaded
+    is built once more after). A collision needs two different meshes of the same shapes
+    with equal 256-bit hashes.
     """
-    parts = []
-    h = np.array([0x243F6A8885A308D3, 0x13198A2E03707344, 0xA4093822299F31D0,
-                  0x082EFA98EC4E6C89], np.uint64)
-    k = _kernels()
-    for a in (P, UV, F, N):
-        if a is None:
-            parts.append(None)
-            h[0] ^= np.uint64(0x5555)
-            continue
-        a = np.ascontiguousarray(a)
-        parts.append((a.shape, a.dtype.str))
-        b = a.reshape(-1).view(np.uint8)
-        n8 = len(b) // 8
-        if k is not None:
-            k.hash_words(b[:8 * n8].view(np.uint64), h)
-            tail = b[8 * n8:].tobytes()
-            h[1] ^= np.uint64(int.from_bytes(tail, "little") if tail else 0x77)
-        else:
-            import hashlib
+    k = _kernels(load=len(F) >= LAZY_MAX_FACES)
+    arrays = [None if a is None else np.ascontiguousarray(a) for a in (P, UV, F, N)]
+    shapes = tuple(None if a is None else (a.shape, a.dtype.str) for a in arrays)
 
-            d = np.frombuffer(hashlib.blake2b(b.tobytes(), digest_size=32).digest(), np.uint64)
-            h ^= d
-            h = h * np.uint64(0x9E3779B185EBCA87)
-    return tuple(parts) + tuple(int(x) for x in h)
+    def hash_some(idx):
+        return [None if arrays[i] is None else _hash_array(k, arrays[i], i) for i in idx]
+
+    big = sum(0 if a is None else a.nbytes for a in arrays) >= (1 << 22)
+    groups = [(2,), (0, 1, 3)] if big and _threads(len(F), None) > 1 else [(0, 1, 2, 3)]
+    hashes = dict(zip(sum(groups, ()), sum(_parallel(hash_some, [(g,) for g in groups]), [])))
+    return shapes + tuple(hashes[i] for i in range(4))
 
 
 def cache_get(key) -> "TangentTopology | None":

@@ -36,15 +36,20 @@ _FLT_MIN = np.float32(np.finfo(np.float32).tiny)
 # ---------------------------------------------------------------------------------------
 # Unit normals (bit-identical to numpy_baseline.normalize)
 # ---------------------------------------------------------------------------------------
+#: 2**(127 - e) for the exponent field e (the scale ``2**-floor(log2(m))`` of a float32 m
+#: whose exponent field is e, clamped as the numpy baseline clamps it).
+_POW2_INV = np.array([2.0 ** (127 - min(max(e, 1), 253)) for e in range(256)], np.float32)
+
+
 @njit(cache=True, nogil=True)
-def unit_normals(N, out):
-    """(V, 3) float32 rows of C-contiguous ``N`` normalised as ``numpy_baseline.normalize``
-    into ``out``; returns whether every row had a non-zero length."""
-    V = N.shape[0]
+def unit_normals(N, out, lo, hi):
+    """Rows ``lo:hi`` of the (V, 3) float32 C-contiguous ``N`` normalised as
+    ``numpy_baseline.normalize`` into ``out``; returns whether every row had a non-zero
+    length."""
     bits = N.view(np.uint32)                          # (N is C-contiguous)
     ok_all = True
     one = np.float32(1.0)
-    for i in range(V):
+    for i in range(lo, hi):
         x, y, z = N[i, 0], N[i, 1], N[i, 2]
         m = max(abs(x), max(abs(y), abs(z)))
         if not (m > _FLT_MIN):
@@ -54,24 +59,12 @@ def unit_normals(N, out):
         # 2**-floor(log2(m)) from the exponent bits of m
         ax, ay, az = bits[i, 0] & 0x7FFFFFFF, bits[i, 1] & 0x7FFFFFFF, bits[i, 2] & 0x7FFFFFFF
         mb = max(ax, max(ay, az))                    # |x| ordered as its bit pattern
-        e = np.int64(mb >> 23) & 0xFF
-        if e < 1:
-            e = 1
-        if e > 253:
-            e = 253
-        s = _f32_from_bits(np.uint32((254 - e) << 23))
+        s = _POW2_INV[np.int64(mb >> 23) & 0xFF]
         ux, uy, uz = x * s, y * s, z * s
         d = ux * ux + uy * uy + uz * uz
         inv = one / np.sqrt(d)
         out[i, 0], out[i, 1], out[i, 2] = ux * inv, uy * inv, uz * inv
     return ok_all
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _f32_from_bits(b):
-    a = np.empty(1, np.uint32)
-    a[0] = b
-    return a.view(np.float32)[0]
 
 
 # ---------------------------------------------------------------------------------------
@@ -83,11 +76,13 @@ def _key_word(w):
 
 
 @njit(cache=True, nogil=True)
-def weld(Pb, Nb, UVb, has_uv, table, out):
-    """Welded id of every vertex into ``out`` (V,) int32: equal bit patterns of P, N (and UV)
-    (``-0.0`` folded), ids in order of first appearance; returns the number of welded
-    vertices. ``*b``: the arrays viewed as uint32; ``table``: (power of two >= 2 V,) int64
-    scratch.
+def weld(Pb, Nb, UVb, has_uv, table, rep, part, nparts):
+    """Representative of every vertex into ``rep`` (V,) int32: the first vertex (in index
+    order) with equal bit patterns of P, N (and UV) (``-0.0`` folded); :func:`weld_ids`
+    turns them into welded ids. ``*b``: the arrays viewed as uint32; ``table``: (power of
+    two >= 2 V,) int64 scratch, split into ``nparts`` (a power of two) sub-tables by the top
+    bits of the hash: this call fills sub-table ``part`` and writes ``rep`` of the vertices
+    hashed into it, so the parts run at once on separate threads.
 
     The table is hashed on the position alone (the vertices a seam duplicates probe a few
     slots further); each entry packs 32 bits of the hash above the representative's index,
@@ -98,25 +93,27 @@ def weld(Pb, Nb, UVb, has_uv, table, out):
     while (1 << bits) < size:
         bits += 1
     shift = np.uint64(64 - bits)
-    table[:] = -1
+    sub = size // nparts
+    base = part * sub
+    table[base:base + sub] = -1
     m1 = np.uint64(0x9E3779B185EBCA87)
     m2 = np.uint64(0xC2B2AE3D27D4EB4F)
     m3 = np.uint64(0x165667B19E3779F9)
     low = np.uint64(0xFFFFFFFF)
-    nw = 0
     for v in range(V):
         x, y, z = _key_word(Pb[v, 0]), _key_word(Pb[v, 1]), _key_word(Pb[v, 2])
         h = (np.uint64(x) | (np.uint64(y) << np.uint64(32))) * m1
         h = (h ^ (h >> np.uint64(29)) ^ np.uint64(z)) * m2
         h = (h ^ (h >> np.uint64(32))) * m3
         slot = np.int64(h >> shift)
+        if slot // sub != part:
+            continue
         tag = np.int64(h & low) << 32
         while True:
             entry = table[slot]
             if entry == -1:
                 table[slot] = tag | v
-                out[v] = nw
-                nw += 1
+                rep[v] = v
                 break
             if (entry & np.int64(-4294967296)) == tag:
                 r = entry & np.int64(0xFFFFFFFF)
@@ -127,9 +124,23 @@ def weld(Pb, Nb, UVb, has_uv, table, out):
                         and _key_word(Nb[r, 2]) == _key_word(Nb[v, 2])
                         and (not has_uv or (_key_word(UVb[r, 0]) == _key_word(UVb[v, 0])
                                             and _key_word(UVb[r, 1]) == _key_word(UVb[v, 1])))):
-                    out[v] = out[r]
+                    rep[v] = r
                     break
-            slot = (slot + 1) & (size - 1)
+            slot = base + ((slot - base + 1) & (sub - 1))
+
+
+@njit(cache=True, nogil=True)
+def weld_ids(rep):
+    """Representatives (:func:`weld`) to welded ids in place, in order of first appearance
+    (as numpy's ``unique`` numbers them); returns the number of welded vertices."""
+    nw = 0
+    for v in range(rep.shape[0]):
+        r = rep[v]
+        if r == v:
+            rep[v] = nw
+            nw += 1
+        else:                                       # r < v: already an id
+            rep[v] = rep[r]
     return nw
 
 
@@ -137,14 +148,15 @@ def weld(Pb, Nb, UVb, has_uv, table, out):
 # Per-triangle flags (InitTriInfo in float32, same operation order as the numpy builder)
 # ---------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def tri_flags(P, UV, F, has_uv, deg, face_sign, contrib):
-    """``InitTriInfo`` and ``MARK_DEGENERATE`` per face: writes ``deg`` (F,) bool,
+def tri_flags(P, UV, F, has_uv, deg, face_sign, contrib, lo, hi):
+    """``InitTriInfo`` and ``MARK_DEGENERATE`` for faces ``lo:hi``: writes ``deg`` (F,) bool,
     ``face_sign`` (F,) float32 (+1 where the UV area > 0, else -1) and ``contrib`` (F,) bool
-    (not GWA). Independent of the welding (the builder runs both at once)."""
-    nF = F.shape[0]
+    (not GWA); returns the number of non-degenerate faces in the range. Independent of the
+    welding."""
     zero = np.float32(0.0)
     one = np.float32(1.0)
-    for f in range(nF):
+    good = 0
+    for f in range(lo, hi):
         i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
         p0x, p0y, p0z = P[i0, 0], P[i0, 1], P[i0, 2]
         p1x, p1y, p1z = P[i1, 0], P[i1, 1], P[i1, 2]
@@ -174,75 +186,100 @@ def tri_flags(P, UV, F, has_uv, deg, face_sign, contrib):
         safe = aa if nz else one
         contrib[f] = nz and (len_s / safe > _FLT_MIN) and (len_t / safe > _FLT_MIN)
         face_sign[f] = one if area > zero else -one
+        good += not deg[f]
+    return good
 
 
 @njit(cache=True, nogil=True)
-def split_faces(F, weld_id, deg, face_sign, contrib, gf, cw, gwa, og):
-    """The faces split by degeneracy: for the good faces (the first Fg rows) ``gf`` (F,)
-    int32 (original order), their welded corners ``cw`` (F, 3) int32, GWA flags ``gwa`` and
-    orientation ``og`` (F,) bool. Returns Fg and the degenerate faces' welded corners
-    (Fd, 3) int32."""
-    nF = F.shape[0]
-    Fg = 0
+def split_faces(F, weld_id, deg, face_sign, contrib, gf, cw, gwa, og, lo, hi, at):
+    """The non-degenerate faces of ``lo:hi`` written from row ``at`` on (rows in original
+    face order): ``gf`` (F,) int32 face, ``cw`` (F, 3) int32 welded corners, ``gwa`` and
+    orientation ``og`` (F,) bool. Returns the number of those rows that are not GWA."""
     zero = np.float32(0.0)
-    for f in range(nF):
+    j = at
+    n_contrib = 0
+    for f in range(lo, hi):
         if not deg[f]:
-            gf[Fg] = f
-            cw[Fg, 0], cw[Fg, 1], cw[Fg, 2] = weld_id[F[f, 0]], weld_id[F[f, 1]], weld_id[F[f, 2]]
-            gwa[Fg] = not contrib[f]
-            og[Fg] = face_sign[f] > zero
-            Fg += 1
-    nd = nF - Fg
+            gf[j] = f
+            cw[j, 0], cw[j, 1], cw[j, 2] = weld_id[F[f, 0]], weld_id[F[f, 1]], weld_id[F[f, 2]]
+            gwa[j] = not contrib[f]
+            n_contrib += contrib[f]
+            og[j] = face_sign[f] > zero
+            j += 1
+    return n_contrib
+
+
+@njit(cache=True, nogil=True)
+def degenerate_corners(F, weld_id, deg, nd):
+    """The welded corners (nd, 3) int32 of the ``nd`` degenerate faces, in face order."""
     cwd = np.empty((nd, 3), np.int32)
     j = 0
-    for f in range(nF):
+    for f in range(F.shape[0]):
         if deg[f]:
             for k in range(3):
                 cwd[j, k] = weld_id[F[f, k]]
             j += 1
-    return Fg, cwd
+    return cwd
 
 
 # ---------------------------------------------------------------------------------------
 # Neighbours (BuildNeighborsFast)
 # ---------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def neighbors(cw, n_vertices, nb, start, ents):
-    """(Fg, 3) int32 neighbour face across edge k = (v_k, v_k+1), or -1 (see module doc).
-
-    Entries (edge k of face f, ``e = 3 f + k``) are bucketed by their smaller welded vertex
-    (counting sort, stable) as ``hi << 32 | e << 1 | (a == lo)``; two entries of one
-    undirected edge run in opposite directions iff their last bits differ (``lo != hi``:
-    the faces are not degenerate)."""
-    Fg = cw.shape[0]
-    nb[:] = -1
-    if Fg == 0:
-        return
-    start[:] = 0
-    for f in range(Fg):
+def edge_counts(cw, lo, hi, counts):
+    """Edges of faces ``lo:hi`` per bucket (their smaller welded vertex) into ``counts``
+    (welded V,) int32 (zeroed here)."""
+    counts[:] = 0
+    for f in range(lo, hi):
         a0, a1, a2 = cw[f, 0], cw[f, 1], cw[f, 2]
-        start[min(a0, a1) + 1] += 1
-        start[min(a1, a2) + 1] += 1
-        start[min(a2, a0) + 1] += 1
-    for i in range(n_vertices):
-        start[i + 1] += start[i]
-    for f in range(Fg):
+        counts[min(a0, a1)] += 1
+        counts[min(a1, a2)] += 1
+        counts[min(a2, a0)] += 1
+
+
+@njit(cache=True, nogil=True)
+def bucket_starts(counts, start):
+    """Exclusive prefix over buckets, parts in order inside a bucket: ``counts`` (parts,
+    welded V) becomes each part's fill pointer per bucket, ``start`` (welded V + 1,) the
+    buckets' starts (so a bucket lists part 0's entries, then part 1's: entry order)."""
+    nparts, nv = counts.shape
+    run = 0
+    for v in range(nv):
+        start[v] = run
+        for t in range(nparts):
+            c = counts[t, v]
+            counts[t, v] = run
+            run += c
+    start[nv] = run
+
+
+@njit(cache=True, nogil=True)
+def fill_edges(cw, lo, hi, fill, ents):
+    """Entries of the edges of faces ``lo:hi`` into their buckets (``fill``: this part's
+    fill pointers, advanced). Edge k of face f (``e = 3 f + k``) is stored as
+    ``hi << 32 | e << 1 | (a == lo)``."""
+    for f in range(lo, hi):
         for k in range(3):
             a = cw[f, k]
             b = cw[f, 0 if k == 2 else k + 1]
-            if a < b:                                # start[v] runs as the fill pointer of
-                j = start[a]                         # bucket v, ending at bucket v + 1's
-                start[a] = j + 1
+            if a < b:
+                j = fill[a]
+                fill[a] = j + 1
                 ents[j] = (np.int64(b) << 32) | (np.int64(3 * f + k) << 1) | 1
             else:
-                j = start[b]
-                start[b] = j + 1
+                j = fill[b]
+                fill[b] = j + 1
                 ents[j] = (np.int64(a) << 32) | (np.int64(3 * f + k) << 1)
-    for i in range(n_vertices, 0, -1):               # back to the bucket starts
-        start[i] = start[i - 1]
-    start[0] = 0
+
+
+@njit(cache=True, nogil=True)
+def pair_edges(start, ents, vlo, vhi, nb):
+    """``BuildNeighborsFast``'s greedy pairing inside the buckets ``vlo:vhi``: writes ``nb``
+    (Fg, 3) int32 (pre-filled with -1) for the entries of those buckets only, so disjoint
+    bucket ranges run at once. Two entries of one undirected edge run in opposite
+    directions iff their last bits differ (``lo != hi``: the faces are not degenerate)."""
     flat = nb.reshape(-1)
-    for lo in range(n_vertices):
+    for lo in range(vlo, vhi):
         s0, s1 = start[lo], start[lo + 1]
         for i in range(s0, s1 - 1):
             x = ents[i]
@@ -266,113 +303,154 @@ def neighbors(cw, n_vertices, nb, start, ents):
 # Groups (Build4RuleGroups / AssignRecur)
 # ---------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def groups(cw, nb, gwa, orient, seq, asg, gor, stack):
-    """Group of every corner of the good faces (3Fg,) int32 (-1: GWA corner no group
-    reached), group orientations (n_groups,) bool, corners in the sequential replay.
-
-    Pass 0: a depth-first search (``AssignRecur``) from every unassigned non-GWA corner in
-    corner order at vertices no GWA triangle touches. Pass 1: the same at the others, where
-    a GWA triangle adopts the orientation of the first group that reaches it (the replay;
-    ``orient`` is modified). Scratch: ``seq`` (welded V,) bool, ``stack`` (>= 6 Fg + 2,).
-    Writes ``asg`` (3 Fg,) and ``gor`` (>= 3 Fg,); returns (n_groups, n_seq)."""
-    Fg = cw.shape[0]
+def seq_vertices(cw, gwa, seq):
+    """Flags in ``seq`` (welded V,) bool the vertices of GWA faces; returns whether any."""
     seq[:] = False
     any_gwa = False
-    for f in range(Fg):
+    for f in range(cw.shape[0]):
         if gwa[f]:
             any_gwa = True
             seq[cw[f, 0]] = True
             seq[cw[f, 1]] = True
             seq[cw[f, 2]] = True
-    asg[:] = -1
-    gid = 0
-    n_seq = 0
-    for pass_ in range(2 if any_gwa else 1):
-        replay = pass_ == 1
-        for f in range(Fg):
-            if gwa[f]:
-                if not replay:
-                    n_seq += 3                       # every corner of a GWA face is at a
-                continue                             # flagged vertex
-            for i in range(3):
-                c = 3 * f + i
-                vert = cw[f, i]
-                if seq[vert] != replay:
-                    if not replay and seq[vert]:
-                        n_seq += 1
-                    continue
-                if asg[c] != -1:
-                    continue
-                g_or = orient[f]
-                gor[gid] = g_or
-                asg[c] = gid
-                stack[0] = nb[f, (i + 2) % 3]        # L is visited before R
-                stack[1] = nb[f, i]
-                top = 2
-                while top > 0:
-                    top -= 1
-                    t = stack[top]
-                    if t < 0:
-                        continue
-                    j = 0 if cw[t, 0] == vert else (1 if cw[t, 1] == vert else 2)
-                    c2 = 3 * t + j
-                    if asg[c2] != -1:
-                        continue
-                    if replay and gwa[t] and asg[3 * t] == -1 and asg[3 * t + 1] == -1 \
-                            and asg[3 * t + 2] == -1:
-                        orient[t] = g_or             # the first group decides
-                    if orient[t] != g_or:
-                        continue
-                    asg[c2] = gid
-                    stack[top] = nb[t, (j + 2) % 3]
-                    stack[top + 1] = nb[t, j]
-                    top += 2
-                gid += 1
-    return gid, n_seq
+    return any_gwa
 
 
 @njit(cache=True, nogil=True)
-def outputs(gf, deg, cw, cw_deg, gwa, asg, gor, first, corner_group, corner_out,
-            corner_sign, contrib_faces):
-    """Writes corner_group, corner_out (F, 3) int32, corner_sign (F, 3) float32
-    (DegenEpilogue included; see :class:`~.topology.TangentTopology`) and the
-    contributing faces (Fc,) int32. Scratch: ``first`` (welded V,) int32."""
-    nF = deg.shape[0]
-    corner_group[:] = -1
-    corner_out[:] = -1
-    corner_sign[:] = -1
-    Fg = gf.shape[0]
-    n = 0
-    for i in range(Fg):
-        if not gwa[i]:
-            contrib_faces[n] = gf[i]
-            n += 1
-    for i in range(Fg):
+def _dfs(cw, nb, gwa, orient, asg, stack, f, i, label, replay):
+    """``AssignRecur`` from corner i of face f: every corner connected to it around its
+    vertex with the seed's orientation gets ``label`` (L is visited before R)."""
+    vert = cw[f, i]
+    g_or = orient[f]
+    asg[3 * f + i] = label
+    stack[0] = nb[f, (i + 2) % 3]
+    stack[1] = nb[f, i]
+    top = 2
+    while top > 0:
+        top -= 1
+        t = stack[top]
+        if t < 0:
+            continue
+        j = 0 if cw[t, 0] == vert else (1 if cw[t, 1] == vert else 2)
+        c2 = 3 * t + j
+        if asg[c2] != -1:
+            continue
+        if replay and gwa[t] and asg[3 * t] == -1 and asg[3 * t + 1] == -1 \
+                and asg[3 * t + 2] == -1:
+            orient[t] = g_or                         # the first group decides
+        if orient[t] != g_or:
+            continue
+        asg[c2] = label
+        stack[top] = nb[t, (j + 2) % 3]
+        stack[top + 1] = nb[t, j]
+        top += 2
+
+
+@njit(cache=True, nogil=True)
+def group_roots(cw, nb, gwa, orient, seq, asg, stack, vlo, vhi):
+    """Pass 0 of the groups at the welded vertices ``vlo:vhi`` not touched by GWA faces:
+    a depth-first search (``AssignRecur``) from every unassigned non-GWA corner there, in
+    corner order, labelling its group's corners with the seed corner (the group's smallest
+    corner; ``asg`` (3 Fg,) int32 pre-filled with -1). A group lies at one vertex, so
+    disjoint vertex ranges run at once (``stack``: >= 2 Fg + 2 per range). Returns the
+    corners of the range at GWA-touched vertices (the sequential replay's)."""
+    Fg = cw.shape[0]
+    n_seq = 0
+    for f in range(Fg):
+        g = gwa[f]
+        for i in range(3):
+            vert = cw[f, i]
+            if vert < vlo or vert >= vhi:
+                continue
+            if g or seq[vert]:
+                n_seq += 1
+                continue
+            if asg[3 * f + i] == -1:
+                _dfs(cw, nb, gwa, orient, asg, stack, f, i, 3 * f + i, False)
+    return n_seq
+
+
+@njit(cache=True, nogil=True)
+def number_groups(asg, orient, gor):
+    """Seed-corner labels (:func:`group_roots`) to group ids in place, numbered in seed
+    order (as the sequential search numbers them), orientations into ``gor``; returns the
+    number of groups."""
+    gid = 0
+    for c in range(asg.shape[0]):
+        r = asg[c]
+        if r == c:
+            asg[c] = gid
+            gor[gid] = orient[c // 3]
+            gid += 1
+        elif r >= 0:                                 # r < c: already an id
+            asg[c] = asg[r]
+    return gid
+
+
+@njit(cache=True, nogil=True)
+def replay_groups(cw, nb, gwa, orient, seq, asg, gor, stack, gid):
+    """Pass 1: the groups at GWA-touched vertices, replayed in the reference order after
+    the others (numbered from ``gid``), where a GWA triangle adopts the orientation of the
+    first group that reaches it (``orient`` is modified). Returns the number of groups."""
+    Fg = cw.shape[0]
+    for f in range(Fg):
+        if gwa[f]:
+            continue
+        for i in range(3):
+            if not seq[cw[f, i]] or asg[3 * f + i] != -1:
+                continue
+            gor[gid] = orient[f]
+            _dfs(cw, nb, gwa, orient, asg, stack, f, i, gid, True)
+            gid += 1
+    return gid
+
+
+@njit(cache=True, nogil=True)
+def outputs(gf, gwa, asg, gor, corner_group, corner_out, corner_sign, contrib_faces,
+            lo, hi, at):
+    """Rows ``lo:hi`` of the good faces into corner_group, corner_out (F, 3) int32 and
+    corner_sign (F, 3) float32 (see :class:`~.topology.TangentTopology`), their
+    contributing faces into ``contrib_faces`` (Fc,) int32 from ``at`` on."""
+    n = at
+    for i in range(lo, hi):
         f = gf[i]
+        g = gwa[i]
+        if not g:
+            contrib_faces[n] = f
+            n += 1
         for k in range(3):
             a = asg[3 * i + k]
             corner_out[f, k] = a
-            if not gwa[i]:
-                corner_group[f, k] = a
-            if a >= 0:
-                corner_sign[f, k] = np.float32(1) if gor[a] else np.float32(-1)
-    nd = cw_deg.shape[0]
-    if nd:
-        first[:] = -1
-        for c in range(3 * Fg - 1, -1, -1):
-            first[cw[c // 3, c % 3]] = c
-        j = 0
-        for f in range(nF):
-            if not deg[f]:
-                continue
-            for k in range(3):
-                src = first[cw_deg[j, k]]
-                if src >= 0:
-                    a = asg[src]
-                    corner_out[f, k] = a
-                    corner_sign[f, k] = ((np.float32(1) if gor[a] else np.float32(-1))
-                                         if a >= 0 else np.float32(-1))
-            j += 1
+            corner_group[f, k] = -1 if g else a
+            corner_sign[f, k] = (np.float32(1) if gor[a] else np.float32(-1)) if a >= 0 \
+                else np.float32(-1)
+
+
+@njit(cache=True, nogil=True)
+def degenerate_outputs(deg, cw, cw_deg, asg, gor, first, corner_group, corner_out,
+                       corner_sign):
+    """``DegenEpilogue``: a degenerate face's corner takes the output of the first
+    non-degenerate corner (in face order) of its welded vertex, else the default.
+    Scratch: ``first`` (welded V,) int32."""
+    Fg = cw.shape[0]
+    first[:] = -1
+    for c in range(3 * Fg - 1, -1, -1):
+        first[cw[c // 3, c % 3]] = c
+    j = 0
+    for f in range(deg.shape[0]):
+        if not deg[f]:
+            continue
+        for k in range(3):
+            corner_group[f, k] = -1
+            corner_out[f, k] = -1
+            corner_sign[f, k] = -1
+            src = first[cw_deg[j, k]]
+            if src >= 0:
+                a = asg[src]
+                corner_out[f, k] = a
+                corner_sign[f, k] = ((np.float32(1) if gor[a] else np.float32(-1))
+                                     if a >= 0 else np.float32(-1))
+        j += 1
 
 
 # ---------------------------------------------------------------------------------------

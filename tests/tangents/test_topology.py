@@ -98,8 +98,9 @@ def test_compiled_builder_handles_big_fans():
 
 def test_compiled_buffers_are_aligned_for_zero_copy_upload():
     d = np.load(DATA / "mikktspace_bumpy_irregular.npz")
-    topo = T.TangentTopology.build(d["positions"], d["uvs"], d["faces"], d["normals"])
-    plan = topo.sum_plan()
+    P, UV, F, N = check_mesh(d["positions"], d["uvs"], d["faces"], d["normals"], where="t")
+    topo = TT.build_topology(P, UV, F, N, impl="numba", unit=False)
+    plan = TT.sum_plan(topo, impl="numba")
     for arr in (topo.faces, topo.contrib_faces, plan.pair, *plan.tables[-1]):
         assert arr.ctypes.data % 64 == 0
 
