@@ -389,6 +389,8 @@ FIRST_CALL_CONFIGS = {
                 "(topology cache cleared; the builder's scratch buffers kept)",
     "new mesh, cold scratch": "the same with the scratch buffers freed too (every buffer "
                               "first-touched, as in a fresh process)",
+    "new mesh, 1 thread": "new mesh with the compiled builder on one thread "
+                          "(MI_NORMALMAP_TOPOLOGY_THREADS=1): what its threads gain",
     "cached": "the same call again on the same arrays (topology from the content-keyed cache)",
     "caller-held": "corner_tangents(..., topology=topo) with a TangentTopology built before",
     "numpy topology": "the call before the compiled builder: topology by the numpy builder "
@@ -419,6 +421,13 @@ def first_call(args: argparse.Namespace) -> list[dict]:
                 TT._CACHE.clear()
             return tangents.corner_tangents(*inputs)
 
+        def one_thread():
+            os.environ["MI_NORMALMAP_TOPOLOGY_THREADS"] = "1"
+            try:
+                return new()
+            finally:
+                del os.environ["MI_NORMALMAP_TOPOLOGY_THREADS"]
+
         def numpy_topology(backend=None):
             TT._CACHE.clear()
             os.environ["MI_NORMALMAP_TOPOLOGY"] = "numpy"
@@ -428,6 +437,7 @@ def first_call(args: argparse.Namespace) -> list[dict]:
                 del os.environ["MI_NORMALMAP_TOPOLOGY"]
 
         calls = {"new mesh": new, "new mesh, cold scratch": lambda: new(cold=True),
+                 "new mesh, 1 thread": one_thread,
                  "cached": lambda: tangents.corner_tangents(*inputs),
                  "caller-held": lambda: tangents.corner_tangents(*inputs, topology=topo),
                  "numpy topology": numpy_topology,
@@ -459,22 +469,25 @@ def first_call(args: argparse.Namespace) -> list[dict]:
                              note=("identical to the caller-held result" if identical[name]
                                    else "DIFFERS") if name != "numpy" else
                              f"same w as Dr.Jit: {identical[name]}"))
+        path = Path(tempfile.mkdtemp(prefix="tangents_bench_")) / "torus.npz"
+        np.savez(path, **dict(zip(("positions", "uvs", "faces", "normals"), inputs)))
         if tris >= 10**6 or args.quick:
-            path = Path(tempfile.mkdtemp(prefix="tangents_bench_")) / "torus.npz"
-            np.savez(path, **dict(zip(("positions", "uvs", "faces", "normals"), inputs)))
             for r in rows[-len(calls):]:
                 kind = {"new mesh": "mikktspace", "numpy topology": "mikktspace-numpy-topology",
                         "numpy": "numpy"}.get(r["method"])
                 if kind:
                     r["peak_mem_mb"] = _child_rss(path, kind)
                     r["mem_kind"] = "peak RSS (VmHWM) growth, fresh process, 2 calls"
-            fresh = _fresh_process(path)
-            rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
-                             method="fresh process", time_ms=fresh["first_ms"],
-                             speedup_vs_numpy=numpy_ms / fresh["first_ms"],
-                             note=f"first call in a new Python process (Numba import and "
-                                  f"cache load {fresh['numba_ms']:.0f} ms included; imports "
-                                  f"+ set_variant before it: {fresh['import_ms']:.0f} ms)"))
+        fresh = _fresh_process(path)
+        numba = (f"Numba loaded by the call (import + cache load alone: "
+                 f"{fresh['numba_ms']:.0f} ms)" if fresh["numba_loaded"] else
+                 "Numba not loaded: numpy builder")
+        rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
+                         method="fresh process", time_ms=fresh["first_ms"],
+                         speedup_vs_numpy=numpy_ms / fresh["first_ms"],
+                         note=f"first call in a new Python process; {numba}; the next new "
+                              f"mesh there {fresh['second_ms']:.0f} ms; imports + "
+                              f"set_variant before it: {fresh['import_ms']:.0f} ms"))
     _print_first_call(rows)
     return rows
 
@@ -500,15 +513,20 @@ def _fresh_child(inputs_path: str) -> None:
     t0 = time.perf_counter()
     tangents.corner_tangents(*inputs)
     first_ms = 1e3 * (time.perf_counter() - t0)
+    numba_loaded = "numba" in sys.modules
+    tangents.clear_topology_cache()
     t0 = time.perf_counter()
-    import numba  # noqa: F401  (already imported by the call: measured in a third process)
+    tangents.corner_tangents(*inputs)                 # a new mesh in the same process
+    second_ms = 1e3 * (time.perf_counter() - t0)
+    # Numba's import and cache load alone, measured in a third process
     code = ("import time; t=time.perf_counter(); import numba; "
             "from mi_normalmap.tangents import topology_kernels as k; "
-            "k.weld, k.tri_flags, k.neighbors, k.groups, k.outputs; "
+            "k.weld, k.tri_flags, k.pair_edges, k.group_roots, k.outputs; "
             "print(1e3*(time.perf_counter()-t))")
     numba_ms = float(subprocess.run([sys.executable, "-c", code], capture_output=True,
                                     text=True, check=True).stdout.split()[-1])
-    print(json.dumps({"import_ms": import_ms, "first_ms": first_ms, "numba_ms": numba_ms}))
+    print(json.dumps({"import_ms": import_ms, "first_ms": first_ms, "numba_ms": numba_ms,
+                      "second_ms": second_ms, "numba_loaded": numba_loaded}))
 
 
 def _print_first_call(rows):
@@ -535,7 +553,8 @@ def _print_first_call(rows):
               f" ({new['time_ms']:.0f} ms); >= 8x numpy: "
               f"{'PASS' if new['speedup_vs_numpy'] >= 8 else 'FAIL'} "
               f"({new['speedup_vs_numpy']:.1f}x); cached <= 35 ms: "
-              f"{'PASS' if cached['time_ms'] <= 35 else 'FAIL'} ({cached['time_ms']:.1f} ms)")
+              f"{'PASS' if cached['time_ms'] <= 35 else 'FAIL'} ({cached['time_ms']:.1f} ms); "
+              f"caller-held {get['caller-held']['time_ms']:.1f} ms")
 
 
 def speed(args: argparse.Namespace) -> list[dict]:

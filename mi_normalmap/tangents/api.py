@@ -167,25 +167,29 @@ def _corners_to_numpy(ty, t, w, index) -> np.ndarray:
     corners' entries ``index`` (UInt32 [3F], None: one entry per corner).
 
     Entries are evaluated into an interleaved (x y z w) buffer, then one kernel gathers the
-    corners' rows (4-float packets) into the output, in its final layout; nested scatters
-    have no literal size in the kernel, unlike ``np.asarray(Array3f)``, whose offsets
-    ``k * 3F`` are compiled in. The numpy result is a view of that buffer (no host copy on
-    LLVM).
+    corners' rows into the output, in its final layout; nested scatters have no literal
+    size in the kernel, unlike ``np.asarray(Array3f)``, whose offsets ``k * 3F`` are
+    compiled in. With ``index`` the rows travel as two 64-bit words (x y, z w: the same
+    bits), which halves the gathers and the scatters (scalar stores on CPUs without
+    AVX-512) of the corner kernel. The numpy result is a view of that buffer (no host copy
+    on LLVM).
     """
-    def interleaved(v4, n):
-        buf = dr.empty(ty.Float, 4 * n)
-        # one nested scatter (buf[4i + k]): four flat scatters into one target would be
-        # four kernels, each recomputing the tangent
-        dr.scatter(buf, v4, dr.arange(ty.UInt32, n))
+    def interleaved(v, n, T, k):
+        buf = dr.empty(T, k * n)
+        # one nested scatter (buf[k i + j]): k flat scatters into one target would be
+        # k kernels, each recomputing the tangent
+        dr.scatter(buf, v, dr.arange(ty.UInt32, n))
         dr.eval(buf)
         return buf
 
-    rows = ty.Array4f(t.x, t.y, t.z, w)
-    if index is not None:
-        table = interleaved(rows, dr.width(w))
-        rows = dr.gather(ty.Array4f, table, index)
-    out = interleaved(rows, dr.width(rows))
-    return np.asarray(out).reshape(-1, 3, 4)
+    if index is None:
+        out = interleaved(ty.Array4f(t.x, t.y, t.z, w), dr.width(w), ty.Float, 4)
+        return np.asarray(out).reshape(-1, 3, 4)
+    bits = lambda x: ty.UInt64(dr.reinterpret_array(ty.UInt32, x))  # noqa: E731
+    words = ty.Array2u64(bits(t.x) | (bits(t.y) << 32), bits(t.z) | (bits(w) << 32))
+    table = interleaved(words, dr.width(w), ty.UInt64, 2)
+    out = interleaved(dr.gather(ty.Array2u64, table, index), dr.width(index), ty.UInt64, 2)
+    return np.asarray(out).view(np.float32).reshape(-1, 3, 4)
 
 
 def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspace", *,

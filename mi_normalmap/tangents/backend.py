@@ -27,7 +27,7 @@ def _types(module_name: str) -> SimpleNamespace:
     m = importlib.import_module(module_name)
     return SimpleNamespace(name=module_name, Float=m.Float, UInt32=m.UInt32, Bool=m.Bool,
                            Array2f=m.Array2f, Array3f=m.Array3f, Array4f=m.Array4f,
-                           ArrayXf=m.ArrayXf)
+                           ArrayXf=m.ArrayXf, UInt64=m.UInt64, Array2u64=m.Array2u64)
 
 
 def _llvm_works() -> bool:

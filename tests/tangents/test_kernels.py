@@ -274,3 +274,28 @@ def test_bad_values_are_reported(entry, bad):
     call = ENTRIES[entry]((P, UV, F, N), "mikktspace", topo, validate=True)
     with pytest.raises(ValueError, match=match):
         call()
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(1, 300), st.integers(1, 900), st.integers(0, 2**32 - 1))
+def test_corner_rows_travel_as_words_bit_for_bit(n, m, seed):
+    """The per-entry rows reach the corners as two 64-bit words each: the output holds the
+    very bits of (x, y, z, w) of every corner's entry (signed zeros and subnormals too)."""
+    import drjit as dr
+
+    from mi_normalmap.tangents.api import _corners_to_numpy
+    from mi_normalmap.tangents.backend import _jit
+
+    ty = _jit("llvm", "test")
+    rng = np.random.default_rng(seed)
+    rows = rng.normal(size=(n, 4)).astype(np.float32)
+    rows[rng.random((n, 4)) < 0.1] = -0.0
+    rows[rng.random((n, 4)) < 0.05] = np.float32(1e-41)
+    index = rng.integers(0, n, 3 * m).astype(np.uint32)
+    t = ty.Array3f(*[ty.Float(np.ascontiguousarray(rows[:, k])) for k in range(3)])
+    out = _corners_to_numpy(ty, t, ty.Float(np.ascontiguousarray(rows[:, 3])),
+                            ty.UInt32(index))
+    assert out.shape == (m, 3, 4) and out.dtype == np.float32
+    np.testing.assert_array_equal(out.reshape(-1, 4).view(np.uint32),
+                                  rows[index].view(np.uint32))
+    dr.sync_thread()
