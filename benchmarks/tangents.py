@@ -481,12 +481,14 @@ def first_call(args: argparse.Namespace) -> list[dict]:
         fresh = _fresh_process(path)
         numba = (f"Numba loaded by the call (import + cache load alone: "
                  f"{fresh['numba_ms']:.0f} ms)" if fresh["numba_loaded"] else
-                 "Numba not loaded: numpy builder")
+                 f"Numba not loaded: numpy builder (loading Numba alone: "
+                 f"{fresh['numba_ms']:.0f} ms)")
         rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
                          method="fresh process", time_ms=fresh["first_ms"],
                          speedup_vs_numpy=numpy_ms / fresh["first_ms"],
                          note=f"first call in a new Python process; {numba}; the next new "
-                              f"mesh there {fresh['second_ms']:.0f} ms; imports + "
+                              f"mesh there {fresh['second_ms']:.0f} ms (with Numba's load if "
+                              f"the numpy builds spent its cost); imports + "
                               f"set_variant before it: {fresh['import_ms']:.0f} ms"))
     _print_first_call(rows)
     return rows

@@ -6,7 +6,8 @@
 * :mod:`.frames`: Mitsuba's own ``sh_frame`` (``mitsuba_frame``, ``mitsuba_shape_frame``).
 * :mod:`.topology`: MikkTSpace welding and groups (``TangentTopology``, ``build_topology``),
   a content-keyed cache of built topologies (``clear_topology_cache``); compiled with Numba
-  in :mod:`.topology_kernels` (the numpy builder stays as reference and fallback).
+  in :mod:`.topology_kernels` (the numpy builder stays as reference and fallback), on
+  several threads (:mod:`.parallel`) for big meshes.
 * :mod:`.kernels`, :mod:`.backend`, :mod:`.inputs`: the kernels, the backend choice and
   aligned buffers, the input checks. :mod:`.numpy_baseline`: the same math in plain numpy.
 
