@@ -16,12 +16,16 @@ steps and their names are explained there. What differs is only how each step is
   afterwards exactly as the numpy builder replays them;
 * **sum plan**: the fixed-width gather tables and the (group, vertex, sign) pairs by counting.
 
-Every function is single-threaded and writes into buffers the caller allocates (outputs,
-and scratch kept between builds by :mod:`mi_normalmap.tangents.topology`); all release the
-GIL, so the builder runs the face flags on a second thread while welding. Functions are
-compiled on first use and cached on disk (``cache=True``), so only the first call after
-installing the package pays the compilation (tens of seconds on a busy 2-core machine); a
-new process pays Numba's import and the cache load once (0.8-2.7 s measured here, by load).
+Every function is single-threaded, writes into buffers the caller allocates (outputs, and
+scratch kept between builds by :mod:`mi_normalmap.tangents.topology`) and releases the GIL;
+the steps that can be split take a range (of faces, of welded vertices or of hash
+sub-tables) whose writes no other range touches, so :func:`~.topology.build_topology` runs
+the ranges on several threads (:mod:`.parallel`) and gets the one-thread arrays bit for bit;
+the steps that renumber (``weld_ids``, ``number_groups``) are short sequential passes.
+Functions are compiled on first use and cached on disk (``cache=True``), so only the first
+call after installing the package pays the compilation (tens of seconds on a busy 2-core
+machine); a new process pays Numba's import and the cache load once (0.8-2.7 s measured
+here, by load), which is why small meshes are built with numpy until it pays off.
 
 """
 from __future__ import annotations
