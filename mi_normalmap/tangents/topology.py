@@ -775,8 +775,9 @@ def _build_numba(k, P, UV, F, N, unit, where, nt) -> TangentTopology:
 def sum_plan(topo: TangentTopology, *, impl: str = "auto", threads: int | None = None) -> SumPlan:
     """Build the :class:`SumPlan` of ``topo`` (compiled when Numba is there, else
     :func:`sum_plan_numpy`; identical values; the compiled ``pair`` is uint32). ``threads``:
-    as :func:`build_topology` (the gather tables and the pairs are built at once)."""
-    k = _impl(impl, topo.n_faces)
+    as :func:`build_topology` (the gather tables and the pairs are built at once).
+    ``"auto"`` never loads Numba for a sum plan (a few percent of the build's cost)."""
+    k = _kernels(load=False) if impl == "auto" else _impl(impl)
     if k is None or topo.n_faces == 0:
         return sum_plan_numpy(topo)
     nt = _threads(topo.n_faces, threads)

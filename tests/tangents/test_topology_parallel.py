@@ -123,6 +123,10 @@ def test_small_meshes_use_numpy_until_numba_pays_off(monkeypatch):
     monkeypatch.setattr(TT, "_NUMPY_SPENT", [0.0])
     small = TT.build_topology(P, UV, F, N)
     assert "split" not in small.timings and TT._NUMBA is None    # the numpy builder
+    monkeypatch.setattr(TT, "_NUMPY_SPENT", [TT.NUMBA_LOAD_BUDGET_S])
+    plan = TT.sum_plan(small)                       # never loads Numba: numpy's plan
+    assert TT._NUMBA is None and plan.pair.dtype == np.int64
+    monkeypatch.setattr(TT, "_NUMPY_SPENT", [0.0])
     assert TT._impl("auto", TT.LAZY_MAX_FACES) is kernels          # big: loads Numba
     monkeypatch.setattr(TT, "_NUMBA", None)
     monkeypatch.setattr(TT, "_NUMPY_SPENT", [TT.NUMBA_LOAD_BUDGET_S])
