@@ -278,31 +278,53 @@ class GltfFile:
 class _Reader:
     def __init__(self, path: Path):
         self.path = path
-        self.gltf = self._load()
-        self._buffers: dict[int, bytes] = {}
+        self._buffers: dict[int, np.ndarray] = {}
         self._accessors: dict[int, np.ndarray] = {}
+        self._glb_bin: np.ndarray | None = None
+        self.gltf = self._load()
 
     def fail(self, message: str) -> ValueError:
         return ValueError(f"{self.path}: {message}")
 
     # -- the container ------------------------------------------------------------------
-    def _check_glb(self) -> None:
+    def _read_glb(self) -> str:
+        """Check the GLB header, return its JSON chunk as text and keep its BIN chunk.
+
+        The same reading as pygltflib's ``load_from_bytes`` (chunks in file order, the JSON
+        chunk first, the first BIN chunk is buffer 0, chunks of other types skipped), but the
+        BIN chunk is read once, straight into a numpy buffer that the accessors then view
+        instead of copying (pygltflib's path copies it twice as ``bytes``).
+        """
         size = self.path.stat().st_size
         with open(self.path, "rb") as fh:
             head = fh.read(20)
-        if len(head) < 12 or head[:4] != b"glTF":
-            raise self.fail("not a GLB file (no 'glTF' magic in its 12-byte header)")
-        _, version, length = struct.unpack("<4sII", head[:12])
-        if version != 2:
-            raise self.fail(f"GLB version {version}; accepted: 2 (glTF 2.0)")
-        if length > size:
-            raise self.fail(f"truncated GLB: the header says {length} bytes, the file has "
-                            f"{size}")
-        if len(head) < 20:
-            raise self.fail("truncated GLB: no JSON chunk")
-        json_len, kind = struct.unpack("<II", head[12:20])
-        if kind != 0x4E4F534A or 20 + json_len > length:
-            raise self.fail("truncated or malformed GLB: the JSON chunk does not fit the file")
+            if len(head) < 12 or head[:4] != b"glTF":
+                raise self.fail("not a GLB file (no 'glTF' magic in its 12-byte header)")
+            _, version, length = struct.unpack("<4sII", head[:12])
+            if version != 2:
+                raise self.fail(f"GLB version {version}; accepted: 2 (glTF 2.0)")
+            if length > size:
+                raise self.fail(f"truncated GLB: the header says {length} bytes, the file has "
+                                f"{size}")
+            if len(head) < 20:
+                raise self.fail("truncated GLB: no JSON chunk")
+            json_len, kind = struct.unpack("<II", head[12:20])
+            if kind != 0x4E4F534A or 20 + json_len > length:
+                raise self.fail("truncated or malformed GLB: the JSON chunk does not fit the "
+                                "file")
+            raw_json = fh.read(json_len)
+            at = 20 + json_len
+            while self._glb_bin is None and at + 8 <= length:
+                chunk_len, kind = struct.unpack("<II", fh.read(8))
+                at += 8
+                if kind == 0x004E4942:                       # "BIN\0"
+                    blob = np.empty(min(chunk_len, length - at), dtype=np.uint8)
+                    got = fh.readinto(memoryview(blob))
+                    self._glb_bin = blob[:got]
+                else:
+                    fh.seek(chunk_len, 1)
+                at += chunk_len
+        return raw_json.decode("utf-8")
 
     def _load(self):
         import pygltflib
@@ -310,12 +332,15 @@ class _Reader:
         path = self.path
         if not path.is_file():
             raise FileNotFoundError(2, f"no such glTF file: {path}", str(path))
-        if path.suffix.lower() == ".glb":
-            self._check_glb()
         try:
-            gltf = pygltflib.GLTF2().load(str(path))
+            if path.suffix.lower() == ".glb":
+                gltf = pygltflib.GLTF2.gltf_from_json(self._read_glb())
+            else:
+                gltf = pygltflib.GLTF2().load(str(path))
         except (ValueError, KeyError, TypeError, AttributeError, struct.error,
                 UnicodeDecodeError) as exc:
+            if str(exc).startswith(f"{path}: "):            # ours, from _read_glb
+                raise
             raise self.fail(f"not a readable glTF 2.0 file ({type(exc).__name__}: "
                             f"{' '.join(str(exc).split())[:200]})") from None
         if gltf is None:
@@ -353,24 +378,36 @@ class _Reader:
             raise type(exc)(exc.errno, f"{self.path}: {what} file {uri!r} cannot be read "
                             f"({exc.strerror}; looked for {file})", str(file)) from None
 
-    def buffer(self, index: int) -> bytes:
+    def _file_array(self, uri: str, what: str) -> np.ndarray:
+        """An external buffer file read straight into a writable uint8 array."""
+        file = self.path.parent / urllib.parse.unquote(uri)
+        try:
+            return np.fromfile(file, dtype=np.uint8)
+        except OSError as exc:
+            raise type(exc)(exc.errno, f"{self.path}: {what} file {uri!r} cannot be read "
+                            f"({exc.strerror}; looked for {file})", str(file)) from None
+
+    def buffer(self, index: int) -> np.ndarray:
+        """A buffer's bytes as a writable (N,) uint8 array (read once, cached)."""
         if index not in self._buffers:
             buf = self._item("buffers", index, "a bufferView")
             if buf.uri is None:
-                blob = self.gltf.binary_blob() if index == 0 else None
-                if blob is None:
+                data = self._glb_bin if index == 0 else None
+                if data is None:
                     raise self.fail(f"buffers[{index}] has no uri and the file has no GLB "
                                     f"binary chunk")
-                data = bytes(blob)
+            elif buf.uri.startswith("data:"):
+                data = np.frombuffer(bytearray(self._uri_bytes(buf.uri, f"buffers[{index}]")),
+                                     dtype=np.uint8)
             else:
-                data = self._uri_bytes(buf.uri, f"buffers[{index}]")
+                data = self._file_array(buf.uri, f"buffers[{index}]")
             if buf.byteLength is not None and len(data) < buf.byteLength:
                 raise self.fail(f"buffers[{index}] holds {len(data)} bytes, fewer than its "
                                 f"byteLength {buf.byteLength} (truncated)")
             self._buffers[index] = data
         return self._buffers[index]
 
-    def view(self, index: int, what: str) -> tuple[bytes, int, int, int | None]:
+    def view(self, index: int, what: str) -> tuple[np.ndarray, int, int, int | None]:
         """``(buffer, start, length, byte_stride)`` of a bufferView, bounds checked."""
         bv = self._item("bufferViews", index, what)
         data = self.buffer(bv.buffer)
@@ -397,7 +434,8 @@ class _Reader:
                             f"component size {item}")
         arr = np.ndarray((count, width), dtype=dtype, buffer=data, offset=start + offset,
                          strides=(stride, item))
-        return np.array(arr)
+        # Tightly packed: a view of the buffer (no copy); interleaved: a contiguous copy.
+        return arr if stride == elem else np.array(arr)
 
     def accessor(self, index: int, what: str) -> np.ndarray:
         """(count, width) array of an accessor (normalised ints as float32), cached."""
@@ -521,8 +559,8 @@ class _Reader:
         mime = im.mimeType or ""
         if im.bufferView is not None:
             data, start, length, _ = self.view(im.bufferView, f"images[{index}]")
-            return GltfImage(stem, mime or "image/png", data=data[start:start + length],
-                             source=self.path)
+            return GltfImage(stem, mime or "image/png",
+                             data=data[start:start + length].tobytes(), source=self.path)
         if not im.uri:
             raise self.fail(f"images[{index}] has neither a uri nor a bufferView")
         if im.uri.startswith("data:"):

@@ -411,24 +411,25 @@ def to_mitsuba(mesh: TriMesh, tangents=None, tsign=None, name: str = "mesh", *,
     tsign = _vertex_attribute("tsign", tsign, 1, nv, "to_mitsuba")
     m = mi.Mesh(str(name), nv, mesh.face_count, has_vertex_normals=not face_normals,
                 has_vertex_texcoords=mesh.uvs is not None)
-    params = mi.traverse(m)
     buffers = {"vertex_positions": mesh.positions, "faces": mesh.faces}
     if mesh.uvs is not None:
         buffers["vertex_texcoords"] = mesh.uvs
     if mesh.normals is not None:
         buffers["vertex_normals"] = mesh.normals
+    # Mesh.add_attribute (3.9.1) takes a sequence of floats and converts it element by
+    # element (1.5 M floats from a list made by tolist(): ~0.15 s + 0.1 s for tolist). A list
+    # of one repeated 0.0 costs a fifth of that; the values then go in as one buffer copy
+    # through mi.traverse, like the other buffers.
+    for key, dim, arr in (("vertex_tangent", 3, tangents), ("vertex_tsign", 1, tsign)):
+        if arr is not None:
+            m.add_attribute(key, dim, [0.0] * (dim * nv))
+            buffers[key] = arr
+    params = mi.traverse(m)
     for key, arr in buffers.items():
         params[key] = type(params[key])(arr.reshape(-1))
     # With vertex normals allocated but not set, update() (Mesh.parameters_changed) makes
     # Mitsuba compute its angle-weighted vertex normals from the new positions.
     params.update()
-    # Mesh.add_attribute (3.9.1) takes a sequence of floats, converted element by element: from
-    # a Python list that is 2x faster than from numpy and 6x faster than from a Dr.Jit array
-    # (1.5 M floats: 0.14 s, 0.26 s, 0.8 s).
-    if tangents is not None:
-        m.add_attribute("vertex_tangent", 3, tangents.reshape(-1).tolist())
-    if tsign is not None:
-        m.add_attribute("vertex_tsign", 1, tsign.reshape(-1).tolist())
     return m
 
 
