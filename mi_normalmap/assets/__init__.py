@@ -8,8 +8,25 @@
 May import every room below: ``io``, ``textures``, ``tangents``, ``plugins``, ``meshes``,
 ``reference``, ``render``. Conventions: docs/models.md.
 """
-from .gltf import load_gltf, read_gltf_model, write_gltf_scene_xml
-from .obj import load_obj, read_model, write_scene_xml
+from __future__ import annotations
 
-__all__ = ["load_gltf", "load_obj", "read_gltf_model", "read_model", "write_gltf_scene_xml",
-           "write_scene_xml"]
+import importlib
+
+#: Public name -> the submodule that defines it, imported on first use (PEP 562): a glTF
+#: load does not pay for the OBJ room's imports and the other way round.
+_WHERE = {**dict.fromkeys(("load_gltf", "read_gltf_model", "write_gltf_scene_xml"), "gltf"),
+          **dict.fromkeys(("load_obj", "read_model", "write_scene_xml"), "obj")}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_WHERE))

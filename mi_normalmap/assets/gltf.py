@@ -66,7 +66,7 @@ from ..io.scene_xml import LookAt, Matrix
 from ..io.scene_xml import write_scene_xml as write_xml
 from ..meshes import SIGN_TOL, TriMesh, split_vertices, to_mitsuba, transform_mesh, write_ply
 from ..render import mitsuba_values
-from ..tangents import corner_tangents
+from .. import tangents as _tangents   # lazy package: MikkTSpace loads only when computed
 from ..variant import require_variant
 from .obj import _check_film, _identifier, default_view
 
@@ -184,9 +184,8 @@ def _part(path: Path, prim: gio.GltfPrimitive, material, mode: str, name: str) -
         tsign = (-np.sign(w)).astype(np.float32)          # glTF w -> our vertex_tsign
         source = "file"
     elif needs:
-
-        corner = corner_tangents(mesh.positions, mesh.uvs, mesh.faces, mesh.normals,
-                                 method="mikktspace")
+        corner = _tangents.corner_tangents(mesh.positions, mesh.uvs, mesh.faces, mesh.normals,
+                                           method="mikktspace")
         mesh, tangents, tsign = split_vertices(mesh, corner)
         source = "mikktspace"
     if not np.array_equal(prim.world, np.eye(4)):
@@ -246,6 +245,7 @@ class _Textures:
         self.out_dir = out_dir
         self.stem = stem
         self._pixels: dict[int, np.ndarray] = {}
+        self._by_mitsuba: dict[int, object] = {}
         self._done: dict[tuple, object] = {}
         self.written: list[Path] = []
 
@@ -253,6 +253,38 @@ class _Textures:
         if index not in self._pixels:
             self._pixels[index] = self.model.file.images[index].decode()
         return self._pixels[index]
+
+    def decoded_by_mitsuba(self, index: int):
+        """Image ``index`` as an ``mi.Bitmap`` decoded by Mitsuba's own PNG reader, or ``None``.
+
+        Only for an in-memory scene and an 8-bit RGB or RGBA, non-interlaced PNG (read from
+        its IHDR): PNG is lossless, so these are the pixels PIL gives, and they are what
+        Mitsuba reads from the file that ``convert`` writes unchanged; it spares a first
+        load the import of PIL (~30 ms). Any other image, or one Mitsuba cannot read, goes
+        through :meth:`pixels` (PIL) as before.
+        """
+        if index not in self._by_mitsuba:
+            value = None
+            img = self.model.file.images[index]
+            if self.out_dir is None and img.mime == "image/png":
+                data = img.read_bytes()
+                head = data[:29]
+                if (len(head) == 29 and head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR"
+                        and head[24] == 8 and head[25] in (2, 6) and head[28] == 0):
+                    import mitsuba as mi
+
+                    try:
+                        stream = mi.MemoryStream(len(data))
+                        stream.write(data)
+                        stream.seek(0)
+                        bm = mi.Bitmap(stream)
+                    except RuntimeError:
+                        bm = None
+                    if (bm is not None and bm.channel_count() in (3, 4)
+                            and bm.component_format() == mi.Struct.Type.UInt8):
+                        value = bm
+            self._by_mitsuba[index] = value
+        return self._by_mitsuba[index]
 
     def _source(self, key: tuple, image: int, array_fn, raw: bool, suffix: str):
         """An in-memory ``mi.Bitmap`` or a written file name for one derived image."""
@@ -286,7 +318,8 @@ class _Textures:
             raise ValueError(f"{path}: material {material.name!r}: KHR_texture_transform "
                              f"rotation {tex.rotation} on the normalTexture is not supported "
                              "(tangentnormalmap follows translations and scales of to_uv only)")
-        channels = self.pixels(tex.image).shape[2]
+        bm = self.decoded_by_mitsuba(tex.image)
+        channels = bm.channel_count() if bm is not None else self.pixels(tex.image).shape[2]
         if channels < 3:
             raise ValueError(f"{path}: material {material.name!r}: the normal texture "
                              f"(images[{tex.image}]) has {channels} channel(s); expected RGB")
@@ -308,9 +341,11 @@ class _Textures:
         px = lambda: self.pixels(tex.image)  # noqa: E731
         if role == "normal":
             self.check_normal(tex, material)
+            bm = self.decoded_by_mitsuba(tex.image)
             src = self._source(("n", tex.image), tex.image,
-                               None if self.out_dir is not None else (lambda: px()[..., :3]),
-                               True, "")
+                               None if self.out_dir is not None
+                               else (lambda: px()[..., :3]) if bm is None
+                               else (lambda: np.asarray(bm)[..., :3]), True, "")
             raw = True
         elif role == "base_color":
             factor = np.asarray(material.base_color_factor[:3], np.float32)
@@ -360,6 +395,9 @@ class _Textures:
             out["to_uv"] = Matrix([[m[0, 0], m[0, 1], m[0, 2]], [m[1, 0], m[1, 1], m[1, 2]],
                                    [0.0, 0.0, 1.0]])
         return out
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def _rgb8(p: np.ndarray) -> np.ndarray:

@@ -64,7 +64,7 @@ from ..io import obj as objio
 from ..io.mtl import MtlMaterial, MtlTexture, parse_mtl
 from ..io.validate import check_image
 from ..meshes import TriMesh, split_vertices, to_mitsuba, write_ply
-from ..tangents import corner_tangents, vertex_normals
+from .. import tangents as _tangents   # lazy package: its modules load on first use
 from ..io.scene_xml import Matrix, Param
 from ..io.scene_xml import write_scene_xml as write_xml
 from ..render import View, mitsuba_values
@@ -204,7 +204,7 @@ def read_model(path, *, split_objects: bool = False) -> Model:
     normals = data.normals
     if normals is None:
         with stage("tangents"):
-            normals = np.asarray(vertex_normals(positions, faces), dtype=np.float32)
+            normals = np.asarray(_tangents.vertex_normals(positions, faces), dtype=np.float32)
     needs_tangents = any(materials[m].normal is not None for m in data.materials)
     corner = None
     if needs_tangents:
@@ -214,7 +214,7 @@ def read_model(path, *, split_objects: bool = False) -> Model:
                              f"({materials[name].normal.where}) but the faces have no texture "
                              "coordinates (vt)")
         with stage("tangents"):
-            corner = corner_tangents(positions, uvs, faces, normals, method="mikktspace")
+            corner = _tangents.corner_tangents(positions, uvs, faces, normals, method="mikktspace")
 
     # Part of each face: (group, material) pairs numbered in order of first appearance.
     material = data.face_material.astype(np.int64) + 1                 # (F,), 0 = none

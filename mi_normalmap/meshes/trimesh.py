@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..tangents import coordinate_system, vertex_normals
+from .. import tangents as _tangents   # lazy package: its modules load on first use
 from ..variant import require_variant
 
 __all__ = ["ANGLE_TOL_DEG", "SIGN_TOL", "TriMesh", "grid_faces", "split_vertices", "to_mitsuba",
@@ -61,9 +61,9 @@ def _float_array(owner: str, name: str, value, cols: int, rows: int | None) -> n
     want = f"({'V' if rows is None else rows}, {cols})"
     if arr.ndim != 2 or arr.shape[1] != cols or (rows is not None and arr.shape[0] != rows):
         raise ValueError(f"{owner}.{name}: expected shape {want}, got {arr.shape}")
-    finite = np.isfinite(arr).all(axis=1)
-    if not finite.all():
-        row = int(np.flatnonzero(~finite)[0])
+    # One flat reduction first (all(axis=1) over rows of 2-3 values is ~50x slower).
+    if not np.isfinite(arr).all():
+        row = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
         raise ValueError(f"{owner}.{name}: row {row} is {arr[row].tolist()}; values must be "
                          f"finite (no NaN or Inf)")
     return np.ascontiguousarray(arr)
@@ -105,8 +105,8 @@ class TriMesh:
         if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
             raise ValueError(f"TriMesh.faces: expected shape (F, 3) with F >= 1, got "
                              f"{faces.shape}")
-        bad = (faces < 0) | (faces >= nv)
-        if bad.any():
+        if int(faces.max()) >= nv or int(faces.min()) < 0:   # two reductions, no temporaries
+            bad = (faces < 0) | (faces >= nv)
             f, k = (int(i) for i in np.argwhere(bad)[0])
             raise ValueError(f"TriMesh.faces: faces[{f}, {k}] = {int(faces[f, k])} is out of "
                              f"range for {nv} vertices (accepted: 0 <= index < {nv})")
@@ -200,7 +200,7 @@ def _mesh_normals(mesh: TriMesh) -> np.ndarray:
     if mesh.normals is not None:
         return mesh.normals
 
-    return np.asarray(vertex_normals(mesh.positions, mesh.faces), dtype=np.float32)
+    return np.asarray(_tangents.vertex_normals(mesh.positions, mesh.faces), dtype=np.float32)
 
 
 def _coordinate_tangent(normals: np.ndarray) -> np.ndarray:
@@ -210,7 +210,7 @@ def _coordinate_tangent(normals: np.ndarray) -> np.ndarray:
     n = np.asarray(normals, dtype=np.float64)
     length = np.linalg.norm(n, axis=1, keepdims=True)
     n = np.where(length > 0, n / np.where(length > 0, length, 1.0), [0.0, 0.0, 1.0])
-    return coordinate_system(n.astype(np.float32))[0]
+    return _tangents.coordinate_system(n.astype(np.float32))[0]
 
 
 def _check_corner_tangents(corner_tangents, face_count: int) -> tuple[np.ndarray, np.ndarray]:
