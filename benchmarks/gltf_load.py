@@ -2,7 +2,7 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/gltf_load.py               # 1,001,112 triangles, 3 cold runs
+    .venv/bin/python benchmarks/gltf_load.py               # 1,001,112 triangles, 3 rounds
     .venv/bin/python benchmarks/gltf_load.py --quick       # 20k triangles (seconds)
     .venv/bin/python benchmarks/gltf_load.py --repeats 5
 
@@ -12,18 +12,27 @@ with a 256 x 256 PNG normal texture, written twice with pygltflib: with ``TANGEN
 MikkTSpace, split per vertex; 508k vertices) and without it. Targets: <= 1 s with TANGENT,
 <= 1.5 s without (MikkTSpace computed), on 2 cores.
 
-What is printed, per file:
+What is printed:
 
-* **cold**: the headline. Each run is a fresh Python process with an empty Dr.Jit kernel cache
-  (``DRJIT_CACHE_DIR`` a new temporary folder) that imports mitsuba, sets ``llvm_ad_rgb`` and
-  registers our plugins (reported apart as *setup*), then times the call a user writes:
-  ``mi.load_dict(load_gltf(path))`` + ``dr.sync_thread()``. Median and min of ``--repeats``.
-* **warm**: the same call again in that process (file in the page cache, kernels compiled).
-* **stages** (a further fresh process, cold): where the time goes: ``read_gltf`` (pygltflib
-  parse, accessors to numpy, checks), the part (``TriMesh`` validation; with TANGENT the sign
-  conversion, without it ``corner_tangents`` (MikkTSpace topology + kernels) and
-  ``split_vertices``), ``scene_dict`` (``to_mitsuba``, the PNG decoded to an ``mi.Bitmap``,
-  the BSDF loaded) and the final ``mi.load_dict`` (Mitsuba builds its acceleration structure).
+* **floor**: Mitsuba's own C++ ``ply`` plugin loading the same mesh (with its tangent
+  attributes) into a scene, cold: what any loader pays for Mitsuba's scene build.
+* **cold** (the headline, per file): each run is a fresh Python process with an empty Dr.Jit
+  kernel cache (``DRJIT_CACHE_DIR`` a new temporary folder) that imports mitsuba, sets
+  ``llvm_ad_rgb`` and registers our plugins (*setup*, reported apart), then times the call a
+  user writes: ``mi.load_dict(mn.load_gltf(path))`` + ``dr.sync_thread()``, with everything
+  that first call imports (pygltflib, our assets modules, Numba without TANGENT). Median and
+  min over ``--repeats`` rounds; a round runs floor, with and without TANGENT one after the
+  other, so that the ratios to the floor come from the same minute. Wall time and the
+  process's CPU time (all threads) are printed: on a shared machine CPU time moves less.
+* **warm**: the same call again in that process (file in the page cache, kernels compiled,
+  without TANGENT the MikkTSpace topology cached).
+* **stages** (a further fresh process per file, cold): the imports, then the stages that
+  ``load_gltf`` records (:func:`mi_normalmap._util.stage`): ``read`` (``read_gltf``: GLB
+  chunks, pygltflib's JSON mapping, accessor views and checks), ``tangents``
+  (``corner_tangents``, MikkTSpace, only without TANGENT), ``split`` (``split_vertices``),
+  ``material`` (the PNG decoded, the BSDF instantiated), ``mesh`` (``to_mitsuba``), the rest
+  of ``load_gltf`` (``TriMesh`` checks, signs, framing), then ``mi.load_dict`` (Mitsuba's
+  scene build: the acceleration structure).
 
 The machine's load average is printed beside the figures: these machines are shared.
 """
@@ -53,48 +62,37 @@ mn.set_variant("llvm_ad_rgb"); mn.register()
 setup = time.perf_counter() - t0
 path, mode = sys.argv[1], sys.argv[2]
 out = {"setup": setup}
+W, C = time.perf_counter, time.process_time
 if mode == "call":
     for key in ("cold", "warm"):
-        t = time.perf_counter()
+        t, c = W(), C()
         d = mn.load_gltf(path)
         dr.sync_thread()
-        t1 = time.perf_counter()
+        t1 = W()
         scene = mi.load_dict(d)
         dr.sync_thread()
-        out[key] = time.perf_counter() - t
-        out[key + "_dict"] = t1 - t
+        out[key], out[key + "_cpu"], out[key + "_dict"] = W() - t, C() - c, t1 - t
         del scene, d
 elif mode == "ply":
     for key in ("cold", "warm"):
-        t = time.perf_counter()
+        t, c = W(), C()
         scene = mi.load_dict({"type": "scene", "s": {"type": "ply", "filename": path}})
         dr.sync_thread()
-        out[key] = time.perf_counter() - t
+        out[key], out[key + "_cpu"] = W() - t, C() - c
         del scene
 else:
-    from mi_normalmap.assets import gltf as ag
-    from mi_normalmap.io import gltf as gio
-    from mi_normalmap.meshes import TriMesh, split_vertices
-    from mi_normalmap.tangents import corner_tangents
-    t = time.perf_counter(); f = gio.read_gltf(path); out["read_gltf"] = time.perf_counter() - t
-    prim = f.primitives[0]
-    t = time.perf_counter()
-    mesh = TriMesh(prim.positions, prim.faces, prim.texcoords[0], prim.normals)
-    out["TriMesh"] = time.perf_counter() - t
-    if prim.tangents is None:
-        t = time.perf_counter()
-        corner = corner_tangents(mesh.positions, mesh.uvs, mesh.faces, mesh.normals)
-        out["corner_tangents"] = time.perf_counter() - t
-        t = time.perf_counter(); split_vertices(mesh, corner)
-        out["split_vertices"] = time.perf_counter() - t
-    t = time.perf_counter()
-    part = ag._part(f.path, prim, f.materials[0], "auto", "sheet")
-    out["part (all of it)"] = time.perf_counter() - t
-    model = ag.GltfModel(f.path, f, (part,), np.stack([part.mesh.positions.min(0),
-                                                      part.mesh.positions.max(0)]))
-    t = time.perf_counter(); scene = ag.scene_dict(model); out["scene_dict"] = time.perf_counter() - t
-    t = time.perf_counter(); s = mi.load_dict(scene); dr.sync_thread()
-    out["mi.load_dict"] = time.perf_counter() - t
+    from mi_normalmap._util import recording
+    t = W(); import pygltflib; out["import pygltflib"] = W() - t
+    t = W(); import mi_normalmap.assets.gltf; out["import assets.gltf (ours)"] = W() - t
+    t = W()
+    with recording() as times:
+        d = mn.load_gltf(path)
+        dr.sync_thread()
+    total = W() - t
+    out.update(times)
+    out["rest of load_gltf"] = total - sum(times.values())
+    t = W(); scene = mi.load_dict(d); dr.sync_thread(); out["mi.load_dict"] = W() - t
+out["load"] = os.getloadavg()[0]
 print("RESULT " + json.dumps(out))
 """
 
@@ -198,10 +196,14 @@ def child(path: Path, mode: str) -> dict:
     return json.loads(line[7:])
 
 
+def _med(runs, key):
+    return statistics.median(r[key] for r in runs)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="100 x 100 quads instead of 708 x 707")
-    ap.add_argument("--repeats", type=int, default=3, help="cold runs per file (default 3)")
+    ap.add_argument("--repeats", type=int, default=3, help="cold rounds (default 3)")
     args = ap.parse_args(argv)
     nx, ny = (100, 100) if args.quick else (708, 707)
     targets = {"with TANGENT": 1.0, "without TANGENT": 1.5}
@@ -209,35 +211,45 @@ def main(argv=None) -> int:
         files = make_assets(Path(tmp), nx, ny)
         print(f"asset: {2 * nx * ny:,} triangles; cores: {os.cpu_count()}; "
               f"load average before: {os.getloadavg()[0]:.2f}")
-        ply = [child(Path(tmp) / "sheet.ply", "ply") for _ in range(args.repeats)]
-        floor = statistics.median(r["cold"] for r in ply)
+        runs: dict[str, list] = {"floor": [], **{name: [] for name in files}}
+        for _ in range(args.repeats):                  # interleaved: ratios from one minute
+            runs["floor"].append(child(Path(tmp) / "sheet.ply", "ply"))
+            for name, path in files.items():
+                runs[name].append(child(path, "call"))
+        ply = runs["floor"]
+        floor = _med(ply, "cold")
         print(f"\nfloor: Mitsuba's own ply plugin, the same mesh (with tangent attributes) "
-              f"into a scene:\n  cold median {floor:.3f} s, warm median "
-              f"{statistics.median(r['warm'] for r in ply):.3f} s (mostly the BVH build)")
+              f"into a scene, cold:\n  median {floor:.3f} s wall ({_med(ply, 'cold_cpu'):.3f} s "
+              f"CPU), min {min(r['cold'] for r in ply):.3f} s; warm {_med(ply, 'warm'):.3f} s "
+              f"(mostly the BVH build)")
+        verdicts = []
         for name, path in files.items():
-            runs = [child(path, "call") for _ in range(args.repeats)]
-            cold = [r["cold"] for r in runs]
-            warm = [r["warm"] for r in runs]
-            setup = [r["setup"] for r in runs]
-            med = statistics.median(cold)
-            verdict = "meets" if med <= targets[name] else "MISSES"
+            rs = runs[name]
+            med = _med(rs, "cold")
+            verdict = "MET" if med <= targets[name] else "NOT met"
+            verdicts.append(f"{name}: cold median {med:.3f} s vs target {targets[name]:.1f} s "
+                            f"-> {verdict} ({med / floor:.2f}x the floor)")
             print(f"\n{name} ({path.stat().st_size / 2**20:.1f} MiB GLB):")
-            print(f"  cold  mi.load_dict(load_gltf(path)): median {med:.3f} s, min "
-                  f"{min(cold):.3f} s over {len(cold)} fresh processes -> {verdict} the "
-                  f"{targets[name]:.1f} s target; {med / floor:.2f}x the ply floor")
-            print(f"        of which load_gltf (to the dict): median "
-                  f"{statistics.median(r['cold_dict'] for r in runs):.3f} s")
-            print(f"  warm  same call again in-process:     median {statistics.median(warm):.3f}"
-                  f" s, min {min(warm):.3f} s (load_gltf: "
-                  f"{statistics.median(r['warm_dict'] for r in runs):.3f} s)")
-            print(f"  setup (import, set_variant, register, not in the above): median "
-                  f"{statistics.median(setup):.3f} s")
+            print(f"  cold  mi.load_dict(load_gltf(path)): median {med:.3f} s wall "
+                  f"({_med(rs, 'cold_cpu'):.3f} s CPU), min {min(r['cold'] for r in rs):.3f} s "
+                  f"over {len(rs)} fresh processes; {med / floor:.2f}x the floor")
+            print(f"        of which load_gltf (to the dict): median {_med(rs, 'cold_dict'):.3f} s")
+            print(f"  warm  same call again in-process:     median {_med(rs, 'warm'):.3f} s wall "
+                  f"({_med(rs, 'warm_cpu'):.3f} s CPU), min {min(r['warm'] for r in rs):.3f} s "
+                  f"(load_gltf: {_med(rs, 'warm_dict'):.3f} s)")
+            print(f"  setup (import mitsuba, set_variant, register; not in the above): median "
+                  f"{_med(rs, 'setup'):.3f} s")
             stages = child(path, "stages")
-            print("  stages (one fresh process):")
+            print("  stages (one fresh process, cold, wall):")
             for key, value in stages.items():
-                if key != "setup":
-                    print(f"    {key:<20s} {value:7.3f} s")
-        print(f"\nload average after: {os.getloadavg()[0]:.2f}")
+                if key not in ("setup", "load"):
+                    print(f"    {key:<28s} {value:7.3f} s")
+        print("\ntargets (cold median, 2 cores):")
+        for line in verdicts:
+            print("  " + line)
+        loads = [r["load"] for rs in runs.values() for r in rs]
+        print(f"\nload average: during {min(loads):.2f}..{max(loads):.2f}, after "
+              f"{os.getloadavg()[0]:.2f}")
     return 0
 
 

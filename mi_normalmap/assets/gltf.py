@@ -58,7 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._util import atomic_write
+from .._util import atomic_write, stage
 from ..images import srgb_decode
 from ..io import gltf as gio
 from ..io.exr import write_exr
@@ -184,13 +184,16 @@ def _part(path: Path, prim: gio.GltfPrimitive, material, mode: str, name: str) -
         tsign = (-np.sign(w)).astype(np.float32)          # glTF w -> our vertex_tsign
         source = "file"
     elif needs:
-        corner = _tangents.corner_tangents(mesh.positions, mesh.uvs, mesh.faces, mesh.normals,
-                                           method="mikktspace")
-        mesh, tangents, tsign = split_vertices(mesh, corner)
+        with stage("tangents"):
+            corner = _tangents.corner_tangents(mesh.positions, mesh.uvs, mesh.faces,
+                                               mesh.normals, method="mikktspace")
+        with stage("split"):
+            mesh, tangents, tsign = split_vertices(mesh, corner)
         source = "mikktspace"
     if not np.array_equal(prim.world, np.eye(4)):
         try:
-            mesh, tangents, tsign = transform_mesh(mesh, prim.world, tangents, tsign)
+            with stage("transform"):
+                mesh, tangents, tsign = transform_mesh(mesh, prim.world, tangents, tsign)
         except ValueError as exc:
             raise ValueError(f"{where}: node {prim.node}: {exc}") from None
     return GltfPart(name, mesh, tangents, tsign, source, material, prim)
@@ -214,7 +217,8 @@ def read_gltf_model(path, *, scene_index: int | None = None,
     if tangents not in TANGENT_MODES:
         raise ValueError(f"load_gltf: tangents={tangents!r}; accepted: "
                          f"{', '.join(map(repr, TANGENT_MODES))}")
-    data = gio.read_gltf(path, scene_index=scene_index)
+    with stage("read"):
+        data = gio.read_gltf(path, scene_index=scene_index)
     if not data.primitives:
         raise ValueError(f"{data.path}: scene {data.scene} has no mesh primitives to render")
     taken: set[str] = set()
@@ -539,13 +543,16 @@ def scene_dict(model: GltfModel, *, framing: bool = True, width: int = _FILM["wi
                                                 int(seed))))
     textures = _Textures(model)
     for part in model.parts:
-        bsdf = bsdf_dict(part.material, textures, _uv_set(part.material))
-        mesh = to_mitsuba(part.mesh, part.tangents, part.tsign, name=part.name)
-        try:
-            mesh.set_bsdf(mi.load_dict(mitsuba_values(bsdf)))
-        except RuntimeError as exc:
-            raise ValueError(f"{model.path}: {part.name}: the material cannot be built "
-                             f"({' '.join(str(exc).split())[-300:]})") from None
+        with stage("material"):
+            bsdf = bsdf_dict(part.material, textures, _uv_set(part.material))
+            try:
+                bsdf = mi.load_dict(mitsuba_values(bsdf))
+            except RuntimeError as exc:
+                raise ValueError(f"{model.path}: {part.name}: the material cannot be built "
+                                 f"({' '.join(str(exc).split())[-300:]})") from None
+        with stage("mesh"):
+            mesh = to_mitsuba(part.mesh, part.tangents, part.tsign, name=part.name)
+        mesh.set_bsdf(bsdf)
         out[part.name] = mesh
     return out
 
