@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import importlib
 
-#: Public name -> the submodule that defines it, imported on first use (PEP 562): a glTF
-#: load does not pay for the OBJ room's imports and the other way round.
-_WHERE = {**dict.fromkeys(("load_gltf", "read_gltf_model", "write_gltf_scene_xml"), "gltf"),
-          **dict.fromkeys(("load_obj", "read_model", "write_scene_xml"), "obj")}
+#: Public name -> the module that defines it, imported on first use (PEP 562): converting an
+#: OBJ does not import the glTF reader (pygltflib), nor the other way round.
+_WHERE = {
+    **dict.fromkeys(("load_gltf", "read_gltf_model", "write_gltf_scene_xml"), "gltf"),
+    **dict.fromkeys(("load_obj", "read_model", "write_scene_xml"), "obj"),
+}
 
 __all__ = sorted(_WHERE)
 
@@ -23,9 +25,12 @@ __all__ = sorted(_WHERE)
 def __getattr__(name: str):
     if name in _WHERE:
         value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    elif name in ("gltf", "obj"):
+        value = importlib.import_module(f".{name}", __name__)
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
 
 
 def __dir__():
