@@ -1,8 +1,11 @@
 """glTF 2.0 files (``.gltf`` + buffers, ``.glb``) -> numpy arrays: primitives, materials, images.
 
-The file is read with `pygltflib <https://gitlab.com/dodgyville/pygltflib>`_; this module
+The JSON is mapped with `pygltflib <https://gitlab.com/dodgyville/pygltflib>`_; this module
 turns its accessors into arrays, walks the node hierarchy of one scene and collects what a
 renderer needs. It knows nothing of Mitsuba: :mod:`mi_normalmap.assets.gltf` builds scenes.
+For a GLB, the 12-byte header and the chunk headers are read here (the JSON chunk goes to
+pygltflib) and the binary chunk is read once into a numpy buffer; tightly packed accessors
+are (writable) views of that buffer, not copies.
 
 What comes out (:func:`read_gltf` -> :class:`GltfFile`)
 ------------------------------------------------------
@@ -197,7 +200,8 @@ class GltfPrimitive:
         name: ``<node or mesh name>_<primitive index>`` (not unique; see the assets module).
         mesh, primitive, node: indices in the file.
         world: (4, 4) float64 object-to-world matrix of the node.
-        positions: (V, 3) float32.
+        positions: (V, 3) float32 (this and the other arrays may be views of the file's
+            buffer, shared with other primitives that use the same accessor).
         normals: (V, 3) float32 or ``None``.
         tangents: (V, 4) float32 (xyz, w) or ``None``.
         texcoords: ``{n: (V, 2) float32}`` for each ``TEXCOORD_n``.
