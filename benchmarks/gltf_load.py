@@ -20,7 +20,8 @@ What is printed:
   kernel cache (``DRJIT_CACHE_DIR`` a new temporary folder) that imports mitsuba, sets
   ``llvm_ad_rgb`` and registers our plugins (*setup*, reported apart), then times the call a
   user writes: ``mi.load_dict(mn.load_gltf(path))`` + ``dr.sync_thread()``, with everything
-  that first call imports (pygltflib, our assets modules, Numba without TANGENT). Median and
+  that first call imports (pygltflib, our assets modules, Numba without TANGENT; our
+  bytecode is compiled first, as an installed package's is). Median and
   min over ``--repeats`` rounds; a round runs floor, with and without TANGENT one after the
   other, so that the ratios to the floor come from the same minute. Wall time and the
   process's CPU time (all threads) are printed: on a shared machine CPU time moves less.
@@ -207,10 +208,17 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     nx, ny = (100, 100) if args.quick else (708, 707)
     targets = {"with TANGENT": 1.0, "without TANGENT": 1.5}
+    # An installed package has its bytecode compiled (pip does it at install), and so do
+    # mitsuba and pygltflib here; this environment sets PYTHONDONTWRITEBYTECODE=1, so without
+    # this every fresh process would compile our modules from source inside the timed call.
+    import compileall
+
+    compileall.compile_dir(str(ROOT / "mi_normalmap"), quiet=1)
     with tempfile.TemporaryDirectory(prefix="gltf_bench_") as tmp:
         files = make_assets(Path(tmp), nx, ny)
         print(f"asset: {2 * nx * ny:,} triangles; cores: {os.cpu_count()}; "
-              f"load average before: {os.getloadavg()[0]:.2f}")
+              f"load average before: {os.getloadavg()[0]:.2f}; mi_normalmap bytecode "
+              f"compiled beforehand (as installed)")
         runs: dict[str, list] = {"floor": [], **{name: [] for name in files}}
         for _ in range(args.repeats):                  # interleaved: ratios from one minute
             runs["floor"].append(child(Path(tmp) / "sheet.ply", "ply"))
