@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..tangents import coordinate_system, vertex_normals
+from .. import tangents as _tangents   # lazy package: its modules load on first use
 from ..variant import require_variant
 
 __all__ = ["ANGLE_TOL_DEG", "SIGN_TOL", "TriMesh", "grid_faces", "split_vertices", "to_mitsuba",
@@ -62,9 +62,9 @@ def _float_array(owner: str, name: str, value, cols: int, rows: int | None) -> n
     want = f"({'V' if rows is None else rows}, {cols})"
     if arr.ndim != 2 or arr.shape[1] != cols or (rows is not None and arr.shape[0] != rows):
         raise ValueError(f"{owner}.{name}: expected shape {want}, got {arr.shape}")
-    finite = np.isfinite(arr).all(axis=1)
-    if not finite.all():
-        row = int(np.flatnonzero(~finite)[0])
+    # One flat reduction first (all(axis=1) over rows of 2-3 values is ~50x slower).
+    if not np.isfinite(arr).all():
+        row = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
         raise ValueError(f"{owner}.{name}: row {row} is {arr[row].tolist()}; values must be "
                          f"finite (no NaN or Inf)")
     return np.ascontiguousarray(arr)
@@ -106,8 +106,8 @@ class TriMesh:
         if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
             raise ValueError(f"TriMesh.faces: expected shape (F, 3) with F >= 1, got "
                              f"{faces.shape}")
-        bad = (faces < 0) | (faces >= nv)
-        if bad.any():
+        if int(faces.max()) >= nv or int(faces.min()) < 0:   # two reductions, no temporaries
+            bad = (faces < 0) | (faces >= nv)
             f, k = (int(i) for i in np.argwhere(bad)[0])
             raise ValueError(f"TriMesh.faces: faces[{f}, {k}] = {int(faces[f, k])} is out of "
                              f"range for {nv} vertices (accepted: 0 <= index < {nv})")
@@ -212,7 +212,7 @@ def _mesh_normals(mesh: TriMesh) -> np.ndarray:
     if mesh.normals is not None:
         return mesh.normals
 
-    return np.asarray(vertex_normals(mesh.positions, mesh.faces), dtype=np.float32)
+    return np.asarray(_tangents.vertex_normals(mesh.positions, mesh.faces), dtype=np.float32)
 
 
 def _coordinate_tangent(normals: np.ndarray) -> np.ndarray:
@@ -222,7 +222,7 @@ def _coordinate_tangent(normals: np.ndarray) -> np.ndarray:
     n = np.asarray(normals, dtype=np.float64)
     length = np.linalg.norm(n, axis=1, keepdims=True)
     n = np.where(length > 0, n / np.where(length > 0, length, 1.0), [0.0, 0.0, 1.0])
-    return coordinate_system(n.astype(np.float32))[0]
+    return _tangents.coordinate_system(n.astype(np.float32))[0]
 
 
 def _check_corner_tangents(corner_tangents, face_count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -486,24 +486,25 @@ def to_mitsuba(mesh: TriMesh, tangents=None, tsign=None, name: str = "mesh", *,
     tsign = _vertex_attribute("tsign", tsign, 1, nv, "to_mitsuba")
     m = mi.Mesh(str(name), nv, mesh.face_count, has_vertex_normals=not face_normals,
                 has_vertex_texcoords=mesh.uvs is not None)
-    params = mi.traverse(m)
     buffers = {"vertex_positions": mesh.positions, "faces": mesh.faces}
     if mesh.uvs is not None:
         buffers["vertex_texcoords"] = mesh.uvs
     if mesh.normals is not None:
         buffers["vertex_normals"] = mesh.normals
+    # Mesh.add_attribute (3.9.1) takes a sequence of floats and converts it element by
+    # element (1.5 M floats from a list made by tolist(): ~0.15 s + 0.1 s for tolist). A list
+    # of one repeated 0.0 costs a fifth of that; the values then go in as one buffer copy
+    # through mi.traverse, like the other buffers.
+    for key, dim, arr in (("vertex_tangent", 3, tangents), ("vertex_tsign", 1, tsign)):
+        if arr is not None:
+            m.add_attribute(key, dim, [0.0] * (dim * nv))
+            buffers[key] = arr
+    params = mi.traverse(m)
     for key, arr in buffers.items():
         params[key] = type(params[key])(arr.reshape(-1))
     # With vertex normals allocated but not set, update() (Mesh.parameters_changed) makes
     # Mitsuba compute its angle-weighted vertex normals from the new positions.
     params.update()
-    # Mesh.add_attribute (3.9.1) takes a sequence of floats, converted element by element: from
-    # a Python list that is 2x faster than from numpy and 6x faster than from a Dr.Jit array
-    # (1.5 M floats: 0.14 s, 0.26 s, 0.8 s).
-    if tangents is not None:
-        m.add_attribute("vertex_tangent", 3, tangents.reshape(-1).tolist())
-    if tsign is not None:
-        m.add_attribute("vertex_tsign", 1, tsign.reshape(-1).tolist())
     return m
 
 
