@@ -7,9 +7,19 @@ benchmark script itself, started with ``--worker NAME``; it serves commands read
 one JSON reply line on stdout per command (:func:`serve`). The parent (:func:`interleaved`)
 asks every worker for its first render (tracing and compiling, not timed), then for the timed
 renders, one configuration at a time, round after round, so that the drift of a shared
-machine affects all configurations alike. A render is timed as ``mi.render`` + ``dr.eval`` +
-``dr.sync_thread()`` (:func:`render_once`); :func:`ratio` compares two configurations as the
-ratio of medians, the median of per-round ratios and the ratio of minima.
+machine affects all configurations alike; the order of the configurations is shuffled every
+round (a fixed seed), so that none always runs after the same neighbour. A render is timed as
+``mi.render`` + ``dr.eval`` + ``dr.sync_thread()`` (:func:`render_once`), both in wall time and
+in the worker's process CPU time (``time.process_time``: every thread of the process, so Dr.Jit's
+worker threads too; on a shared machine it does not count the time the process waits for a
+core, which wall time does). Every render of every configuration uses the same seeds.
+
+:func:`ratio_ci` compares two configurations by the per-round ratios: their median with a
+distribution-free 95 % confidence interval from order statistics (:func:`median_ci`): with
+``n`` rounds, the interval between the ``j``-th smallest and the ``j``-th largest ratio covers
+the true median with probability ``1 - 2 P(Binomial(n, 1/2) < j)`` >= 95 %, whatever the
+distribution of the noise (it assumes only that rounds are independent). :func:`ratio` keeps the
+older three figures (ratio of medians, median of per-round ratios, ratio of minima).
 
 The scripts import this module as ``_harness`` (``python benchmarks/X.py`` puts the scripts'
 folder first on ``sys.path``). Importing it does no work: Mitsuba is imported by the workers.
@@ -19,7 +29,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
+import random
 import statistics
 import subprocess
 import sys
@@ -39,6 +51,9 @@ __all__ = [
     "workers",
     "interleaved",
     "ratio",
+    "median_ci",
+    "ratio_ci",
+    "format_ci",
     "machine_line",
     "time_header",
     "time_row",
@@ -91,12 +106,25 @@ def start_mitsuba(variant: str = "llvm_ad_rgb"):
 
 def render_once(mi, dr, scene, spp: int, seed: int) -> float:
     """Seconds for one render, synchronised before and after."""
+    return render_times(mi, dr, scene, spp, seed)["seconds"]
+
+
+def render_times(mi, dr, scene, spp: int, seed: int) -> dict[str, float]:
+    """One render, synchronised before and after: ``{"seconds": wall, "cpu": process CPU}``.
+
+    ``cpu`` is ``time.process_time()`` across the render: the CPU seconds of every thread of
+    this process (the Python thread tracing the kernel and Dr.Jit's worker threads running it).
+    ``trace`` is the wall time until ``mi.render`` returns: tracing the Python and C++ code
+    into a kernel and launching it (the LLVM backend runs launched kernels asynchronously).
+    """
     dr.sync_thread()
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     img = mi.render(scene, spp=spp, seed=seed)
+    t1 = time.perf_counter()
     dr.eval(img)
     dr.sync_thread()
-    return time.perf_counter() - t0
+    return {"seconds": time.perf_counter() - t0, "cpu": time.process_time() - c0,
+            "trace": t1 - t0}
 
 
 def compiled_kernels(dr, history) -> dict[str, int]:
@@ -184,19 +212,38 @@ def workers(script: str, names: Iterable[str], options: list[str],
             w.close()
 
 
-def interleaved(started: dict[str, Worker],
-                rounds: int) -> tuple[dict[str, dict], dict[str, list[float]]]:
-    """The first render of each worker, then ``rounds`` interleaved timed renders.
+def interleaved(started: dict[str, Worker], rounds: int, *, key: str = "seconds",
+                warmup: int = 1, order_seed: int = 2024,
+                cpu: dict[str, list[float]] | None = None,
+                trace: dict[str, list[float]] | None = None
+                ) -> tuple[dict[str, dict], dict[str, list[float]]]:
+    """The first render of each worker, ``warmup`` untimed renders, then ``rounds`` rounds of
+    one timed render per worker, in an order shuffled every round (``order_seed``).
 
-    ``render R`` uses seed ``R`` (1 .. rounds) in every configuration; the first render uses
-    seed 0. Returns ``(first, times)``: name -> the worker's reply to ``first``, and
-    name -> the seconds of its timed renders in round order.
+    ``render R`` uses seed ``R`` (1 .. rounds) in every configuration (the first render seed
+    0, the warm-up renders seeds ``rounds + 1, ...``). Returns
+    ``(first, times)``: name -> the worker's reply to ``first``, and name -> the ``key``
+    figure of its timed renders, in round order. Where ``cpu`` / ``trace`` is a dict it is
+    filled with name -> the ``"cpu"`` / ``"trace"`` figure of the same renders (NaN where a
+    worker does not report it).
     """
     first = {name: w.ask("first") for name, w in started.items()}
+    for i in range(warmup):
+        for w in started.values():
+            w.ask(f"render {rounds + 1 + i}")
     times = {name: [] for name in started}
+    extra = {field: out for field, out in (("cpu", cpu), ("trace", trace)) if out is not None}
+    for out in extra.values():
+        out.update({name: [] for name in started})
+    order = list(started)
+    shuffle = random.Random(order_seed)
     for r in range(rounds):
-        for name, w in started.items():
-            times[name].append(w.ask(f"render {r + 1}")["seconds"])
+        shuffle.shuffle(order)
+        for name in order:
+            reply = started[name].ask(f"render {r + 1}")
+            times[name].append(reply[key])
+            for field, out in extra.items():
+                out[name].append(reply.get(field, math.nan))
     return first, times
 
 
@@ -209,6 +256,41 @@ def ratio(times: dict[str, list[float]], a: str, b: str) -> tuple[float, float, 
             min(times[a]) / min(times[b]))
 
 
+def median_ci(values: Iterable[float], level: float = 0.95) -> tuple[float, float, float]:
+    """``(median, low, high)``: the sample median and a distribution-free confidence interval
+    for the population median from order statistics.
+
+    With ``n`` sorted values ``x_1 <= ... <= x_n``, ``[x_j, x_{n+1-j}]`` covers the median
+    with probability ``1 - 2 P(B < j)``, ``B ~ Binomial(n, 1/2)``; ``j`` is the largest index
+    for which that is ``>= level``. Needs ``n >= 6`` for 95 % (``(nan, nan)`` bounds below).
+    """
+    xs = sorted(values)
+    n = len(xs)
+    med = statistics.median(xs) if xs else math.nan
+    alpha = 1.0 - level
+    tail, j = 0.0, 0  # tail = P(B < j + 1) after each step
+    while j < n // 2:
+        nxt = tail + math.comb(n, j) / 2.0 ** n
+        if 2.0 * nxt > alpha:
+            break
+        tail, j = nxt, j + 1
+    if j == 0:
+        return med, math.nan, math.nan
+    return med, xs[j - 1], xs[n - j]
+
+
+def ratio_ci(times: dict[str, list[float]], a: str, b: str,
+             level: float = 0.95) -> tuple[float, float, float]:
+    """Configuration ``a`` over ``b`` by rounds: :func:`median_ci` of the per-round ratios."""
+    return median_ci([x / y for x, y in zip(times[a], times[b])], level)
+
+
+def format_ci(figure: tuple[float, float, float]) -> str:
+    """``1.023x [0.991, 1.050]``: a :func:`median_ci` triple as printed in the tables."""
+    med, low, high = figure
+    return f"{med:.3f}x [{low:.3f}, {high:.3f}]"
+
+
 # ---------------------------------------------------------------------------------------
 # Printing
 # ---------------------------------------------------------------------------------------
@@ -218,13 +300,36 @@ def machine_line(load_before: float) -> str:
             f"run, {os.getloadavg()[0]:.1f} after")
 
 
-def time_header(name_width: int) -> str:
+def time_header(name_width: int, cpu: bool = False) -> str:
     """Header of the per-configuration time table (see :func:`time_row`)."""
+    more = f"{'CPU med [s]':>12}{'trace [s]':>10}" if cpu else ""
     return (f"{'configuration':<{name_width}}{'median [s]':>11}{'min [s]':>9}{'max [s]':>9}"
-            f"{'first render [s]':>18}")
+            f"{more}{'first render [s]':>18}")
 
 
-def time_row(name: str, seconds: list[float], first_seconds: float, name_width: int) -> str:
-    """One row: median, minimum and maximum of the timed renders, and the first render."""
+def time_row(name: str, seconds: list[float], first_seconds: float, name_width: int,
+             cpu: list[float] | None = None, trace: list[float] | None = None) -> str:
+    """One row: median, minimum and maximum wall time of the timed renders, (with ``cpu``) the
+    median process CPU time and the median time until ``mi.render`` returned, and the first
+    render (tracing + compiling)."""
+    more = ""
+    if cpu is not None:
+        more = (f"{statistics.median(cpu):>12.3f}"
+                f"{statistics.median(trace) if trace else math.nan:>10.3f}")
     return (f"{name:<{name_width}}{statistics.median(seconds):>11.3f}{min(seconds):>9.3f}"
-            f"{max(seconds):>9.3f}{first_seconds:>18.2f}")
+            f"{max(seconds):>9.3f}{more}{first_seconds:>18.2f}")
+
+
+def ratio_header(name_width: int) -> str:
+    """Header of the ratio table (see :func:`ratio_row`)."""
+    return (f"{'ratio (median of per-round ratios [95% CI])':<{name_width}}"
+            f"{'CPU time':>26}{'wall time':>26}{'wall, of minima':>16}{'target':>9}")
+
+
+def ratio_row(label: str, times: dict[str, list[float]], cpu: dict[str, list[float]],
+              a: str, b: str, note: str, name_width: int) -> str:
+    """One ratio, ``a`` over ``b``: :func:`ratio_ci` of the CPU and of the wall times, the
+    wall-time ratio of minima, and the target ``note``."""
+    return (f"{label:<{name_width}}{format_ci(ratio_ci(cpu, a, b)):>26}"
+            f"{format_ci(ratio_ci(times, a, b)):>26}{ratio(times, a, b)[2]:>15.3f}x"
+            f"{note:>9}")

@@ -67,12 +67,12 @@ def _parse(argv):
 
 def bump_map(np, size: int = 256, bumps: int = 6):
     """(size, size, 3) float32 raw OpenGL normal map of a sine bump field (encoding module)."""
-    from mi_normalmap import encoding, maps
+    from mi_normalmap.textures import encoding, heightmaps
 
     t = np.arange(size) / size * 2 * np.pi * bumps
     v, u = np.meshgrid(t, t, indexing="ij")
     height = np.sin(u) * np.sin(v)
-    return encoding.encode_normals(maps.height_to_normal(height, strength=size / 40.0))
+    return encoding.encode_normals(heightmaps.height_to_normal(height, strength=size / 40.0))
 
 
 def bent_mesh(mi, np, grid: int):

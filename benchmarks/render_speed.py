@@ -182,7 +182,7 @@ def _worker(name: str, res: int, spp: int) -> int:
         return {"seconds": seconds, **counts}
 
     def render(rest):
-        return {"seconds": harness.render_once(mi, dr, scene, spp, int(rest[0]))}
+        return harness.render_times(mi, dr, scene, spp, int(rest[0]))
 
     def update(_):
         params = mi.traverse(scene)
@@ -204,6 +204,27 @@ def _cache_env(name: str) -> dict:
     return dict(os.environ, DRJIT_CACHE_DIR=tempfile.mkdtemp(prefix="drjit-cache-"))
 
 
+#: (label, configuration, baseline, note) of the printed ratios.
+RATIOS = [
+    ("normalmap(blinnphong) / normalmap(diffuse)", "normalmap(blinnphong)",
+     "normalmap(diffuse)", "<= 1.10"),
+    ("normalmap(blinnphong) / normalmap(plastic)", "normalmap(blinnphong)",
+     "normalmap(plastic)", ""),
+    ("normalmap(blinnphong) / normalmap(roughplastic)", "normalmap(blinnphong)",
+     "normalmap(roughplastic)", "< 1"),
+    ("normalmap(plastic) / normalmap(diffuse)", "normalmap(plastic)",
+     "normalmap(diffuse)", ""),
+    ("normalmap(roughplastic) / normalmap(diffuse)", "normalmap(roughplastic)",
+     "normalmap(diffuse)", ""),
+    *[(f"tangentnormalmap({b}) / normalmap({b})", f"tangentnormalmap({b})",
+       f"normalmap({b})", "") for b in LOBES],
+    ("tangentnormalmap(bp) / normalmap(roughplastic)", "tangentnormalmap(blinnphong)",
+     "normalmap(roughplastic)", "< 1"),
+    ("normal-map overhead: normalmap(bp) / bp", "normalmap(blinnphong)", "blinnphong", ""),
+    ("  for comparison: normalmap(diffuse) / diffuse", "normalmap(diffuse)", "diffuse", ""),
+]
+
+
 def main(argv=None) -> int:
     args = _parse(argv)
     if args.worker:
@@ -213,43 +234,27 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()[0]
     names = list(CONFIGURATIONS)
     options = ["--res", str(args.res), "--spp", str(args.spp)]
+    cpu, trace = {}, {}
     with harness.workers(__file__, names, options,
                          env=None if args.keep_disk_cache else _cache_env) as started:
-        first, times = harness.interleaved(started, args.rounds)
+        first, times = harness.interleaved(started, args.rounds, cpu=cpu, trace=trace)
         updates = {name: started[name].ask("update")
                    for name in ("normalmap(blinnphong)", "normalmap(diffuse)")}
 
     cache = "user's" if args.keep_disk_cache else "empty temporary"
     print(f"llvm_ad_rgb, {args.res}x{args.res}, {args.spp} spp, direct integrator, box filter; "
-          f"median of {args.rounds} interleaved renders, one process per configuration; "
-          f"Dr.Jit disk cache: {cache}")
+          f"{args.rounds} rounds of interleaved renders (shuffled order, same seeds), one "
+          f"process per configuration; Dr.Jit disk cache: {cache}")
     print(harness.machine_line(load_before))
-    print(harness.time_header(30) + f"{'kernels compiled':>18}")
+    print(harness.time_header(30, cpu=True) + f"{'kernels compiled':>18}")
     for name in names:
-        print(harness.time_row(name, times[name], first[name]["seconds"], 30)
+        print(harness.time_row(name, times[name], first[name]["seconds"], 30, cpu=cpu[name],
+                               trace=trace[name])
               + f"{first[name]['compiled']:>18d}")
     print()
-    print(f"{'ratio':<52}{'of medians':>11}{'per-round median':>18}{'of minima':>11}")
-    for label, a, b, note in [
-        ("normalmap(blinnphong) / normalmap(diffuse)", "normalmap(blinnphong)",
-         "normalmap(diffuse)", "  (target <= 1.10x)"),
-        ("normalmap(blinnphong) / normalmap(plastic)", "normalmap(blinnphong)",
-         "normalmap(plastic)", ""),
-        ("normalmap(blinnphong) / normalmap(roughplastic)", "normalmap(blinnphong)",
-         "normalmap(roughplastic)", "  (keep < 1)"),
-        ("normalmap(plastic) / normalmap(diffuse)", "normalmap(plastic)",
-         "normalmap(diffuse)", ""),
-        ("normalmap(roughplastic) / normalmap(diffuse)", "normalmap(roughplastic)",
-         "normalmap(diffuse)", ""),
-        *[(f"tangentnormalmap({b}) / normalmap({b})", f"tangentnormalmap({b})",
-           f"normalmap({b})", "") for b in LOBES],
-        ("tangentnormalmap(bp) / normalmap(roughplastic)", "tangentnormalmap(blinnphong)",
-         "normalmap(roughplastic)", ""),
-        ("normal-map overhead: normalmap(bp) / bp", "normalmap(blinnphong)", "blinnphong", ""),
-        ("  for comparison: normalmap(diffuse) / diffuse", "normalmap(diffuse)", "diffuse", ""),
-    ]:
-        of_medians, paired, of_minima = harness.ratio(times, a, b)
-        print(f"{label:<52}{of_medians:>10.3f}x{paired:>17.3f}x{of_minima:>10.3f}x{note}")
+    print(harness.ratio_header(52))
+    for label, a, b, note in RATIOS:
+        print(harness.ratio_row(label, times, cpu, a, b, note, 52))
     print()
     print("re-render after scaling one parameter by 0.9 via mi.traverse "
           "(JIT kernels compiled / from disk cache / in-memory hits; expected 0 compiled):")
