@@ -44,6 +44,8 @@ __all__ = [
     "parse",
     "start_mitsuba",
     "render_once",
+    "render_times",
+    "fixed_cost",
     "compiled_kernels",
     "counted_render",
     "serve",
@@ -67,13 +69,14 @@ MIN_ROUNDS = 5
 # Command line
 # ---------------------------------------------------------------------------------------
 def parser(doc: str, configurations: Iterable[str], *, spp: int,
-           res: int) -> argparse.ArgumentParser:
+           res: int, rounds: int = 9) -> argparse.ArgumentParser:
     """The options of every benchmark: ``--rounds``, ``--spp``, ``--res`` and the hidden
-    ``--worker NAME`` (``NAME`` one of ``configurations``); ``spp`` and ``res`` are the
-    defaults. The description is the first paragraph of ``doc``."""
+    ``--worker NAME`` (``NAME`` one of ``configurations``); ``spp``, ``res`` and ``rounds``
+    are the defaults. The description is the first paragraph of ``doc``."""
     ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
-    ap.add_argument("--rounds", type=int, default=9,
-                    help=f"timed renders per configuration (default 9, at least {MIN_ROUNDS})")
+    ap.add_argument("--rounds", type=int, default=rounds,
+                    help=f"timed renders per configuration (default {rounds}, at least "
+                         f"{MIN_ROUNDS})")
     ap.add_argument("--spp", type=int, default=spp, help=f"samples per pixel (default {spp})")
     ap.add_argument("--res", type=int, default=res,
                     help=f"film width = height (default {res})")
@@ -125,6 +128,23 @@ def render_times(mi, dr, scene, spp: int, seed: int) -> dict[str, float]:
     dr.sync_thread()
     return {"seconds": time.perf_counter() - t0, "cpu": time.process_time() - c0,
             "trace": t1 - t0}
+
+
+def fixed_cost(mi, dr, scene, sensor, repeats: int = 9) -> dict[str, float]:
+    """The per-render cost that does not grow with the film: the median wall and CPU seconds of
+    ``repeats`` renders of ``scene`` through ``sensor`` (a 4 x 4 film, 1 spp), after one
+    untimed render that compiles its kernel: tracing the integrator and the BSDFs (Python ones
+    are run by the tracer), the kernel-cache lookup and the launch."""
+    def once(seed):
+        dr.sync_thread()
+        c0, t0 = time.process_time(), time.perf_counter()
+        dr.eval(mi.render(scene, sensor=sensor, spp=1, seed=seed))
+        dr.sync_thread()
+        return time.perf_counter() - t0, time.process_time() - c0
+
+    once(0)
+    walls, cpus = zip(*(once(seed) for seed in range(1, repeats + 1)))
+    return {"seconds": statistics.median(walls), "cpu": statistics.median(cpus)}
 
 
 def compiled_kernels(dr, history) -> dict[str, int]:

@@ -97,7 +97,10 @@ def cos_power_variants(dr, Float, shading):
         "exp(0.5 p log1m(sin2)) (the lobe's)": lambda s, c, p: dr.exp(0.5 * p * shading._log1m(s)),
         "exp2((0.5 p) log2(cos2))": lambda s, c, p: dr.exp2((0.5 * p) * dr.log2(c)),
         "dr.power(cos2, 0.5 p)": lambda s, c, p: dr.power(c, 0.5 * p),
-        "shading._cos_power": lambda s, c, p: shading._cos_power(s, c, True, p),
+        "exp_nonpositive(0.5 p log_unit(1 - sin2, sin2))":
+            lambda s, c, p: shading._exp_nonpositive(0.5 * p * shading._log_unit(1.0 - s, s)),
+        "shading._cos_power (masks included)":
+            lambda s, c, p: shading._cos_power(s, c, True, p),
     }
 
 
@@ -128,22 +131,32 @@ def cos_power_table(dr, np) -> list[tuple[str, int, float]]:
 
 
 def main(argv=None) -> int:
+    import argparse
+
     import numpy as np
 
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--only", default="",
+                    help="only the configurations whose name contains this text (no cos^p table)")
+    args = ap.parse_args(argv)
     mi, dr = harness.start_mitsuba("llvm_ad_rgb")
     print("IR operations of one JIT kernel per BSDF method (llvm_ad_rgb; the surface "
           "interaction evaluated beforehand, so only the method's own work is counted)")
     print(f"{'configuration':<46}{'eval':>7}{'pdf':>7}{'eval_pdf':>10}{'sample':>8}")
     for name, scene in configurations(mi, np).items():
+        if args.only not in name:
+            continue
         ops = method_ops(mi, dr, np, mi.load_dict(scene))
         print(f"{name:<46}{ops['eval']:>7d}{ops['pdf']:>7d}{ops['eval_pdf']:>10d}"
               f"{ops['sample']:>8d}")
+    if args.only:
+        return 0
     print()
     print("cos^p from sin^2 (theta_h in [1e-4, 1.5] rad x p in {1, 8, 48, 200, 1000, 1e4}; "
           "relative error vs float64 where cos^p > 1e-30):")
-    print(f"{'variant':<40}{'ops':>6}{'max rel. error':>16}")
+    print(f"{'variant':<50}{'ops':>6}{'max rel. error':>16}")
     for name, ops, err in cos_power_table(dr, np):
-        print(f"{name:<40}{ops:>6d}{err:>16.2e}")
+        print(f"{name:<50}{ops:>6d}{err:>16.2e}")
     return 0
 
 

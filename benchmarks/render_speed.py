@@ -52,7 +52,7 @@ import _harness as harness
 
 
 def _parse(argv):
-    ap = harness.parser(__doc__, CONFIGURATIONS, spp=64, res=512)
+    ap = harness.parser(__doc__, CONFIGURATIONS, spp=32, res=256, rounds=41)
     ap.add_argument("--keep-disk-cache", action="store_true",
                     help="use the user's Dr.Jit kernel cache (first render is then not cold)")
     ap.add_argument("--cos-power-ops", action="store_true",
@@ -184,6 +184,10 @@ def _worker(name: str, res: int, spp: int) -> int:
     def render(rest):
         return harness.render_times(mi, dr, scene, spp, int(rest[0]))
 
+    def fixed(_):
+        small = scene_dict(mi, {"type": "diffuse"}, normal_map, 4)["sensor"]
+        return harness.fixed_cost(mi, dr, scene, mi.load_dict(small))
+
     def update(_):
         params = mi.traverse(scene)
         keys = [k for k in params.keys() if k.startswith("wall.bsdf.")
@@ -196,7 +200,7 @@ def _worker(name: str, res: int, spp: int) -> int:
                 mi, dr, scene, spp, 12345)[1]
         return reply
 
-    return harness.serve({"first": first, "render": render, "update": update})
+    return harness.serve({"first": first, "render": render, "update": update, "fixed": fixed})
 
 
 def _cache_env(name: str) -> dict:
@@ -238,6 +242,7 @@ def main(argv=None) -> int:
     with harness.workers(__file__, names, options,
                          env=None if args.keep_disk_cache else _cache_env) as started:
         first, times = harness.interleaved(started, args.rounds, cpu=cpu, trace=trace)
+        fixed = {name: w.ask("fixed") for name, w in started.items()}
         updates = {name: started[name].ask("update")
                    for name in ("normalmap(blinnphong)", "normalmap(diffuse)")}
 
@@ -246,15 +251,23 @@ def main(argv=None) -> int:
           f"{args.rounds} rounds of interleaved renders (shuffled order, same seeds), one "
           f"process per configuration; Dr.Jit disk cache: {cache}")
     print(harness.machine_line(load_before))
-    print(harness.time_header(30, cpu=True) + f"{'kernels compiled':>18}")
+    print(harness.time_header(30, cpu=True) + f"{'kernels compiled':>18}"
+          f"{'fixed CPU [ms]':>16}")
     for name in names:
         print(harness.time_row(name, times[name], first[name]["seconds"], 30, cpu=cpu[name],
                                trace=trace[name])
-              + f"{first[name]['compiled']:>18d}")
+              + f"{first[name]['compiled']:>18d}{1e3 * fixed[name]['cpu']:>16.2f}")
     print()
     print(harness.ratio_header(52))
     for label, a, b, note in RATIOS:
         print(harness.ratio_row(label, times, cpu, a, b, note, 52))
+    print()
+    print("per-sample cost: CPU time minus the fixed per-render CPU cost (4 x 4 film, 1 spp) of "
+          "each configuration")
+    per_sample = {name: [c - fixed[name]["cpu"] for c in cpu[name]] for name in names}
+    for label, a, b, note in RATIOS:
+        print(f"{label:<52}{harness.format_ci(harness.ratio_ci(per_sample, a, b)):>26}"
+              f"{note:>9}")
     print()
     print("re-render after scaling one parameter by 0.9 via mi.traverse "
           "(JIT kernels compiled / from disk cache / in-memory hits; expected 0 compiled):")

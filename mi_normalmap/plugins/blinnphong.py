@@ -176,7 +176,8 @@ def _build(mi, dr):
         def eval(self, ctx, si, wo, active=True):
             diffuse, specular = self._lobes(ctx)
             kd, ks, p = self._inputs(si, active)
-            value = shading.blinnphong_eval(si.wi, wo, kd, ks, p, diffuse, specular)
+            value, _ = shading.blinnphong_eval_pdf(si.wi, wo, kd, ks, p, 0.0, diffuse,
+                                                   specular)
             return dr.select(active, value, 0.0)
 
         def pdf(self, ctx, si, wo, active=True):
@@ -185,16 +186,18 @@ def _build(mi, dr):
                 return dr.zeros(mi.Float, dr.width(wo))
             kd, ks, p = self._inputs(si, active)
             q = shading.specular_probability(kd, ks, diffuse, specular)
-            return dr.select(active, shading.blinnphong_pdf(si.wi, wo, p, q), 0.0)
+            _, pdf = shading.blinnphong_eval_pdf(si.wi, wo, kd, ks, p, q, diffuse, specular)
+            return dr.select(active, pdf, 0.0)
 
         def eval_pdf(self, ctx, si, wo, active=True):
             diffuse, specular = self._lobes(ctx)
             kd, ks, p = self._inputs(si, active)
-            value = shading.blinnphong_eval(si.wi, wo, kd, ks, p, diffuse, specular)
             if diffuse or specular:
                 q = shading.specular_probability(kd, ks, diffuse, specular)
-                pdf = shading.blinnphong_pdf(si.wi, wo, p, q)
+                value, pdf = shading.blinnphong_eval_pdf(si.wi, wo, kd, ks, p, q, diffuse,
+                                                         specular)
             else:
+                value = shading.blinnphong_eval(si.wi, wo, kd, ks, p, diffuse, specular)
                 pdf = dr.zeros(mi.Float, dr.width(wo))
             return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
@@ -205,10 +208,10 @@ def _build(mi, dr):
                 return bs, dr.zeros(mi.Spectrum)
             kd, ks, p = self._inputs(si, active)
             q = shading.specular_probability(kd, ks, diffuse, specular)
-            wo, pdf, chose_specular, valid = shading.sample_blinnphong(si.wi, sample1, sample2,
-                                                                       p, q)
-            valid &= active
-            value = shading.blinnphong_eval(si.wi, wo, kd, ks, p, diffuse, specular)
+            wo, chose_specular, valid = shading.sample_blinnphong_direction(
+                si.wi, sample1, sample2, p, q)
+            value, pdf = shading.blinnphong_eval_pdf(si.wi, wo, kd, ks, p, q, diffuse, specular)
+            valid &= active & (pdf > 0.0)
             bs.wo = wo
             bs.pdf = dr.select(valid, pdf, 0.0)
             bs.eta = 1.0

@@ -45,7 +45,9 @@ __all__ = [
     "blinn_half_vector_pdf",
     "specular_probability",
     "blinnphong_pdf",
+    "blinnphong_eval_pdf",
     "sample_blinn_half_vector",
+    "sample_blinnphong_direction",
     "sample_blinnphong",
 ]
 
@@ -61,10 +63,75 @@ def _log1m(x):
     (Fast2Sum: ``|1| >= |x|``), and ``log(1 - x) = log(u + e) ~ log(u) + e / u``, where
     ``e / u`` may be replaced by ``e``: ``e`` is 0 for ``x >= 0.5`` (``1 - x`` is then exact)
     and otherwise ``u > 0.5``, so the replacement costs at most ``|e| x / u < 1.2e-7 |x|``.
-    (Dr.Jit has no ``log1p``; this avoids the division of Goldberg's formulation.)
+    (Dr.Jit has no ``log1p``; this avoids the division of Goldberg's formulation.) Used in
+    scalar variants; JIT variants use :func:`_log_unit`.
     """
     u = 1.0 - x
     return dr.log(u) - (x + (u - 1.0))
+
+
+#: float32 bit pattern of sqrt(1/2): the mantissa reduction of :func:`_log_unit` maps its
+#: argument to [sqrt(1/2), sqrt(2)).
+_SQRT_HALF_BITS = 0x3F3504F3
+_LN2 = math.log(2.0)
+#: Cody-Waite split of ln 2 for :func:`_exp_nonpositive`: the high part has 12 significant
+#: bits, so ``n * _LN2_HI`` is exact for ``|n| < 2^12``.
+_LN2_HI = 0.693145751953125
+_LN2_LO = _LN2 - _LN2_HI
+_LOG2E = 1.0 / _LN2
+_FLT_MIN = 2.0 ** -126
+
+
+def _log_unit(u, x=None):
+    """``log(u)`` for ``0 < u <= 1`` (JIT arrays), ~30 IR operations instead of ``dr.log``'s 68.
+
+    ``u = m 2^e`` with ``m`` in ``[sqrt(1/2), sqrt(2))`` (``e`` from the float's bits; ``m`` is
+    ``u`` times the power of two ``2^-e``, so AD sees ``dm/du = 2^-e``), then
+    ``log(u) = e ln 2 + 2 atanh(t)``, ``t = (m - 1) / (m + 1)``, ``|t| <= 0.1716``, with the
+    atanh series to ``t^9`` (truncation below 2e-9 relative). Where ``u = 1 - x`` was rounded,
+    pass ``x``: for ``e = 0`` the numerator is then ``-x`` and the denominator ``2 - x``,
+    exact to rounding, so ``log(1 - x)`` keeps a few ulps *relative* accuracy for tiny ``x``
+    (as :func:`_log1m`). ``u`` below the smallest normal float is read as that float.
+    No special values: the callers mask ``u = 0``.
+    """
+    Float = type(u)
+    Int = dr.int32_array_t(Float)
+    u = dr.maximum(u, _FLT_MIN)
+    bits = dr.reinterpret_array(Int, dr.detach(u))
+    e = (bits - _SQRT_HALF_BITS) >> 23
+    scale = dr.reinterpret_array(Float, (127 - e) << 23)  # 2^-e, exact
+    m = u * scale
+    if x is None:
+        num, den = m - 1.0, m + 1.0
+    else:
+        near = e == 0
+        num = dr.select(near, -x, m - 1.0)
+        den = dr.select(near, 2.0 - x, m + 1.0)
+    t = num / den
+    t2 = t * t
+    series = dr.fma(t2, dr.fma(t2, dr.fma(t2, dr.fma(t2, 1.0 / 9.0, 1.0 / 7.0), 1.0 / 5.0),
+                               1.0 / 3.0), 1.0)
+    return dr.fma(Float(e), _LN2, 2.0 * t * series)
+
+
+def _exp_nonpositive(y):
+    """``exp(y)`` for ``y <= 0`` (JIT arrays), ~20 IR operations instead of ``dr.exp``'s 40.
+
+    ``y = n ln 2 + r`` with ``n = round(y / ln 2)`` and ``r`` in ``[-0.347, 0.347]`` by
+    Cody-Waite (two-part ``ln 2``: ``r`` is as accurate as ``y``), ``exp(r)`` by its Taylor
+    polynomial of degree 7 (truncation below 6e-9 relative), times ``2^n`` built from bits
+    (AD sees ``d/dy = exp(y)``). Results below the smallest normal float (``y < -87.3``) are 0.
+    """
+    Float = type(y)
+    Int = dr.int32_array_t(Float)
+    n = dr.detach(dr.round(y * _LOG2E))
+    low = n < -126.0
+    r = dr.fma(n, -_LN2_LO, dr.fma(n, -_LN2_HI, y))
+    poly = dr.fma(r, dr.fma(r, dr.fma(r, dr.fma(r, dr.fma(r, dr.fma(r, dr.fma(
+        r, 1.0 / 5040.0, 1.0 / 720.0), 1.0 / 120.0), 1.0 / 24.0), 1.0 / 6.0), 0.5), 1.0), 1.0)
+    k = Int(dr.select(low, 0.0, n))
+    scale = dr.reinterpret_array(Float, (k + 127) << 23)  # 2^n, exact
+    return dr.select(low, 0.0, poly * scale)
 
 
 def _upper_hemisphere(wi, wo):
@@ -103,9 +170,19 @@ def _cos_power(sin2, cos2, valid, p):
     never NaN, and its derivative w.r.t. ``p`` is finite everywhere.
     """
     # sin2 == 1 (to rounding) means cos2 ~ 0: treat as 0 so that log(0) never reaches AD.
-    positive = valid & (cos2 > 0.0) & (sin2 < 1.0)
-    log_cos2 = _log1m(dr.select(positive, sin2, 0.0))
-    value = dr.exp(0.5 * p * log_cos2)
+    return _cos_power_sin2(sin2, valid & (cos2 > 0.0) & (sin2 < 1.0), p)
+
+
+def _cos_power_sin2(sin2, positive, p):
+    """``(1 - sin2) ** (p / 2)`` where ``positive`` (which must imply ``sin2 < 1``), else 1 for
+    ``p = 0`` and 0 for ``p > 0``. JIT variants: :func:`_log_unit` and
+    :func:`_exp_nonpositive` (the same accuracy as ``dr.log``/``dr.exp`` here, fewer
+    operations); scalar variants: ``dr.exp`` of :func:`_log1m`."""
+    x = dr.select(positive, sin2, 0.0)
+    if dr.is_jit_v(x):
+        value = _exp_nonpositive(0.5 * p * _log_unit(1.0 - x, x))
+    else:
+        value = dr.exp(0.5 * p * _log1m(x))
     return dr.select(positive, value, dr.select(p == 0.0, 1.0, 0.0))
 
 
@@ -229,6 +306,53 @@ def blinnphong_pdf(wi, wo, p, q):
     return dr.select(valid, (1.0 - q) * diffuse + q * specular, 0.0)
 
 
+def blinnphong_eval_pdf(wi, wo, kd, ks, p, q, diffuse=True, specular=True):
+    """:func:`blinnphong_eval` and :func:`blinnphong_pdf` in one pass: ``(value, pdf)``.
+
+    The same values as the two functions (tested to float precision), with the work they
+    share done once and the guards that the horizon mask makes redundant left out: where both
+    directions are above the horizon, ``wi + wo`` has a positive ``z``, so the half vector
+    exists and lies above the horizon; its length is taken once (``rsqrt``) and ``cos^p``
+    is evaluated once for the lobe and for ``D(h)``. A JIT kernel that uses only one output
+    keeps only its share of the work (dead code is removed), so ``eval`` and ``pdf`` alone
+    call this too.
+
+    Args:
+        wi, wo, kd, ks, p, diffuse, specular: as :func:`blinnphong_f`.
+        q: probability of the Blinn lobe (:func:`specular_probability`).
+
+    Returns:
+        ``(mi.Spectrum, mi.Float)``: ``f(wi, wo) cos_theta(wo)`` and the solid-angle density of
+        :func:`sample_blinnphong` choosing ``wo``; both 0 unless both directions are above the
+        horizon.
+    """
+    up = _upper_hemisphere(wi, wo)
+    s = wi + wo
+    tangential = dr.fma(s.x, s.x, s.y * s.y)
+    length2 = dr.fma(s.z, s.z, tangential)
+    inv_len = dr.rsqrt(dr.select(up, length2, 1.0))
+    sin2 = dr.minimum(tangential * (inv_len * inv_len), 1.0)
+    # sin2 rounds to 1 only where cos2 is ~0 (below 1e-7): the power is 0 there (1 for p = 0).
+    cos_p = _cos_power_sin2(sin2, up & (sin2 < 1.0), p)
+    cos_wo = dr.maximum(wo.z, 0.0)
+    if diffuse and specular:
+        f = dr.fma(ks, (p + 8.0) * _INV_8PI * cos_p, kd * _INV_PI)
+    elif diffuse:
+        f = kd * _INV_PI
+    elif specular:
+        f = ks * ((p + 8.0) * _INV_8PI * cos_p)
+    else:
+        f = kd * 0.0
+    value = dr.select(up, f * cos_wo, 0.0)
+    wo_dot_h = dr.dot(wo, s) * inv_len
+    usable = wo_dot_h > _MIN_WO_DOT_H
+    # D(h) / (4 dot(wo, h)) with D(h) = (p + 1) / (2 pi) cos^p.
+    lobe_pdf = dr.select(usable, (p + 1.0) * (0.125 * _INV_PI) * cos_p
+                         / dr.select(usable, wo_dot_h, 1.0), 0.0)
+    pdf = dr.select(up, (1.0 - q) * (cos_wo * _INV_PI) + q * lobe_pdf, 0.0)
+    return value, pdf
+
+
 def _polar_direction(cos_theta, phi_u):
     """Unit ``mi.Vector3f`` with the given ``cos_theta`` (in [0, 1]) and azimuth ``2 pi phi_u``."""
     import mitsuba as mi
@@ -241,7 +365,12 @@ def _polar_direction(cos_theta, phi_u):
 def _blinn_cos_theta(ux, p):
     """``ux ** (1 / (p + 1))``: the polar cosine of the Blinn warp (0 for ``ux <= 0``)."""
     positive = ux > 0.0
-    return dr.select(positive, dr.exp(dr.log(dr.select(positive, ux, 1.0)) / (p + 1.0)), 0.0)
+    u = dr.select(positive, ux, 1.0)
+    if dr.is_jit_v(u):
+        value = _exp_nonpositive(_log_unit(dr.minimum(u, 1.0)) / (p + 1.0))
+    else:
+        value = dr.exp(dr.log(u) / (p + 1.0))
+    return dr.select(positive, value, 0.0)
 
 
 def sample_blinn_half_vector(u, p):
@@ -256,6 +385,23 @@ def sample_blinn_half_vector(u, p):
         azimuth ``2 pi u.y``.
     """
     return _polar_direction(_blinn_cos_theta(u.x, p), u.y)
+
+
+def sample_blinnphong_direction(wi, u1, u2, p, q):
+    """The direction drawn by :func:`sample_blinnphong`, without its density.
+
+    Returns:
+        ``(wo, specular, valid)`` as :func:`sample_blinnphong` (``valid`` here does not yet
+        include ``pdf > 0``).
+    """
+    specular = u1 < q
+    cos_theta = dr.select(specular, _blinn_cos_theta(u2.x, p), dr.safe_sqrt(1.0 - u2.x))
+    d = _polar_direction(cos_theta, u2.y)  # h (Blinn lobe) or wo itself (diffuse lobe)
+    wi_dot_h = dr.dot(wi, d)
+    wo = dr.select(specular, 2.0 * wi_dot_h * d - wi, d)
+    # (u1 >= q) rather than ~specular: in scalar variants these are Python bools.
+    valid = (wi.z > 0.0) & (wo.z > 0.0) & ((u1 >= q) | (wi_dot_h > 0.0))
+    return wo, specular, valid
 
 
 def sample_blinnphong(wi, u1, u2, p, q):
@@ -278,12 +424,6 @@ def sample_blinnphong(wi, u1, u2, p, q):
         chosen) and ``valid`` (``mi.Bool``): false where ``wi`` or the reflected ``wo`` is at or
         below the horizon, or ``dot(wi, h) <= 0``; ``pdf`` is 0 there.
     """
-    specular = u1 < q
-    cos_theta = dr.select(specular, _blinn_cos_theta(u2.x, p), dr.safe_sqrt(1.0 - u2.x))
-    d = _polar_direction(cos_theta, u2.y)  # h (Blinn lobe) or wo itself (diffuse lobe)
-    wi_dot_h = dr.dot(wi, d)
-    wo = dr.select(specular, 2.0 * wi_dot_h * d - wi, d)
-    # (u1 >= q) rather than ~specular: in scalar variants these are Python bools.
-    valid = (wi.z > 0.0) & (wo.z > 0.0) & ((u1 >= q) | (wi_dot_h > 0.0))
+    wo, specular, valid = sample_blinnphong_direction(wi, u1, u2, p, q)
     pdf = dr.select(valid, blinnphong_pdf(wi, wo, p, q), 0.0)
     return wo, pdf, specular, valid & (pdf > 0.0)
