@@ -2,7 +2,7 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/normalmap_speed.py [--rounds 9] [--spp 32] [--res 256]
+    .venv/bin/python benchmarks/normalmap_speed.py [--rounds 41] [--spp 16] [--res 256]
                                                    [--grid 64]
 
 Two surfaces, each filling most of a perspective view, lit by a point light and a constant
@@ -18,16 +18,21 @@ Configurations: the built-in ``normalmap`` on both; ``tangentnormalmap(tangents=
 both (per-face frames, the built-in's work plus the handedness); ``tangentnormalmap`` with
 ``tangents="auto"`` on the mesh (reads and orthogonalises the tangent attributes).
 
-The printed table has each configuration's median render time and the ratios to the built-in
-on the same surface, as the ratio of medians, the median of per-round ratios and the ratio of
-minima, with the targets: per-face frames within 1.2x, tangent attributes within 1.4x.
+The printed table has each configuration's median render time (wall and process CPU) and the
+ratios to the built-in on the same surface: the median of the per-round ratios of CPU time and
+of wall time, each with its distribution-free 95 % confidence interval, and the wall-time
+ratio of minima, with the targets: per-face frames within 1.2x; tangent attributes within
+1.4x, stretch 1.1x. A last table repeats the ratios with each configuration's fixed
+per-render CPU cost (tracing, cache lookup, launch; measured on a 4 x 4 film at 1 spp)
+subtracted: the per-sample cost, what a large render sees.
 
 Method (``benchmarks/_harness.py``, shared with ``render_speed.py``): each configuration runs in its own worker process
 (Mitsuba dispatches BSDF calls over every BSDF instance alive in a process, so scenes loaded
 side by side would share one kernel); the first render of each (tracing and compiling) is not
 timed; the parent then interleaves the timed renders, one configuration at a time, round after
-round, so that the drift of a shared machine affects all alike. A render is timed as
-``mi.render`` + ``dr.eval`` + ``dr.sync_thread()``. All configurations use the same seeds.
+round (in an order shuffled every round), so that the drift of a shared machine affects all
+alike. A render is timed as ``mi.render`` + ``dr.eval`` + ``dr.sync_thread()``. All
+configurations use the same seeds.
 """
 from __future__ import annotations
 
@@ -49,14 +54,14 @@ CONFIGURATIONS = {
 
 #: (configuration, baseline, target ratio)
 RATIOS = [
-    ("tangentnormalmap face, rectangle", "normalmap, rectangle", 1.2),
-    ("tangentnormalmap face, mesh", "normalmap, mesh", 1.2),
-    ("tangentnormalmap auto, mesh", "normalmap, mesh", 1.4),
+    ("tangentnormalmap face, rectangle", "normalmap, rectangle", "<= 1.2"),
+    ("tangentnormalmap face, mesh", "normalmap, mesh", "<= 1.2"),
+    ("tangentnormalmap auto, mesh", "normalmap, mesh", "<= 1.1"),
 ]
 
 
 def _parse(argv):
-    ap = harness.parser(__doc__, CONFIGURATIONS, spp=32, res=256)
+    ap = harness.parser(__doc__, CONFIGURATIONS, spp=16, res=256, rounds=41)
     ap.add_argument("--grid", type=int, default=64,
                     help="quads per side of the mesh (default 64)")
     args = harness.parse(ap, argv)
@@ -94,6 +99,16 @@ def bent_mesh(mi, np, grid: int):
     return meshes.to_mitsuba(split, t, w, name="bent")
 
 
+def sensor_dict(mi, res: int) -> dict:
+    """The camera, with a ``res`` x ``res`` film."""
+    T = mi.ScalarTransform4f
+    return {"type": "perspective", "fov": 40.0,
+            "to_world": T().look_at(origin=[0, -1.0, 3.0], target=[0, 0, 0], up=[0, 1, 0]),
+            "sampler": {"type": "independent"},
+            "film": {"type": "hdrfilm", "width": res, "height": res, "pixel_format": "rgb",
+                     "rfilter": {"type": "box"}}}
+
+
 def scene_dict(mi, np, name: str, res: int, grid: int) -> dict:
     """The scene of configuration ``name``."""
     surface, kind, tangent_mode = CONFIGURATIONS[name]
@@ -112,12 +127,7 @@ def scene_dict(mi, np, name: str, res: int, grid: int) -> dict:
     return {
         "type": "scene",
         "integrator": {"type": "direct"},
-        "sensor": {"type": "perspective", "fov": 40.0,
-                   "to_world": T().look_at(origin=[0, -1.0, 3.0], target=[0, 0, 0],
-                                           up=[0, 1, 0]),
-                   "sampler": {"type": "independent"},
-                   "film": {"type": "hdrfilm", "width": res, "height": res,
-                            "pixel_format": "rgb", "rfilter": {"type": "box"}}},
+        "sensor": sensor_dict(mi, res),
         "surface": shape,
         "light": {"type": "point", "position": [0.8, 0.6, 1.5],
                   "intensity": {"type": "uniform", "value": 6.0}},
@@ -134,10 +144,13 @@ def _worker(name: str, res: int, spp: int, grid: int) -> int:
     scene = mi.load_dict(scene_dict(mi, np, name, res, grid))
 
     def render(seed):
-        return {"seconds": harness.render_once(mi, dr, scene, spp, seed)}
+        return harness.render_times(mi, dr, scene, spp, seed)
+
+    def fixed(_):
+        return harness.fixed_cost(mi, dr, scene, mi.load_dict(sensor_dict(mi, 4)))
 
     return harness.serve({"first": lambda _: render(0),
-                          "render": lambda rest: render(int(rest[0]))})
+                          "render": lambda rest: render(int(rest[0])), "fixed": fixed})
 
 
 def main(argv=None) -> int:
@@ -147,22 +160,30 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()[0]
     names = list(CONFIGURATIONS)
     options = ["--res", str(args.res), "--spp", str(args.spp), "--grid", str(args.grid)]
+    cpu, trace = {}, {}
     with harness.workers(__file__, names, options) as started:
-        first, times = harness.interleaved(started, args.rounds)
+        first, times = harness.interleaved(started, args.rounds, cpu=cpu, trace=trace)
+        fixed = {name: w.ask("fixed") for name, w in started.items()}
 
     print(f"llvm_ad_rgb, {args.res}x{args.res}, {args.spp} spp, direct integrator, point light "
           f"+ constant environment, nested roughplastic; mesh: {2 * args.grid ** 2} triangles; "
-          f"median of {args.rounds} interleaved renders, one process per configuration")
+          f"{args.rounds} rounds of interleaved renders (shuffled order, same seeds), one "
+          f"process per configuration")
     print(harness.machine_line(load_before))
-    print(harness.time_header(36))
+    print(harness.time_header(36, cpu=True) + f"{'fixed CPU [ms]':>16}")
     for name in names:
-        print(harness.time_row(name, times[name], first[name]["seconds"], 36))
+        print(harness.time_row(name, times[name], first[name]["seconds"], 36, cpu=cpu[name],
+                               trace=trace[name]) + f"{1e3 * fixed[name]['cpu']:>16.2f}")
     print()
-    print(f"{'ratio':<58}{'of medians':>11}{'per-round':>11}{'of minima':>11}{'target':>8}")
+    print(harness.ratio_header(58))
     for a, b, target in RATIOS:
-        of_medians, paired, of_minima = harness.ratio(times, a, b)
-        print(f"{a + ' / ' + b:<58}{of_medians:>10.3f}x{paired:>10.3f}x{of_minima:>10.3f}x"
-              f"{'<= ' + format(target, '.1f'):>8}")
+        print(harness.ratio_row(f"{a} / {b}", times, cpu, a, b, target, 58))
+    print()
+    print("per-sample cost: CPU time minus the fixed per-render CPU cost (4 x 4 film, 1 spp)")
+    per_sample = {name: [c - fixed[name]["cpu"] for c in cpu[name]] for name in names}
+    for a, b, target in RATIOS:
+        print(f"{a + ' / ' + b:<58}{harness.format_ci(harness.ratio_ci(per_sample, a, b)):>26}"
+              f"{target:>9}")
     return 0
 
 

@@ -250,9 +250,9 @@ def perturbed_frame(n, wi, flip_invalid_normals=True, tangent=None):
     3. ``s' = normalize(T - n' dot(n', T))``, ``T = (c, s_, 0)`` the UV tangent (``(1, 0, 0)``
        for ``tangent=None``, Mitsuba's choice), so an anisotropic nested BSDF keeps its
        orientation along ``+u``; where ``n'`` is parallel to ``T`` it is
-       ``normalize(B0 - n' dot(n', B0))`` with ``B0 = cross(N, T) = (-s_, c, 0)``. A second
-       Gram-Schmidt pass keeps ``s'`` orthogonal to ``n'`` to a few ulps also where ``n'`` is
-       close to ``T`` (Mitsuba's single pass loses digits there).
+       ``B0 = cross(N, T) = (-s_, c, 0)``. ``s'`` is evaluated in closed form (see the code),
+       which keeps it orthogonal to ``n'`` to a few ulps also where ``n'`` is close to ``T``
+       (Mitsuba's Gram-Schmidt pass loses digits there).
     4. ``t' = cross(n', s')``.
 
     Args:
@@ -279,25 +279,27 @@ def perturbed_frame(n, wi, flip_invalid_normals=True, tangent=None):
     inv = dr.rsqrt(dr.select(ok, length2, 1.0))
     nn = mi.Vector3f(dr.select(ok, n.x * inv, 0.0), dr.select(ok, n.y * inv, 0.0),
                      dr.select(ok, n.z * inv, 1.0))
+    # s' = normalize(T - n' dot(n', T)) in closed form: in the in-plane basis (T, B0, N),
+    # B0 = cross(N, T), n' = (a, b, z) has |T - n' a|^2 = 1 - a^2 = b^2 + z^2 = r^2, so
+    # s' = (r, -a b / r, -a z / r): unit and orthogonal to n' to a few ulps for every n'
+    # (no cancellation where n' is close to T). Where r = 0 (n' = +-T), s' = B0.
     if tangent is None:
         c, s = 1.0, 0.0
-        along = nn.x
+        a, b = nn.x, nn.y
     else:
         c, s = tangent
-        along = nn.x * c + nn.y * s
-    raw = mi.Vector3f(c - nn.x * along, s - nn.y * along, -nn.z * along)
-    raw_len2 = dr.squared_norm(raw)
-    # Fallback: B0 = (-s, c, 0) is perpendicular to T, hence (nearly) to n' where n' ~ +-T.
-    across = nn.y * c - nn.x * s
-    fallback = mi.Vector3f(-s - nn.x * across, c - nn.y * across, -nn.z * across)
-    use_raw = raw_len2 > 0.0
-    ss = dr.select(use_raw, raw, fallback)
-    ss = ss * dr.rsqrt(dr.maximum(dr.select(use_raw, raw_len2, dr.squared_norm(fallback)),
-                                  1e-30))
-    # A second Gram-Schmidt pass: where n' is close to T the first one cancels digits
-    # (s' . n' ~ ulp / |T - n' dot(n', T)|); this one leaves s' . n' at a few ulps.
-    ss = ss - nn * dr.dot(nn, ss)
-    ss = ss * dr.rsqrt(dr.maximum(dr.squared_norm(ss), 1e-30))
+        a = dr.fma(nn.x, c, nn.y * s)
+        b = dr.fma(nn.y, c, -nn.x * s)
+    r2 = dr.fma(b, b, nn.z * nn.z)
+    off = r2 > 0.0
+    inv_r = dr.rsqrt(dr.select(off, r2, 1.0))
+    s_t = dr.select(off, r2 * inv_r, 0.0)
+    s_b = dr.select(off, -a * b * inv_r, 1.0)
+    s_n = dr.select(off, -a * nn.z * inv_r, 0.0)
+    if tangent is None:
+        ss = mi.Vector3f(s_t, s_b, s_n)
+    else:
+        ss = mi.Vector3f(s_t * c - s_b * s, dr.fma(s_t, s, s_b * c), s_n)
     return mi.Frame3f(ss, dr.cross(nn, ss), nn)
 
 
