@@ -55,38 +55,7 @@ def _parse(argv):
     ap = harness.parser(__doc__, CONFIGURATIONS, spp=32, res=256, rounds=41)
     ap.add_argument("--keep-disk-cache", action="store_true",
                     help="use the user's Dr.Jit kernel cache (first render is then not cold)")
-    ap.add_argument("--cos-power-ops", action="store_true",
-                    help="only print the IR operation count of cos^p variants (no renders)")
     return harness.parse(ap, argv)
-
-
-def cos_power_ops() -> int:
-    """IR operations of one kernel computing ``cos^p`` per variant: the lobe's
-    ``exp(p/2 log(1 - sin2))`` (with its log1m correction), the same with exp2/log2 and the
-    factor folded into p, and ``dr.power``: what a cheaper exact form could save."""
-    import drjit as dr
-    from drjit.llvm import Float
-
-    from mi_normalmap import shading
-
-    x = dr.linspace(Float, 0.001, 0.999, 1024)
-    p = dr.opaque(Float, 48.0)
-    variants = {
-        "lobe: exp(0.5 p log1m(sin2))": lambda s: dr.exp(0.5 * p * shading._log1m(s)),
-        "exp2(0.5 p log2(1 - sin2))": lambda s: dr.exp2((0.5 * p) * dr.log2(1.0 - s)),
-        "dr.power(1 - sin2, 0.5 p)": lambda s: dr.power(1.0 - s, 0.5 * p),
-    }
-    print("IR operations of one kernel evaluating cos^p (sin2 -> value), Dr.Jit LLVM:")
-    for name, fn in variants.items():
-        dr.kernel_history_clear()
-        with dr.scoped_set_flag(dr.JitFlag.KernelHistory):
-            y = fn(x + 0.0)
-            dr.eval(y)
-            dr.sync_thread()
-            ops = [k["operation_count"] for k in dr.kernel_history()
-                   if k["type"] == dr.KernelType.JIT]
-        print(f"  {name:<34} {ops[-1]:>4d}")
-    return 0
 
 
 def bump_normal_map(np, size: int = 256, bumps: int = 8, amplitude: float = 0.04):
@@ -233,8 +202,6 @@ def main(argv=None) -> int:
     args = _parse(argv)
     if args.worker:
         return _worker(args.worker, args.res, args.spp)
-    if args.cos_power_ops:
-        return cos_power_ops()
     load_before = os.getloadavg()[0]
     names = list(CONFIGURATIONS)
     options = ["--res", str(args.res), "--spp", str(args.spp)]
