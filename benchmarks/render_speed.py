@@ -3,42 +3,51 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/render_speed.py [--rounds 9] [--spp 64] [--res 512]
+    .venv/bin/python benchmarks/render_speed.py [--rounds 41] [--spp 32] [--res 256]
                                                 [--keep-disk-cache]
 
 The scene: a normal-mapped ``rectangle`` facing a perspective camera, lit by one point light,
 rendered by the ``direct`` integrator into a box-filtered ``hdrfilm`` in ``llvm_ad_rgb``. The
 normal map is a sine bump field made in this script (tangent space, ``raw=True``).
 
-What is printed (one table):
+What is printed:
 
-1. median render time of every lobe (``blinnphong``, ``diffuse``, ``plastic``,
-   ``roughplastic`` (Beckmann, alpha 0.2 ~ exponent 48)) inside ``normalmap`` and inside
-   ``tangentnormalmap`` (``tangents="face"``), and the ratios: ``normalmap(blinnphong)`` over
-   ``normalmap(diffuse)`` (target <= 1.10x) and over the C++ glossy lobes, and each
-   ``tangentnormalmap(x)`` over ``normalmap(x)``;
-2. the normal-map overhead: ``normalmap(blinnphong)`` over bare ``blinnphong`` (and, for
-   comparison, ``normalmap(diffuse)`` over bare ``diffuse``);
-3. the first render of each configuration (tracing + kernel compilation). By default each
-   configuration gets an empty, temporary Dr.Jit kernel cache (``DRJIT_CACHE_DIR``) so that
-   this is a cold compile; ``--keep-disk-cache`` uses the user's cache instead;
+1. per configuration (every lobe, ``blinnphong``, ``diffuse``, ``plastic``, ``roughplastic``
+   (Beckmann, alpha 0.2 ~ exponent 48), inside ``normalmap`` and inside ``tangentnormalmap``
+   (``tangents="face"``), and bare ``blinnphong`` and ``diffuse``): median, minimum and maximum
+   wall time of the timed renders, the median process CPU time, the median time until
+   ``mi.render`` returned (tracing), the first render (tracing + kernel compilation; by default
+   each configuration gets an empty, temporary Dr.Jit kernel cache, ``DRJIT_CACHE_DIR``, so that
+   this is a cold compile; ``--keep-disk-cache`` uses the user's cache instead), the kernels it
+   compiled and the fixed per-render CPU cost (a 4 x 4 film at 1 spp);
+2. the ratios, each as the median of the per-round ratios with its 95 % confidence interval
+   (order statistics, see ``_harness.median_ci``), of CPU time and of wall time, and the
+   wall-time ratio of minima: ``normalmap(blinnphong)`` over ``normalmap(diffuse)`` (target
+   <= 1.10x) and over the C++ glossy lobes (keep < 1 against ``roughplastic``), each
+   ``tangentnormalmap(x)`` over ``normalmap(x)``, and the normal-map overhead
+   (``normalmap(x)`` over bare ``x``);
+3. the same CPU ratios with each configuration's fixed per-render cost subtracted (the
+   per-sample cost, which is what a large render sees);
 4. kernels compiled by a re-render after changing each BSDF parameter through
    ``mi.traverse`` (expected 0), counted with ``dr.JitFlag.KernelHistory``: a launched JIT
    kernel that was neither in the in-memory nor in the on-disk cache was compiled.
 
 Method (``benchmarks/_harness.py``, shared with ``normalmap_speed.py``): each configuration
 runs in its own worker process (Mitsuba dispatches BSDF calls over every BSDF instance alive
-in a process, so scenes loaded side by side would share one kernel). The
-parent interleaves the timed renders (one of each configuration per round, one process busy
-at a time) so that drift of a shared machine affects all configurations alike; each time is
-``mi.render`` + ``dr.eval`` + ``dr.sync_thread()``; the median over the rounds is reported,
-and each ratio as the ratio of medians, as the median of per-round ratios (the two renders
-of a round run back to back, so it is less sensitive to a shared machine) and as the ratio of
-minima (the least disturbed render of each).
+in a process, so scenes loaded side by side would share one kernel). After each worker's
+first render and one untimed warm-up render, the parent runs ``--rounds`` rounds, each one
+render of every configuration in a freshly shuffled order (one process busy at a time), all
+with the same seeds, so that drift of a shared machine affects all configurations alike. CPU
+time (``time.process_time`` of the worker: all its threads) does not count the time a worker
+waits for a core on a loaded machine, so its per-round ratios scatter less than wall time's;
+on an idle machine the two agree up to the single-threaded tracing share.
 
 With a point light the BSDF-sampled ray can never reach an emitter, so Dr.Jit removes the
-BSDF-sampling branch from the kernel as dead code: these timings measure ``eval_pdf`` (the
-light-sampling path) and the ``normalmap`` wrapper, not ``sample``.
+BSDF-sampling branch from the kernel as dead code (checked: replacing ``blinnphong.sample`` by
+zeros leaves the render kernel's operation count unchanged): these timings measure
+``eval_pdf`` (the light-sampling path) and the ``normalmap`` wrapper, not ``sample``
+(``normalmap_speed.py`` adds an environment light, so both run there). Operation counts of
+each method: ``benchmarks/bsdf_ops.py``.
 """
 from __future__ import annotations
 
