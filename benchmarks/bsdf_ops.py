@@ -78,16 +78,18 @@ def method_ops(mi, dr, np, scene) -> dict[str, int]:
 
 
 def configurations(mi, np):
-    """name -> scene dict: ``render_speed.py``'s configurations and ``normalmap_speed.py``'s
-    mesh ones."""
+    """name -> a function making the scene dict: ``render_speed.py``'s configurations and
+    ``normalmap_speed.py``'s mesh ones. Made one at a time (a mesh scene dict holds a loaded
+    BSDF and shape, and a call through a shape pointer is traced for every shape alive)."""
     import normalmap_speed
     import render_speed
 
     normal_map = render_speed.bump_normal_map(np)
-    out = {name: render_speed.scene_dict(mi, bsdf, normal_map, 8)
+    out = {name: (lambda bsdf=bsdf: render_speed.scene_dict(mi, bsdf, normal_map, 8))
            for name, bsdf in render_speed.configurations(mi, normal_map).items()}
     for name in ("normalmap, mesh", "tangentnormalmap face, mesh", "tangentnormalmap auto, mesh"):
-        out[name + " (roughplastic)"] = normalmap_speed.scene_dict(mi, np, name, 8, 16)
+        out[name + " (roughplastic)"] = (
+            lambda name=name: normalmap_speed.scene_dict(mi, np, name, 8, 16))
     return out
 
 
@@ -143,10 +145,13 @@ def main(argv=None) -> int:
     print("IR operations of one JIT kernel per BSDF method (llvm_ad_rgb; the surface "
           "interaction evaluated beforehand, so only the method's own work is counted)")
     print(f"{'configuration':<46}{'eval':>7}{'pdf':>7}{'eval_pdf':>10}{'sample':>8}")
-    for name, scene in configurations(mi, np).items():
+    import gc
+
+    for name, make in configurations(mi, np).items():
         if args.only not in name:
             continue
-        ops = method_ops(mi, dr, np, mi.load_dict(scene))
+        ops = method_ops(mi, dr, np, mi.load_dict(make()))
+        gc.collect()
         print(f"{name:<46}{ops['eval']:>7d}{ops['pdf']:>7d}{ops['eval_pdf']:>10d}"
               f"{ops['sample']:>8d}")
     if args.only:
