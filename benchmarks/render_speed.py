@@ -3,42 +3,51 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/render_speed.py [--rounds 9] [--spp 64] [--res 512]
+    .venv/bin/python benchmarks/render_speed.py [--rounds 41] [--spp 32] [--res 256]
                                                 [--keep-disk-cache]
 
 The scene: a normal-mapped ``rectangle`` facing a perspective camera, lit by one point light,
 rendered by the ``direct`` integrator into a box-filtered ``hdrfilm`` in ``llvm_ad_rgb``. The
 normal map is a sine bump field made in this script (tangent space, ``raw=True``).
 
-What is printed (one table):
+What is printed:
 
-1. median render time of every lobe (``blinnphong``, ``diffuse``, ``plastic``,
-   ``roughplastic`` (Beckmann, alpha 0.2 ~ exponent 48)) inside ``normalmap`` and inside
-   ``tangentnormalmap`` (``tangents="face"``), and the ratios: ``normalmap(blinnphong)`` over
-   ``normalmap(diffuse)`` (target <= 1.10x) and over the C++ glossy lobes, and each
-   ``tangentnormalmap(x)`` over ``normalmap(x)``;
-2. the normal-map overhead: ``normalmap(blinnphong)`` over bare ``blinnphong`` (and, for
-   comparison, ``normalmap(diffuse)`` over bare ``diffuse``);
-3. the first render of each configuration (tracing + kernel compilation). By default each
-   configuration gets an empty, temporary Dr.Jit kernel cache (``DRJIT_CACHE_DIR``) so that
-   this is a cold compile; ``--keep-disk-cache`` uses the user's cache instead;
+1. per configuration (every lobe, ``blinnphong``, ``diffuse``, ``plastic``, ``roughplastic``
+   (Beckmann, alpha 0.2 ~ exponent 48), inside ``normalmap`` and inside ``tangentnormalmap``
+   (``tangents="face"``), and bare ``blinnphong`` and ``diffuse``): median, minimum and maximum
+   wall time of the timed renders, the median process CPU time, the median time until
+   ``mi.render`` returned (tracing), the first render (tracing + kernel compilation; by default
+   each configuration gets an empty, temporary Dr.Jit kernel cache, ``DRJIT_CACHE_DIR``, so that
+   this is a cold compile; ``--keep-disk-cache`` uses the user's cache instead), the kernels it
+   compiled and the fixed per-render CPU cost (a 4 x 4 film at 1 spp);
+2. the ratios, each as the median of the per-round ratios with its 95 % confidence interval
+   (order statistics, see ``_harness.median_ci``), of CPU time and of wall time, and the
+   wall-time ratio of minima: ``normalmap(blinnphong)`` over ``normalmap(diffuse)`` (target
+   <= 1.10x) and over the C++ glossy lobes (keep < 1 against ``roughplastic``), each
+   ``tangentnormalmap(x)`` over ``normalmap(x)``, and the normal-map overhead
+   (``normalmap(x)`` over bare ``x``);
+3. the same CPU ratios with each configuration's fixed per-render cost subtracted (the
+   per-sample cost, which is what a large render sees);
 4. kernels compiled by a re-render after changing each BSDF parameter through
    ``mi.traverse`` (expected 0), counted with ``dr.JitFlag.KernelHistory``: a launched JIT
    kernel that was neither in the in-memory nor in the on-disk cache was compiled.
 
 Method (``benchmarks/_harness.py``, shared with ``normalmap_speed.py``): each configuration
 runs in its own worker process (Mitsuba dispatches BSDF calls over every BSDF instance alive
-in a process, so scenes loaded side by side would share one kernel). The
-parent interleaves the timed renders (one of each configuration per round, one process busy
-at a time) so that drift of a shared machine affects all configurations alike; each time is
-``mi.render`` + ``dr.eval`` + ``dr.sync_thread()``; the median over the rounds is reported,
-and each ratio as the ratio of medians, as the median of per-round ratios (the two renders
-of a round run back to back, so it is less sensitive to a shared machine) and as the ratio of
-minima (the least disturbed render of each).
+in a process, so scenes loaded side by side would share one kernel). After each worker's
+first render and one untimed warm-up render, the parent runs ``--rounds`` rounds, each one
+render of every configuration in a freshly shuffled order (one process busy at a time), all
+with the same seeds, so that drift of a shared machine affects all configurations alike. CPU
+time (``time.process_time`` of the worker: all its threads) does not count the time a worker
+waits for a core on a loaded machine, so its per-round ratios scatter less than wall time's;
+on an idle machine the two agree up to the single-threaded tracing share.
 
 With a point light the BSDF-sampled ray can never reach an emitter, so Dr.Jit removes the
-BSDF-sampling branch from the kernel as dead code: these timings measure ``eval_pdf`` (the
-light-sampling path) and the ``normalmap`` wrapper, not ``sample``.
+BSDF-sampling branch from the kernel as dead code (checked: replacing ``blinnphong.sample`` by
+zeros leaves the render kernel's operation count unchanged): these timings measure
+``eval_pdf`` (the light-sampling path) and the ``normalmap`` wrapper, not ``sample``
+(``normalmap_speed.py`` adds an environment light, so both run there). Operation counts of
+each method: ``benchmarks/bsdf_ops.py``.
 """
 from __future__ import annotations
 
@@ -52,41 +61,10 @@ import _harness as harness
 
 
 def _parse(argv):
-    ap = harness.parser(__doc__, CONFIGURATIONS, spp=64, res=512)
+    ap = harness.parser(__doc__, CONFIGURATIONS, spp=32, res=256, rounds=41)
     ap.add_argument("--keep-disk-cache", action="store_true",
                     help="use the user's Dr.Jit kernel cache (first render is then not cold)")
-    ap.add_argument("--cos-power-ops", action="store_true",
-                    help="only print the IR operation count of cos^p variants (no renders)")
     return harness.parse(ap, argv)
-
-
-def cos_power_ops() -> int:
-    """IR operations of one kernel computing ``cos^p`` per variant: the lobe's
-    ``exp(p/2 log(1 - sin2))`` (with its log1m correction), the same with exp2/log2 and the
-    factor folded into p, and ``dr.power``: what a cheaper exact form could save."""
-    import drjit as dr
-    from drjit.llvm import Float
-
-    from mi_normalmap import shading
-
-    x = dr.linspace(Float, 0.001, 0.999, 1024)
-    p = dr.opaque(Float, 48.0)
-    variants = {
-        "lobe: exp(0.5 p log1m(sin2))": lambda s: dr.exp(0.5 * p * shading._log1m(s)),
-        "exp2(0.5 p log2(1 - sin2))": lambda s: dr.exp2((0.5 * p) * dr.log2(1.0 - s)),
-        "dr.power(1 - sin2, 0.5 p)": lambda s: dr.power(1.0 - s, 0.5 * p),
-    }
-    print("IR operations of one kernel evaluating cos^p (sin2 -> value), Dr.Jit LLVM:")
-    for name, fn in variants.items():
-        dr.kernel_history_clear()
-        with dr.scoped_set_flag(dr.JitFlag.KernelHistory):
-            y = fn(x + 0.0)
-            dr.eval(y)
-            dr.sync_thread()
-            ops = [k["operation_count"] for k in dr.kernel_history()
-                   if k["type"] == dr.KernelType.JIT]
-        print(f"  {name:<34} {ops[-1]:>4d}")
-    return 0
 
 
 def bump_normal_map(np, size: int = 256, bumps: int = 8, amplitude: float = 0.04):
@@ -182,7 +160,11 @@ def _worker(name: str, res: int, spp: int) -> int:
         return {"seconds": seconds, **counts}
 
     def render(rest):
-        return {"seconds": harness.render_once(mi, dr, scene, spp, int(rest[0]))}
+        return harness.render_times(mi, dr, scene, spp, int(rest[0]))
+
+    def fixed(_):
+        small = scene_dict(mi, {"type": "diffuse"}, normal_map, 4)["sensor"]
+        return harness.fixed_cost(mi, dr, scene, mi.load_dict(small))
 
     def update(_):
         params = mi.traverse(scene)
@@ -196,7 +178,7 @@ def _worker(name: str, res: int, spp: int) -> int:
                 mi, dr, scene, spp, 12345)[1]
         return reply
 
-    return harness.serve({"first": first, "render": render, "update": update})
+    return harness.serve({"first": first, "render": render, "update": update, "fixed": fixed})
 
 
 def _cache_env(name: str) -> dict:
@@ -204,52 +186,64 @@ def _cache_env(name: str) -> dict:
     return dict(os.environ, DRJIT_CACHE_DIR=tempfile.mkdtemp(prefix="drjit-cache-"))
 
 
+#: (label, configuration, baseline, note) of the printed ratios.
+RATIOS = [
+    ("normalmap(blinnphong) / normalmap(diffuse)", "normalmap(blinnphong)",
+     "normalmap(diffuse)", "<= 1.10"),
+    ("normalmap(blinnphong) / normalmap(plastic)", "normalmap(blinnphong)",
+     "normalmap(plastic)", ""),
+    ("normalmap(blinnphong) / normalmap(roughplastic)", "normalmap(blinnphong)",
+     "normalmap(roughplastic)", "< 1"),
+    ("normalmap(plastic) / normalmap(diffuse)", "normalmap(plastic)",
+     "normalmap(diffuse)", ""),
+    ("normalmap(roughplastic) / normalmap(diffuse)", "normalmap(roughplastic)",
+     "normalmap(diffuse)", ""),
+    *[(f"tangentnormalmap({b}) / normalmap({b})", f"tangentnormalmap({b})",
+       f"normalmap({b})", "") for b in LOBES],
+    ("tangentnormalmap(bp) / normalmap(roughplastic)", "tangentnormalmap(blinnphong)",
+     "normalmap(roughplastic)", "< 1"),
+    ("normal-map overhead: normalmap(bp) / bp", "normalmap(blinnphong)", "blinnphong", ""),
+    ("  for comparison: normalmap(diffuse) / diffuse", "normalmap(diffuse)", "diffuse", ""),
+]
+
+
 def main(argv=None) -> int:
     args = _parse(argv)
     if args.worker:
         return _worker(args.worker, args.res, args.spp)
-    if args.cos_power_ops:
-        return cos_power_ops()
     load_before = os.getloadavg()[0]
     names = list(CONFIGURATIONS)
     options = ["--res", str(args.res), "--spp", str(args.spp)]
+    cpu, trace = {}, {}
     with harness.workers(__file__, names, options,
                          env=None if args.keep_disk_cache else _cache_env) as started:
-        first, times = harness.interleaved(started, args.rounds)
+        first, times = harness.interleaved(started, args.rounds, cpu=cpu, trace=trace)
+        fixed = {name: w.ask("fixed") for name, w in started.items()}
         updates = {name: started[name].ask("update")
                    for name in ("normalmap(blinnphong)", "normalmap(diffuse)")}
 
     cache = "user's" if args.keep_disk_cache else "empty temporary"
     print(f"llvm_ad_rgb, {args.res}x{args.res}, {args.spp} spp, direct integrator, box filter; "
-          f"median of {args.rounds} interleaved renders, one process per configuration; "
-          f"Dr.Jit disk cache: {cache}")
+          f"{args.rounds} rounds of interleaved renders (shuffled order, same seeds), one "
+          f"process per configuration; Dr.Jit disk cache: {cache}")
     print(harness.machine_line(load_before))
-    print(harness.time_header(30) + f"{'kernels compiled':>18}")
+    print(harness.time_header(30, cpu=True) + f"{'kernels compiled':>18}"
+          f"{'fixed CPU [ms]':>16}")
     for name in names:
-        print(harness.time_row(name, times[name], first[name]["seconds"], 30)
-              + f"{first[name]['compiled']:>18d}")
+        print(harness.time_row(name, times[name], first[name]["seconds"], 30, cpu=cpu[name],
+                               trace=trace[name])
+              + f"{first[name]['compiled']:>18d}{1e3 * fixed[name]['cpu']:>16.2f}")
     print()
-    print(f"{'ratio':<52}{'of medians':>11}{'per-round median':>18}{'of minima':>11}")
-    for label, a, b, note in [
-        ("normalmap(blinnphong) / normalmap(diffuse)", "normalmap(blinnphong)",
-         "normalmap(diffuse)", "  (target <= 1.10x)"),
-        ("normalmap(blinnphong) / normalmap(plastic)", "normalmap(blinnphong)",
-         "normalmap(plastic)", ""),
-        ("normalmap(blinnphong) / normalmap(roughplastic)", "normalmap(blinnphong)",
-         "normalmap(roughplastic)", "  (keep < 1)"),
-        ("normalmap(plastic) / normalmap(diffuse)", "normalmap(plastic)",
-         "normalmap(diffuse)", ""),
-        ("normalmap(roughplastic) / normalmap(diffuse)", "normalmap(roughplastic)",
-         "normalmap(diffuse)", ""),
-        *[(f"tangentnormalmap({b}) / normalmap({b})", f"tangentnormalmap({b})",
-           f"normalmap({b})", "") for b in LOBES],
-        ("tangentnormalmap(bp) / normalmap(roughplastic)", "tangentnormalmap(blinnphong)",
-         "normalmap(roughplastic)", ""),
-        ("normal-map overhead: normalmap(bp) / bp", "normalmap(blinnphong)", "blinnphong", ""),
-        ("  for comparison: normalmap(diffuse) / diffuse", "normalmap(diffuse)", "diffuse", ""),
-    ]:
-        of_medians, paired, of_minima = harness.ratio(times, a, b)
-        print(f"{label:<52}{of_medians:>10.3f}x{paired:>17.3f}x{of_minima:>10.3f}x{note}")
+    print(harness.ratio_header(52))
+    for label, a, b, note in RATIOS:
+        print(harness.ratio_row(label, times, cpu, a, b, note, 52))
+    print()
+    print("per-sample cost: CPU time minus the fixed per-render CPU cost (4 x 4 film, 1 spp) of "
+          "each configuration")
+    per_sample = {name: [c - fixed[name]["cpu"] for c in cpu[name]] for name in names}
+    for label, a, b, note in RATIOS:
+        print(f"{label:<52}{harness.format_ci(harness.ratio_ci(per_sample, a, b)):>26}"
+              f"{note:>9}")
     print()
     print("re-render after scaling one parameter by 0.9 via mi.traverse "
           "(JIT kernels compiled / from disk cache / in-memory hits; expected 0 compiled):")

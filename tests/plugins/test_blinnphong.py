@@ -814,3 +814,4 @@ def test_parameter_update_compiles_no_kernel(llvm):
             history = dr.kernel_history([dr.KernelType.JIT])
         assert history, "the render launched no kernel: nothing was measured"
         assert all(h["cache_hit"] for h in history), key
+
