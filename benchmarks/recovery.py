@@ -219,6 +219,55 @@ def failure_modes(args) -> int:
     return 0
 
 
+def stranger_problem(material: str, data_spp: int, size: int = 128):
+    """Data the recovery was never tuned on: a height-derived noise map (smoothed random
+    field, DirectX convention), a random albedo texture, 6 point lights at scattered
+    positions, heights and intensities (not a ring), rendered by plain Mitsuba ``direct``."""
+    from mi_normalmap import textures as maps
+    from mi_normalmap.recover import PointLight, make_problem, synthetic as syn
+
+    rng = np.random.default_rng(2027)
+    # smoothed white noise (Gaussian low-pass in Fourier space, periodic, sd 2.5 texels),
+    # scaled to an rms slope of 0.35 (tilts mostly below 40 degrees)
+    f = np.fft.fftfreq(size)
+    g = np.exp(-(f[:, None] ** 2 + f[None, :] ** 2) * (2 * np.pi * 2.5) ** 2 / 2)
+
+    def field():
+        return np.real(np.fft.ifft2(np.fft.fft2(rng.normal(size=(size, size))) * g))
+
+    height = field()
+    gy, gx = np.gradient(height)
+    height *= 0.35 / np.sqrt(np.mean(gx ** 2 + gy ** 2))
+    truth = maps.height_to_normal(height, strength=1.0, wrap="repeat",
+                                  convention="directx") * 0.5 + 0.5
+    a = field()
+    grey = np.clip(0.45 + 0.15 * a / a.std(), 0.15, 0.8)
+    albedo = (grey[..., None] * np.array([1.0, 0.9, 0.8])).astype(np.float32)
+    positions = [(2.6, 0.4, 1.9), (-1.1, 2.3, 2.8), (-2.4, -0.9, 1.4), (0.7, -2.8, 2.2),
+                 (1.5, 1.6, 3.4), (-0.3, -0.6, 3.9)]
+    intensities = [14.0, 22.0, 11.0, 18.0, 25.0, 30.0]
+    lights = [PointLight(p, (v, v * 0.95, v * 1.05)) for p, v in zip(positions, intensities)]
+    kw = dict(albedo=albedo, material=material, size=size, convention="directx")
+    targets = syn.render_direct(syn.quad_scene_dict(truth.astype(np.float32), **kw), lights,
+                                spp=data_spp, seed=11)
+    scene = syn.load(syn.quad_scene_dict(syn.flat_rgb((size, size)), **kw))
+    return make_problem(scene, lights, targets), truth.astype(np.float32)
+
+
+def stranger(args) -> int:
+    """ps_robust, the search and the default recovery on :func:`stranger_problem` data."""
+    for data in args.data.split(","):
+        budget = args.budget_glossy if data == "blinnphong" else args.budget_diffuse
+        default = "gd_search" if data == "blinnphong" else "gd_ps"
+        for method in ("ps_robust", "search", default):
+            problem, truth = stranger_problem(data, args.data_spp)
+            _, _, dt, hist = run_method(method, problem, truth, budget)
+            e = hist[-1]
+            print(f"stranger {data:10s} {method:10s} {dt:6.1f} s  mean {e[1]:6.2f} deg  "
+                  f"p95 {e[2]:6.2f} deg   ({load()})", flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--budget-glossy", type=float, default=60.0,
@@ -237,6 +286,10 @@ def main(argv=None) -> int:
     ap.add_argument("--failure-modes", dest="failure_modes", action="store_true",
                     help="only the hard cases: 3 lights, grazing lights (15 deg), noisy data "
                          "(4 spp), each with ps_robust and the default (30 s budget)")
+    ap.add_argument("--stranger", action="store_true",
+                    help="only data the recovery was not tuned on: a noise height map in the "
+                         "DirectX convention, a random albedo, 6 scattered lights (not a ring), "
+                         "plain Mitsuba direct; ps_robust, search and the default")
     args = ap.parse_args(argv)
     if args.quick:
         args.budget_glossy = args.budget_diffuse = 5.0
@@ -256,6 +309,8 @@ def main(argv=None) -> int:
     print(f"# recovery benchmark, llvm_ad_rgb; start: {load()}")
     if args.failure_modes:
         return failure_modes(args)
+    if args.stranger:
+        return stranger(args)
     rows, table = [], []
     for data in args.data.split(","):
         budget = args.budget_glossy if data == "blinnphong" else args.budget_diffuse

@@ -224,6 +224,12 @@ TOL = SimpleNamespace(
     # normal's error is float32 rounding of the radiances (~1e-7 relative) over the
     # conditioning of the 6 x 3 system (~10): 1e-6 rad = 6e-5 deg; x20 margin.
     ps_analytic_deg=2e-3,
+    # the batched neighbour model (hits once, bitmap lookup in the kernel) vs render_lights
+    # with the same fixed quadrature: the same samples and float32 arithmetic in another
+    # order; per-texel summed squared residuals agree to ~1e-6 relative of the largest
+    # (measured 4e-6 absolute on a largest of 0.9); 1e-4 leaves room, a wrong texel or
+    # weight in the lookup gives > 1e-2.
+    refine_model_rel=1e-4,
     # --- glTF assets -------------------------------------------------------------------
     # A render with the file's tangents vs one with ours (same seed): the specified 1e-4.
     gltf_render_parity=1e-4,

@@ -27,8 +27,13 @@ import numpy as np
 
 __all__ = ["search_normals", "refine_with_neighbours"]
 
-#: 2 x 2 sub-pixel quadrature used by :func:`refine_with_neighbours`.
-QUADRATURE = [((i + 0.5) / 2, (j + 0.5) / 2) for j in range(2) for i in range(2)]
+def quadrature(n: int):
+    """``n x n`` sub-pixel offsets (cell centres) in [0, 1)^2, row by row."""
+    return [((i + 0.5) / n, (j + 0.5) / n) for j in range(n) for i in range(n)]
+
+
+#: 2 x 2 sub-pixel quadrature: :func:`refine_with_neighbours`' default.
+QUADRATURE = quadrature(2)
 
 
 def _texel_index(geo, ok, map_size):
@@ -183,9 +188,37 @@ def search_normals(problem, *, max_angle_deg: float = 65.0, coarse_step_deg: flo
     return rgb
 
 
+def _ring_grid(max_angle_deg, step_deg):
+    """Slopes of normals on rings every ``step_deg`` of tilt up to ``max_angle_deg`` (the flat
+    normal first)."""
+    step = math.radians(step_deg)
+    grid = [(0.0, 0.0)]
+    for r in range(1, int(max_angle_deg // step_deg) + 1):
+        count = max(6, int(round(2 * math.pi * math.sin(r * step) / step)))
+        for i in range(count):
+            phi = 2 * math.pi * (i + 0.5 * (r % 2)) / count
+            t = math.tan(r * step)
+            grid.append((t * math.cos(phi), t * math.sin(phi)))
+    return np.array(grid)
+
+
+def _owners(texel, valid, map_size, gy, gx):
+    """For each pixel, the texel of group ``(gy, gx)`` (every third row and column) inside the
+    3 x 3 texels around the pixel's own: the texel its residual is charged to."""
+    h, w = map_size
+    ty, tx = np.divmod(np.where(texel < h * w, texel, 0), w)
+    oy = (gy - ty) % 3
+    oy = np.where(oy == 2, -1, oy)
+    ox = (gx - tx) % 3
+    ox = np.where(ox == 2, -1, ox)
+    return ((ty + oy) % h) * w + (tx + ox) % w
+
+
 def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_deg: float = 20.0,
                            local_deg: float = 4.0, sweeps: int = 1, geometry=None,
-                           deadline: float | None = None) -> np.ndarray:
+                           deadline: float | None = None, batched: bool = True,
+                           chunk: int = 8, samples: int = 2,
+                           fraction: float | None = None) -> np.ndarray:
     """Coordinate search on the whole image model: texels in 9 interleaved groups (every
     third row and column), each group tried on candidate normals while all other texels keep
     their values; a texel takes the candidate that lowers the residual of the pixels around
@@ -194,10 +227,18 @@ def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_de
     constant-map search of :func:`search_normals` cannot do.
 
     Candidates per texel: its current value, its current value tilted by ``local_deg`` in 8
-    directions, and a global grid every ``step_deg`` up to ``max_angle_deg``. Assumes the
+    directions, and a global grid every ``step_deg`` up to ``max_angle_deg``; the first
+    candidate with the lowest residual wins (the current value on a tie). Assumes the
     film and the map have about one pixel per texel (the 3 x 3 neighbourhood); elsewhere it
     is a heuristic. Stops (keeping what it found) once ``deadline`` (``time.monotonic()``) has
     passed.
+
+    ``batched=True`` (the default) evaluates ``chunk`` candidates of a group in one kernel
+    (:class:`_NeighbourModel`: hits and light terms once, the bitmap lookup done in the kernel
+    with the filter and wrap mode the texture is probed to use, a box pixel); it falls back to
+    one :func:`.multilight.render_lights` call per candidate (``batched=False``, any pixel
+    filter) where the texture's lookup is not reproduced. The two choose the same candidates
+    to float rounding on a box-filtered film (``tests/recover/test_search.py``).
     """
     import time
 
@@ -210,72 +251,272 @@ def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_de
 
     geo = pixel_geometry(problem) if geometry is None else geometry
     h, w = problem.map_size
+    n_tex = h * w
     width, height = problem.film_size
     params = problem.params
     channels = int(params["normalmap.data"].shape[2])
     k = len(problem.lights)
     texel = _texel_index(geo, geo.valid, (h, w))
-    ty, tx = np.divmod(np.where(texel < h * w, texel, 0), w)
-    target = problem.stacked_targets().reshape(height * width, 3 * k).astype(np.float64)
     valid = geo.valid
+    pattern = quadrature(samples)
+    model = _neighbour_model(mi, dr, problem, geo, pattern) if batched else None
+
+    target = problem.stacked_targets().reshape(height * width, 3 * k).astype(np.float64)
 
     def residual(slopes):
         params["normalmap.data"] = mi.TensorXf(rgb_channels(rgb_from_slopes(slopes), channels))
         params.update()
         with dr.suspend_grad():
-            img = render_lights(problem.scene, problem.lights, spp=len(QUADRATURE),
-                                bsdf=problem.bsdf, pattern=QUADRATURE)
+            img = render_lights(problem.scene, problem.lights, spp=len(pattern),
+                                bsdf=problem.bsdf, pattern=pattern)
         img = np.array(img, np.float64).reshape(height * width, 3 * k)
         return np.where(valid, np.sum((img - target) ** 2, axis=1), 0.0)
 
-    def per_group_texel(err, gy, gx):
-        """Sum pixel errors onto the group texel inside each pixel's 3 x 3 neighbourhood."""
-        oy = (gy - ty) % 3
-        oy = np.where(oy == 2, -1, oy)
-        ox = (gx - tx) % 3
-        ox = np.where(ox == 2, -1, ox)
-        gty, gtx = (ty + oy) % h, (tx + ox) % w
-        acc = np.zeros(h * w)
-        np.add.at(acc, (gty * w + gtx)[valid], err[valid])
-        return acc.reshape(h, w)
+    energy = np.where(valid, np.sum(target ** 2, axis=1), 0.0)
 
-    slopes = slopes_from_rgb(rgb).astype(np.float64)
-    step = math.radians(step_deg)
-    grid = [(0.0, 0.0)]
-    for r in range(1, int(max_angle_deg // step_deg) + 1):
-        count = max(6, int(round(2 * math.pi * math.sin(r * step) / step)))
-        for i in range(count):
-            phi = 2 * math.pi * (i + 0.5 * (r % 2)) / count
-            t = math.tan(r * step)
-            grid.append((t * math.cos(phi), t * math.sin(phi)))
-    grid = np.array(grid)
+    def charge(err, owner):
+        acc = np.zeros(n_tex)
+        np.add.at(acc, owner[valid], err[valid])
+        return acc
+
+    slopes = slopes_from_rgb(rgb).astype(np.float64).reshape(n_tex, 2)
+    grid = _ring_grid(max_angle_deg, step_deg)
     local = math.tan(math.radians(local_deg))
-    locals_ = [(local * math.cos(a), local * math.sin(a))
-               for a in np.linspace(0, 2 * math.pi, 8, endpoint=False)]
+    locals_ = np.array([(local * math.cos(a), local * math.sin(a))
+                        for a in np.linspace(0, 2 * math.pi, 8, endpoint=False)])
     yy, xx = np.mgrid[0:h, 0:w]
+    yy, xx = yy.ravel(), xx.ravel()
+    out_of_time = False
     for _ in range(sweeps):
         for gy in range(3):
             for gx in range(3):
-                if deadline is not None and time.monotonic() > deadline:
+                if out_of_time or (deadline is not None and time.monotonic() > deadline):
+                    out_of_time = True
                     break
                 member = (yy % 3 == gy) & (xx % 3 == gx)
-                best = per_group_texel(residual(slopes), gy, gx)
-                cands = [("local", d) for d in locals_] + [("abs", g) for g in grid]
-                chosen = slopes.copy()
-                for kind, d in cands:
-                    if deadline is not None and time.monotonic() > deadline:
-                        break
-                    trial = slopes.copy()
-                    if kind == "local":
-                        trial[member] = slopes[member] + np.array(d) * (
-                            1.0 + np.sum(slopes[member] ** 2, axis=1, keepdims=True))
-                    else:
-                        trial[member] = d
-                    e = per_group_texel(residual(trial), gy, gx)
-                    better = member & (e < best)
-                    best = np.where(better, e, best)
-                    chosen[better] = trial[better]
-                slopes = chosen
+                owner = _owners(texel, valid, (h, w), gy, gx)
+                # candidate maps (M, n_tex, 2): the current one, local tilts, the grid
+                scale = 1.0 + np.sum(slopes ** 2, axis=1, keepdims=True)
+                cands = [slopes] + [slopes + d * scale for d in locals_] \
+                    + [np.broadcast_to(g, slopes.shape) for g in grid]
+                cur = rgb_from_slopes(slopes)
+                if model is not None:
+                    with dr.suspend_grad():
+                        e0 = model.errors(cur, cur[None], member, 1, owner[model.pixels])[0]
+                else:
+                    e0 = charge(residual(slopes.reshape(h, w, 2)), owner)
+                active = member
+                if fraction is not None:
+                    rel = e0 / np.maximum(charge(energy, owner), 1e-12)
+                    active = member & (rel >= np.quantile(rel[member], 1.0 - fraction))
+                errs = [e0]
+                if model is not None:
+                    sel = np.flatnonzero(active[owner[model.pixels]])
+                    for start in range(1, len(cands), chunk):
+                        if deadline is not None and time.monotonic() > deadline:
+                            out_of_time = True
+                            break
+                        block = cands[start:start + chunk]
+                        block = block + [slopes] * (chunk - len(block))   # one kernel shape
+                        cand_rgb = rgb_from_slopes(np.stack(block))
+                        with dr.suspend_grad():
+                            e = model.errors(cur, cand_rgb, active, chunk,
+                                             owner[model.pixels], sel)
+                        errs.extend(e[:min(chunk, len(cands) - start)])
+                else:
+                    for c in cands[1:]:
+                        if deadline is not None and time.monotonic() > deadline:
+                            out_of_time = True
+                            break
+                        trial = np.where(active[:, None], c, slopes)
+                        errs.append(charge(residual(trial.reshape(h, w, 2)), owner))
+                errs = np.stack(errs)
+                choice = np.argmin(errs, axis=0)
+                take = active & (choice > 0)
+                picked = np.stack(cands[:len(errs)])[choice, np.arange(n_tex)] \
+                    if take.any() else slopes
+                slopes = np.where(take[:, None], picked, slopes)
+    slopes = slopes.reshape(h, w, 2)
     params["normalmap.data"] = mi.TensorXf(rgb_channels(rgb_from_slopes(slopes), channels))
     params.update()
     return rgb_from_slopes(slopes)
+
+
+def _neighbour_model(mi, dr, problem, geo, pattern):
+    """A :class:`_NeighbourModel` of ``problem``, or ``None`` where the film's filter is not a
+    box or the map texture's lookup is not one :func:`_lookup_table` reproduces."""
+    scene = problem.scene
+    sensor = scene.sensors()[0]
+    film = sensor.film()
+    if not film.rfilter().is_box_filter() or film.sample_border() \
+            or sensor.needs_aperture_sample():
+        return None
+    width, height = problem.film_size
+    pixels = np.flatnonzero(geo.valid)
+    n_pix = len(pixels)
+    ys, xs = np.divmod(pixels, width)
+    to_uv = np.array(problem.params["normalmap.to_uv"].matrix, dtype=np.float64).reshape(3, 3) \
+        if "normalmap.to_uv" in problem.params else np.eye(3)
+    with dr.suspend_grad():
+        fx = np.concatenate([(xs + qx) / width for qx, _ in pattern])
+        fy = np.concatenate([(ys + qy) / height for _, qy in pattern])
+        film_uv = mi.Point2f(fx.astype(np.float32), fy.astype(np.float32))
+        ray, weight = sensor.sample_ray(sensor.shutter_open(), 0.0, film_uv, mi.Point2f(0.5))
+        si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True)
+        valid = si.is_valid()
+        weight = dr.select(valid, mi.Float(weight.x) if hasattr(weight, "x") else weight, 0.0)
+        terms = []
+        for q in range(len(pattern)):
+            sl = dr.arange(mi.UInt32, n_pix) + q * n_pix
+            si_q = dr.gather(type(si), si, sl)
+            ok = dr.gather(mi.Bool, valid, sl)
+            row = []
+            for light in problem.lights:
+                xl = mi.Point3f(*[float(c) for c in light.position])
+                d = xl - si_q.p
+                dist2 = dr.squared_norm(d)
+                safe = dr.select(dist2 > 0, dist2, 1.0)
+                vis = ok & ~scene.ray_test(si_q.spawn_ray_to(xl), ok)
+                row.append((si_q.to_local(d * dr.rsqrt(safe)), dr.rcp(safe), vis,
+                            mi.Color3f(*[float(c) for c in light.intensity])))
+                dr.eval(row[-1][:3])
+            terms.append(row)
+        dr.eval(si, weight)
+        uv = np.array(si.uv, np.float64).T
+    tex_uv = (np.concatenate([uv, np.ones((len(uv), 1))], axis=1) @ to_uv.T)[:, :2]
+    mode = _match_lookup(mi, dr, problem, uv, tex_uv)
+    if mode is None:
+        return None
+    return _NeighbourModel(mi, dr, problem, geo, mode, uv, si, weight, terms, pixels, tex_uv)
+
+
+# ---------------------------------------------------------------------------------------
+# batched neighbour-aware refinement
+# ---------------------------------------------------------------------------------------
+_LOOKUPS = [("bilinear", "repeat"), ("bilinear", "clamp"), ("nearest", "repeat"),
+            ("nearest", "clamp")]
+
+
+def _wrap(i, n, mode):
+    return i % n if mode == "repeat" else np.clip(i, 0, n - 1)
+
+
+def _lookup_table(uv, size, mode):
+    """Texel indices ``(S, 4)`` and weights ``(S, 4)`` of a bitmap lookup at ``uv`` (``(S, 2)``,
+    after ``to_uv``): Mitsuba's ``bitmap`` (row 0 at ``v = 0``), ``mode = (filter, wrap)``."""
+    h, w = size
+    filt, wrap = mode
+    if filt == "nearest":
+        x = _wrap(np.floor(uv[:, 0] * w).astype(np.int64), w, wrap)
+        y = _wrap(np.floor(uv[:, 1] * h).astype(np.int64), h, wrap)
+        idx = np.repeat((y * w + x)[:, None], 4, axis=1)
+        wts = np.zeros(idx.shape)
+        wts[:, 0] = 1.0
+        return idx, wts
+    px, py = uv[:, 0] * w - 0.5, uv[:, 1] * h - 0.5
+    x0, y0 = np.floor(px), np.floor(py)
+    fx, fy = px - x0, py - y0
+    x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
+    xs = [_wrap(x0, w, wrap), _wrap(x0 + 1, w, wrap)]
+    ys = [_wrap(y0, h, wrap), _wrap(y0 + 1, h, wrap)]
+    idx = np.stack([ys[b] * w + xs[a] for b in range(2) for a in range(2)], axis=1)
+    wts = np.stack([(fy if b else 1 - fy) * (fx if a else 1 - fx)
+                    for b in range(2) for a in range(2)], axis=1)
+    return idx, wts
+
+
+def _match_lookup(mi, dr, problem, si_uv, tex_uv):
+    """The ``(filter, wrap)`` that reproduces the map texture's own evaluation at the sample
+    points (probed with a temporary random map), or ``None`` (then the caller falls back)."""
+    params = problem.params
+    key = "normalmap.data"
+    original = params[key]
+    shape = tuple(int(s) for s in original.shape)
+    rng = np.random.default_rng(1)
+    pattern = rng.uniform(0.0, 1.0, shape).astype(np.float32)
+    picks = np.linspace(0, len(si_uv) - 1, min(len(si_uv), 4096)).astype(np.int64)
+    try:
+        params[key] = mi.TensorXf(pattern)
+        params.update()
+        si = dr.zeros(mi.SurfaceInteraction3f, len(picks))
+        si.uv = mi.Point2f(si_uv[picks].T.astype(np.float32).copy())
+        got = np.array(problem.bsdf.m_normalmap.eval(si)).reshape(3, -1).T
+    finally:
+        params[key] = original
+        params.update()
+    flat = pattern.reshape(-1, shape[2])[:, :3].astype(np.float64)
+    for mode in _LOOKUPS:
+        idx, wts = _lookup_table(tex_uv[picks], problem.map_size, mode)
+        want = np.einsum("sc,scd->sd", wts, flat[idx])
+        if np.allclose(got, want, atol=2e-4):
+            return mode
+    return None
+
+
+class _NeighbourModel:
+    """The image model of :func:`refine_with_neighbours` for all candidates of a texel group
+    in one kernel: fixed ``QUADRATURE`` samples per pixel (hits, light terms and the sensor's
+    weight computed once), each sample's texel value interpolated in-kernel from the 4 texels
+    of its bitmap lookup (each the group's candidate where the texel is a group member, else
+    the current map), the BSDF through ``eval_texel``; a box pixel (the mean of its samples).
+    """
+
+    def __init__(self, mi, dr, problem, geo, mode, sample_uv, si, weight, terms, pixels,
+                 tex_uv):
+        self.mi, self.dr, self.problem = mi, dr, problem
+        h, w = problem.map_size
+        self.n_tex = h * w
+        self.pixels = pixels
+        n_pix = len(pixels)
+        self.n_pix = n_pix
+        self.si, self.weight, self.terms = si, weight, terms
+        idx, wts = _lookup_table(tex_uv, (h, w), mode)
+        self.idx = [mi.UInt32(idx[:, c].astype(np.uint32)) for c in range(4)]
+        self.wts = [mi.Float(wts[:, c].astype(np.float32)) for c in range(4)]
+        k = len(problem.lights)
+        width, height = problem.film_size
+        tgt = problem.stacked_targets().reshape(height * width, k, 3)[pixels]
+        self.targets = [mi.Color3f(tgt[:, i, :].T.astype(np.float32).copy()) for i in range(k)]
+
+    def errors(self, current_rgb, cand_rgb, member, count, owner, sel=None):
+        """``(count, n_tex)`` summed squared residual of the pixels each group texel owns,
+        one row per candidate map; ``cand_rgb``: ``(count, n_tex, 3)``, ``member``: (n_tex,)
+        bool, ``owner``: (n_pix,) the group texel each pixel's residual goes to; ``sel``: the
+        pixels (indices into ``self.pixels``) to evaluate (default: all)."""
+        mi, dr = self.mi, self.dr
+        n_tex = self.n_tex
+        n_all = self.n_pix
+        sel = np.arange(n_all) if sel is None else np.asarray(sel)
+        n_pix = len(sel)
+        nq = len(self.terms)
+        ctx = mi.BSDFContext()
+        cur = mi.Color3f(np.ascontiguousarray(current_rgb.reshape(-1, 3).T, np.float32))
+        cand = mi.Color3f(np.ascontiguousarray(cand_rgb.reshape(-1, 3).T, np.float32))
+        is_member = mi.Bool(member.astype(bool))
+        lanes = dr.arange(mi.UInt32, n_pix * count)
+        j = lanes // n_pix
+        p = dr.gather(mi.UInt32, mi.UInt32(sel.astype(np.uint32)), lanes - j * n_pix)
+        values = [mi.Color3f(0.0) for _ in self.terms[0]]
+        for q in range(nq):
+            s = q * n_all + p
+            rgb = mi.Color3f(0.0)
+            for c in range(4):
+                t = dr.gather(mi.UInt32, self.idx[c], s)
+                mine = dr.gather(mi.Bool, is_member, t)
+                v = dr.select(mine, dr.gather(mi.Color3f, cand, j * n_tex + t),
+                              dr.gather(mi.Color3f, cur, t))
+                rgb += dr.gather(mi.Float, self.wts[c], s) * v
+            si = dr.gather(type(self.si), self.si, s)
+            wgt = dr.gather(mi.Float, self.weight, s)
+            for i, (wo, invd2, vis, inten) in enumerate(self.terms[q]):
+                vl = dr.gather(mi.Bool, vis, p)
+                f = self.problem.bsdf.eval_texel(ctx, si, dr.gather(mi.Vector3f, wo, p), rgb, vl)
+                values[i] += dr.select(vl, f * inten * dr.gather(mi.Float, invd2, p) * wgt, 0.0)
+        err = dr.zeros(mi.Float, n_pix * count)
+        for val, t in zip(values, self.targets):
+            r = val * (1.0 / nq) - dr.gather(mi.Color3f, t, p)
+            err += dr.square(r.x) + dr.square(r.y) + dr.square(r.z)
+        acc = dr.zeros(mi.Float, count * n_tex)
+        own = mi.UInt32(owner.astype(np.uint32))
+        dr.scatter_reduce(dr.ReduceOp.Add, acc, err, j * n_tex + dr.gather(mi.UInt32, own, p))
+        return np.array(acc, np.float64).reshape(count, n_tex)
