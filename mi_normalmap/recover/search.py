@@ -469,14 +469,34 @@ class _NeighbourModel:
         self.pixels = pixels
         n_pix = len(pixels)
         self.n_pix = n_pix
-        self.si, self.weight, self.terms = si, weight, terms
+        self.si, self.weight = si, weight
+        self.nq = len(terms)
         idx, wts = _lookup_table(tex_uv, (h, w), mode)
         self.idx = [mi.UInt32(idx[:, c].astype(np.uint32)) for c in range(4)]
         self.wts = [mi.Float(wts[:, c].astype(np.float32)) for c in range(4)]
         k = len(problem.lights)
         width, height = problem.film_size
-        tgt = problem.stacked_targets().reshape(height * width, k, 3)[pixels]
-        self.targets = [mi.Color3f(tgt[:, i, :].T.astype(np.float32).copy()) for i in range(k)]
+        tgt = problem.stacked_targets().reshape(height * width, k, 3)[pixels].reshape(-1, 3)
+        self.target = mi.Color3f(np.ascontiguousarray(tgt.T, np.float32))
+        # light terms flattened to index (q * n_pix + p) * k + i
+        lane = dr.arange(mi.UInt32, len(terms) * n_pix * k)
+        li = lane % k
+        ls = lane // k
+        lq = ls // n_pix
+        lp = ls - lq * n_pix
+        wo = dr.zeros(mi.Vector3f, dr.width(lane))
+        invd2 = dr.zeros(mi.Float, dr.width(lane))
+        vis = dr.zeros(mi.Bool, dr.width(lane))
+        for qq, row in enumerate(terms):
+            for ii, (w_, d_, v_, _) in enumerate(row):
+                m = (lq == qq) & (li == ii)
+                wo = dr.select(m, dr.gather(mi.Vector3f, w_, lp), wo)
+                invd2 = dr.select(m, dr.gather(mi.Float, d_, lp), invd2)
+                vis = dr.select(m, dr.gather(mi.Bool, v_, lp), vis)
+        dr.eval(wo, invd2, vis)
+        self.wo, self.invd2, self.vis = wo, invd2, vis
+        self.inten = mi.Color3f(np.array([[float(c) for c in l.intensity]
+                                          for l in problem.lights], np.float32).T.copy())
 
     def errors(self, current_rgb, cand_rgb, member, count, owner, sel=None):
         """``(count, n_tex)`` summed squared residual of the pixels each group texel owns,
@@ -488,35 +508,48 @@ class _NeighbourModel:
         n_all = self.n_pix
         sel = np.arange(n_all) if sel is None else np.asarray(sel)
         n_pix = len(sel)
-        nq = len(self.terms)
+        nq = self.nq
         ctx = mi.BSDFContext()
         cur = mi.Color3f(np.ascontiguousarray(current_rgb.reshape(-1, 3).T, np.float32))
         cand = mi.Color3f(np.ascontiguousarray(cand_rgb.reshape(-1, 3).T, np.float32))
         is_member = mi.Bool(member.astype(bool))
-        lanes = dr.arange(mi.UInt32, n_pix * count)
-        j = lanes // n_pix
-        p = dr.gather(mi.UInt32, mi.UInt32(sel.astype(np.uint32)), lanes - j * n_pix)
-        values = [mi.Color3f(0.0) for _ in self.terms[0]]
-        for q in range(nq):
-            s = q * n_all + p
-            rgb = mi.Color3f(0.0)
-            for c in range(4):
-                t = dr.gather(mi.UInt32, self.idx[c], s)
-                mine = dr.gather(mi.Bool, is_member, t)
-                v = dr.select(mine, dr.gather(mi.Color3f, cand, j * n_tex + t),
-                              dr.gather(mi.Color3f, cur, t))
-                rgb += dr.gather(mi.Float, self.wts[c], s) * v
-            si = dr.gather(type(self.si), self.si, s)
-            wgt = dr.gather(mi.Float, self.weight, s)
-            for i, (wo, invd2, vis, inten) in enumerate(self.terms[q]):
-                vl = dr.gather(mi.Bool, vis, p)
-                f = self.problem.bsdf.eval_texel(ctx, si, dr.gather(mi.Vector3f, wo, p), rgb, vl)
-                values[i] += dr.select(vl, f * inten * dr.gather(mi.Float, invd2, p) * wgt, 0.0)
-        err = dr.zeros(mi.Float, n_pix * count)
-        for val, t in zip(values, self.targets):
-            r = val * (1.0 / nq) - dr.gather(mi.Color3f, t, p)
-            err += dr.square(r.x) + dr.square(r.y) + dr.square(r.z)
+        k = len(self.problem.lights)
+        # one lane per (candidate j, pixel p, sample q, light i): a single BSDF evaluation
+        # in the kernel (small to compile), summed into (j, p, i) by a scatter
+        lanes = dr.arange(mi.UInt32, n_pix * nq * k * count)
+        i = lanes % k
+        rest = lanes // k
+        q = rest % nq
+        rest = rest // nq
+        pl = rest % n_pix
+        j = rest // n_pix
+        p = dr.gather(mi.UInt32, mi.UInt32(sel.astype(np.uint32)), pl)
+        s = q * n_all + p
+        rgb = mi.Color3f(0.0)
+        for c in range(4):
+            t = dr.gather(mi.UInt32, self.idx[c], s)
+            mine = dr.gather(mi.Bool, is_member, t)
+            v = dr.select(mine, dr.gather(mi.Color3f, cand, j * n_tex + t),
+                          dr.gather(mi.Color3f, cur, t))
+            rgb += dr.gather(mi.Float, self.wts[c], s) * v
+        si = dr.gather(type(self.si), self.si, s)
+        term = s * k + i
+        vis = dr.gather(mi.Bool, self.vis, term)
+        f = self.problem.bsdf.eval_texel(ctx, si, dr.gather(mi.Vector3f, self.wo, term), rgb,
+                                         vis)
+        val = dr.select(vis, f * dr.gather(mi.Color3f, self.inten, i)
+                        * (dr.gather(mi.Float, self.invd2, term)
+                           * dr.gather(mi.Float, self.weight, s) * (1.0 / nq)), 0.0)
+        buf = dr.zeros(mi.Color3f, count * n_pix * k)
+        dr.scatter_reduce(dr.ReduceOp.Add, buf, val, (j * n_pix + pl) * k + i)
+        cell = dr.arange(mi.UInt32, count * n_pix * k)
+        ci = cell % k
+        cp = (cell // k) % n_pix
+        cj = cell // (k * n_pix)
+        cpix = dr.gather(mi.UInt32, mi.UInt32(sel.astype(np.uint32)), cp)
+        r = buf - dr.gather(mi.Color3f, self.target, cpix * k + ci)
+        err = dr.square(r.x) + dr.square(r.y) + dr.square(r.z)
         acc = dr.zeros(mi.Float, count * n_tex)
         own = mi.UInt32(owner.astype(np.uint32))
-        dr.scatter_reduce(dr.ReduceOp.Add, acc, err, j * n_tex + dr.gather(mi.UInt32, own, p))
+        dr.scatter_reduce(dr.ReduceOp.Add, acc, err, cj * n_tex + dr.gather(mi.UInt32, own, cpix))
         return np.array(acc, np.float64).reshape(count, n_tex)

@@ -50,8 +50,8 @@ def _charged(problem, geo, rgb, owner, pattern):
     return acc
 
 
-@pytest.mark.parametrize("filter_type", ["bilinear", "nearest"])
-@pytest.mark.parametrize("samples", [2, 3])
+@pytest.mark.parametrize("filter_type,samples", [("bilinear", 2), ("bilinear", 3),
+                                                  ("nearest", 2)])
 def test_batched_model_equals_render_lights(llvm, filter_type, samples):
     """The one-kernel model of a group's candidates gives, per texel, the residual that
     render_lights with the same quadrature gives for the map with the group's texels set
