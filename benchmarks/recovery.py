@@ -28,7 +28,10 @@ Prints a table (and the targets met or not), writes ``docs/img/recovery.csv`` (e
 error against time) and ``docs/img/recovery.png`` (the chart), and with ``--pictures`` the
 truth / start / result / error pictures of the docs page. Run:
 ``python benchmarks/recovery.py`` (about 10 minutes on 2 free cores); ``--quick`` for a smoke
-run. Report the load (printed) beside the figures.
+run. Report the load (printed) beside the figures. ``--stranger``: the same methods' figures on
+data the recovery was not tuned on (a noise height map in the DirectX convention, random
+albedo, 6 scattered lights, plain ``direct``); ``--failure-modes``: few, grazing lights and
+noisy data.
 """
 from __future__ import annotations
 
@@ -263,8 +266,10 @@ def stranger(args) -> int:
             problem, truth = stranger_problem(data, args.data_spp)
             _, _, dt, hist = run_method(method, problem, truth, budget)
             e = hist[-1]
+            start_txt = "" if len(hist) < 2 else \
+                f"  [start {hist[0][0]:5.1f} s {hist[0][1]:5.2f}/{hist[0][2]:5.2f}]"
             print(f"stranger {data:10s} {method:10s} {dt:6.1f} s  mean {e[1]:6.2f} deg  "
-                  f"p95 {e[2]:6.2f} deg   ({load()})", flush=True)
+                  f"p95 {e[2]:6.2f} deg{start_txt}   ({load()})", flush=True)
     return 0
 
 
@@ -321,8 +326,11 @@ def main(argv=None) -> int:
                 rows.append((data, method, t, m, p))
             e = hist[-1]
             table.append((data, method, dt, e[1], e[2]))
+            start_txt = "" if len(hist) < 2 else \
+                f"  [start {hist[0][0]:5.1f} s {hist[0][1]:5.2f}/{hist[0][2]:5.2f}, " \
+                f"{len(hist) - 2} iterations]"
             print(f"{data:10s} {method:17s} {dt:7.2f} s  mean {e[1]:6.2f} deg  "
-                  f"p95 {e[2]:6.2f} deg   ({load()})", flush=True)
+                  f"p95 {e[2]:6.2f} deg{start_txt}   ({load()})", flush=True)
             if args.pictures and method == ("gd_search" if data == "blinnphong" else "gd_ps"):
                 pictures(problem, truth, start, rgb, out, data)
     problem, _ = setup("blinnphong", args.data_spp)

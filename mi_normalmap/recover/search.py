@@ -218,7 +218,7 @@ def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_de
                            local_deg: float = 4.0, sweeps: int = 1, geometry=None,
                            deadline: float | None = None, batched: bool = True,
                            chunk: int = 8, samples: int = 2,
-                           fraction: float | None = None) -> np.ndarray:
+                           fraction: float | None = 0.3) -> np.ndarray:
     """Coordinate search on the whole image model: texels in 9 interleaved groups (every
     third row and column), each group tried on candidate normals while all other texels keep
     their values; a texel takes the candidate that lowers the residual of the pixels around
@@ -232,6 +232,11 @@ def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_de
     film and the map have about one pixel per texel (the 3 x 3 neighbourhood); elsewhere it
     is a heuristic. Stops (keeping what it found) once ``deadline`` (``time.monotonic()``) has
     passed.
+
+    ``fraction``: per group, only that share of its texels, those whose pixels fit worst
+    (squared residual over the squared target, summed over the texel's pixels), try the
+    candidates (``None``: all of them); the others keep their value. ``samples``: the
+    quadrature is ``samples x samples`` per pixel. ``chunk``: candidates per kernel.
 
     ``batched=True`` (the default) evaluates ``chunk`` candidates of a group in one kernel
     (:class:`_NeighbourModel`: hits and light terms once, the bitmap lookup done in the kernel
