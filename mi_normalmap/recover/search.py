@@ -218,7 +218,7 @@ def refine_with_neighbours(problem, rgb, *, max_angle_deg: float = 60.0, step_de
                            local_deg: float = 4.0, sweeps: int = 1, geometry=None,
                            deadline: float | None = None, batched: bool = True,
                            chunk: int = 8, samples: int = 2,
-                           fraction: float | None = 0.3) -> np.ndarray:
+                           fraction: float | None = None) -> np.ndarray:
     """Coordinate search on the whole image model: texels in 9 interleaved groups (every
     third row and column), each group tried on candidate normals while all other texels keep
     their values; a texel takes the candidate that lowers the residual of the pixels around
