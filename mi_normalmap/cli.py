@@ -25,6 +25,7 @@ work is listed in docs/validation.md.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -231,7 +232,16 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _probe_early() -> None:
+    """Start the backend probe (a child process that loads Dr.Jit, ~1 s) on a thread, so that
+    it runs while the command imports and reads its input instead of before its tangents."""
+    from .variant import probe_in_background
+
+    probe_in_background()
+
+
 def _cmd_tangents(args: argparse.Namespace) -> int:
+    _probe_early()
     from . import meshes
 
     _writable(Path(args.output), "-o")
@@ -268,7 +278,15 @@ def _cmd_convert(args: argparse.Namespace) -> int:
                         f"{args.width}, {args.height}")
     if Path(args.model).suffix.lower() in (".gltf", ".glb"):
         return _convert_gltf(args, out)
-    _activate(args.variant)
+    # Writing the XML and PLY files needs no Mitsuba variant: the tangents run as in
+    # `tangents` (Dr.Jit's LLVM backend when it works, else numpy), unless a variant is
+    # asked for (--variant or $MI_NORMALMAP_VARIANT), whose backend then runs them.
+    from .variant import ENV_VAR
+
+    if args.variant is not None or os.environ.get(ENV_VAR):
+        _activate(args.variant)
+    else:
+        _probe_early()
     from .assets import obj as models
 
     from ._util import format_times, recording
@@ -321,17 +339,32 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     if args.spp < 1:
         raise UserError(f"--spp {args.spp}: must be a positive integer")
     scene = _scene_file(args.scene)
+    from .recover.unknowns import parse_unknowns
+
+    try:
+        unknowns = parse_unknowns(args.recover)
+    except ValueError as exc:
+        raise UserError(f"--recover {args.recover}: {exc}") from None
     _activate(args.variant)
     from . import recover
 
     deadline = None if args.time_limit is None else start + args.time_limit - 1.0
     problem = recover.load_problem(scene, args.images, args.lights)
+    if unknowns:
+        from .recover.unknowns import resolve_unknowns
+
+        try:
+            resolve_unknowns(problem.params, unknowns)
+        except ValueError as exc:
+            raise UserError(f"--recover {args.recover}: {exc}") from None
     truth = None
     if args.truth:
         truth = recover.read_map(args.truth, problem.map_size, "--truth")
     result = recover.recover_normal_map(problem, init=args.init, truth=truth, spp=args.spp,
                                         deadline=deadline, checkpoint=args.checkpoint,
-                                        progress=not args.quiet, seed=args.seed)
+                                        progress=not args.quiet, seed=args.seed,
+                                        unknowns=unknowns,
+                                        parametrisation=args.parametrisation)
     paths = result.write(out, png_bits=args.png_bits)
     line = (f"{paths[0]} ({problem.map_size[1]}x{problem.map_size[0]}, "
             f"{result.timings['iterations']} iterations, {result.stopped}, "
@@ -340,6 +373,10 @@ def _cmd_recover(args: argparse.Namespace) -> int:
         err = result.error_deg(truth)
         line += (f"; angular error mean {float(err.mean()):.2f} deg, "
                  f"p95 {float(sorted(err.ravel())[int(0.95 * (err.size - 1))]):.2f} deg")
+    for k, v in result.scalars().items():
+        line += f"; {k} {v if not isinstance(v, list) else [round(x, 4) for x in v]}"
+    if result.albedo is not None:
+        line += f"; albedo {paths[2]}"
     print(line)
     return 0
 
@@ -540,7 +577,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--width", type=int, default=256)
     v.add_argument("--height", type=int, default=256)
     v.add_argument("--spp", type=int, default=16)
-    v.add_argument("--variant", default=None)
+    v.add_argument("--variant", default=None,
+                   help="OBJ: compute the tangents with this Mitsuba variant's backend "
+                        "(default: Dr.Jit's LLVM backend when it works, else numpy, as "
+                        "`tangents` does; $MI_NORMALMAP_VARIANT is honoured)")
     v.add_argument("--timings", action="store_true",
                    help="print the wall time of each stage (parse, tangents, split, write)")
     v.set_defaults(func=_cmd_convert)
@@ -590,6 +630,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="starting map (default auto: photometric stereo for a diffuse "
                          "material, else a grid search with the scene's own BSDF)")
     rc.add_argument("--spp", type=int, default=4)
+    rc.add_argument("--recover", default=None, metavar="NAMES",
+                    help="also recover these nested-BSDF parameters, comma-separated: albedo "
+                         "(per texel: needs a float bitmap reflectance), specular, exponent "
+                         "(global constants); written beside the map (_albedo.exr/.png, .json)")
+    rc.add_argument("--parametrisation", default="slopes", choices=["slopes", "vector", "height"],
+                    help="the normals' variables (default slopes; see docs/recovery.md)")
     rc.add_argument("--png-bits", dest="png_bits", type=int, default=8, choices=[8, 16])
     rc.add_argument("--seed", type=int, default=0)
     rc.add_argument("--variant", default=None)

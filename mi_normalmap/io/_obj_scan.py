@@ -150,11 +150,16 @@ def scan(data, pow10):
     the rest of each ``mtllib`` line, skipped (S, 2) i8 ranges of the skipped keywords.
     """
     n = data.shape[0]
-    # Upper bounds: one statement per line.
+    # Upper bounds: one statement per line. One branch-free pass (it vectorises) counts the
+    # lines and finds any byte the scan does not reproduce.
     lines = 1
+    odd = 0
     for i in range(n):
-        if data[i] == 10 or data[i] == 13 or data[i] == 11 or data[i] == 12:
-            lines += 1
+        c = np.int32(data[i])
+        eol = np.int32(c == 10) | np.int32(c == 13) | np.int32(c == 11) | np.int32(c == 12)
+        lines += eol
+        odd |= np.int32(c >= 127) | (np.int32(c < 32) & ~(eol | np.int32(c == 9))) \
+            | np.int32(c == 92)                                             # (92: '\\')
     v = np.empty((lines, 3), np.float64)
     vt = np.empty((lines, 2), np.float64)
     vn = np.empty((lines, 3), np.float64)
@@ -172,10 +177,8 @@ def scan(data, pow10):
     i = 0
     bad = (0, v[:0], vt[:0], vn[:0], corners[:0], sizes[:0], poly_mtl[:0], usemtl[:0],
            mtllib[:0], skipped[:0], defer[:0])
-    for i in range(n):                           # printable ASCII, tab and line ends only
-        c = data[i]
-        if c >= 127 or (c < 32 and not (c == 9 or _is_eol(c))) or c == 92:   # (92: '\\')
-            return (GIVE_UP,) + bad[1:]
+    if odd:                                      # printable ASCII, tab and line ends only
+        return (GIVE_UP,) + bad[1:]
     i = 0
     while i < n:
         i = _skip_space(data, i, n)
@@ -332,3 +335,63 @@ def scan_obj(data: bytes):
         key = text(r)
         counts[key] = counts.get(key, 0) + 1
     return (v, vt, vn, corners, sizes, polygon_material, tuple(materials), mtllibs, counts)
+
+
+@njit(cache=True, nogil=True)
+def weld(corners, n_v, vt_span, vn_span):
+    """``np.unique(corners, axis=0, return_inverse=True)`` for (C, 3) int64 ``(v, vt, vn)``
+    corners (``0 <= v < n_v``; ``-1 <= vt < vt_span - 1``, ``-1 <= vn < vn_span - 1``) without a
+    global sort: corners are bucketed by ``v`` (a stable counting sort) and each bucket's
+    distinct ``(vt, vn)`` are sorted in place (a bucket is the few corners of one position).
+
+    Returns ``(first, inverse)``: (V,) int64 index of a corner with each unique row, rows in
+    lexicographic order, and (C,) int64 the unique row of every corner."""
+    C = corners.shape[0]
+    start = np.zeros(n_v + 1, np.int64)
+    for c in range(C):
+        start[corners[c, 0] + 1] += 1
+    for v in range(n_v):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    order = np.empty(C, np.int64)
+    for c in range(C):
+        v = corners[c, 0]
+        order[fill[v]] = c
+        fill[v] += 1
+    inverse = np.empty(C, np.int64)
+    first = np.empty(C, np.int64)
+    key = np.empty(0, np.int64)
+    n = 0
+    for v in range(n_v):
+        a, b = start[v], start[v + 1]
+        if a == b:
+            continue
+        c0 = order[a]
+        same = True
+        for j in range(a + 1, b):
+            c = order[j]
+            if corners[c, 1] != corners[c0, 1] or corners[c, 2] != corners[c0, 2]:
+                same = False
+                break
+        if same:                                  # one (vt, vn) at this position (f a/a/a)
+            first[n] = c0
+            for j in range(a, b):
+                inverse[order[j]] = n
+            n += 1
+            continue
+        m = b - a
+        if key.shape[0] < m:
+            key = np.empty(2 * m, np.int64)
+        for j in range(m):
+            c = order[a + j]
+            key[j] = (corners[c, 1] + 1) * vn_span + corners[c, 2] + 1
+        rank = np.argsort(key[:m], kind="mergesort")
+        prev = -1
+        for j in range(m):
+            c = order[a + rank[j]]
+            if j == 0 or key[rank[j]] != prev:
+                prev = key[rank[j]]
+                first[n] = c
+                n += 1
+            inverse[c] = n - 1
+    return first[:n], inverse
