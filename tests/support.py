@@ -224,6 +224,12 @@ TOL = SimpleNamespace(
     # normal's error is float32 rounding of the radiances (~1e-7 relative) over the
     # conditioning of the 6 x 3 system (~10): 1e-6 rad = 6e-5 deg; x20 margin.
     ps_analytic_deg=2e-3,
+    # the batched neighbour model (hits once, bitmap lookup in the kernel) vs render_lights
+    # with the same fixed quadrature: the same samples and float32 arithmetic in another
+    # order; per-texel summed squared residuals agree to ~1e-6 relative of the largest
+    # (measured 4e-6 absolute on a largest of 0.9); 1e-4 leaves room, a wrong texel or
+    # weight in the lookup gives > 1e-2.
+    refine_model_rel=1e-4,
     # joint unknowns (24 x 24 Blinn-Phong quad, direct data at 64 spp, 80 iterations from a
     # flat map, ks 0.15, p 16, grey albedo): measured ks 0.290 (3 %), p 29.9 (7 %), albedo
     # median |error| 0.035; the margins cover the Monte Carlo noise of the loop's renders.
