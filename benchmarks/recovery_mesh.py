@@ -82,7 +82,6 @@ def main(argv=None) -> int:
     mi_normalmap.set_variant("llvm_ad_rgb")
     mi_normalmap.register()
     from mi_normalmap import textures as maps
-    from mi_normalmap.recover import angular_error_deg
     from mi_normalmap.recover.mesh import seen_texels, torus_problem
 
     out = Path(args.out)

@@ -256,10 +256,10 @@ def test_split_rejects_bad_corner_tangents(corner, kwargs, match):
 
 
 @pytest.mark.slow
-def test_split_one_million_triangles_takes_seconds():
+def test_split_one_million_triangles_worst_case():
     """1M triangles (a 1000 x 500 grid, every face with its own tangent, the worst case: every
-    corner becomes a vertex) split in < 10 s on this 2-core machine."""
-    import time
+    corner becomes a vertex) split without running out of memory. Its speed is measured by
+    ``benchmarks/tangents_cli.py --split-only``, not here."""
 
     nx, ny = 1000, 500
     idx = np.arange((nx + 1) * (ny + 1)).reshape(ny + 1, nx + 1)
@@ -269,11 +269,8 @@ def test_split_one_million_triangles_takes_seconds():
     mesh = TriMesh(RNG.random((idx.size, 3)), faces, None, np.tile([0, 0, 1.0], (idx.size, 1)))
     corner = np.ones((faces.shape[0], 3, 4), np.float32)
     corner[..., :3] = RNG.normal(size=(faces.shape[0], 1, 3))
-    t0 = time.perf_counter()
     out, t, s = split_vertices(mesh, corner)
-    elapsed = time.perf_counter() - t0
     assert out.vertex_count == 3 * faces.shape[0]      # no two faces share a tangent
-    assert elapsed < 10.0, f"split_vertices took {elapsed:.1f} s for 1M triangles"
 
 
 def test_split_without_normals_keeps_mitsubas_smooth_normals(scalar):

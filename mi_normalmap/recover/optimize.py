@@ -444,7 +444,6 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     params = problem.params
     data0 = params["normalmap.data"]
     channels = int(data0.shape[2])
-    n_texels = map_size[0] * map_size[1]
     target_np = problem.stacked_targets()
     target = mi.TensorXf(target_np)
     n_values = target_np.size

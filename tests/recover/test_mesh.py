@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import drjit as dr
 import numpy as np
-import pytest
 
 from tests.support import TOL
 
