@@ -181,7 +181,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         manifest = batch.render_sweep(scene, jobs, args.output, spp=spp, seed=args.seed,
                                       params=params, executor=executor, variant=variant,
                                       force=args.force, keep_going=args.keep_going,
-                                      reference=args.reference, progress=not args.quiet)
+                                      reference=args.reference, progress=not args.quiet,
+                                      preview=args.preview, compression=args.exr_compression)
     except KeyError as exc:  # an unknown traverse name
         raise UserError(exc.args[0] if exc.args else str(exc)) from None
     if not args.quiet:
@@ -430,6 +431,12 @@ def _tangent_methods() -> tuple[str, ...]:
     return METHODS
 
 
+def _exr_compressions() -> tuple[str, ...]:
+    from .io.exr import COMPRESSIONS
+
+    return COMPRESSIONS
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse, but a usage error is one line on stderr (exit 2), like every other error."""
 
@@ -462,8 +469,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_render)
 
     w = sub.add_parser("sweep", help="render a scene once per job (resumable; local or Dask)",
-                       description="Render SCENE once per job into OUT_DIR (NAME.exr + NAME.png, "
-                                   "manifest.jsonl). The scene loads once; a job sets parameters "
+                       description="Render SCENE once per job into OUT_DIR (NAME.exr, NAME.png "
+                                   "with --preview, manifest.jsonl). The scene loads once; a job sets parameters "
                                    "named as mi.traverse names them (light.position, "
                                    "quad.to_world, quad.rotate, ...normalmap.filename) in place, "
                                    "or XML $parameters (reloading). Complete outputs are kept, so "
@@ -488,6 +495,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "on shared storage), or 'dask' for a local 2-worker cluster")
     w.add_argument("--reference", default=None, metavar="REF.exr",
                    help="record each frame's relative RMSE against this image")
+    w.add_argument("--preview", action="store_true",
+                   help="also write an 8-bit sRGB PNG preview per job (costs CPU time)")
+    w.add_argument("--exr-compression", dest="exr_compression", default="none",
+                   choices=_exr_compressions(), help="lossless EXR compression (default: none, the "
+                                              "fastest; zip: ~35%% smaller, ~3x the CPU time)")
     w.add_argument("--force", action="store_true", help="re-render complete outputs too")
     w.add_argument("--keep-going", dest="keep_going", action="store_true",
                    help="record a failing job and continue")

@@ -49,15 +49,17 @@ def _session(scene: str, load_params: Mapping, variant: str, scene_hash: str) ->
 
 
 def render_task(scene: str, load_params: Mapping, variant: str, scene_hash: str, job: dict,
-                key: str, out_dir: str, ctx: Mapping, reference=None, swept=()) -> dict:
+                key: str, out_dir: str, ctx: Mapping, reference=None, swept=(),
+                files: Mapping | None = None) -> dict:
     """One job in a worker process (the cached scene, loaded on first use); its row.
     ``swept``: every update key of the sweep, made opaque before the first render so that
-    no later job compiles a kernel."""
+    no later job compiles a kernel; ``files``: ``preview`` / ``compression`` of
+    :func:`~mi_normalmap.batch.frames.write_frame`."""
     with _LOCK:
         session = _session(scene, load_params, variant, scene_hash)
         sweep_job = SweepJob.from_dict(job)
         session.prepare(list(swept) + list(sweep_job.updates))
-        return render_job(session, sweep_job, key, out_dir, ctx, reference)
+        return render_job(session, sweep_job, key, out_dir, ctx, reference, **(files or {}))
 
 
 def local_cluster(n_workers: int = 2, threads_per_worker: int = 1):
@@ -90,7 +92,7 @@ def _client(executor):
 
 
 def run_on_dask(executor, scene: Path, load_params: Mapping, variant: str, todo, out_dir,
-                reference, keep_going: bool):
+                reference, keep_going: bool, files: Mapping | None = None):
     """Yield the rows of ``todo`` (``(SweepJob, key, context)``) as the cluster finishes them."""
     import distributed
 
@@ -111,6 +113,7 @@ def run_on_dask(executor, scene: Path, load_params: Mapping, variant: str, todo,
         for job, key, ctx in todo:
             fut = client.submit(render_task, str(scene), dict(load_params), variant, base_hash,
                                 job.as_dict(), key, str(out_dir), dict(ctx), ref, swept,
+                                dict(files or {}),
                                 key=f"mi-normalmap-render-{job.name}-{token}", pure=False)
             futures[fut] = (job, key, ctx)
         pending = distributed.as_completed(list(futures))

@@ -1,17 +1,22 @@
-"""One job to files: render it, write its PNG then its EXR (with the header), check completeness.
+"""One job to files: render it, write its EXR (with the header) and, on request, its PNG
+preview first; check completeness.
 
-Files of a job ``NAME`` (both atomic: a hidden temporary file renamed into place):
+Files of a job ``NAME`` (each atomic: a hidden temporary file renamed into place):
 
-1. ``NAME.png``, the 8-bit sRGB preview, written *first*;
-2. ``NAME.exr``, float32, whose header records the job (see :data:`HEADER_FIELDS`), the
-   SHA-256 of the PNG beside it and the job's resume key.
+1. with ``preview=True`` only: ``NAME.png``, the 8-bit sRGB preview, written *first*;
+   without it, a ``NAME.png`` left from an earlier render is removed first;
+2. ``NAME.exr``, float32 (compression :data:`DEFAULT_COMPRESSION` unless asked), whose
+   header records the job (see :data:`HEADER_FIELDS`), the SHA-256 of its PNG preview
+   (``""`` when written without one) and the job's resume key.
 
 A job is *complete* when its EXR reads and its ``job_key`` equals the job's key (the job's
 updates with keys sorted, spp, seed, variant, the scene's content hash, the XML parameters;
-:func:`mi_normalmap.batch.jobs.job_key`). A kill between the two renames leaves a new PNG
-beside an old (or no) EXR: the EXR does not match the job, so the job renders again. A
-skipped job whose PNG does not hash to the EXR's ``png_sha256`` gets its preview remade from
-the EXR.
+:func:`mi_normalmap.batch.jobs.job_key`). A kill between the PNG step and the EXR rename
+leaves a new (or no) PNG beside an old (or no) EXR: the EXR does not match the job, so the
+job renders again. For a skipped job, a PNG that does not hash to the EXR's ``png_sha256``
+is not that EXR's preview: with ``preview=True`` it is remade from the EXR (also when the EXR
+was written without a preview), without it is removed. So a PNG beside an EXR is always the
+preview of that EXR.
 """
 from __future__ import annotations
 
@@ -30,7 +35,7 @@ from ..io.exr import read_exr, write_exr
 from .jobs import SweepJob
 from .session import SceneSession
 
-__all__ = ["HEADER_FIELDS", "is_complete", "render_frame", "render_job", "scene_label",
+__all__ = ["DEFAULT_COMPRESSION", "HEADER_FIELDS", "is_complete", "render_frame", "render_job", "scene_label",
            "write_frame"]
 
 #: EXR header attributes a sweep writes.
@@ -41,6 +46,10 @@ HEADER_FIELDS = ("job", "params", "xml_params", "spp", "seed", "variant", "scene
 #: zlib level of the previews: fast (the sweep's files are written while the next job renders,
 #: on the same CPUs).
 _PNG_LEVEL = 1
+#: EXR compression of a sweep's frames unless asked otherwise: none. A rendered frame is
+#: noise down to the last bits, so ZIP shrinks it by only ~35 % (256 x 256 x RGB: 514 KB vs
+#: 791 KB) for ~3x the CPU time of the whole write (docs/batch.md, "Speed").
+DEFAULT_COMPRESSION = "none"
 
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
@@ -99,39 +108,50 @@ def render_frame(session: SceneSession, job: SweepJob, reference=None):
 
 
 def write_frame(out_dir, job: SweepJob, key: str, ctx: Mapping, image, seconds: float,
-                error) -> dict:
-    """Write ``job``'s PNG, then its EXR (module docstring); return its manifest row.
-    ``ctx``: ``variant``, ``scene``, ``scene_hash``."""
+                error, *, preview: bool = False,
+                compression: str = DEFAULT_COMPRESSION) -> dict:
+    """Write ``job``'s PNG (with ``preview``; else remove a left-over one), then its EXR
+    (module docstring); return its manifest row. ``ctx``: ``variant``, ``scene``,
+    ``scene_hash``; ``compression``: as :func:`mi_normalmap.io.exr.write_exr`."""
     import drjit as dr
     import mitsuba as mi
 
     out = Path(out_dir)
-    png = write_png_preview(out / f"{job.name}.png", image, compress_level=_PNG_LEVEL)
+    png = out / f"{job.name}.png"
+    if preview:
+        png_hash = _sha256(write_png_preview(png, image, compress_level=_PNG_LEVEL))
+    else:
+        png.unlink(missing_ok=True)  # an old render's preview must not outlive its EXR
+        png_hash = ""
     meta = {"job": job.name, "params": _json(job.updates), "xml_params": _json(job.xml_params),
             "spp": job.spp, "seed": str(job.seed), "variant": ctx["variant"],
             "scene": ctx["scene"], "scene_hash": ctx["scene_hash"], "job_key": key,
-            "png_sha256": _sha256(png), "render_time_s": float(seconds),
+            "png_sha256": png_hash, "render_time_s": float(seconds),
             "mitsuba_version": mi.__version__, "drjit_version": dr.__version__,
             "mi_normalmap_version": _version()}
-    write_exr(out / f"{job.name}.exr", image, metadata=meta)
+    write_exr(out / f"{job.name}.exr", image, metadata=meta, compression=compression)
     return _row(job, "rendered", key, ctx, seconds=float(seconds), error=error,
                 worker=f"{socket.gethostname()}:{os.getpid()}")
 
 
 def render_job(session: SceneSession, job: SweepJob, key: str, out_dir, ctx: Mapping,
-               reference=None) -> dict:
+               reference=None, *, preview: bool = False,
+               compression: str = DEFAULT_COMPRESSION) -> dict:
     """:func:`render_frame` then :func:`write_frame`: one job to files; its manifest row."""
     image, seconds, error = render_frame(session, job, reference)
-    return write_frame(out_dir, job, key, ctx, image, seconds, error)
+    return write_frame(out_dir, job, key, ctx, image, seconds, error, preview=preview,
+                       compression=compression)
 
 
 def _json(value) -> str:
     return json.dumps(value, sort_keys=True, separators=(",", ":"))
 
 
-def is_complete(out_dir, name: str, key: str) -> dict | None:
+def is_complete(out_dir, name: str, key: str, *, preview: bool = False) -> dict | None:
     """The EXR header of ``<out_dir>/<name>.exr`` if it is a complete render with resume key
-    ``key`` (the PNG preview remade from it when missing or not its own), else ``None``."""
+    ``key``, else ``None``. A PNG beside it that is not its own preview (module docstring)
+    is remade from it with ``preview``, removed without; with ``preview`` a missing one is
+    made."""
     exr = Path(out_dir) / f"{name}.exr"
     if not exr.is_file():
         return None
@@ -142,7 +162,11 @@ def is_complete(out_dir, name: str, key: str) -> dict | None:
     if meta.get("job_key") != key:
         return None
     png = exr.with_suffix(".png")
-    if not png.is_file() or _sha256(png) != meta.get("png_sha256"):
+    own = png.is_file() and bool(meta.get("png_sha256")) and \
+        _sha256(png) == meta.get("png_sha256")
+    if preview and not own:
         write_png_preview(png, image, compress_level=_PNG_LEVEL)
+    elif not preview and not own:
+        png.unlink(missing_ok=True)
     meta["_image"] = image
     return meta

@@ -13,8 +13,9 @@ import sys
 from pathlib import Path
 from typing import Iterable, Mapping
 
-from ..io.exr import read_exr
-from .frames import _reference_error, _row, is_complete, render_frame, scene_label, write_frame
+from ..io.exr import COMPRESSIONS, read_exr
+from .frames import (DEFAULT_COMPRESSION, _reference_error, _row, is_complete, render_frame,
+                     scene_label, write_frame)
 from .jobs import _file_hash, job_key, normalize_jobs, scene_content_hash
 from .manifest import (MANIFEST_NAME, FolderLock, Manifest, ManifestWriter, read_manifest,
                        rows_by_name)
@@ -44,7 +45,8 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                  reference=None, executor=None, progress: bool = True,
                  params: Mapping[str, str] | None = None, variant: str | None = None,
                  force: bool = False, keep_going: bool = False,
-                 session: SceneSession | None = None) -> Manifest:
+                 session: SceneSession | None = None, preview: bool = False,
+                 compression: str = DEFAULT_COMPRESSION) -> Manifest:
     """Render one image per job of ``scene`` into ``out_dir``; resumable. See docs/batch.md.
 
     Args:
@@ -53,8 +55,9 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
         jobs: dicts of updates (:mod:`mi_normalmap.batch.jobs`): traverse names, aliases
             (``SHAPE.rotate``, ``TEXTURE.filename``), XML ``$parameters``, and optional
             ``name``, ``seed``, ``spp``. Each job starts from the scene as loaded.
-        out_dir: the folder (created); ``<name>.exr`` + ``<name>.png`` per job and
-            ``manifest.jsonl``. Locked for the sweep (:class:`FolderInUseError`).
+        out_dir: the folder (created); ``<name>.exr`` per job (+ ``<name>.png`` with
+            ``preview``) and ``manifest.jsonl``. Locked for the sweep
+            (:class:`FolderInUseError`).
         spp, seed: samples per pixel and seed of jobs that do not name their own.
         reference: ``None``, an image (array or EXR path) or ``callable(job_dict) -> image``;
             each row then has ``error_vs_reference``, the relative RMSE
@@ -67,6 +70,13 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
         force: render complete jobs again.
         keep_going: record a failing job and continue (else it raises after its row).
         session: reuse an already loaded :class:`SceneSession` of ``scene`` (local only).
+        preview: also write an 8-bit sRGB PNG preview per job (off by default: it costs
+            about as much CPU as a 256 x 256, 16 spp frame's file writing without it; see
+            docs/batch.md, "Speed"). A resume with ``preview`` makes the missing ones.
+        compression: the EXRs' (lossless) compression, one of
+            :data:`mi_normalmap.io.exr.COMPRESSIONS`; default ``"none"``
+            (:data:`~mi_normalmap.batch.frames.DEFAULT_COMPRESSION`). Not part of the
+            resume key: a rerun with another compression keeps the files it finds.
 
     Returns:
         :class:`Manifest`, rows in job order.
@@ -78,8 +88,14 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
     """
     import mitsuba as mi
 
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"render_sweep: compression={compression!r}; accepted: "
+                         f"{', '.join(COMPRESSIONS)}")
+    if not isinstance(preview, bool):
+        raise TypeError(f"render_sweep: preview={preview!r}; accepted: True or False")
     jobs = normalize_jobs(jobs, spp=spp, seed=seed)
     out = Path(out_dir)
+    writing = {"preview": preview, "compression": compression}
     load_params = {k: str(v) for k, v in (params or {}).items()}
     if isinstance(reference, (str, os.PathLike)):
         reference = read_exr(reference)[0]
@@ -122,7 +138,7 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
         todo = []
         try:
             for job, key, jctx in zip(jobs, keys, contexts):
-                meta = None if force else is_complete(out, job.name, key)
+                meta = None if force else is_complete(out, job.name, key, preview=preview)
                 if meta is None:
                     todo.append((job, key, jctx))
                     continue
@@ -140,9 +156,9 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                     from .dask import run_on_dask
 
                     finished = run_on_dask(executor, scene, load_params, variant, todo, out,
-                                           reference, keep_going)
+                                           reference, keep_going, writing)
                 else:
-                    finished = _run_here(session, todo, out, reference, keep_going)
+                    finished = _run_here(session, todo, out, reference, keep_going, writing)
                 for row in finished:
                     rows[row["index"]] = row
                     writer.append(row)
@@ -157,46 +173,59 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
     return Manifest(out, out / MANIFEST_NAME, tuple(rows))
 
 
-def _run_here(session, todo, out, reference, keep_going):
+#: Jobs whose files may wait to be written while later jobs render (bounds the memory: one
+#: image each). More than one lets a slow write (a disk's fsync) overlap several renders.
+WRITE_QUEUE = 4
+
+
+def _run_here(session, todo, out, reference, keep_going, files):
     """Yield the rows of ``todo`` rendered in this process, in order.
 
-    Job ``k``'s files are written by one background thread while job ``k + 1`` renders
-    (compression and ``fsync`` release the GIL, as do Dr.Jit's kernels), so the files cost
-    little time beyond the renders; at most one job's files are pending at any time.
+    The files of rendered jobs are written by one background thread while the next jobs
+    render (compression and ``fsync`` release the GIL, as do Dr.Jit's kernels), at most
+    :data:`WRITE_QUEUE` jobs pending; a job's row is yielded once its EXR is in place.
+    ``files``: ``preview`` and ``compression`` of :func:`write_frame`.
     """
+    from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
     from .._util import one_line
 
-    pending = None  # (job, key, future of its row)
+    pending: deque = deque()  # (job, key, ctx, future of its row), in job order
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sweep-writer") as pool:
         def settle():
-            nonlocal pending
-            job, key, ctx, fut = pending
-            pending = None
+            job, key, ctx, fut = pending.popleft()
             try:
                 return fut.result(), None
             except Exception as exc:
                 return _row(job, "failed", key, ctx, failure=one_line(exc, with_type=True)), exc
 
-        for job, key, ctx in todo:
-            try:
-                frame, failure = render_frame(session, job, reference), None
-            except Exception as exc:
-                frame, failure = None, exc
-            if pending is not None:
+        def drain(limit):
+            while len(pending) > limit or (pending and pending[0][3].done()):
                 row, err = settle()
                 yield row
                 if err is not None and not keep_going:
+                    for *_, fut in pending:
+                        fut.cancel()
                     raise err
-            if failure is not None:
-                yield _row(job, "failed", key, ctx, failure=one_line(failure, with_type=True))
-                if not keep_going:
-                    raise failure
-                continue
-            pending = (job, key, ctx, pool.submit(write_frame, out, job, key, ctx, *frame))
-        if pending is not None:
-            row, err = settle()
-            yield row
-            if err is not None and not keep_going:
-                raise err
+
+        try:
+            for job, key, ctx in todo:
+                try:
+                    frame, failure = render_frame(session, job, reference), None
+                except Exception as exc:
+                    frame, failure = None, exc
+                if failure is not None:
+                    yield from drain(0)
+                    yield _row(job, "failed", key, ctx,
+                               failure=one_line(failure, with_type=True))
+                    if not keep_going:
+                        raise failure
+                    continue
+                pending.append((job, key, ctx, pool.submit(write_frame, out, job, key, ctx,
+                                                           *frame, **files)))
+                yield from drain(WRITE_QUEUE - 1)
+            yield from drain(0)
+        finally:
+            for *_, fut in pending:
+                fut.cancel()

@@ -102,7 +102,7 @@ def test_names_seeds_manifest_and_header(scalar, tmp_path):
     assert (meta["spp"], meta["seed"], meta["variant"]) == (4, "5", "scalar_rgb")
     assert (meta["mitsuba_version"], meta["drjit_version"]) == (mi.__version__, dr.__version__)
     assert meta["scene_hash"] == batch.scene_content_hash(scene) and meta["job_key"] == rows[1]["key"]
-    assert all((out / f"{r['name']}.png").is_file() for r in rows)
+    assert meta["png_sha256"] == "" and not list(out.glob("*.png"))  # no preview by default
 
 
 def test_xml_parameters_reload_only_for_what_traverse_cannot_reach(scalar, tmp_path):
@@ -186,8 +186,7 @@ def test_failure_halfway_then_resume(scalar, tmp_path, monkeypatch):
     Counter(monkeypatch, fail_at=3)
     with pytest.raises(RuntimeError, match="simulated crash"):
         sweep(scene, jobs, out)
-    assert sorted(p.name for p in out.glob("frame_*")) == [
-        "frame_0000.exr", "frame_0000.png", "frame_0001.exr", "frame_0001.png"]
+    assert sorted(p.name for p in out.glob("frame_*")) == ["frame_0000.exr", "frame_0001.exr"]
     assert [(r["name"], r["status"]) for r in manifest_lines(out)] == [
         ("frame_0000", "rendered"), ("frame_0001", "rendered"), ("frame_0002", "failed")]
     counter = Counter(monkeypatch)
@@ -236,20 +235,69 @@ def test_interrupted_exr_write_leaves_no_partial_file(scalar, tmp_path, monkeypa
 
 def test_stale_preview_beside_a_complete_exr_is_remade(scalar, tmp_path):
     """A kill between the PNG and the EXR rename of a later job can leave a PNG that is not
-    the EXR's (the EXR header holds its preview's hash): a resume that keeps the EXR remakes
-    the PNG from it, identical to the original; a missing PNG likewise."""
+    the EXR's (the EXR header holds its preview's hash): a resume with previews that keeps
+    the EXR remakes the PNG from it, identical to the original; a missing PNG likewise. A
+    resume without previews removes a PNG that is not the EXR's and keeps one that is."""
     scene = write_scene(tmp_path)
     out = tmp_path / "out"
-    manifest = sweep(scene, [{"light.intensity.value": 2}], out)
+    manifest = sweep(scene, [{"light.intensity.value": 2}], out, preview=True)
     png = manifest.paths[0].with_suffix(".png")
     original = png.read_bytes()
-    other = sweep(scene, [{"light.intensity.value": 7}], tmp_path / "other")
-    png.write_bytes(other.paths[0].with_suffix(".png").read_bytes())  # a newer job's preview
-    assert sweep(scene, [{"light.intensity.value": 2}], out).count("skipped") == 1
+    assert exr.read_exr(manifest.paths[0])[1]["png_sha256"] != ""
+    other = sweep(scene, [{"light.intensity.value": 7}], tmp_path / "other", preview=True)
+    stale = other.paths[0].with_suffix(".png").read_bytes()
+    png.write_bytes(stale)  # a newer job's preview
+    assert sweep(scene, [{"light.intensity.value": 2}], out, preview=True).count("skipped") == 1
     assert png.read_bytes() == original
     png.unlink()
-    sweep(scene, [{"light.intensity.value": 2}], out)
+    sweep(scene, [{"light.intensity.value": 2}], out, preview=True)
     assert png.read_bytes() == original
+    assert sweep(scene, [{"light.intensity.value": 2}], out).count("skipped") == 1
+    assert png.read_bytes() == original  # its own preview: kept without preview=True too
+    png.write_bytes(stale)
+    sweep(scene, [{"light.intensity.value": 2}], out)
+    assert not png.exists()
+
+
+def test_previews_follow_their_exr(scalar, tmp_path):
+    """Without previews a re-render removes the old render's PNG (before its new EXR is in
+    place, so no kill leaves a stale preview beside a new EXR); a later resume with previews
+    makes them from the EXRs, equal to the previews of a sweep that wrote them."""
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    with_png = sweep(scene, [{"light.intensity.value": 2}], out, preview=True)
+    png = with_png.paths[0].with_suffix(".png")
+    assert png.is_file()
+    sweep(scene, [{"light.intensity.value": 2}], out, seed=3)  # re-rendered, no preview
+    assert not png.exists()
+    assert sweep(scene, [{"light.intensity.value": 2}], out, seed=3,
+                 preview=True).count("skipped") == 1
+    direct = sweep(scene, [{"light.intensity.value": 2}], tmp_path / "direct", seed=3,
+                   preview=True)
+    assert png.read_bytes() == direct.paths[0].with_suffix(".png").read_bytes()
+
+
+@pytest.mark.parametrize("compression", ["none", "zip", "rle"])
+def test_compression_is_lossless_and_recorded(scalar, tmp_path, compression):
+    """Every EXR compression the sweep offers keeps the pixels bit for bit (the same seed
+    rendered with none and with COMPRESSION: equal arrays), and the rerun keeps the files."""
+    scene = write_scene(tmp_path)
+    jobs = [{"light.intensity.value": 2}, {"light.position": [0.1, -0.2, 1.0]}]
+    base = sweep(scene, jobs, tmp_path / "none")
+    other = sweep(scene, jobs, tmp_path / compression, compression=compression)
+    for a, b in zip(base.paths, other.paths):
+        assert np.array_equal(exr.read_exr(a)[0], exr.read_exr(b)[0])
+    assert sweep(scene, jobs, tmp_path / compression,
+                 compression=compression).count("skipped") == 2
+
+
+def test_bad_file_options_are_refused(scalar, tmp_path):
+    scene = write_scene(tmp_path)
+    with pytest.raises(ValueError, match=r"compression='lzma'.*accepted: zip"):
+        sweep(scene, [{}], tmp_path / "out", compression="lzma")
+    with pytest.raises(TypeError, match=r"preview='yes'"):
+        sweep(scene, [{}], tmp_path / "out", preview="yes")
+    assert not (tmp_path / "out").exists()
 
 
 def test_a_folder_in_use_is_refused(scalar, tmp_path):
