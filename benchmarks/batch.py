@@ -1,18 +1,23 @@
 """Sweeps on a loaded scene: overhead, kernel reuse, frames per second, and error vs spp vs time.
 
-    python benchmarks/batch.py [--frames 100] [--res 256] [--spp 16] [--out out/bench_batch]
-                               [--no-dask] [--no-chart] [--only-chart] [--only-bookkeeping]
+    python benchmarks/batch.py [--frames 100] [--res 256] [--spp 16] [--rounds 3] [--options]
+                               [--out out/bench_batch] [--no-dask] [--no-chart]
+                               [--only-chart] [--only-bookkeeping]
 
 1. Overhead (llvm_ad_rgb): ``--frames`` jobs of ``scenes/rotating.xml`` (the brick quad under
    ``tangentnormalmap``) at ``--res``, once a light sweep (``light.position``) and once a
-   rotation sweep (``quad.rotate``). Per frame: :func:`mi_normalmap.batch.render_sweep`
-   (update, render, PNG + EXR + manifest row) against a bare warm loop on the same loaded scene
-   (``params[k] = v; params.update(); mi.render; dr.eval; dr.sync_thread()``, no files), bare
-   loops run before and after the sweep and averaged. Kernels: Dr.Jit's kernel history over the
-   sweeps, counting kernels compiled (not a cache hit) and kernels whose hash the first job did
-   not launch. Bare loop and sweep alternate ``--rounds`` times; the overhead is the median of
-   the per-round ratios (a shared machine drifts); "no files" is the same sweep with the
-   writing of its files taken out (updates, keys, manifest rows only). Beside it, the old way: the XML reloaded with ``$angle`` for every frame.
+   rotation sweep (``quad.rotate``). Per frame: :func:`mi_normalmap.batch.render_sweep` as a
+   user calls it, into a new folder (update, render, EXR + manifest row; the default: no PNG
+   preview, EXR without compression) against a bare warm loop on the same loaded scene
+   (``params[k] = v; params.update(); mi.render; dr.eval; dr.sync_thread()``, no files).
+   Bare loop and sweeps alternate ``--rounds`` times (order reversed every other round);
+   the overhead is the median of the per-round ratios sweep / bare (a shared machine
+   drifts), in wall time (the target) and in this process's CPU time (less sensitive to
+   other processes). "no files" is the same sweep with the writing of its files taken out;
+   with ``--options`` also ZIP / RLE compression, the PNG preview, preview + ZIP (the old
+   default) and the default without ``fsync``. Kernels: Dr.Jit's kernel history over the
+   sweeps, counting kernels compiled (not a cache hit) and kernels whose hash the first job
+   did not launch. Beside it, the old way: the XML reloaded with ``$angle`` for every frame.
 2. Frames per second: a fresh sweep (scene load and first compile included), the warm sweep
    of 1., and a ``distributed.LocalCluster`` of 2 worker processes (1 thread each) on loopback,
    cold (workers load the scene and compile) and warm (scenes cached in the workers).
@@ -64,14 +69,15 @@ def _mitsuba_values(session, jobs):
              for k, v in j.updates.items()} for j in jobs]
 
 
-def bare_loop(session, values, spp) -> float:
-    """Seconds per frame of the hand-written loop on the loaded scene."""
+def bare_loop(session, values, spp) -> tuple[float, float]:
+    """Seconds per frame of the hand-written loop on the loaded scene: wall, and CPU time
+    of this process (all its threads)."""
     import drjit as dr
     import mitsuba as mi
 
     params = session.params
     dr.sync_thread()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for i, v in enumerate(values):
         for k, x in v.items():
             params[k] = x
@@ -79,14 +85,30 @@ def bare_loop(session, values, spp) -> float:
         img = mi.render(session.scene, spp=spp, seed=0)
         dr.eval(img)
         dr.sync_thread()
-    return (time.perf_counter() - start) / len(values)
+    return ((time.perf_counter() - start) / len(values),
+            (time.process_time() - cpu) / len(values))
 
 
-def overhead(kind, jobs, args, session):
-    """Bare loop and sweep alternated ``--rounds`` times (the machine's drift hits both)."""
+#: The sweep's file options measured beside the default (``--options``): name -> keywords of
+#: render_sweep; ``None`` = the same sweep with the writing of its files taken out.
+OPTIONS = {
+    "default": {},
+    "no files": None,
+    "zip": {"compression": "zip"},
+    "rle": {"compression": "rle"},
+    "preview": {"preview": True},
+    "preview+zip": {"preview": True, "compression": "zip"},
+    "no fsync": {"_no_fsync": True},
+}
+
+
+def overhead(kind, jobs, args, session, options):
+    """The bare loop and one sweep per entry of ``options`` (names of :data:`OPTIONS`),
+    interleaved ``--rounds`` times, the order reversed every other round (the machine's
+    drift hits all alike); per option the median over rounds of sweep / bare of that round."""
     import drjit as dr
 
-    from mi_normalmap import batch
+    from mi_normalmap import _util, batch
     from mi_normalmap.batch import frames, local
 
     sweep_jobs = batch.normalize_jobs(jobs, spp=args.spp)
@@ -99,38 +121,63 @@ def overhead(kind, jobs, args, session):
     first = {k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT}
     out = Path(args.out) / kind
     shutil.rmtree(out, ignore_errors=True)
-    bare, sweep, nofiles, history = [], [], [], []
+    times = {"bare": [], **{o: [] for o in options}}
+    cpu = {"bare": [], **{o: [] for o in options}}
+    history = []
+    files = {}
 
-    def timed_sweep():
-        start = time.perf_counter()
-        manifest = batch.render_sweep(SCENE, jobs, out, spp=args.spp, session=session,
-                                      progress=False, params=session.load_params, force=True)
-        assert manifest.ok and manifest.count("rendered") == len(jobs)
-        return (time.perf_counter() - start) / len(jobs)
-
-    for _ in range(args.rounds):
-        bare.append(bare_loop(session, values, args.spp))
-        session.reset()
-        dr.kernel_history()
-        sweep.append(timed_sweep())
-        history += [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-        real = local.write_frame  # the same sweep with the files' writing taken out
-        local.write_frame = lambda out_dir, job, key, ctx, *rest: frames._row(
-            job, "rendered", key, ctx)
+    def timed_sweep(option):
+        kw = dict(OPTIONS[option] or {})
+        real_write, real_fsync = local.write_frame, _util.os.fsync
+        if OPTIONS[option] is None:  # updates, keys, manifest rows only
+            local.write_frame = lambda out_dir, job, key, ctx, *rest, **kw: frames._row(
+                job, "rendered", key, ctx)
+        if kw.pop("_no_fsync", False):
+            _util.os.fsync = lambda fd: None
+        folder = out / option.replace(" ", "_").replace("+", "_")
+        shutil.rmtree(folder, ignore_errors=True)  # a user's first sweep into a new folder
         try:
-            nofiles.append(timed_sweep())
+            start, cpu0 = time.perf_counter(), time.process_time()
+            manifest = batch.render_sweep(SCENE, jobs, folder, spp=args.spp, session=session,
+                                          progress=False, params=session.load_params, **kw)
+            seconds = ((time.perf_counter() - start) / len(jobs),
+                       (time.process_time() - cpu0) / len(jobs))
         finally:
-            local.write_frame = real
+            local.write_frame, _util.os.fsync = real_write, real_fsync
+        assert manifest.ok and manifest.count("rendered") == len(jobs)
+        sizes = [p.stat().st_size for p in folder.iterdir() if p.suffix in (".exr", ".png")]
+        files[option] = sum(sizes) / len(jobs)
+        return seconds
+
+    for r in range(args.rounds):
+        order = ["bare", *options]
+        for name in (order if r % 2 == 0 else order[::-1]):
+            if name == "bare":
+                wall, used = bare_loop(session, values, args.spp)
+                session.reset()
+            else:
+                dr.kernel_history()
+                wall, used = timed_sweep(name)
+                history += [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+            times[name].append(wall)
+            cpu[name].append(used)
     dr.set_flag(dr.JitFlag.KernelHistory, False)
-    ratios = [s / b for s, b in zip(sweep, bare)]
-    return {"kind": kind, "bare_ms": statistics.median(bare) * 1e3,
-            "sweep_ms": statistics.median(sweep) * 1e3,
-            "overhead": statistics.median(ratios) - 1, "overhead_min": min(sweep) / min(bare) - 1,
-            "ratios": ratios,
-            "nofiles": statistics.median([x / b for x, b in zip(nofiles, bare)]) - 1,
+    bare = times["bare"]
+    rows = {}
+    for o in options:
+        ratios = [s / b for s, b in zip(times[o], bare)]
+        rows[o] = {"ms": statistics.median(times[o]) * 1e3,
+                   "cpu_overhead": statistics.median(
+                       [s / b for s, b in zip(cpu[o], cpu["bare"])]) - 1,
+                   "cpu_ms": statistics.median(cpu[o]) * 1e3,
+                   "overhead": statistics.median(ratios) - 1,
+                   "overhead_min": min(times[o]) / min(bare) - 1, "ratios": ratios,
+                   "bytes": files[o], "fps": 1 / statistics.median(times[o])}
+    return {"kind": kind, "bare_ms": statistics.median(bare) * 1e3, "options": rows,
+            "bare_cpu_ms": statistics.median(cpu["bare"]) * 1e3,
             "compiled": sum(not k["cache_hit"] for k in history),
             "new_kernels": len({k["hash"] for k in history} - first),
-            "launches": len(history), "fps": 1 / statistics.median(sweep)}
+            "launches": len(history)}
 
 
 def reload_per_frame(args, n) -> float:
@@ -301,7 +348,9 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=16)
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--options", action="store_true",
+                    help="also measure the other file options (zip, rle, preview, no fsync)")
     ap.add_argument("--noop-jobs", dest="noop_jobs", type=int, default=1000)
     ap.add_argument("--only-bookkeeping", dest="only_bookkeeping", action="store_true")
     ap.add_argument("--reload-frames", dest="reload_frames", type=int, default=10)
@@ -323,7 +372,7 @@ def main(argv=None) -> int:
         mi_normalmap.register()
         b = bookkeeping(args)
         print(f"\n4. bookkeeping, {b['jobs']} jobs with a no-op renderer (8 x 8 images): "
-              f"{b['per_job_ms']:.2f} ms per job (PNG + EXR, each written atomically with an "
+              f"{b['per_job_ms']:.2f} ms per job (EXR written atomically with an "
               f"fsync, + manifest row); resume of the finished sweep {b['resume_per_job_ms']:.2f}"
               f" ms per job; a manifest append alone {b['append_us']:.1f} us")
         print(load_line())
@@ -336,20 +385,38 @@ def main(argv=None) -> int:
         print(f"\n1. {n} frames of rotating.xml at {args.res}x{args.res}, {args.spp} spp, "
               "llvm_ad_rgb")
         session = batch.SceneSession(SCENE, params)
-        results = [overhead("light", light_jobs(n), args, session),
-                   overhead("rotation", rotation_jobs(n, ROTATION_AXIS), args, session)]
-        print(f"{args.rounds} rounds of (bare loop, sweep); medians; overhead = median of the "
-              "per-round ratios (beside it: ratio of the minima, and each round's ratio)")
-        print(f"{'sweep':9} {'bare ms':>8} {'sweep ms':>9} {'overhead':>9} {'(minima)':>9} "
-              f"{'no files':>9} {'compiled':>9} {'new kernels':>12} {'launches':>9}  rounds")
+        options = ["default", "no files"] + ([o for o in OPTIONS if o not in
+                                              ("default", "no files")] if args.options else [])
+        results = [overhead("light", light_jobs(n), args, session, options),
+                   overhead("rotation", rotation_jobs(n, ROTATION_AXIS), args, session,
+                            options)]
+        print(f"{args.rounds} rounds of (bare loop, sweeps), interleaved; per frame, medians; "
+              "overhead = median of the per-round ratios sweep / bare (beside it: ratio of "
+              "the minima, and each round's ratio). default = EXR (no compression) + manifest "
+              "row per frame, no PNG preview")
+        print("CPU = CPU time of this process (all threads) per frame, and its overhead "
+              "(median of the per-round ratios): robust to other processes' load")
+        print(f"{'sweep':9} {'files':12} {'ms/frame':>9} {'overhead':>9} {'(minima)':>9} "
+              f"{'CPU ms':>7} {'CPU ovh':>8} {'KB/frame':>9}  rounds")
         for r in results:
-            print(f"{r['kind']:9} {r['bare_ms']:8.1f} {r['sweep_ms']:9.1f} "
-                  f"{100 * r['overhead']:8.1f}% {100 * r['overhead_min']:8.1f}% "
-                  f"{100 * r['nofiles']:8.1f}% "
-                  f"{r['compiled']:9d} {r['new_kernels']:12d} {r['launches']:9d}  "
-                  + " ".join(f"{x:.3f}" for x in r["ratios"]))
+            print(f"{r['kind']:9} {'bare loop':12} {r['bare_ms']:9.1f} {'':9} {'':9} "
+                  f"{r['bare_cpu_ms']:7.1f}")
+            for o, x in r["options"].items():
+                print(f"{'':9} {o:12} {x['ms']:9.1f} {100 * x['overhead']:8.1f}% "
+                      f"{100 * x['overhead_min']:8.1f}% {x['cpu_ms']:7.1f} "
+                      f"{100 * x['cpu_overhead']:7.1f}% {x['bytes'] / 1024:9.0f}  "
+                      + " ".join(f"{v:.3f}" for v in x["ratios"]))
+        for r in results:
+            print(f"{r['kind']} sweeps: kernels compiled after the first job {r['compiled']}, "
+                  f"kernel hashes the first job did not launch {r['new_kernels']} "
+                  f"({r['launches']} launches)")
+        for r in results:
+            d = r["options"]["default"]
+            print(f"HEADLINE {r['kind']} sweep (EXR + manifest row per frame): overhead "
+                  f"{100 * d['overhead']:.1f}% wall, {100 * d['cpu_overhead']:.1f}% CPU time, "
+                  f"vs the bare mi.render loop (target <= 5%)")
         reload_s = reload_per_frame(args, args.reload_frames)
-        rot = results[1]["sweep_ms"] / 1e3
+        rot = results[1]["options"]["default"]["ms"] / 1e3
         print(f"old way, XML reloaded per frame ($angle, {args.reload_frames} frames): "
               f"{reload_s * 1e3:.1f} ms per frame = {reload_s / rot:.2f}x the rotation sweep")
         print(load_line())
@@ -357,7 +424,8 @@ def main(argv=None) -> int:
         print(f"\n2. frames per second ({n} frames, light sweep)")
         fresh = fresh_local(args, light_jobs(n))
         print(f"local, fresh sweep (load + compile included): {fresh:7.2f} frames/s")
-        print(f"local, warm (1. above):                       {results[0]['fps']:7.2f} frames/s")
+        warm = results[0]["options"]["default"]["fps"]
+        print(f"local, warm (1. above):                       {warm:7.2f} frames/s")
         if args.dask:
             d = on_dask(args, light_jobs(n))
             print(f"LocalCluster 2 workers x 1 thread, cold (cluster start {d['start_s']:.1f} s,"

@@ -249,6 +249,34 @@ def test_sweep_verb_job_files_and_traverse_names(tmp_path, capsys):
     _assert_user_error(code, err, "in use by another sweep")
 
 
+def test_sweep_verb_preview_and_exr_compression(tmp_path, capsys):
+    """sweep writes EXRs without compression and no PNG by default; --preview adds the PNG
+    previews and --exr-compression the EXR's compression (same pixels); an unknown
+    compression is a one-line error."""
+    import OpenEXR
+
+    from tests.batch.helpers import write_scene
+
+    scene = write_scene(tmp_path)
+    base = ["sweep", scene, "--param", "light.intensity.value", "--values", "1,2", "--spp", 2,
+            "--variant", "scalar_rgb", "-q"]
+    code, _, err = _run(base + ["-o", tmp_path / "a"], capsys)
+    assert code == 0, err
+    assert not list((tmp_path / "a").glob("*.png"))
+    code, _, err = _run(base + ["-o", tmp_path / "b", "--preview", "--exr-compression", "zip"],
+                        capsys)
+    assert code == 0, err
+    for name in ("frame_0000", "frame_0001"):
+        a, b = tmp_path / "a" / f"{name}.exr", tmp_path / "b" / f"{name}.exr"
+        assert (tmp_path / "b" / f"{name}.png").is_file()
+        assert OpenEXR.File(str(a)).header()["compression"] == OpenEXR.NO_COMPRESSION
+        assert OpenEXR.File(str(b)).header()["compression"] == OpenEXR.ZIP_COMPRESSION
+        np.testing.assert_array_equal(exr.read_exr(a)[0], exr.read_exr(b)[0])
+    with pytest.raises(SystemExit) as info:
+        _run(base + ["-o", tmp_path / "c", "--exr-compression", "lzma"], capsys)
+    _assert_user_error(info.value.code, capsys.readouterr().err, "lzma", "none")
+
+
 def test_convert_verb_writes_a_renderable_scene(tmp_path, capsys):
     """convert: the shipped barrel (OBJ + MTL with normal maps) becomes an XML scene with one
     PLY per material, which the render verb renders; a non-.xml output is refused."""

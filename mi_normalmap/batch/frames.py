@@ -20,6 +20,7 @@ preview of that EXR.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -51,7 +52,10 @@ _PNG_LEVEL = 1
 #: 791 KB) for ~3x the CPU time of the whole write (docs/batch.md, "Speed").
 DEFAULT_COMPRESSION = "none"
 
+@functools.lru_cache(maxsize=None)
 def _version() -> str:
+    """This package's installed version (cached: reading it costs ~1 ms, once per frame
+    before)."""
     from importlib.metadata import PackageNotFoundError, version
 
     try:
