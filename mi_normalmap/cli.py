@@ -182,7 +182,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                                       params=params, executor=executor, variant=variant,
                                       force=args.force, keep_going=args.keep_going,
                                       reference=args.reference, progress=not args.quiet,
-                                      preview=args.preview, compression=args.exr_compression)
+                                      preview=args.preview, compression=args.exr_compression,
+                                      outputs=args.outputs)
     except KeyError as exc:  # an unknown traverse name
         raise UserError(exc.args[0] if exc.args else str(exc)) from None
     if not args.quiet:
@@ -493,6 +494,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="run on a Dask cluster (its scheduler's address; OUT_DIR and the scene "
                         "on shared storage), or 'dask' for a local 2-worker cluster")
+    w.add_argument("--outputs", default="shared", choices=("shared", "client"),
+                   help="with --scheduler: the workers write OUT_DIR (shared storage, the "
+                        "default) or send the pixels back and this process writes them")
     w.add_argument("--reference", default=None, metavar="REF.exr",
                    help="record each frame's relative RMSE against this image")
     w.add_argument("--preview", action="store_true",

@@ -6,8 +6,12 @@ appends each finished job's manifest row. A task runs :func:`render_task` in a w
 process: the first task sets the variant, registers our plugins and loads the scene; the
 loaded :class:`~mi_normalmap.batch.session.SceneSession` is cached in the worker process
 (module state, one scene at a time), so later tasks only update parameters and render.
-Outputs go straight from the workers to ``out_dir``, which must be the same path on every
-host (shared storage), with the same atomic writes as a local sweep.
+With ``outputs="shared"`` (the default) the files go straight from the workers to
+``out_dir``, which must be the same path on every host (shared storage), with the same
+atomic writes as a local sweep. With ``outputs="client"`` (clusters without shared storage)
+a task returns its image (float32, H x W x C) and render time instead; the client writes the
+EXR (and PNG) atomically as each task finishes, then its manifest row, so ``out_dir`` need
+exist on the client's host only (the scene and its files still on every worker's).
 
 If a worker dies, the scheduler runs its task again on another worker (Dask's
 ``allowed_failures``); a half-written file of the dead worker is a hidden temporary that the
@@ -25,10 +29,14 @@ from typing import Mapping
 import numpy as np
 
 from .jobs import SweepJob, scene_content_hash
-from .frames import _row, render_job
+from .frames import _row, render_frame, render_job, write_frame
 from .session import SceneSession
 
-__all__ = ["local_cluster", "render_task", "run_on_dask"]
+__all__ = ["OUTPUTS", "local_cluster", "render_task", "run_on_dask"]
+
+#: Where a Dask sweep's files are written: by the workers into the shared ``out_dir``, or
+#: by the client from the pixels the workers return.
+OUTPUTS = ("shared", "client")
 
 _SESSIONS: dict = {}           # per worker process: cache key -> SceneSession
 _LOCK = threading.Lock()       # a worker with several threads renders one job at a time
@@ -49,16 +57,25 @@ def _session(scene: str, load_params: Mapping, variant: str, scene_hash: str) ->
 
 
 def render_task(scene: str, load_params: Mapping, variant: str, scene_hash: str, job: dict,
-                key: str, out_dir: str, ctx: Mapping, reference=None, swept=(),
-                files: Mapping | None = None) -> dict:
-    """One job in a worker process (the cached scene, loaded on first use); its row.
-    ``swept``: every update key of the sweep, made opaque before the first render so that
-    no later job compiles a kernel; ``files``: ``preview`` / ``compression`` of
-    :func:`~mi_normalmap.batch.frames.write_frame`."""
+                key: str, out_dir: str | None, ctx: Mapping, reference=None, swept=(),
+                files: Mapping | None = None):
+    """One job in a worker process (the cached scene, loaded on first use).
+
+    With ``out_dir`` the worker writes the job's files there and returns its manifest row;
+    with ``out_dir=None`` it writes nothing and returns ``(image, render seconds, error vs
+    reference, worker)`` for the client to write. ``swept``: every update key of the sweep,
+    made opaque before the first render so that no later job compiles a kernel; ``files``:
+    ``preview`` / ``compression`` of :func:`~mi_normalmap.batch.frames.write_frame`."""
+    import os
+    import socket
+
     with _LOCK:
         session = _session(scene, load_params, variant, scene_hash)
         sweep_job = SweepJob.from_dict(job)
         session.prepare(list(swept) + list(sweep_job.updates))
+        if out_dir is None:
+            image, seconds, error = render_frame(session, sweep_job, reference)
+            return image, seconds, error, f"{socket.gethostname()}:{os.getpid()}"
         return render_job(session, sweep_job, key, out_dir, ctx, reference, **(files or {}))
 
 
@@ -92,8 +109,10 @@ def _client(executor):
 
 
 def run_on_dask(executor, scene: Path, load_params: Mapping, variant: str, todo, out_dir,
-                reference, keep_going: bool, files: Mapping | None = None):
-    """Yield the rows of ``todo`` (``(SweepJob, key, context)``) as the cluster finishes them."""
+                reference, keep_going: bool, files: Mapping | None = None,
+                outputs: str = "shared"):
+    """Yield the rows of ``todo`` (``(SweepJob, key, context)``) as the cluster finishes them
+    (``outputs``: one of :data:`OUTPUTS`, module docstring)."""
     import distributed
 
     from .._util import one_line
@@ -111,8 +130,9 @@ def run_on_dask(executor, scene: Path, load_params: Mapping, variant: str, todo,
         futures = {}
         swept = sorted({k for job, _, _ in todo for k in job.updates})
         for job, key, ctx in todo:
+            target = str(out_dir) if outputs == "shared" else None
             fut = client.submit(render_task, str(scene), dict(load_params), variant, base_hash,
-                                job.as_dict(), key, str(out_dir), dict(ctx), ref, swept,
+                                job.as_dict(), key, target, dict(ctx), ref, swept,
                                 dict(files or {}),
                                 key=f"mi-normalmap-render-{job.name}-{token}", pure=False)
             futures[fut] = (job, key, ctx)
@@ -121,6 +141,11 @@ def run_on_dask(executor, scene: Path, load_params: Mapping, variant: str, todo,
             job, key, ctx = futures[fut]
             try:
                 row = fut.result()
+                if outputs == "client":
+                    image, seconds, error, worker = row
+                    row = write_frame(out_dir, job, key, ctx, image, seconds, error,
+                                      **(files or {}))
+                    row["worker"] = worker
             except Exception as exc:
                 yield _row(job, "failed", key, ctx, failure=one_line(exc, with_type=True))
                 if not keep_going:

@@ -46,7 +46,7 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                  params: Mapping[str, str] | None = None, variant: str | None = None,
                  force: bool = False, keep_going: bool = False,
                  session: SceneSession | None = None, preview: bool = False,
-                 compression: str = DEFAULT_COMPRESSION) -> Manifest:
+                 compression: str = DEFAULT_COMPRESSION, outputs: str = "shared") -> Manifest:
     """Render one image per job of ``scene`` into ``out_dir``; resumable. See docs/batch.md.
 
     Args:
@@ -77,6 +77,9 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
             :data:`mi_normalmap.io.exr.COMPRESSIONS`; default ``"none"``
             (:data:`~mi_normalmap.batch.frames.DEFAULT_COMPRESSION`). Not part of the
             resume key: a rerun with another compression keeps the files it finds.
+        outputs: with an executor, who writes the files: ``"shared"`` (the workers, into
+            ``out_dir`` on storage every host sees) or ``"client"`` (the workers return the
+            pixels and this process writes them: clusters without shared storage).
 
     Returns:
         :class:`Manifest`, rows in job order.
@@ -91,6 +94,8 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
     if compression not in COMPRESSIONS:
         raise ValueError(f"render_sweep: compression={compression!r}; accepted: "
                          f"{', '.join(COMPRESSIONS)}")
+    if outputs not in ("shared", "client"):
+        raise ValueError(f"render_sweep: outputs={outputs!r}; accepted: 'shared', 'client'")
     if not isinstance(preview, bool):
         raise TypeError(f"render_sweep: preview={preview!r}; accepted: True or False")
     jobs = normalize_jobs(jobs, spp=spp, seed=seed)
@@ -156,7 +161,7 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                     from .dask import run_on_dask
 
                     finished = run_on_dask(executor, scene, load_params, variant, todo, out,
-                                           reference, keep_going, writing)
+                                           reference, keep_going, writing, outputs)
                 else:
                     finished = _run_here(session, todo, out, reference, keep_going, writing)
                 for row in finished:

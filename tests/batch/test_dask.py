@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import threading
 import time
 
@@ -51,6 +52,37 @@ def test_dask_sweep_equals_the_local_one(scalar, tmp_path, client):
     again = batch.render_sweep(scene, jobs, tmp_path / "dask", spp=4, progress=False,
                                executor=client)
     assert again.count("skipped") == len(jobs) and len(manifest_lines(tmp_path / "dask")) == 7
+
+
+def test_outputs_back_to_the_client(scalar, tmp_path, client, monkeypatch):
+    """outputs="client": the workers render and return the pixels, the client writes every
+    file (counted in this process) and its row; the EXRs are bitwise the local executor's,
+    the rows name the workers that rendered, no temporary is left, a rerun skips all."""
+    from mi_normalmap.batch import dask as bdask
+
+    scene = write_scene(tmp_path)
+    jobs = _jobs(5)
+    here = batch.render_sweep(scene, jobs, tmp_path / "local", spp=4, progress=False)
+    written = []
+    real = bdask.write_frame
+
+    def counting(out_dir, job, *args, **kwargs):
+        written.append(job.name)
+        return real(out_dir, job, *args, **kwargs)
+
+    monkeypatch.setattr(bdask, "write_frame", counting)
+    there = batch.render_sweep(scene, jobs, tmp_path / "back", spp=4, progress=False,
+                               executor=client, outputs="client", preview=True)
+    assert there.ok and sorted(written) == sorted(r["name"] for r in here.rows)
+    for a, b in zip(here.paths, there.paths):
+        np.testing.assert_array_equal(exr.read_exr(a)[0], exr.read_exr(b)[0])
+        assert b.with_suffix(".png").is_file()
+    workers = {f"{socket.gethostname()}:{pid}" for pid in client.run(os.getpid).values()}
+    assert {r["worker"] for r in manifest_lines(tmp_path / "back")} <= workers
+    assert leftovers(tmp_path / "back") == []
+    again = batch.render_sweep(scene, jobs, tmp_path / "back", spp=4, progress=False,
+                               executor=client, outputs="client")
+    assert again.count("skipped") == len(jobs) and len(written) == len(jobs)
 
 
 def test_killing_a_worker_mid_sweep_loses_and_duplicates_nothing(scalar, tmp_path, client):
