@@ -180,6 +180,44 @@ def overhead(kind, jobs, args, session, options):
             "launches": len(history)}
 
 
+def file_costs(session, job, args, reps: int = 20) -> list[dict]:
+    """CPU time (this thread) and size of each file a frame can have, for one rendered frame
+    of the sweep: the PNG preview, the EXR under each compression, and the fsync of an
+    atomic write (the same EXR written with and without it)."""
+    from mi_normalmap import _util
+    from mi_normalmap.images import write_png_preview
+    from mi_normalmap.io.exr import COMPRESSIONS, write_exr
+
+    image = session.render(job)
+    session.reset()
+    out = Path(args.out) / "files"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+
+    def cost(write, path):
+        write(path)  # warm
+        cpu, wall = time.thread_time(), time.perf_counter()
+        for _ in range(reps):
+            write(path)
+        return {"cpu_ms": (time.thread_time() - cpu) / reps * 1e3,
+                "wall_ms": (time.perf_counter() - wall) / reps * 1e3,
+                "bytes": path.stat().st_size}
+
+    rows = [{"file": "PNG preview (zlib level 1)",
+             **cost(lambda p: write_png_preview(p, image, compress_level=1), out / "f.png")}]
+    for c in ("none", *[c for c in COMPRESSIONS if c != "none"]):
+        rows.append({"file": f"EXR {c}",
+                     **cost(lambda p: write_exr(p, image, compression=c), out / f"{c}.exr")})
+    real = _util.os.fsync
+    _util.os.fsync = lambda fd: None
+    try:
+        rows.append({"file": "EXR none, no fsync",
+                     **cost(lambda p: write_exr(p, image, compression="none"), out / "n.exr")})
+    finally:
+        _util.os.fsync = real
+    return rows
+
+
 def reload_per_frame(args, n) -> float:
     """Seconds per frame of the old way: the XML loaded with $angle for every frame."""
     from mi_normalmap import batch
@@ -406,6 +444,11 @@ def main(argv=None) -> int:
                       f"{100 * x['overhead_min']:8.1f}% {x['cpu_ms']:7.1f} "
                       f"{100 * x['cpu_overhead']:7.1f}% {x['bytes'] / 1024:9.0f}  "
                       + " ".join(f"{v:.3f}" for v in x["ratios"]))
+        print(f"\nper-frame files of one {args.res}x{args.res} frame, written alone "
+              "(CPU time of the writing thread, wall time, size):")
+        for f in file_costs(session, batch.normalize_jobs(light_jobs(1), spp=args.spp)[0], args):
+            print(f"  {f['file']:28} CPU {f['cpu_ms']:6.2f} ms  wall {f['wall_ms']:6.2f} ms  "
+                  f"{f['bytes'] / 1024:7.0f} KB")
         for r in results:
             print(f"{r['kind']} sweeps: kernels compiled after the first job {r['compiled']}, "
                   f"kernel hashes the first job did not launch {r['new_kernels']} "

@@ -471,8 +471,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     w = sub.add_parser("sweep", help="render a scene once per job (resumable; local or Dask)",
                        description="Render SCENE once per job into OUT_DIR (NAME.exr, NAME.png "
-                                   "with --preview, manifest.jsonl). The scene loads once; a job sets parameters "
-                                   "named as mi.traverse names them (light.position, "
+                                   "with --preview, manifest.jsonl). The scene loads once; "
+                                   "a job sets parameters named as mi.traverse names them (light.position, "
                                    "quad.to_world, quad.rotate, ...normalmap.filename) in place, "
                                    "or XML $parameters (reloading). Complete outputs are kept, so "
                                    "a killed sweep resumes. See docs/batch.md.")
@@ -502,8 +502,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--preview", action="store_true",
                    help="also write an 8-bit sRGB PNG preview per job (costs CPU time)")
     w.add_argument("--exr-compression", dest="exr_compression", default="none",
-                   choices=_exr_compressions(), help="lossless EXR compression (default: none, the "
-                                              "fastest; zip: ~35%% smaller, ~3x the CPU time)")
+                   choices=_exr_compressions(),
+                   help="lossless EXR compression (default: none, the fastest; zip: ~35%% "
+                        "smaller, ~3x the CPU time)")
     w.add_argument("--force", action="store_true", help="re-render complete outputs too")
     w.add_argument("--keep-going", dest="keep_going", action="store_true",
                    help="record a failing job and continue")

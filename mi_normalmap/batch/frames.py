@@ -36,8 +36,8 @@ from ..io.exr import read_exr, write_exr
 from .jobs import SweepJob
 from .session import SceneSession
 
-__all__ = ["DEFAULT_COMPRESSION", "HEADER_FIELDS", "is_complete", "render_frame", "render_job", "scene_label",
-           "write_frame"]
+__all__ = ["DEFAULT_COMPRESSION", "HEADER_FIELDS", "is_complete", "render_frame", "render_job",
+           "scene_label", "write_frame"]
 
 #: EXR header attributes a sweep writes.
 HEADER_FIELDS = ("job", "params", "xml_params", "spp", "seed", "variant", "scene",
