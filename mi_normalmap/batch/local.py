@@ -70,9 +70,9 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
         force: render complete jobs again.
         keep_going: record a failing job and continue (else it raises after its row).
         session: reuse an already loaded :class:`SceneSession` of ``scene`` (local only).
-        preview: also write an 8-bit sRGB PNG preview per job (off by default: it costs
-            about as much CPU as a 256 x 256, 16 spp frame's file writing without it; see
-            docs/batch.md, "Speed"). A resume with ``preview`` makes the missing ones.
+        preview: also write an 8-bit sRGB PNG preview per job (off by default: ~22 ms of
+            CPU per 256 x 256 frame, 5x its uncompressed EXR; see docs/batch.md, "Speed").
+            A resume with ``preview`` makes the missing ones from the EXRs.
         compression: the EXRs' (lossless) compression, one of
             :data:`mi_normalmap.io.exr.COMPRESSIONS`; default ``"none"``
             (:data:`~mi_normalmap.batch.frames.DEFAULT_COMPRESSION`). Not part of the
@@ -187,7 +187,7 @@ def _run_here(session, todo, out, reference, keep_going, files):
     """Yield the rows of ``todo`` rendered in this process, in order.
 
     The files of rendered jobs are written by one background thread while the next jobs
-    render (compression and ``fsync`` release the GIL, as do Dr.Jit's kernels), at most
+    render (Dr.Jit's kernels release the GIL, so do ``fsync`` and the file writes), at most
     :data:`WRITE_QUEUE` jobs pending; a job's row is yielded once its EXR is in place.
     ``files``: ``preview`` and ``compression`` of :func:`write_frame`.
     """
