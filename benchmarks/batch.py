@@ -433,7 +433,7 @@ def main(argv=None) -> int:
               "the minima, and each round's ratio). default = EXR (no compression) + manifest "
               "row per frame, no PNG preview")
         print("CPU = CPU time of this process (all threads) per frame, and its overhead "
-              "(median of the per-round ratios): robust to other processes' load")
+              "(median of the per-round ratios): less sensitive to other processes' load")
         print(f"{'sweep':9} {'files':12} {'ms/frame':>9} {'overhead':>9} {'(minima)':>9} "
               f"{'CPU ms':>7} {'CPU ovh':>8} {'KB/frame':>9}  rounds")
         for r in results:
