@@ -376,7 +376,7 @@ def _show_progress(progress: bool) -> bool:
     return bool(progress) and callable(isatty) and bool(isatty())
 
 
-def _render_passes(scene, spp, seed, passes, progress, sensor):
+def _render_passes(scene, spp, seed, passes, progress, sensor, check_memory=True):
     """Render, returning ``(image float32 (H, W, C), spp, passes, seconds)``."""
     import drjit as dr
     import mitsuba as mi
@@ -395,7 +395,9 @@ def _render_passes(scene, spp, seed, passes, progress, sensor):
     size = film.crop_size()
     plan = _pass_plan(spp, int(size[0]) * int(size[1]), passes)
     passes = len(plan)
-    check_film_memory(int(size[0]), int(size[1]), _film_channels(film), passes, label="render")
+    if check_memory:
+        check_film_memory(int(size[0]), int(size[1]), _film_channels(film), passes,
+                          label="render")
     if (int(seed) + 1) * passes > _SEED_LIMIT:
         raise ValueError(f"render: seed={seed} with passes={passes} exceeds Mitsuba's 32-bit "
                          f"seeds (need (seed + 1) * passes <= 2**32)")
@@ -425,7 +427,7 @@ def _render_passes(scene, spp, seed, passes, progress, sensor):
 
 def render(scene, spp: int | None = None, seed: int = 0, passes: int | None = None,
            progress: bool = True, *, params: Mapping[str, str] | None = None,
-           sensor: int = 0) -> np.ndarray:
+           sensor: int = 0, check_memory: bool = True) -> np.ndarray:
     """Render a scene in the active variant; optionally as several equally weighted passes.
 
     Args:
@@ -439,6 +441,9 @@ def render(scene, spp: int | None = None, seed: int = 0, passes: int | None = No
         progress: show a tqdm bar over passes on stderr (only when stderr is a terminal).
         params: XML ``$name`` parameters, only with a path.
         sensor: index of the sensor to render.
+        check_memory: check that the film's buffers fit the available memory first
+            (:func:`check_film_memory`, ~0.5 ms); ``False`` for a caller that already did
+            for this film, such as a sweep rendering one loaded scene many times.
 
     Returns:
         float32 (H, W, C) linear image (C from the film: 3 for ``rgb``, 4 for ``rgba``);
@@ -446,7 +451,7 @@ def render(scene, spp: int | None = None, seed: int = 0, passes: int | None = No
     """
     require_variant("render")
     loaded, _ = _as_scene(scene, params)
-    return _render_passes(loaded, spp, seed, passes, progress, sensor)[0]
+    return _render_passes(loaded, spp, seed, passes, progress, sensor, check_memory)[0]
 
 
 @dataclass(frozen=True)

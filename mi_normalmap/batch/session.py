@@ -91,6 +91,7 @@ class SceneSession:
         self.params = mi.traverse(self.scene)
         self.originals: dict = {}
         self._touched: set[str] = set()
+        self._memory_checked: set[int] = set()  # spp values whose film memory was checked
         self.prepare(self._swept)
 
     def prepare(self, keys: Iterable[str]) -> None:
@@ -229,7 +230,11 @@ class SceneSession:
         from ..render import render
 
         self.apply(job)
-        return render(self.scene, spp=job.spp, seed=job.seed, progress=False)
+        first = job.spp not in self._memory_checked  # traverse cannot resize the film
+        image = render(self.scene, spp=job.spp, seed=job.seed, progress=False,
+                       check_memory=first)
+        self._memory_checked.add(job.spp)
+        return image
 
 
 def _copy(value):

@@ -413,3 +413,21 @@ def test_a_scene_dict_is_swept_like_its_xml(scalar, tmp_path):
                                   render(scene(3.0), spp=4, progress=False))
     assert sweep(scene(), [{"light.intensity.value": 3.0}], out).count("skipped") == 1
     assert sweep(scene(2.0), [{"light.intensity.value": 3.0}], out).count("rendered") == 1
+
+
+def test_film_memory_is_checked_once_per_load_and_spp(scalar, tmp_path, monkeypatch):
+    """The film memory check runs for a sweep's first render of each spp on each loaded
+    scene, not per frame (traverse updates cannot resize the film); a reload checks again."""
+    from mi_normalmap import render as render_module
+
+    calls = []
+    real = render_module.check_film_memory
+    monkeypatch.setattr(render_module, "check_film_memory",
+                        lambda *a, **k: (calls.append(a), real(*a, **k))[1])
+    scene = write_scene(tmp_path)
+    jobs = [{"light.intensity.value": v} for v in (1, 2, 3)] + [
+        {"light.intensity.value": 4, "spp": 2}, {"light.intensity.value": 5},
+        {"res": 6}, {"res": 6, "light.intensity.value": 2}]
+    manifest = sweep(scene, jobs, tmp_path / "out")
+    assert manifest.count("rendered") == len(jobs)
+    assert [(a[0], a[1]) for a in calls] == [(8, 8), (8, 8), (6, 6)]
