@@ -651,7 +651,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also recover these nested-BSDF parameters, comma-separated: albedo "
                          "(per texel: needs a float bitmap reflectance), specular, exponent "
                          "(global constants); written beside the map (_albedo.exr/.png, .json)")
-    rc.add_argument("--parametrisation", default="slopes", choices=["slopes", "vector", "height"],
+    rc.add_argument("--parametrisation", default="slopes", choices=["slopes", "vector", "height", "height+slopes"],
                     help="the normals' variables (default slopes; see docs/recovery.md)")
     rc.add_argument("--png-bits", dest="png_bits", type=int, default=8, choices=[8, 16])
     rc.add_argument("--seed", type=int, default=0)

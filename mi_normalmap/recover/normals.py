@@ -21,6 +21,11 @@ normals ``n`` (map space: the texel's raw ``(2 r - 1, 2 g - 1, 2 b - 1)`` frame)
   :func:`mi_normalmap.textures.height_to_normal`). Integrable by construction: a map that is
   not the gradient of a height (noise, cut mortar steps) cannot be represented exactly.
   A starting map is integrated by least squares (conjugate gradients, numpy).
+* ``"height+slopes"``: 3 per texel corner: the height above plus a residual slope field
+  (stored at each texel's top-left corner, scaled by :data:`RESIDUAL_SCALE`), so any map is
+  representable; the optimiser starts from the start map's integrable projection with a zero
+  residual. A prior, not a free lunch: it wins where the truth is integrable (maps baked from
+  heights or geometry) and loses where it is not (``docs/recovery.md``, "Priors").
 
 ``docs/recovery.md`` compares them (error against time on diffuse and Blinn-Phong data).
 All arrays here are ``(rows, cols, C)`` numpy float32 on the host and flat ``mi.Float``
@@ -34,7 +39,12 @@ from .maps import rgb_from_slopes, slopes_from_rgb
 
 __all__ = ["PARAMETRISATIONS", "parametrisation"]
 
-PARAMETRISATIONS = ("slopes", "vector", "height")
+PARAMETRISATIONS = ("slopes", "vector", "height", "height+slopes")
+
+#: How much slower (per optimiser step) the residual slopes of ``"height+slopes"`` move than
+#: the height's own slopes.
+RESIDUAL_SCALE = 0.25
+
 
 
 class _Slopes:
@@ -54,6 +64,10 @@ class _Slopes:
 
     def to_rgb(self, x: np.ndarray) -> np.ndarray:
         return rgb_from_slopes(x)
+
+    def start(self, rgb: np.ndarray) -> np.ndarray:
+        """The optimiser's starting parameters for a starting map (:meth:`from_rgb` here)."""
+        return self.from_rgb(rgb)
 
     def normals_dr(self, mi, dr, x, size):
         """Flat parameters at the map's grid -> (nx, ny, nz) ``mi.Float`` per texel."""
@@ -163,10 +177,58 @@ class _Height(_Slopes):
         return -sx * inv, -sy * inv, inv
 
 
+class _HeightSlopes(_Height):
+    """``"height+slopes"``: the height's slopes plus a residual slope field that moves
+    :data:`RESIDUAL_SCALE` times as fast (module docstring)."""
+    name = "height+slopes"
+    channels = 3
+
+    def split(self, x: np.ndarray):
+        x = np.asarray(x, np.float64)
+        return x[..., :1], RESIDUAL_SCALE * x[:-1, :-1, 1:3]
+
+    def from_rgb(self, rgb: np.ndarray, iterations: int = 400) -> np.ndarray:
+        h = super().from_rgb(rgb, iterations)
+        x = np.zeros(h.shape[:2] + (3,), np.float32)
+        x[..., 0] = h[..., 0]
+        resid = (slopes_from_rgb(rgb).astype(np.float64) - self.slopes(h)) / RESIDUAL_SCALE
+        x[:-1, :-1, 1:3] = resid
+        return x
+
+    def start(self, rgb: np.ndarray) -> np.ndarray:
+        """The starting point: the start map projected onto heights (its best integrable
+        fit), the residual zero: the projection drops the start's non-integrable speckle,
+        and the residual slopes can grow back only what the images ask for."""
+        x = self.from_rgb(rgb)
+        x[..., 1:3] = 0.0
+        return x
+
+    def to_rgb(self, x: np.ndarray) -> np.ndarray:
+        h, resid = self.split(x)
+        return rgb_from_slopes(self.slopes(h) + resid)
+
+    def normals_dr(self, mi, dr, x, size):
+        rows, cols = size
+        i = dr.arange(mi.UInt32, rows * cols)
+        r = i // cols
+        c = i - r * cols
+        w = cols + 1
+        k00, k01 = 3 * (r * w + c), 3 * (r * w + c + 1)
+        k10, k11 = 3 * ((r + 1) * w + c), 3 * ((r + 1) * w + c + 1)
+        h00, h01 = dr.gather(mi.Float, x, k00), dr.gather(mi.Float, x, k01)
+        h10, h11 = dr.gather(mi.Float, x, k10), dr.gather(mi.Float, x, k11)
+        sx = 0.5 * ((h01 - h00) + (h11 - h10)) + RESIDUAL_SCALE * dr.gather(mi.Float, x, k00 + 1)
+        sy = (0.5 * self.ysign) * ((h10 - h00) + (h11 - h01)) \
+            + RESIDUAL_SCALE * dr.gather(mi.Float, x, k00 + 2)
+        inv = dr.rsqrt(sx * sx + sy * sy + 1.0)
+        return -sx * inv, -sy * inv, inv
+
+
 def parametrisation(name: str, convention: str):
     """The parametrisation ``name`` (one of :data:`PARAMETRISATIONS`) for a map of
     ``convention``; ``ValueError`` naming the accepted values otherwise."""
-    table = {"slopes": _Slopes, "vector": _Vector, "height": _Height}
+    table = {"slopes": _Slopes, "vector": _Vector, "height": _Height,
+             "height+slopes": _HeightSlopes}
     if name not in table:
         raise ValueError(f"recover_normal_map: parametrisation={name!r}; accepted: "
                          f"{', '.join(PARAMETRISATIONS)}")

@@ -398,8 +398,8 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
             The albedo's start is the scene's, scaled per channel so that one render with
             the scene's placeholder map has the targets' total (before the map's start is
             computed; not on a resume).
-        parametrisation: the normals' variables, ``"slopes"`` (default), ``"vector"`` or
-            ``"height"`` (:mod:`.normals`).
+        parametrisation: the normals' variables, ``"slopes"`` (default), ``"vector"``,
+            ``"height"`` or ``"height+slopes"`` (:mod:`.normals`).
         unknowns_lr: Adam's step on the joint unknowns' variables (default ``lr``), decayed
             as ``lr``.
 
@@ -529,7 +529,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     stopped = "iterations"
     per_iter: list[float] = []
     full_grid = param.grid(map_size)
-    full_x = param.from_rgb(init_rgb)
+    full_x = param.start(init_rgb)
     opt, li, it = None, level_index, 0
     for li in range(level_index, len(levels)):
         size = levels[li]

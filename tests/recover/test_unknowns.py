@@ -230,7 +230,28 @@ def test_parametrisations_represent_a_map(convention):
         parametrisation("normal", convention)
 
 
-@pytest.mark.parametrize("name", ["slopes", "vector", "height"])
+def test_height_plus_slopes_represents_any_map_and_starts_from_its_integrable_part():
+    """``height+slopes`` round-trips any map, a non-integrable one (slopes with curl) too, to
+    float precision; its optimiser start is the height's projection of the map (the same
+    map as ``height`` gives, 1e-3 deg), which on the curl map is far off (> 5 deg mean)."""
+    from mi_normalmap.recover import angular_error_deg
+    from mi_normalmap.recover.maps import rgb_from_slopes
+    from mi_normalmap.recover.normals import parametrisation
+
+    y, x = (np.mgrid[0:SIZE, 0:SIZE] + 0.5) / SIZE * 2 * np.pi * 2
+    curl = rgb_from_slopes(np.stack([0.35 * np.sin(y), -0.35 * np.sin(x)], -1))
+    for truth in (_smooth_map(), curl):
+        hs = parametrisation("height+slopes", "opengl")
+        x0 = hs.from_rgb(truth)
+        assert x0.shape == (SIZE + 1, SIZE + 1, 3)
+        assert angular_error_deg(hs.to_rgb(x0), truth).max() < 1e-3
+        h = parametrisation("height", "opengl")
+        projected = h.to_rgb(h.from_rgb(truth))
+        assert angular_error_deg(hs.to_rgb(hs.start(truth)), projected).max() < 1e-3
+    assert angular_error_deg(projected, curl).mean() > 5.0
+
+
+@pytest.mark.parametrize("name", ["slopes", "vector", "height", "height+slopes"])
 def test_every_parametrisation_recovers(llvm, name):
     """Each parametrisation, from a flat start on diffuse data, 40 iterations: the error
     falls by more than 3x (measured 38.8 to 3.4 slopes, 2.3 vector, 8.3 height); the result
