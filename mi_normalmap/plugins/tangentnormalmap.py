@@ -246,12 +246,12 @@ def _texture_axis_signs(mi, texture) -> tuple[float, float]:
 def _tangent_attributes(shape, si, active):
     """``(vertex_tangent, vertex_tsign, has)`` of ``shape`` at ``si``: ``mi.Vector3f``,
     ``mi.Float`` and ``mi.Bool``; zeros and ``has = False`` where the shape lacks either
-    attribute (or where ``shape`` is None). Called per shape (``dr.dispatch``) in JIT variants,
-    directly in scalar ones."""
+    attribute (or where ``shape`` is None). Scalar variants (one shape per call); JIT variants
+    call the shape pointer's attribute methods directly (see ``uv_frame``)."""
     import drjit as dr
     import mitsuba as mi
 
-    # (dr.dispatch passes None where no shape is registered, e.g. a hand-made interaction.)
+    # (None where no shape is registered, e.g. a hand-made interaction.)
     has = False if shape is None else (shape.has_attribute(TANGENT_ATTRIBUTE, active)
                                        & shape.has_attribute(SIGN_ATTRIBUTE, active))
     if _known_false(dr, has):
@@ -315,9 +315,16 @@ def _build(mi, dr):
             if not jit and shape is None:
                 return h, None
             if jit:
-                # One call per shape reads both attributes (their face and barycentric
-                # lookups shared); shapes without them return has = False.
-                tangent, tsign, has = dr.dispatch(shape, _tangent_attributes, si, active)
+                # Mitsuba's own vectorised attribute calls on the shape pointer: derivatives
+                # flow through them to the attribute buffers, both ways (a Python
+                # dr.dispatch here isolates the gradients and forward-mode AD through a
+                # mesh's vertex_tangent fails; one dispatch reading both attributes was no
+                # measurably faster).
+                has = (shape.has_attribute(TANGENT_ATTRIBUTE, active)
+                       & shape.has_attribute(SIGN_ATTRIBUTE, active))
+                mask = active & has
+                tangent = shape.eval_attribute_3(TANGENT_ATTRIBUTE, si, mask)
+                tsign = shape.eval_attribute_1(SIGN_ATTRIBUTE, si, mask)
             else:
                 tangent, tsign, has = _tangent_attributes(shape, si, active)
                 if not has:

@@ -58,19 +58,10 @@ def torus_scene(rgb, *, tangents: str = "auto", material: str = "blinnphong", al
     import mitsuba as mi
 
     from ..meshes import to_mitsuba
-    from .synthetic import load
+    from .synthetic import load, nested_bsdf_dict
 
     mesh, tangent, tsign = _torus_mesh(segments, sides)
-    kd = {"type": "rgb", "value": [float(albedo)] * 3} if np.ndim(albedo) == 0 else \
-        {"type": "bitmap", "data": np.asarray(albedo, np.float32), "raw": True}
-    if material == "blinnphong":
-        nested = {"type": "blinnphong", "diffuse_reflectance": kd,
-                  "specular_reflectance": float(specular), "exponent": float(exponent)}
-    elif material == "diffuse":
-        nested = {"type": "diffuse", "reflectance": kd}
-    else:
-        raise ValueError(f"torus_scene: material={material!r}; accepted: 'blinnphong', "
-                         f"'diffuse'")
+    nested = nested_bsdf_dict(material, albedo, specular, exponent, where="torus_scene")
     obj = to_mitsuba(mesh, tangent, tsign, name="torus")
     obj.set_bsdf(load({"type": "tangentnormalmap", "tangents": tangents,
                        "convention": convention,

@@ -161,18 +161,24 @@ class _Height(_Slopes):
     def to_rgb(self, x: np.ndarray) -> np.ndarray:
         return rgb_from_slopes(self.slopes(x))
 
-    def normals_dr(self, mi, dr, x, size):
+    def _height_slopes_dr(self, mi, dr, x, size):
+        """``(sx, sy, k00)`` per texel on the device: the corner heights' slopes and the
+        flat index of the texel's top-left corner's first value (``channels`` per corner)."""
         rows, cols = size
         i = dr.arange(mi.UInt32, rows * cols)
         r = i // cols
         c = i - r * cols
-        w = cols + 1
-        h00 = dr.gather(mi.Float, x, r * w + c)
-        h01 = dr.gather(mi.Float, x, r * w + c + 1)
-        h10 = dr.gather(mi.Float, x, (r + 1) * w + c)
-        h11 = dr.gather(mi.Float, x, (r + 1) * w + c + 1)
+        w, k = cols + 1, self.channels
+        k00, k01 = k * (r * w + c), k * (r * w + c + 1)
+        k10, k11 = k * ((r + 1) * w + c), k * ((r + 1) * w + c + 1)
+        h00, h01 = dr.gather(mi.Float, x, k00), dr.gather(mi.Float, x, k01)
+        h10, h11 = dr.gather(mi.Float, x, k10), dr.gather(mi.Float, x, k11)
         sx = 0.5 * ((h01 - h00) + (h11 - h10))
         sy = (0.5 * self.ysign) * ((h10 - h00) + (h11 - h01))
+        return sx, sy, k00
+
+    def normals_dr(self, mi, dr, x, size):
+        sx, sy, _ = self._height_slopes_dr(mi, dr, x, size)
         inv = dr.rsqrt(sx * sx + sy * sy + 1.0)
         return -sx * inv, -sy * inv, inv
 
@@ -208,18 +214,9 @@ class _HeightSlopes(_Height):
         return rgb_from_slopes(self.slopes(h) + resid)
 
     def normals_dr(self, mi, dr, x, size):
-        rows, cols = size
-        i = dr.arange(mi.UInt32, rows * cols)
-        r = i // cols
-        c = i - r * cols
-        w = cols + 1
-        k00, k01 = 3 * (r * w + c), 3 * (r * w + c + 1)
-        k10, k11 = 3 * ((r + 1) * w + c), 3 * ((r + 1) * w + c + 1)
-        h00, h01 = dr.gather(mi.Float, x, k00), dr.gather(mi.Float, x, k01)
-        h10, h11 = dr.gather(mi.Float, x, k10), dr.gather(mi.Float, x, k11)
-        sx = 0.5 * ((h01 - h00) + (h11 - h10)) + RESIDUAL_SCALE * dr.gather(mi.Float, x, k00 + 1)
-        sy = (0.5 * self.ysign) * ((h10 - h00) + (h11 - h01)) \
-            + RESIDUAL_SCALE * dr.gather(mi.Float, x, k00 + 2)
+        sx, sy, k00 = self._height_slopes_dr(mi, dr, x, size)
+        sx = sx + RESIDUAL_SCALE * dr.gather(mi.Float, x, k00 + 1)
+        sy = sy + RESIDUAL_SCALE * dr.gather(mi.Float, x, k00 + 2)
         inv = dr.rsqrt(sx * sx + sy * sy + 1.0)
         return -sx * inv, -sy * inv, inv
 

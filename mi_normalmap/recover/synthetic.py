@@ -15,7 +15,7 @@ import numpy as np
 
 from .multilight import PointLight
 
-__all__ = ["ring_lights", "quad_scene_dict", "flat_rgb", "load", "render_direct"]
+__all__ = ["ring_lights", "nested_bsdf_dict", "quad_scene_dict", "flat_rgb", "load", "render_direct"]
 
 
 def ring_lights(count: int = 6, elevation_deg: float = 45.0, distance: float = 3.0,
@@ -39,6 +39,23 @@ def flat_rgb(size: tuple[int, int]) -> np.ndarray:
     return rgb
 
 
+def nested_bsdf_dict(material: str, albedo, specular: float, exponent: float, *,
+                     where: str) -> dict:
+    """The known surface BSDF inside ``tangentnormalmap``: ``"blinnphong"`` (``kd = albedo``,
+    ``ks = specular``, ``p = exponent``) or ``"diffuse"``; ``albedo`` a float or an
+    ``(H, W, 3)`` linear RGB texture. ``where`` names the caller in the error."""
+    if np.ndim(albedo) == 0:
+        kd = {"type": "rgb", "value": [float(albedo)] * 3}
+    else:
+        kd = {"type": "bitmap", "data": np.asarray(albedo, np.float32), "raw": True}
+    if material == "blinnphong":
+        return {"type": "blinnphong", "diffuse_reflectance": kd,
+                "specular_reflectance": float(specular), "exponent": float(exponent)}
+    if material == "diffuse":
+        return {"type": "diffuse", "reflectance": kd}
+    raise ValueError(f"{where}: material={material!r}; accepted: 'blinnphong', 'diffuse'")
+
+
 def quad_scene_dict(normal_rgb, *, albedo=0.5, material: str = "blinnphong",
                     specular: float = 0.3, exponent: float = 32.0, size: int = 128,
                     convention: str = "opengl", spp: int = 4, emitters=(),
@@ -53,19 +70,7 @@ def quad_scene_dict(normal_rgb, *, albedo=0.5, material: str = "blinnphong",
     """
     import mitsuba as mi
 
-    if np.ndim(albedo) == 0:
-        kd = {"type": "rgb", "value": [float(albedo)] * 3}
-    else:
-        kd = {"type": "bitmap", "data": np.asarray(albedo, np.float32),
-              "raw": True}
-    if material == "blinnphong":
-        nested = {"type": "blinnphong", "diffuse_reflectance": kd,
-                  "specular_reflectance": float(specular), "exponent": float(exponent)}
-    elif material == "diffuse":
-        nested = {"type": "diffuse", "reflectance": kd}
-    else:
-        raise ValueError(f"quad_scene_dict: material={material!r}; accepted: 'blinnphong', "
-                         f"'diffuse'")
+    nested = nested_bsdf_dict(material, albedo, specular, exponent, where="quad_scene_dict")
     scene = {
         "type": "scene",
         "sensor": {
