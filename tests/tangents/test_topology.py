@@ -37,20 +37,26 @@ def _both(P, UV, F, N):
                                                                             impl="numba")
 
 
-def assert_same_topology(a, b):
+def assert_same_topology(a, b, plan_a=None, plan_b=None, *, same_plan_dtypes=False):
+    """Every array of two topologies equal (dtype, shape, values), and of their sum plans
+    (by default ``a``'s from the numpy builder, ``b``'s compiled: the pair arrays' values
+    equal, their dtypes may differ: compiled pairs are uint32)."""
     for name in ("n_vertices", "n_faces", "has_uvs", "n_groups", "n_sequential"):
         assert getattr(a, name) == getattr(b, name), name
     for name in TOPOLOGY_ARRAYS:
         x, y = getattr(a, name), getattr(b, name)
         assert x.dtype == y.dtype and x.shape == y.shape, name
         np.testing.assert_array_equal(x, y, err_msg=name)
-    pa, pb = TT.sum_plan(a, impl="numpy"), TT.sum_plan(b, impl="numba")
+    pa = TT.sum_plan(a, impl="numpy") if plan_a is None else plan_a
+    pb = TT.sum_plan(b, impl="numba") if plan_b is None else plan_b
     assert len(pa.tables) == len(pb.tables)
     for x, y in zip(pa.tables, pb.tables):
-        assert x.dtype == y.dtype == np.uint32
+        assert x.dtype == y.dtype == np.uint32 and x.shape == y.shape
         np.testing.assert_array_equal(x, y)
-    for name in PLAN_ARRAYS:                      # values equal (compiled pair: uint32)
-        np.testing.assert_array_equal(getattr(pa, name), getattr(pb, name), err_msg=name)
+    for name in PLAN_ARRAYS:
+        x, y = getattr(pa, name), getattr(pb, name)
+        assert not same_plan_dtypes or x.dtype == y.dtype, name
+        np.testing.assert_array_equal(x, y, err_msg=name)
 
 
 @pytest.mark.parametrize("name", FIXTURES)

@@ -20,8 +20,8 @@ from mi_normalmap.tangents import topology as TT
 from mi_normalmap.tangents.inputs import check_mesh
 from mi_normalmap.tangents.numpy_baseline import vertex_normals
 from tests.support import DATA, REPO
-from tests.tangents.test_topology import (FIXTURES, PLAN_ARRAYS, TOPOLOGY_ARRAYS, grid_meshes,
-                                          needs_numba)
+from tests.tangents.test_topology import (FIXTURES, TOPOLOGY_ARRAYS, assert_same_topology,
+                                          grid_meshes, needs_numba)
 
 pytestmark = needs_numba
 
@@ -32,22 +32,10 @@ def _prepared(P, UV, F, N):
 
 
 def assert_identical(a, b):
-    """Every array of two compiled topologies and their sum plans equal, dtype included."""
-    for name in ("n_vertices", "n_faces", "has_uvs", "n_groups", "n_sequential"):
-        assert getattr(a, name) == getattr(b, name), name
-    for name in TOPOLOGY_ARRAYS:
-        x, y = getattr(a, name), getattr(b, name)
-        assert x.dtype == y.dtype and x.shape == y.shape, name
-        np.testing.assert_array_equal(x, y, err_msg=name)
-    pa, pb = TT.sum_plan(a, threads=1), TT.sum_plan(b, threads=2)
-    assert len(pa.tables) == len(pb.tables)
-    for x, y in zip(pa.tables, pb.tables):
-        assert x.dtype == y.dtype and x.shape == y.shape
-        np.testing.assert_array_equal(x, y)
-    for name in PLAN_ARRAYS:
-        x, y = getattr(pa, name), getattr(pb, name)
-        assert x.dtype == y.dtype
-        np.testing.assert_array_equal(x, y, err_msg=name)
+    """Every array of two compiled topologies and their sum plans (one thread, two) equal,
+    dtype included."""
+    assert_same_topology(a, b, TT.sum_plan(a, threads=1), TT.sum_plan(b, threads=2),
+                         same_plan_dtypes=True)
 
 
 def _serial_and_parallel(mesh, threads):
