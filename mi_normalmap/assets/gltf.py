@@ -68,7 +68,7 @@ from ..meshes import SIGN_TOL, TriMesh, split_vertices, to_mitsuba, transform_me
 from ..render import mitsuba_values
 from .. import tangents as _tangents   # lazy package: MikkTSpace loads only when computed
 from ..variant import require_variant
-from .obj import _check_film, _identifier, default_view
+from .obj import ConvertResult, _check_film, _identifier, default_view
 
 __all__ = [
     "TANGENT_MODES",
@@ -585,15 +585,11 @@ def load_gltf(path, *, scene_index: int | None = None, tangents: str = "auto",
 
 
 @dataclass(frozen=True)
-class GltfConvertResult:
-    """What :func:`write_gltf_scene_xml` wrote."""
+class GltfConvertResult(ConvertResult):
+    """What :func:`write_gltf_scene_xml` wrote: :class:`~mi_normalmap.assets.obj.ConvertResult`
+    and the images written beside the scene (GLB-embedded or data-URI textures)."""
 
-    xml_path: Path
-    ply_paths: tuple[Path, ...]
-    image_paths: tuple[Path, ...]
-    part_names: tuple[str, ...]
-    face_count: int
-    vertex_count: int
+    image_paths: tuple[Path, ...] = ()
 
     def summary(self) -> str:
         return (f"{self.xml_path}: {len(self.part_names)} shape(s) "
@@ -648,9 +644,11 @@ def write_gltf_scene_xml(gltf_path, xml_path, *, mesh_dir=None, scene_index: int
         "frames in PLY files (tangent_x/_y/_z, tsign_x = -glTF w), principled BSDFs inside\n"
         "tangentnormalmap (OpenGL-convention normal maps). Register our plugins before\n"
         "loading (mi_normalmap.register())."))
-    return GltfConvertResult(xml_path, tuple(plys), tuple(textures.written),
-                             tuple(p.name for p in model.parts), model.face_count,
-                             sum(p.mesh.vertex_count for p in model.parts))
+    return GltfConvertResult(xml_path=xml_path, ply_paths=tuple(plys),
+                             part_names=tuple(p.name for p in model.parts),
+                             face_count=model.face_count,
+                             vertex_count=sum(p.mesh.vertex_count for p in model.parts),
+                             image_paths=tuple(textures.written))
 
 
 def _check_images(material, staged: _Textures) -> None:
