@@ -113,6 +113,23 @@ def cluster_corners(corner_vertex, t, w, nv, max_chord2, ref_of_corner, first_re
 
 
 @njit(cache=True, nogil=True)
+def _reference_values(ref_corner, t, w):
+    """``(tangent, sign)`` of each output vertex: its reference corner's ``t`` row and ``w``
+    ((V', 3) and (V',) float32; zeros and +1 where ``ref_corner`` is -1)."""
+    total = ref_corner.shape[0]
+    tangent = np.zeros((total, 3), np.float32)
+    sign = np.ones(total, np.float32)
+    for i in range(total):
+        r = ref_corner[i]
+        if r >= 0:
+            tangent[i, 0] = t[r, 0]
+            tangent[i, 1] = t[r, 1]
+            tangent[i, 2] = t[r, 2]
+            sign[i] = w[r]
+    return tangent, sign
+
+
+@njit(cache=True, nogil=True)
 def number_clusters(corner_vertex, t, w, nv, most, ref_of_corner, first_ref, next_ref):
     """Output vertex of every cluster, numbered as the numpy rounds number them.
 
@@ -128,17 +145,8 @@ def number_clusters(corner_vertex, t, w, nv, most, ref_of_corner, first_ref, nex
         labels = np.empty(C, np.uint32)
         for c in range(C):
             labels[c] = corner_vertex[c]
-        source = np.arange(nv)
-        tangent = np.zeros((nv, 3), np.float32)
-        sign = np.ones(nv, np.float32)
-        for i in range(nv):
-            r = first_ref[i]
-            if r >= 0:
-                tangent[i, 0] = t[r, 0]
-                tangent[i, 1] = t[r, 1]
-                tangent[i, 2] = t[r, 2]
-                sign[i] = w[r]
-        return labels, source, first_ref.copy(), tangent, sign
+        tangent, sign = _reference_values(first_ref, t, w)
+        return labels, np.arange(nv), first_ref.copy(), tangent, sign
     count = np.zeros(most + 2, np.int64)            # clusters made in round k (k >= 1)
     for v in range(nv):
         r = first_ref[v]
@@ -178,13 +186,5 @@ def number_clusters(corner_vertex, t, w, nv, most, ref_of_corner, first_ref, nex
     labels = np.empty(C, np.uint32)
     for c in range(C):
         labels[c] = label_of_ref[ref_of_corner[c]]
-    tangent = np.zeros((total, 3), np.float32)
-    sign = np.ones(total, np.float32)
-    for i in range(total):
-        r = ref_corner[i]
-        if r >= 0:
-            tangent[i, 0] = t[r, 0]
-            tangent[i, 1] = t[r, 1]
-            tangent[i, 2] = t[r, 2]
-            sign[i] = w[r]
+    tangent, sign = _reference_values(ref_corner, t, w)
     return labels, source, ref_corner, tangent, sign
