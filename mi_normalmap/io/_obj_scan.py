@@ -140,6 +140,19 @@ def _next_line(data, i, n):
     return i + 1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _number(data, i, n, pow10, defer, nd, kind, slot):
+    """:func:`_float` at ``data[i]``, a deferred token recorded as row ``nd`` of ``defer``
+    (``kind``: 0 v, 1 vt, 2 vn; ``slot``: the value's flat index; its byte range):
+    ``(value, next index, status, rows of defer used)``."""
+    t0 = i
+    x, i, st = _float(data, i, n, pow10)
+    if st == DEFER:
+        defer[nd, 0], defer[nd, 1], defer[nd, 2], defer[nd, 3] = kind, slot, t0, i
+        nd += 1
+    return x, i, st, nd
+
+
 @njit(cache=True, nogil=True)
 def scan(data, pow10):
     """Scan the OBJ bytes ``data`` (uint8). Returns a tuple:
@@ -195,36 +208,23 @@ def scan(data, pow10):
         if klen == 1 and data[k0] == 118:                                   # v
             for j in range(3):
                 i = _skip_space(data, i, n)
-                t0 = i
-                x, i, st = _float(data, i, n, pow10)
+                x, i, st, nd = _number(data, i, n, pow10, defer, nd, 0, 3 * nv + j)
                 if st == GIVE_UP:
                     return (GIVE_UP,) + bad[1:]
-                if st == DEFER:
-                    defer[nd, 0], defer[nd, 1], defer[nd, 2], defer[nd, 3] = 0, 3 * nv + j, t0, i
-                    nd += 1
                 v[nv, j] = x
             nv += 1
             i = _next_line(data, i, n)           # (a w or colours after xyz: ignored)
         elif klen == 2 and data[k0] == 118 and data[k0 + 1] == 116:      # vt
             i = _skip_space(data, i, n)
-            t0 = i
-            x, i, st = _float(data, i, n, pow10)
+            x, i, st, nd = _number(data, i, n, pow10, defer, nd, 1, 2 * nvt)
             if st == GIVE_UP:
                 return (GIVE_UP,) + bad[1:]
-            if st == DEFER:
-                defer[nd, 0], defer[nd, 1], defer[nd, 2], defer[nd, 3] = 1, 2 * nvt, t0, i
-                nd += 1
             vt[nvt, 0] = x
             i = _skip_space(data, i, n)
             if i < n and not _is_eol(data[i]) and data[i] != 35:
-                t0 = i
-                y, i, st = _float(data, i, n, pow10)
+                y, i, st, nd = _number(data, i, n, pow10, defer, nd, 1, 2 * nvt + 1)
                 if st == GIVE_UP:
                     return (GIVE_UP,) + bad[1:]
-                if st == DEFER:
-                    defer[nd, 0], defer[nd, 1] = 1, 2 * nvt + 1
-                    defer[nd, 2], defer[nd, 3] = t0, i
-                    nd += 1
                 vt[nvt, 1] = y
             else:
                 vt[nvt, 1] = 0.0
@@ -233,13 +233,9 @@ def scan(data, pow10):
         elif klen == 2 and data[k0] == 118 and data[k0 + 1] == 110:      # vn
             for j in range(3):
                 i = _skip_space(data, i, n)
-                t0 = i
-                x, i, st = _float(data, i, n, pow10)
+                x, i, st, nd = _number(data, i, n, pow10, defer, nd, 2, 3 * nvn + j)
                 if st == GIVE_UP:
                     return (GIVE_UP,) + bad[1:]
-                if st == DEFER:
-                    defer[nd, 0], defer[nd, 1], defer[nd, 2], defer[nd, 3] = 2, 3 * nvn + j, t0, i
-                    nd += 1
                 vn[nvn, j] = x
             nvn += 1
             i = _next_line(data, i, n)
