@@ -243,33 +243,6 @@ def _texture_axis_signs(mi, texture) -> tuple[float, float]:
     return perturb.uv_axis_signs(params["to_uv"].matrix, where=f"{XML_TYPE}: normalmap.to_uv")
 
 
-def _tangent_attributes(shape, si, active):
-    """``(vertex_tangent, vertex_tsign, has)`` of ``shape`` at ``si``: ``mi.Vector3f``,
-    ``mi.Float`` and ``mi.Bool``; zeros and ``has = False`` where the shape lacks either
-    attribute (or where ``shape`` is None). Scalar variants (one shape per call); JIT variants
-    call the shape pointer's attribute methods directly (see ``uv_frame``)."""
-    import drjit as dr
-    import mitsuba as mi
-
-    # (None where no shape is registered, e.g. a hand-made interaction.)
-    has = False if shape is None else (shape.has_attribute(TANGENT_ATTRIBUTE, active)
-                                       & shape.has_attribute(SIGN_ATTRIBUTE, active))
-    if _known_false(dr, has):
-        return mi.Vector3f(0.0), mi.Float(0.0), mi.Bool(False)
-    mask = active & has
-    tangent = shape.eval_attribute_3(TANGENT_ATTRIBUTE, si, mask)
-    tsign = shape.eval_attribute_1(SIGN_ATTRIBUTE, si, mask)
-    return mi.Vector3f(tangent.x, tangent.y, tangent.z), mi.Float(tsign), mi.Bool(has)
-
-
-def _known_false(dr, mask) -> bool:
-    """``mask`` is false when traced: a Python ``False`` or a literal all-false JIT mask (what
-    ``has_attribute`` returns for a shape without the attribute)."""
-    if not dr.is_array_v(mask):
-        return not mask
-    return mask.state == dr.VarState.Literal and not mask[0]
-
-
 def _build(mi, dr):
     """Define the ``tangentnormalmap`` class for the active variant (see :func:`per_variant`)."""
     jit = dr.is_jit_v(mi.Float)
@@ -314,21 +287,17 @@ def _build(mi, dr):
             shape = si.shape
             if not jit and shape is None:
                 return h, None
-            if jit:
-                # Mitsuba's own vectorised attribute calls on the shape pointer: derivatives
-                # flow through them to the attribute buffers, both ways (a Python
-                # dr.dispatch here isolates the gradients and forward-mode AD through a
-                # mesh's vertex_tangent fails; one dispatch reading both attributes was no
-                # measurably faster).
-                has = (shape.has_attribute(TANGENT_ATTRIBUTE, active)
-                       & shape.has_attribute(SIGN_ATTRIBUTE, active))
-                mask = active & has
-                tangent = shape.eval_attribute_3(TANGENT_ATTRIBUTE, si, mask)
-                tsign = shape.eval_attribute_1(SIGN_ATTRIBUTE, si, mask)
-            else:
-                tangent, tsign, has = _tangent_attributes(shape, si, active)
-                if not has:
-                    return h, None
+            # Mitsuba's own vectorised attribute calls on the shape pointer: derivatives flow
+            # through them to the attribute buffers, both ways (a Python dr.dispatch reading
+            # both attributes at once isolates the gradients: forward-mode AD through a mesh's
+            # vertex_tangent failed).
+            has = (shape.has_attribute(TANGENT_ATTRIBUTE, active)
+                   & shape.has_attribute(SIGN_ATTRIBUTE, active))
+            if not jit and not has:
+                return h, None
+            mask = active & has
+            tangent = shape.eval_attribute_3(TANGENT_ATTRIBUTE, si, mask)
+            tsign = shape.eval_attribute_1(SIGN_ATTRIBUTE, si, mask)
             c, s, ok = perturb.local_tangent(tangent, si.sh_frame)
             ok = ok & active & has
             w = dr.select(tsign < 0.0, mi.Float(-1.0), mi.Float(1.0))
