@@ -326,10 +326,22 @@ def _convert_gltf(args: argparse.Namespace, out: Path) -> int:
     return 0
 
 
-def _cmd_recover(args: argparse.Namespace) -> int:
-    import time
+def _process_age() -> float:
+    """Seconds since this process started (Linux: ``/proc/self/stat``'s start time against
+    ``CLOCK_BOOTTIME``, 10 ms resolution), so that a time limit counts the interpreter's start
+    and the imports too; 0 where that is not available."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")     # field 22: starttime
+        return max(0.0, time.clock_gettime(time.CLOCK_BOOTTIME) - started)
+    except (OSError, ValueError, IndexError, AttributeError):
+        return 0.0
 
-    start = time.monotonic()
+
+def _cmd_recover(args: argparse.Namespace) -> int:
+    # --time-limit counts from the process's start (interpreter and imports included)
+    start = time.monotonic() - _process_age()
     out = Path(args.output)
     if out.suffix.lower() != ".exr":
         raise UserError(f"-o {out}: the output must be an .exr file (a .png is written beside it)")
@@ -351,7 +363,12 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     from . import recover
 
     deadline = None if args.time_limit is None else start + args.time_limit - 1.0
+    watch = None
+    if args.time_limit is not None:
+        watch = _RecoverWatchdog(start, args, out)
     problem = recover.load_problem(scene, args.images, args.lights)
+    if watch is not None:
+        watch.problem = problem
     if unknowns:
         from .recover.unknowns import resolve_unknowns
 
@@ -366,11 +383,19 @@ def _cmd_recover(args: argparse.Namespace) -> int:
                                         deadline=deadline, checkpoint=args.checkpoint,
                                         progress=not args.quiet, seed=args.seed,
                                         unknowns=unknowns,
-                                        parametrisation=args.parametrisation)
+                                        parametrisation=args.parametrisation,
+                                        best=None if watch is None else watch.best)
+    if watch is not None:
+        watch.finish()          # from here on the watchdog does nothing
     paths = result.write(out, png_bits=args.png_bits)
+    if watch is not None:
+        watch.release()
     line = (f"{paths[0]} ({problem.map_size[1]}x{problem.map_size[0]}, "
             f"{result.timings['iterations']} iterations, {result.stopped}, "
-            f"{time.monotonic() - start:.1f} s); png {paths[1]}")
+            f"{time.monotonic() - start:.1f} s); png {paths[1]}; "
+            f"parametrisation {result.parametrisation}")
+    if result.non_integrability is not None:
+        line += f" (non-integrability of the start {result.non_integrability:.3f})"
     if truth is not None:
         err = result.error_deg(truth)
         line += (f"; angular error mean {float(err.mean()):.2f} deg, "
@@ -381,6 +406,73 @@ def _cmd_recover(args: argparse.Namespace) -> int:
         line += f"; albedo {paths[2]}"
     print(line)
     return 0
+
+
+class _RecoverWatchdog:
+    """``recover --time-limit S``: the hard end of the command.
+
+    The loop stops between iterations at ``start + S - 1 s``; an iteration (a new light
+    set's first one compiles kernels) or the start can run past that. This timer fires at
+    ``start + S - HARD_MARGIN_S``: unless the command has finished, it writes the best map so
+    far (:class:`~mi_normalmap.recover.budget.BestSoFar`: the start, or the placeholder if
+    the start is not ready) atomically, prints the usual line and ends the process at once
+    (``os._exit``: no clean-up is pending, outputs are atomic, a checkpoint write is not
+    cut off: both hold ``WRITE_LOCK``)."""
+
+    HARD_MARGIN_S = 0.5
+
+    def __init__(self, start: float, args, out: Path):
+        from .recover.budget import WRITE_LOCK, BestSoFar
+
+        self.best, self.lock = BestSoFar(), WRITE_LOCK
+        self.start, self.args, self.out = start, args, out
+        self.problem, self.finished = None, False
+        self.best.watchdog(start + args.time_limit - self.HARD_MARGIN_S, self._expire)
+
+    def finish(self) -> None:
+        """The command has its result: take the lock (the watchdog may be writing; then it
+        exits the process and this never returns) and disarm the watchdog."""
+        self.lock.acquire()
+        self.finished = True
+        self.best.cancel()
+
+    def release(self) -> None:
+        self.lock.release()
+
+    def _expire(self, snap) -> None:
+        with self.lock:
+            if self.finished:
+                return
+            elapsed = time.monotonic() - self.start
+            if snap is None and self.problem is not None:
+                snap = {"rgb": self.problem.initial_rgb[..., :3], "unknowns": {},
+                        "stage": "placeholder", "iteration": -1, "parametrisation": None}
+            if snap is None:
+                print(f"mi-normalmap: error: --time-limit {self.args.time_limit:g}: ran out "
+                      f"({elapsed:.1f} s) before the problem was loaded; nothing written",
+                      file=sys.stderr, flush=True)
+                os._exit(EXIT_USAGE)
+            import numpy as np
+
+            from .recover import Result
+
+            extra = {k: np.asarray(v, np.float32) for k, v in snap["unknowns"].items()}
+            result = Result(rgb=np.asarray(snap["rgb"], np.float32),
+                            convention=self.problem.convention,
+                            initial_rgb=np.asarray(snap["rgb"], np.float32),
+                            albedo=extra.get("albedo"), specular=extra.get("specular"),
+                            exponent=float(extra["exponent"].ravel()[0])
+                            if "exponent" in extra else None,
+                            parametrisation=snap["parametrisation"] or "slopes")
+            paths = result.write(self.out, png_bits=self.args.png_bits)
+            what = {"placeholder": "the scene's placeholder map (the start was not ready)",
+                    "start": "the start map", "resumed": "the checkpoint's best map",
+                    "descent": f"the best iterate, iteration {snap['iteration']}"}
+            print(f"\n{paths[0]} ({self.problem.map_size[1]}x{self.problem.map_size[0]}, "
+                  f"time_limit: hard stop at {elapsed:.1f} s, wrote {what[snap['stage']]}); "
+                  f"png {paths[1]}", flush=True)
+            sys.stderr.flush()
+            os._exit(0)
 
 
 def _cmd_textures(args: argparse.Namespace) -> int:
@@ -651,8 +743,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also recover these nested-BSDF parameters, comma-separated: albedo "
                          "(per texel: needs a float bitmap reflectance), specular, exponent "
                          "(global constants); written beside the map (_albedo.exr/.png, .json)")
-    rc.add_argument("--parametrisation", default="slopes", choices=["slopes", "vector", "height", "height+slopes"],
-                    help="the normals' variables (default slopes; see docs/recovery.md)")
+    rc.add_argument("--parametrisation", default="auto",
+                    choices=["auto", "slopes", "vector", "height", "height+slopes"],
+                    help="the normals' variables (default auto: height+slopes where the start "
+                         "map is close to a height field, else slopes; see docs/recovery.md)")
     rc.add_argument("--png-bits", dest="png_bits", type=int, default=8, choices=[8, 16])
     rc.add_argument("--seed", type=int, default=0)
     rc.add_argument("--variant", default=None)

@@ -27,6 +27,11 @@ normals ``n`` (map space: the texel's raw ``(2 r - 1, 2 g - 1, 2 b - 1)`` frame)
   residual. A prior, not a free lunch: it wins where the truth is integrable (maps baked from
   heights or geometry) and loses where it is not (``docs/recovery.md``, "Priors").
 
+``"auto"`` (the default of :func:`~.optimize.recover_normal_map`) is not a parametrisation of
+its own: it chooses ``"height+slopes"`` or ``"slopes"`` from the *start map* (photometric
+stereo, the search, or the user's map; never the truth) by :func:`non_integrability`, the share
+of the start's slope energy that no height field explains (:func:`choose_parametrisation`).
+
 ``docs/recovery.md`` compares them (error against time on diffuse and Blinn-Phong data).
 All arrays here are ``(rows, cols, C)`` numpy float32 on the host and flat ``mi.Float``
 (row-major, C per element) on the device.
@@ -37,9 +42,19 @@ import numpy as np
 
 from .maps import rgb_from_slopes, slopes_from_rgb
 
-__all__ = ["PARAMETRISATIONS", "parametrisation"]
+__all__ = ["PARAMETRISATIONS", "INTEGRABLE_BELOW", "choose_parametrisation",
+           "non_integrability", "parametrisation"]
 
 PARAMETRISATIONS = ("slopes", "vector", "height", "height+slopes")
+
+#: :func:`choose_parametrisation` picks ``"height+slopes"`` when the start map's
+#: :func:`non_integrability` is below this, else ``"slopes"``. Measured (``docs/recovery.md``,
+#: "Choosing the prior from the data"): starts of height-made maps 0.02 to 0.13, starts of
+#: curl fields 0.86 to 0.97; 0.35 is about their geometric middle.
+INTEGRABLE_BELOW = 0.35
+
+#: Below this rms slope the start map carries no shape to judge (a flat start): ``"slopes"``.
+_FLAT_RMS_SLOPE = 1e-3
 
 #: How much slower (per optimiser step) the residual slopes of ``"height+slopes"`` move than
 #: the height's own slopes.
@@ -219,6 +234,32 @@ class _HeightSlopes(_Height):
         sy = sy + RESIDUAL_SCALE * dr.gather(mi.Float, x, k00 + 2)
         inv = dr.rsqrt(sx * sx + sy * sy + 1.0)
         return -sx * inv, -sy * inv, inv
+
+
+def non_integrability(rgb: np.ndarray, convention: str) -> float:
+    """How far a raw map ``(H, W, 3)`` is from the gradient of any height field, in [0, 1].
+
+    ``sqrt(sum |s - grad h|^2 / sum |s|^2)`` over all texels, with ``s`` the map's slopes and
+    ``h`` their least-squares corner heights (the ``"height"`` parametrisation's stencil and
+    fit, so 0 means exactly representable by it). An energy ratio, not a per-texel median:
+    a few speckled texels (a glossy start's outliers) barely move it, while a curl field
+    spread over the whole map gives nearly 1. ``nan`` for a (nearly) flat map."""
+    h_param = _Height(convention)
+    s = slopes_from_rgb(rgb).astype(np.float64)
+    energy = float(np.sum(s * s))
+    if energy <= (_FLAT_RMS_SLOPE ** 2) * s.shape[0] * s.shape[1]:
+        return float("nan")
+    r = s - h_param.slopes(h_param.from_rgb(rgb))
+    return float(np.sqrt(np.sum(r * r) / energy))
+
+
+def choose_parametrisation(rgb: np.ndarray, convention: str) -> tuple[str, float]:
+    """``("height+slopes" or "slopes", non_integrability)`` for a start map: the integrable
+    prior where the start is close to a height field (:data:`INTEGRABLE_BELOW`), the exact
+    per-texel slopes otherwise, and for a flat start (nothing to judge: ``nan``)."""
+    ratio = non_integrability(rgb, convention)
+    name = "height+slopes" if ratio < INTEGRABLE_BELOW else "slopes"   # nan -> slopes
+    return name, ratio
 
 
 def parametrisation(name: str, convention: str):

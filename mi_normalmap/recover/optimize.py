@@ -38,6 +38,7 @@ import hashlib
 import io
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,8 +50,9 @@ from ..io.exr import write_exr
 from ..io.png import write_png
 from ..textures.encoding import decode_normals, quantize
 from .maps import angular_error_deg, rgb_channels, rgb_from_slopes, slopes_from_rgb
+from .budget import WRITE_LOCK
 from .multilight import render_lights
-from .normals import PARAMETRISATIONS, parametrisation as _parametrisation
+from .normals import PARAMETRISATIONS, choose_parametrisation, parametrisation as _parametrisation
 from .unknowns import UNKNOWNS, resolve_unknowns
 
 __all__ = ["Result", "recover_normal_map", "default_levels", "slopes_from_rgb",
@@ -58,8 +60,21 @@ __all__ = ["Result", "recover_normal_map", "default_levels", "slopes_from_rgb",
 
 LOSSES = ("huber", "l2")
 
-#: Time budgeted for a call's first iteration before it is measured (see the loop).
+#: Time budgeted for a call's first iteration before it is measured (see the loop), on an
+#: idle machine; scaled by the load (:func:`_first_iteration_estimate`).
 _FIRST_ITERATION_S = [4.0]
+
+
+def _first_iteration_estimate() -> float:
+    """Seconds the next call's first iteration may take: :data:`_FIRST_ITERATION_S` (4 s, or
+    twice the last call's typical iteration in this process, whose kernels Dr.Jit has
+    cached) times the machine's load per core when above 1 (the trace and compile share the
+    cores: measured 3 s at load 1 and 25 s at load 13 on 2 cores for a new light set)."""
+    try:
+        per_core = os.getloadavg()[0] / max(os.cpu_count() or 1, 1)
+    except OSError:
+        per_core = 1.0
+    return _FIRST_ITERATION_S[0] * max(1.0, per_core)
 
 
 # ---------------------------------------------------------------------------------------
@@ -127,7 +142,9 @@ class Result:
         specular: with ``"specular"``, the specular reflectance ``(C,)`` (C = 1 grey or 3
             RGB, as the scene holds it), else None.
         exponent: with ``"exponent"``, the Blinn-Phong exponent (float), else None.
-        parametrisation: the normals' parametrisation used.
+        parametrisation: the normals' parametrisation used (with ``"auto"``: the one chosen).
+        non_integrability: with ``parametrisation="auto"``, the start map's
+            :func:`~.normals.non_integrability` that chose it (``nan``: a flat start), else None.
     """
 
     rgb: np.ndarray
@@ -140,6 +157,7 @@ class Result:
     specular: np.ndarray | None = None
     exponent: float | None = None
     parametrisation: str = "slopes"
+    non_integrability: float | None = None
 
     def scalars(self) -> dict:
         """The recovered global unknowns, JSON-ready (empty without any)."""
@@ -312,7 +330,8 @@ def _save_checkpoint(path: Path, payload: dict) -> None:
 
     buf = io.BytesIO()
     np.savez(buf, **payload)
-    atomic_write(path, lambda f: f.write(buf.getvalue()))
+    with WRITE_LOCK:         # a watchdog (budget.py) does not exit halfway through it
+        atomic_write(path, lambda f: f.write(buf.getvalue()))
 
 
 def _rescale_albedo(mi, dr, problem, u, target_np, spp, sampler_obj, seed) -> None:
@@ -353,8 +372,8 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                        deadline: float | None = None, checkpoint=None,
                        checkpoint_every: int = 20, progress: bool = False,
                        sampler: str = "stratified", init_share: float = 2.0 / 3.0,
-                       callback=None, unknowns=(), parametrisation: str = "slopes",
-                       unknowns_lr: float | None = None) -> Result:
+                       callback=None, unknowns=(), parametrisation: str = "auto",
+                       unknowns_lr: float | None = None, best=None) -> Result:
     """Recover the surface's normal map from the problem's images (see the module docstring).
 
     Args:
@@ -398,10 +417,15 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
             The albedo's start is the scene's, scaled per channel so that one render with
             the scene's placeholder map has the targets' total (before the map's start is
             computed; not on a resume).
-        parametrisation: the normals' variables, ``"slopes"`` (default), ``"vector"``,
-            ``"height"`` or ``"height+slopes"`` (:mod:`.normals`).
+        parametrisation: the normals' variables, ``"auto"`` (the default: ``"height+slopes"``
+            where the start map is close to a height field, else ``"slopes"``, chosen by
+            :func:`.normals.choose_parametrisation` once the start is known), ``"slopes"``,
+            ``"vector"``, ``"height"`` or ``"height+slopes"`` (:mod:`.normals`).
         unknowns_lr: Adam's step on the joint unknowns' variables (default ``lr``), decayed
             as ``lr``.
+        best: a :class:`.budget.BestSoFar` to publish to: the scene's placeholder map at
+            once, the start map when it is ready, then every new best iterate (for a watchdog
+            that must write a result at a fixed time, whatever the loop is doing).
 
     Returns:
         :class:`Result`.
@@ -418,7 +442,11 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     if isinstance(spp, bool) or not isinstance(spp, int) or spp < 1:
         raise ValueError(f"recover_normal_map: spp must be a positive integer; got {spp!r}")
     map_size = tuple(problem.map_size)
-    param = _parametrisation(parametrisation, problem.convention)
+    auto_param = parametrisation == "auto"
+    if not auto_param and parametrisation not in PARAMETRISATIONS:
+        raise ValueError(f"recover_normal_map: parametrisation={parametrisation!r}; accepted: "
+                         f"auto, {', '.join(PARAMETRISATIONS)}")
+    param = None if auto_param else _parametrisation(parametrisation, problem.convention)
     extra = resolve_unknowns(problem.params, unknowns)
     extra_lr = lr if unknowns_lr is None else float(unknowns_lr)
     if isinstance(init, str) and init == "auto":
@@ -448,7 +476,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     target = mi.TensorXf(target_np)
     n_values = target_np.size
     delta = huber_delta * max(float(target_np.mean()), 1e-8)
-    fingerprint = _fingerprint(problem, levels, spp, param.name, [u.name for u in extra])
+    fingerprint = _fingerprint(problem, levels, spp, parametrisation, [u.name for u in extra])
     if sampler not in ("stratified", "independent", "scene"):
         raise ValueError(f"recover_normal_map: sampler={sampler!r}; accepted: 'stratified', "
                          f"'independent', 'scene'")
@@ -466,6 +494,9 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                              f"(images, lights, map size, levels or spp differ); delete it or "
                              f"choose another --checkpoint path")
     t_init = time.monotonic()
+    if best is not None:
+        best.publish(np.asarray(problem.initial_rgb, np.float32)[..., :3], math.inf,
+                     {u.name: u.current(params) for u in extra}, -1, "placeholder")
     if state is None:
         for u in extra:
             if u.name == "albedo":
@@ -512,6 +543,13 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         best_rgb, best_loss = init_rgb, math.inf
         elapsed_before = 0.0
         best_extra = {u.name: u.current(params) for u in extra}
+    ratio = None
+    if auto_param:       # from the start map (on a resume: the same start, the same choice)
+        name, ratio = choose_parametrisation(init_rgb, problem.convention)
+        param = _parametrisation(name, problem.convention)
+    if best is not None:
+        best.publish(best_rgb, best_loss, best_extra, global_iter - 1,
+                     "start" if state is None else "resumed", param.name)
     init_s = time.monotonic() - t_init
     # the joint unknowns: one Adam each for the whole run (all levels)
     extra_opt = {}
@@ -545,10 +583,9 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         it = start_iter
         while it < iters[li]:
             if deadline is not None:
-                # the first iteration traces and compiles its kernels (measured 1-3 s with
-                # our Python BSDFs on 2 busy cores): budget 4 s for it, or twice the last
-                # call's typical iteration in this process (Dr.Jit caches the kernels)
-                typical = float(np.median(per_iter)) if per_iter else _FIRST_ITERATION_S[0]
+                # the first iteration traces and compiles its kernels (measured 3 s on 2
+                # idle cores, 25 s at load 13): budgeted by _first_iteration_estimate()
+                typical = float(np.median(per_iter)) if per_iter else _first_iteration_estimate()
                 if time.monotonic() + 1.5 * typical + 0.25 > deadline:
                     stopped = "time_limit"
                     break
@@ -607,6 +644,9 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
             history.append(record)
             if loss_value < best_loss:
                 best_loss, best_rgb, best_extra = loss_value, rgb_now, extra_now
+                if best is not None:
+                    best.publish(best_rgb, best_loss, best_extra, global_iter, "descent",
+                                 param.name)
             if callback is not None:
                 callback(global_iter, rgb_now, record)
             if bar is not None:
@@ -659,6 +699,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     total = time.monotonic() - t0
     timings = {"init_s": init_s, "optimise_s": total - init_s, "total_s": total,
                "iterations": len(per_iter),
+               "first_iteration_s": per_iter[0] if per_iter else float("nan"),
                "per_iteration_s": float(np.median(per_iter[2:])) if len(per_iter) > 2
                else (float(np.median(per_iter)) if per_iter else float("nan"))}
     found = {u.name: np.asarray(best_extra[u.name], np.float32) for u in extra}
@@ -667,7 +708,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                   timings=timings, stopped=stopped, albedo=found.get("albedo"),
                   specular=found.get("specular"),
                   exponent=float(found["exponent"][0]) if "exponent" in found else None,
-                  parametrisation=param.name)
+                  parametrisation=param.name, non_integrability=ratio)
 
 
 def _payload(fingerprint, init_rgb, history, level_index, level_iter, global_iter, opt,

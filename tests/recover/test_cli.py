@@ -191,3 +191,65 @@ def test_recover_albedo_writes_it_beside_the_map(dataset, capsys):
     assert (dataset / "map_albedo.png").exists()
     side = json.loads((dataset / "map.json").read_text())
     assert side["albedo"]["exr"] == "map_albedo.exr" and side["convention"] == "directx"
+
+
+# ---- --time-limit holds for the whole process, even when an iteration overruns ----------
+#: Process start to exit may exceed S by the interpreter's start before the command's clock
+#: starts (imports of the CLI module: 0.1-0.3 s measured) and the hard stop's own write.
+TIME_LIMIT_MARGIN_S = 1.0
+
+_SLOW_ITERATION = """
+import sys, time
+import mi_normalmap.recover.optimize as o
+fast = o.render_lights
+def slow(*a, **k):              # an iteration that overruns any budget (a stuck compile)
+    time.sleep(120)
+    return fast(*a, **k)
+o.render_lights = slow
+o._FIRST_ITERATION_S[0] = 0.0   # and the loop's guess of its cost is wrong: it starts it
+from mi_normalmap.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+_PLAIN = "import sys\nfrom mi_normalmap.cli import main\nsys.exit(main(sys.argv[1:]))\n"
+
+
+def _process(code, argv, limit):
+    import subprocess
+    import sys
+    import time
+
+    t = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True,
+                          timeout=limit + 120)
+    return proc, time.monotonic() - t
+
+
+def test_time_limit_holds_when_an_iteration_overruns(dataset):
+    """A real process whose first gradient iteration sleeps 120 s: the watchdog ends it
+    within S (+ margin), exit 0, and the map written is the best so far, i.e. the robust
+    photometric-stereo start, bit for bit through the EXR."""
+    from mi_normalmap.io.exr import read_exr
+    from mi_normalmap.recover import load_problem, photometric_stereo
+
+    limit = 15.0
+    proc, wall = _process(_SLOW_ITERATION, _args(dataset, "--time-limit", str(limit),
+                                                 "--init", "photometric"), limit)
+    assert proc.returncode == 0, proc.stderr
+    assert wall < limit + TIME_LIMIT_MARGIN_S, (wall, proc.stdout)
+    assert "hard stop" in proc.stdout and "the start map" in proc.stdout, proc.stdout
+    start, _ = photometric_stereo(load_problem(dataset / "scene.xml", dataset / "images",
+                                               dataset / "lights.json"), robust=True)
+    written = read_exr(dataset / "map.exr")[0][..., :3]
+    assert np.max(np.abs(written - np.clip(start, 0, 1))) < 1e-3     # EXR half precision
+    assert (dataset / "map.png").exists()
+    assert not list(dataset.glob(".map*.tmp"))                       # atomic: no temporaries
+
+
+def test_time_limit_bounds_the_whole_process(dataset):
+    """A real process, the default recovery, a short limit: start to exit within S
+    (+ margin), the loop itself stopping on time (no hard stop needed)."""
+    limit = 12.0
+    proc, wall = _process(_PLAIN, _args(dataset, "--time-limit", str(limit)), limit)
+    assert proc.returncode == 0, proc.stderr
+    assert wall < limit + TIME_LIMIT_MARGIN_S, (wall, proc.stdout)
+    assert (dataset / "map.exr").exists() and (dataset / "map.png").exists()
