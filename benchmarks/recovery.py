@@ -69,7 +69,8 @@ def setup(material: str, data_spp: int, lights=None, seed: int = 0):
 
 
 def run_method(name: str, problem, truth, budget: float):
-    """``(rgb, start rgb, seconds, history [(t, mean, p95)])`` of one method."""
+    """``(rgb, start rgb, seconds, history [(t, mean, p95)], note)`` of one method (``note``:
+    the parametrisation ``auto`` chose, and the first iteration's seconds)."""
     from mi_normalmap.recover import (angular_error_deg, photometric_stereo,
                                       recover_normal_map, search_normals)
 
@@ -81,7 +82,7 @@ def run_method(name: str, problem, truth, budget: float):
             rgb, _ = photometric_stereo(problem, robust=name == "ps_robust")
         dt = time.monotonic() - t0
         e = angular_error_deg(rgb, truth)
-        return rgb, problem.initial_rgb, dt, [(dt, float(e.mean()), float(np.percentile(e, 95)))]
+        return rgb, problem.initial_rgb, dt, [(dt, float(e.mean()), float(np.percentile(e, 95)))], ""
     init = {"gd_flat": "flat", "gd_flat_multires": "flat", "gd_ps": "photometric",
             "gd_search": "search"}[name]
     levels = [(128, 128)] if name == "gd_flat" else None
@@ -95,7 +96,12 @@ def run_method(name: str, problem, truth, budget: float):
     hist += [(h["time_s"], h["mean_deg"], h["p95_deg"]) for h in result.history]
     e = angular_error_deg(result.rgb, truth)
     hist.append((dt, float(e.mean()), float(np.percentile(e, 95))))
-    return result.rgb, result.initial_rgb, dt, hist
+    note = f"  {result.parametrisation}"
+    if result.non_integrability is not None:
+        note += f" (non-integrability {result.non_integrability:.3f})"
+    note += (f", first iteration {result.timings['first_iteration_s']:.2f} s (its primal "
+             f"{result.timings['first_primal_s']:.2f} s)")
+    return result.rgb, result.initial_rgb, dt, hist, note
 
 
 def iteration_cost(problem, rounds: int, spp: int = 4):
@@ -215,19 +221,18 @@ def failure_modes(args) -> int:
             for method in ("ps_robust", default):
                 problem, truth = setup(data, case.get("data_spp", args.data_spp),
                                        lights=case.get("lights"))
-                _, _, dt, hist = run_method(method, problem, truth, 30.0)
+                _, _, dt, hist, note = run_method(method, problem, truth, 30.0)
                 e = hist[-1]
                 print(f"{data:10s} {name:20s} {method:10s} {dt:6.1f} s  mean {e[1]:6.2f} deg  "
-                      f"p95 {e[2]:6.2f} deg   ({load()})", flush=True)
+                      f"p95 {e[2]:6.2f} deg{note}   ({load()})", flush=True)
     return 0
 
 
-def stranger_problem(material: str, data_spp: int, size: int = 128):
-    """Data the recovery was never tuned on: a height-derived noise map (smoothed random
-    field, DirectX convention), a random albedo texture, 6 point lights at scattered
-    positions, heights and intensities (not a ring), rendered by plain Mitsuba ``direct``."""
-    from mi_normalmap import textures as maps
-    from mi_normalmap.recover import PointLight, make_problem, synthetic as syn
+def stranger_field(size: int = 128):
+    """``(height, albedo, lights)`` of :func:`stranger_problem`: a smoothed random height
+    field (periodic, sd 2.5 texels, rms slope 0.35), a random albedo texture, 6 scattered
+    point lights of different intensities."""
+    from mi_normalmap.recover import PointLight
 
     rng = np.random.default_rng(2027)
     # smoothed white noise (Gaussian low-pass in Fourier space, periodic, sd 2.5 texels),
@@ -241,8 +246,6 @@ def stranger_problem(material: str, data_spp: int, size: int = 128):
     height = field()
     gy, gx = np.gradient(height)
     height *= 0.35 / np.sqrt(np.mean(gx ** 2 + gy ** 2))
-    truth = maps.height_to_normal(height, strength=1.0, wrap="repeat",
-                                  convention="directx") * 0.5 + 0.5
     a = field()
     grey = np.clip(0.45 + 0.15 * a / a.std(), 0.15, 0.8)
     albedo = (grey[..., None] * np.array([1.0, 0.9, 0.8])).astype(np.float32)
@@ -250,6 +253,19 @@ def stranger_problem(material: str, data_spp: int, size: int = 128):
                  (1.5, 1.6, 3.4), (-0.3, -0.6, 3.9)]
     intensities = [14.0, 22.0, 11.0, 18.0, 25.0, 30.0]
     lights = [PointLight(p, (v, v * 0.95, v * 1.05)) for p, v in zip(positions, intensities)]
+    return height, albedo, lights
+
+
+def stranger_problem(material: str, data_spp: int, size: int = 128):
+    """Data the recovery was never tuned on: a height-derived noise map (smoothed random
+    field, DirectX convention), a random albedo texture, 6 point lights at scattered
+    positions, heights and intensities (not a ring), rendered by plain Mitsuba ``direct``."""
+    from mi_normalmap import textures as maps
+    from mi_normalmap.recover import make_problem, synthetic as syn
+
+    height, albedo, lights = stranger_field(size)
+    truth = maps.height_to_normal(height, strength=1.0, wrap="repeat",
+                                  convention="directx") * 0.5 + 0.5
     kw = dict(albedo=albedo, material=material, size=size, convention="directx")
     targets = syn.render_direct(syn.quad_scene_dict(truth.astype(np.float32), **kw), lights,
                                 spp=data_spp, seed=11)
@@ -264,12 +280,12 @@ def stranger(args) -> int:
         default = "gd_search" if data == "blinnphong" else "gd_ps"
         for method in ("ps_robust", "search", default):
             problem, truth = stranger_problem(data, args.data_spp)
-            _, _, dt, hist = run_method(method, problem, truth, budget)
+            _, _, dt, hist, note = run_method(method, problem, truth, budget)
             e = hist[-1]
             start_txt = "" if len(hist) < 2 else \
                 f"  [start {hist[0][0]:5.1f} s {hist[0][1]:5.2f}/{hist[0][2]:5.2f}]"
             print(f"stranger {data:10s} {method:10s} {dt:6.1f} s  mean {e[1]:6.2f} deg  "
-                  f"p95 {e[2]:6.2f} deg{start_txt}   ({load()})", flush=True)
+                  f"p95 {e[2]:6.2f} deg{start_txt}{note}   ({load()})", flush=True)
     return 0
 
 
@@ -321,7 +337,7 @@ def main(argv=None) -> int:
         budget = args.budget_glossy if data == "blinnphong" else args.budget_diffuse
         for method in args.methods.split(","):
             problem, truth = setup(data, args.data_spp)
-            rgb, start, dt, hist = run_method(method, problem, truth, budget)
+            rgb, start, dt, hist, note = run_method(method, problem, truth, budget)
             for t, m, p in hist:
                 rows.append((data, method, t, m, p))
             e = hist[-1]
@@ -330,7 +346,7 @@ def main(argv=None) -> int:
                 f"  [start {hist[0][0]:5.1f} s {hist[0][1]:5.2f}/{hist[0][2]:5.2f}, " \
                 f"{len(hist) - 2} iterations]"
             print(f"{data:10s} {method:17s} {dt:7.2f} s  mean {e[1]:6.2f} deg  "
-                  f"p95 {e[2]:6.2f} deg{start_txt}   ({load()})", flush=True)
+                  f"p95 {e[2]:6.2f} deg{start_txt}{note}   ({load()})", flush=True)
             if args.pictures and method == ("gd_search" if data == "blinnphong" else "gd_ps"):
                 pictures(problem, truth, start, rgb, out, data)
     problem, _ = setup("blinnphong", args.data_spp)

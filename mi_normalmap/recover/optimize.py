@@ -38,7 +38,6 @@ import hashlib
 import io
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,21 +59,16 @@ __all__ = ["Result", "recover_normal_map", "default_levels", "slopes_from_rgb",
 
 LOSSES = ("huber", "l2")
 
-#: Time budgeted for a call's first iteration before it is measured (see the loop), on an
-#: idle machine; scaled by the load (:func:`_first_iteration_estimate`).
+#: A call's first iteration (trace + compile of the renderer's kernels) before anything is
+#: measured: 4 s, or twice the last call's typical iteration in this process (Dr.Jit has
+#: its kernels cached). Only its primal share must fit before the iteration starts: the
+#: primal pass is then timed and the rest judged from that (:data:`BACKWARD_OVER_PRIMAL`).
 _FIRST_ITERATION_S = [4.0]
 
-
-def _first_iteration_estimate() -> float:
-    """Seconds the next call's first iteration may take: :data:`_FIRST_ITERATION_S` (4 s, or
-    twice the last call's typical iteration in this process, whose kernels Dr.Jit has
-    cached) times the machine's load per core when above 1 (the trace and compile share the
-    cores: measured 3 s at load 1 and 25 s at load 13 on 2 cores for a new light set)."""
-    try:
-        per_core = os.getloadavg()[0] / max(os.cpu_count() or 1, 1)
-    except OSError:
-        per_core = 1.0
-    return _FIRST_ITERATION_S[0] * max(1.0, per_core)
+#: The first iteration's differentiated pass and step take at most this many times its
+#: primal pass (loss included), both with their compilation (measured in the benchmark:
+#: ``timings["first_primal_s"]`` and ``["first_iteration_s"]``).
+BACKWARD_OVER_PRIMAL = 3.0
 
 
 # ---------------------------------------------------------------------------------------
@@ -135,7 +129,9 @@ class Result:
         history: one dict per iteration: ``iteration``, ``level`` (grid height), ``time_s``
             (since the call began), ``loss``, and with a truth ``mean_deg``, ``p95_deg``.
         timings: ``setup_s`` (loading, compiling excluded), ``init_s``, ``optimise_s``,
-            ``total_s``, ``iterations``, ``per_iteration_s`` (median, first 2 excluded).
+            ``total_s``, ``iterations``, ``per_iteration_s`` (median, first 2 excluded),
+            ``first_iteration_s`` and ``first_primal_s`` (the first iteration, compilation
+            included, and its primal pass; ``nan`` when none ran).
         stopped: ``"converged"``, ``"iterations"`` or ``"time_limit"``.
         albedo: with ``"albedo"`` among the unknowns, the recovered linear albedo
             ``(H_a, W_a, C)`` float32 in (0, 1) (the albedo bitmap's resolution), else None.
@@ -566,6 +562,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                    dynamic_ncols=True, leave=True)
     stopped = "iterations"
     per_iter: list[float] = []
+    first_primal = float("nan")
     full_grid = param.grid(map_size)
     full_x = param.start(init_rgb)
     opt, li, it = None, level_index, 0
@@ -583,9 +580,11 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         it = start_iter
         while it < iters[li]:
             if deadline is not None:
-                # the first iteration traces and compiles its kernels (measured 3 s on 2
-                # idle cores, 25 s at load 13): budgeted by _first_iteration_estimate()
-                typical = float(np.median(per_iter)) if per_iter else _first_iteration_estimate()
+                # a measured iteration: 1.5x its median must fit; the first one traces and
+                # compiles its kernels (seconds idle, tens of seconds on a loaded machine):
+                # its primal share must fit now, the rest is judged once that is timed
+                typical = float(np.median(per_iter)) if per_iter else \
+                    _FIRST_ITERATION_S[0] / (1.0 + BACKWARD_OVER_PRIMAL)
                 if time.monotonic() + 1.5 * typical + 0.25 > deadline:
                     stopped = "time_limit"
                     break
@@ -604,6 +603,14 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                                        bsdf=problem.bsdf, sampler=sampler_obj)
                 value, g = _loss_grad(dr, mi, primal, target, loss, delta, n_values)
                 dr.eval(value, g)
+            t_primal = time.monotonic() - t_it
+            if not per_iter:
+                first_primal = t_primal
+                if deadline is not None and \
+                        time.monotonic() + BACKWARD_OVER_PRIMAL * t_primal + 0.25 > deadline:
+                    dr.disable_grad(x)
+                    stopped = "time_limit"
+                    break
             image = render_lights(problem.scene, problem.lights, spp=spp, seed=s + 1,
                                   bsdf=problem.bsdf, sampler=sampler_obj)
             dr.backward(dr.sum(image.array * g.array))
@@ -700,6 +707,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     timings = {"init_s": init_s, "optimise_s": total - init_s, "total_s": total,
                "iterations": len(per_iter),
                "first_iteration_s": per_iter[0] if per_iter else float("nan"),
+               "first_primal_s": first_primal,
                "per_iteration_s": float(np.median(per_iter[2:])) if len(per_iter) > 2
                else (float(np.median(per_iter)) if per_iter else float("nan"))}
     found = {u.name: np.asarray(best_extra[u.name], np.float32) for u in extra}

@@ -35,16 +35,41 @@ def test_cancelled_watchdog_does_nothing():
     assert got == []
 
 
-def test_first_iteration_budget_grows_with_the_load(monkeypatch):
-    """The loop's guess for a first iteration (trace + compile) is the idle figure times the
-    load per core, never less than the idle figure."""
-    import os
-
+def test_a_slow_first_primal_stops_the_loop_before_its_backward_pass(llvm, monkeypatch):
+    """The first iteration's primal pass is timed: when the rest of the iteration
+    (``BACKWARD_OVER_PRIMAL`` times it) would not fit before the limit, the call stops there
+    and returns in time, with the start map and no iteration; with time to spare it goes on."""
+    from mi_normalmap.recover import make_problem, recover_normal_map, synthetic as syn
     from mi_normalmap.recover import optimize
 
-    monkeypatch.setattr(optimize, "_FIRST_ITERATION_S", [4.0])
-    monkeypatch.setattr(os, "cpu_count", lambda: 2)
-    monkeypatch.setattr(os, "getloadavg", lambda: (13.0, 13.0, 13.0))
-    assert optimize._first_iteration_estimate() == 4.0 * 6.5
-    monkeypatch.setattr(os, "getloadavg", lambda: (0.5, 0.5, 0.5))
-    assert optimize._first_iteration_estimate() == 4.0
+    n = 16
+    lights = syn.ring_lights(4, elevation_deg=45.0)
+    y, x = np.mgrid[0:n, 0:n] + 0.5
+    from mi_normalmap.textures import height_to_normal
+
+    truth = (height_to_normal(np.sin(x / 3) * np.cos(y / 4), wrap="repeat") * 0.5
+             + 0.5).astype(np.float32)
+    kw = dict(albedo=0.5, material="diffuse", size=n)
+    targets = syn.render_direct(syn.quad_scene_dict(truth, **kw), lights, spp=16)
+    problem = make_problem(syn.load(syn.quad_scene_dict(syn.flat_rgb((n, n)), **kw)),
+                           lights, targets)
+    fast, calls = optimize.render_lights, []
+
+    def slow_first(*a, **k):
+        calls.append(1)
+        if len(calls) == 1:
+            time.sleep(3.0)
+        return fast(*a, **k)
+
+    monkeypatch.setattr(optimize, "render_lights", slow_first)
+    t0 = time.monotonic()
+    res = recover_normal_map(problem, init="flat", levels=[(n, n)], iterations=50,
+                             time_limit=8.0)
+    assert time.monotonic() - t0 < 8.0
+    assert res.stopped == "time_limit" and res.timings["iterations"] == 0
+    assert res.timings["first_primal_s"] >= 3.0 and len(calls) == 1
+    assert np.array_equal(res.rgb, res.initial_rgb)
+    res = recover_normal_map(problem, init="flat", levels=[(n, n)], iterations=3,
+                             time_limit=60.0)
+    assert res.timings["iterations"] == 3
+    assert res.timings["first_iteration_s"] >= res.timings["first_primal_s"] > 0
