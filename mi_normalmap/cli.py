@@ -340,8 +340,10 @@ def _process_age() -> float:
 
 
 def _cmd_recover(args: argparse.Namespace) -> int:
-    # --time-limit counts from the process's start (interpreter and imports included)
-    start = time.monotonic() - _process_age()
+    # --time-limit counts from the process's start (interpreter and imports included) when
+    # this command is the process (the console script); from this call when called in-process
+    owns_process = getattr(args, "owns_process", False)
+    start = time.monotonic() - (_process_age() if owns_process else 0.0)
     out = Path(args.output)
     if out.suffix.lower() != ".exr":
         raise UserError(f"-o {out}: the output must be an .exr file (a .png is written beside it)")
@@ -364,7 +366,7 @@ def _cmd_recover(args: argparse.Namespace) -> int:
 
     deadline = None if args.time_limit is None else start + args.time_limit - 1.0
     watch = None
-    if args.time_limit is not None:
+    if args.time_limit is not None and owns_process:     # never end a caller's process
         watch = _RecoverWatchdog(start, args, out)
     problem = recover.load_problem(scene, args.images, args.lights)
     if watch is not None:
@@ -779,6 +781,9 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # main() with no argv is the console script: this command is the whole process (recover's
+    # --time-limit then counts from the process's start and may end it: _RecoverWatchdog)
+    args.owns_process = argv is None
     try:
         return int(args.func(args) or 0)
     except UserError as exc:

@@ -208,9 +208,9 @@ def slow(*a, **k):              # an iteration that overruns any budget (a stuck
 o.render_lights = slow
 o._FIRST_ITERATION_S[0] = 0.0   # and the loop's guess of its cost is wrong: it starts it
 from mi_normalmap.cli import main
-sys.exit(main(sys.argv[1:]))
+sys.exit(main())     # no argv: the console script's call
 """
-_PLAIN = "import sys\nfrom mi_normalmap.cli import main\nsys.exit(main(sys.argv[1:]))\n"
+_PLAIN = "import sys\nfrom mi_normalmap.cli import main\nsys.exit(main())\n"
 
 
 def _process(code, argv, limit):
