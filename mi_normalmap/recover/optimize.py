@@ -5,9 +5,11 @@
 * **Unknown**: by default per-texel slopes ``(sx, sy)`` with ``n = normalize(-sx, -sy, 1)``
   in map space (the texel's raw ``(2 r - 1, 2 g - 1, 2 b - 1)`` frame). Every value is a
   valid, front-facing unit normal, no projection step is needed, and a flat map is ``s = 0``.
-  ``parametrisation="vector"`` (an unnormalised 3-vector the forward pass normalises) and
-  ``"height"`` (a height per texel corner) are the alternatives (:mod:`.normals`; measured in
-  ``docs/recovery.md``). The texels written are ``rgb = n * 0.5 + 0.5``, which the plugin
+  ``parametrisation="vector"`` (an unnormalised 3-vector the forward pass normalises),
+  ``"height"`` (a height per texel corner) and ``"height+slopes"`` (a height plus a residual)
+  are the alternatives (:mod:`.normals`; measured in ``docs/recovery.md``); the default
+  ``"auto"`` picks ``"height+slopes"`` where the start map is close to a height field and
+  ``"slopes"`` otherwise (:func:`.normals.choose_parametrisation`). The texels written are ``rgb = n * 0.5 + 0.5``, which the plugin
   decodes back to ``n`` (times ``strength`` on x, y).
 * **Joint unknowns** (optional, ``unknowns=``): the nested BSDF's per-texel albedo, global
   specular reflectance and exponent, optimised with the map through valid-by-construction
@@ -25,7 +27,8 @@
   or ``"l2"``.
 * **Early stopping**: a level ends when its smoothed loss has not improved by ``tol``
   (relative) over ``patience`` iterations, or after its iteration budget; the run ends after
-  the last level, or when ``time_limit`` is near (the best map so far is returned).
+  the last level, or when ``time_limit`` is near (the best map so far is returned; a soft
+  bound: a kernel already running is not interrupted, see :mod:`.budget` for a hard one).
 * **Checkpoint**: with ``checkpoint=PATH`` (``.npz``) the state (level, iteration, slopes,
   Adam moments, best map, history) is written atomically every ``checkpoint_every``
   iterations and at the end; a later call with the same path and problem resumes from it.
@@ -65,10 +68,12 @@ LOSSES = ("huber", "l2")
 #: primal pass is then timed and the rest judged from that (:data:`BACKWARD_OVER_PRIMAL`).
 _FIRST_ITERATION_S = [4.0]
 
-#: The first iteration's differentiated pass and step take at most this many times its
-#: primal pass (loss included), both with their compilation (measured in the benchmark:
-#: ``timings["first_primal_s"]`` and ``["first_iteration_s"]``).
-BACKWARD_OVER_PRIMAL = 3.0
+#: The first iteration's differentiated pass and step are taken to cost this many times its
+#: primal pass (loss included), both with their compilation. Measured (2 cores, load ~10, a
+#: new light set, so every kernel compiled): the rest over the primal 2.65 (diffuse, 1.85 s
+#: primal) and 3.10 (Blinn-Phong, 2.00 s); with Dr.Jit's kernel cache warm 5 (0.05 s primal,
+#: where it does not matter). ``timings["first_primal_s"]``, ``["first_iteration_s"]``.
+BACKWARD_OVER_PRIMAL = 4.0
 
 
 # ---------------------------------------------------------------------------------------
