@@ -9,8 +9,8 @@
   ``"height"`` (a height per texel corner) and ``"height+slopes"`` (a height plus a residual)
   are the alternatives (:mod:`.normals`; measured in ``docs/recovery.md``); the default
   ``"auto"`` picks ``"height+slopes"`` where the start map is close to a height field and
-  ``"slopes"`` otherwise (:func:`.normals.choose_parametrisation`). The texels written are ``rgb = n * 0.5 + 0.5``, which the plugin
-  decodes back to ``n`` (times ``strength`` on x, y).
+  ``"slopes"`` otherwise (:func:`.normals.choose_parametrisation`). The texels written are
+  ``rgb = n * 0.5 + 0.5``, which the plugin decodes back to ``n`` (times ``strength`` on x, y).
 * **Joint unknowns** (optional, ``unknowns=``): the nested BSDF's per-texel albedo, global
   specular reflectance and exponent, optimised with the map through valid-by-construction
   transforms (sigmoid, softplus, exp: :mod:`.unknowns`), from the scene's values.

@@ -12,7 +12,8 @@ def _height_map(convention="opengl"):
     from mi_normalmap.textures import height_to_normal
 
     y, x = np.mgrid[0:SIZE, 0:SIZE] + 0.5
-    h = np.sin(2 * np.pi * x / 16) * np.cos(2 * np.pi * y / 8) + 0.5 * np.sin(2 * np.pi * (x + y) / 32)
+    h = np.sin(2 * np.pi * x / 16) * np.cos(2 * np.pi * y / 8) \
+        + 0.5 * np.sin(2 * np.pi * (x + y) / 32)
     return (height_to_normal(h, strength=1.5, wrap="repeat", convention=convention) * 0.5
             + 0.5).astype(np.float32)
 
