@@ -5,10 +5,12 @@
 * **Unknown**: by default per-texel slopes ``(sx, sy)`` with ``n = normalize(-sx, -sy, 1)``
   in map space (the texel's raw ``(2 r - 1, 2 g - 1, 2 b - 1)`` frame). Every value is a
   valid, front-facing unit normal, no projection step is needed, and a flat map is ``s = 0``.
-  ``parametrisation="vector"`` (an unnormalised 3-vector the forward pass normalises) and
-  ``"height"`` (a height per texel corner) are the alternatives (:mod:`.normals`; measured in
-  ``docs/recovery.md``). The texels written are ``rgb = n * 0.5 + 0.5``, which the plugin
-  decodes back to ``n`` (times ``strength`` on x, y).
+  ``parametrisation="vector"`` (an unnormalised 3-vector the forward pass normalises),
+  ``"height"`` (a height per texel corner) and ``"height+slopes"`` (a height plus a residual)
+  are the alternatives (:mod:`.normals`; measured in ``docs/recovery.md``); the default
+  ``"auto"`` picks ``"height+slopes"`` where the start map is close to a height field and
+  ``"slopes"`` otherwise (:func:`.normals.choose_parametrisation`). The texels written are
+  ``rgb = n * 0.5 + 0.5``, which the plugin decodes back to ``n`` (times ``strength`` on x, y).
 * **Joint unknowns** (optional, ``unknowns=``): the nested BSDF's per-texel albedo, global
   specular reflectance and exponent, optimised with the map through valid-by-construction
   transforms (sigmoid, softplus, exp: :mod:`.unknowns`), from the scene's values.
@@ -25,7 +27,8 @@
   or ``"l2"``.
 * **Early stopping**: a level ends when its smoothed loss has not improved by ``tol``
   (relative) over ``patience`` iterations, or after its iteration budget; the run ends after
-  the last level, or when ``time_limit`` is near (the best map so far is returned).
+  the last level, or when ``time_limit`` is near (the best map so far is returned; a soft
+  bound: a kernel already running is not interrupted, see :mod:`.budget` for a hard one).
 * **Checkpoint**: with ``checkpoint=PATH`` (``.npz``) the state (level, iteration, slopes,
   Adam moments, best map, history) is written atomically every ``checkpoint_every``
   iterations and at the end; a later call with the same path and problem resumes from it.
@@ -49,8 +52,9 @@ from ..io.exr import write_exr
 from ..io.png import write_png
 from ..textures.encoding import decode_normals, quantize
 from .maps import angular_error_deg, rgb_channels, rgb_from_slopes, slopes_from_rgb
+from .budget import WRITE_LOCK
 from .multilight import render_lights
-from .normals import PARAMETRISATIONS, parametrisation as _parametrisation
+from .normals import PARAMETRISATIONS, choose_parametrisation, parametrisation as _parametrisation
 from .unknowns import UNKNOWNS, resolve_unknowns
 
 __all__ = ["Result", "recover_normal_map", "default_levels", "slopes_from_rgb",
@@ -58,8 +62,18 @@ __all__ = ["Result", "recover_normal_map", "default_levels", "slopes_from_rgb",
 
 LOSSES = ("huber", "l2")
 
-#: Time budgeted for a call's first iteration before it is measured (see the loop).
+#: A call's first iteration (trace + compile of the renderer's kernels) before anything is
+#: measured: 4 s, or twice the last call's typical iteration in this process (Dr.Jit has
+#: its kernels cached). Only its primal share must fit before the iteration starts: the
+#: primal pass is then timed and the rest judged from that (:data:`BACKWARD_OVER_PRIMAL`).
 _FIRST_ITERATION_S = [4.0]
+
+#: The first iteration's differentiated pass and step are taken to cost this many times its
+#: primal pass (loss included), both with their compilation. Measured (2 cores, load ~10, a
+#: new light set, so every kernel compiled): the rest over the primal 2.65 (diffuse, 1.85 s
+#: primal) and 3.10 (Blinn-Phong, 2.00 s); with Dr.Jit's kernel cache warm 5 (0.05 s primal,
+#: where it does not matter). ``timings["first_primal_s"]``, ``["first_iteration_s"]``.
+BACKWARD_OVER_PRIMAL = 4.0
 
 
 # ---------------------------------------------------------------------------------------
@@ -120,14 +134,18 @@ class Result:
         history: one dict per iteration: ``iteration``, ``level`` (grid height), ``time_s``
             (since the call began), ``loss``, and with a truth ``mean_deg``, ``p95_deg``.
         timings: ``setup_s`` (loading, compiling excluded), ``init_s``, ``optimise_s``,
-            ``total_s``, ``iterations``, ``per_iteration_s`` (median, first 2 excluded).
+            ``total_s``, ``iterations``, ``per_iteration_s`` (median, first 2 excluded),
+            ``first_iteration_s`` and ``first_primal_s`` (the first iteration, compilation
+            included, and its primal pass; ``nan`` when none ran).
         stopped: ``"converged"``, ``"iterations"`` or ``"time_limit"``.
         albedo: with ``"albedo"`` among the unknowns, the recovered linear albedo
             ``(H_a, W_a, C)`` float32 in (0, 1) (the albedo bitmap's resolution), else None.
         specular: with ``"specular"``, the specular reflectance ``(C,)`` (C = 1 grey or 3
             RGB, as the scene holds it), else None.
         exponent: with ``"exponent"``, the Blinn-Phong exponent (float), else None.
-        parametrisation: the normals' parametrisation used.
+        parametrisation: the normals' parametrisation used (with ``"auto"``: the one chosen).
+        non_integrability: with ``parametrisation="auto"``, the start map's
+            :func:`~.normals.non_integrability` that chose it (``nan``: a flat start), else None.
     """
 
     rgb: np.ndarray
@@ -140,6 +158,7 @@ class Result:
     specular: np.ndarray | None = None
     exponent: float | None = None
     parametrisation: str = "slopes"
+    non_integrability: float | None = None
 
     def scalars(self) -> dict:
         """The recovered global unknowns, JSON-ready (empty without any)."""
@@ -312,7 +331,8 @@ def _save_checkpoint(path: Path, payload: dict) -> None:
 
     buf = io.BytesIO()
     np.savez(buf, **payload)
-    atomic_write(path, lambda f: f.write(buf.getvalue()))
+    with WRITE_LOCK:         # a watchdog (budget.py) does not exit halfway through it
+        atomic_write(path, lambda f: f.write(buf.getvalue()))
 
 
 def _rescale_albedo(mi, dr, problem, u, target_np, spp, sampler_obj, seed) -> None:
@@ -353,8 +373,8 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                        deadline: float | None = None, checkpoint=None,
                        checkpoint_every: int = 20, progress: bool = False,
                        sampler: str = "stratified", init_share: float = 2.0 / 3.0,
-                       callback=None, unknowns=(), parametrisation: str = "slopes",
-                       unknowns_lr: float | None = None) -> Result:
+                       callback=None, unknowns=(), parametrisation: str = "auto",
+                       unknowns_lr: float | None = None, best=None) -> Result:
     """Recover the surface's normal map from the problem's images (see the module docstring).
 
     Args:
@@ -398,10 +418,15 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
             The albedo's start is the scene's, scaled per channel so that one render with
             the scene's placeholder map has the targets' total (before the map's start is
             computed; not on a resume).
-        parametrisation: the normals' variables, ``"slopes"`` (default), ``"vector"``,
-            ``"height"`` or ``"height+slopes"`` (:mod:`.normals`).
+        parametrisation: the normals' variables, ``"auto"`` (the default: ``"height+slopes"``
+            where the start map is close to a height field, else ``"slopes"``, chosen by
+            :func:`.normals.choose_parametrisation` once the start is known), ``"slopes"``,
+            ``"vector"``, ``"height"`` or ``"height+slopes"`` (:mod:`.normals`).
         unknowns_lr: Adam's step on the joint unknowns' variables (default ``lr``), decayed
             as ``lr``.
+        best: a :class:`.budget.BestSoFar` to publish to: the scene's placeholder map at
+            once, the start map when it is ready, then every new best iterate (for a watchdog
+            that must write a result at a fixed time, whatever the loop is doing).
 
     Returns:
         :class:`Result`.
@@ -418,7 +443,11 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     if isinstance(spp, bool) or not isinstance(spp, int) or spp < 1:
         raise ValueError(f"recover_normal_map: spp must be a positive integer; got {spp!r}")
     map_size = tuple(problem.map_size)
-    param = _parametrisation(parametrisation, problem.convention)
+    auto_param = parametrisation == "auto"
+    if not auto_param and parametrisation not in PARAMETRISATIONS:
+        raise ValueError(f"recover_normal_map: parametrisation={parametrisation!r}; accepted: "
+                         f"auto, {', '.join(PARAMETRISATIONS)}")
+    param = None if auto_param else _parametrisation(parametrisation, problem.convention)
     extra = resolve_unknowns(problem.params, unknowns)
     extra_lr = lr if unknowns_lr is None else float(unknowns_lr)
     if isinstance(init, str) and init == "auto":
@@ -448,7 +477,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     target = mi.TensorXf(target_np)
     n_values = target_np.size
     delta = huber_delta * max(float(target_np.mean()), 1e-8)
-    fingerprint = _fingerprint(problem, levels, spp, param.name, [u.name for u in extra])
+    fingerprint = _fingerprint(problem, levels, spp, parametrisation, [u.name for u in extra])
     if sampler not in ("stratified", "independent", "scene"):
         raise ValueError(f"recover_normal_map: sampler={sampler!r}; accepted: 'stratified', "
                          f"'independent', 'scene'")
@@ -466,6 +495,9 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                              f"(images, lights, map size, levels or spp differ); delete it or "
                              f"choose another --checkpoint path")
     t_init = time.monotonic()
+    if best is not None:
+        best.publish(np.asarray(problem.initial_rgb, np.float32)[..., :3], math.inf,
+                     {u.name: u.current(params) for u in extra}, -1, "placeholder")
     if state is None:
         for u in extra:
             if u.name == "albedo":
@@ -512,6 +544,13 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         best_rgb, best_loss = init_rgb, math.inf
         elapsed_before = 0.0
         best_extra = {u.name: u.current(params) for u in extra}
+    ratio = None
+    if auto_param:       # from the start map (on a resume: the same start, the same choice)
+        name, ratio = choose_parametrisation(init_rgb, problem.convention)
+        param = _parametrisation(name, problem.convention)
+    if best is not None:
+        best.publish(best_rgb, best_loss, best_extra, global_iter - 1,
+                     "start" if state is None else "resumed", param.name)
     init_s = time.monotonic() - t_init
     # the joint unknowns: one Adam each for the whole run (all levels)
     extra_opt = {}
@@ -528,6 +567,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                    dynamic_ncols=True, leave=True)
     stopped = "iterations"
     per_iter: list[float] = []
+    first_primal = float("nan")
     full_grid = param.grid(map_size)
     full_x = param.start(init_rgb)
     opt, li, it = None, level_index, 0
@@ -545,10 +585,11 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
         it = start_iter
         while it < iters[li]:
             if deadline is not None:
-                # the first iteration traces and compiles its kernels (measured 1-3 s with
-                # our Python BSDFs on 2 busy cores): budget 4 s for it, or twice the last
-                # call's typical iteration in this process (Dr.Jit caches the kernels)
-                typical = float(np.median(per_iter)) if per_iter else _FIRST_ITERATION_S[0]
+                # a measured iteration: 1.5x its median must fit; the first one traces and
+                # compiles its kernels (seconds idle, tens of seconds on a loaded machine):
+                # its primal share must fit now, the rest is judged once that is timed
+                typical = float(np.median(per_iter)) if per_iter else \
+                    _FIRST_ITERATION_S[0] / (1.0 + BACKWARD_OVER_PRIMAL)
                 if time.monotonic() + 1.5 * typical + 0.25 > deadline:
                     stopped = "time_limit"
                     break
@@ -567,6 +608,14 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                                        bsdf=problem.bsdf, sampler=sampler_obj)
                 value, g = _loss_grad(dr, mi, primal, target, loss, delta, n_values)
                 dr.eval(value, g)
+            t_primal = time.monotonic() - t_it
+            if not per_iter:
+                first_primal = t_primal
+                if deadline is not None and \
+                        time.monotonic() + BACKWARD_OVER_PRIMAL * t_primal + 0.25 > deadline:
+                    dr.disable_grad(x)
+                    stopped = "time_limit"
+                    break
             image = render_lights(problem.scene, problem.lights, spp=spp, seed=s + 1,
                                   bsdf=problem.bsdf, sampler=sampler_obj)
             dr.backward(dr.sum(image.array * g.array))
@@ -607,6 +656,9 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
             history.append(record)
             if loss_value < best_loss:
                 best_loss, best_rgb, best_extra = loss_value, rgb_now, extra_now
+                if best is not None:
+                    best.publish(best_rgb, best_loss, best_extra, global_iter, "descent",
+                                 param.name)
             if callback is not None:
                 callback(global_iter, rgb_now, record)
             if bar is not None:
@@ -659,6 +711,8 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
     total = time.monotonic() - t0
     timings = {"init_s": init_s, "optimise_s": total - init_s, "total_s": total,
                "iterations": len(per_iter),
+               "first_iteration_s": per_iter[0] if per_iter else float("nan"),
+               "first_primal_s": first_primal,
                "per_iteration_s": float(np.median(per_iter[2:])) if len(per_iter) > 2
                else (float(np.median(per_iter)) if per_iter else float("nan"))}
     found = {u.name: np.asarray(best_extra[u.name], np.float32) for u in extra}
@@ -667,7 +721,7 @@ def recover_normal_map(problem, *, init="auto", truth=None, levels=None,
                   timings=timings, stopped=stopped, albedo=found.get("albedo"),
                   specular=found.get("specular"),
                   exponent=float(found["exponent"][0]) if "exponent" in found else None,
-                  parametrisation=param.name)
+                  parametrisation=param.name, non_integrability=ratio)
 
 
 def _payload(fingerprint, init_rgb, history, level_index, level_iter, global_iter, opt,
