@@ -30,8 +30,10 @@ from . import numpy_baseline as _np
 from .backend import _is_jit, _jit, _types, _wrap, resolve_backend
 from .inputs import check_arrays, check_mesh, same_faces
 from .kernels import (_as_vec_dr, _check_finite_dr, _coordinate_system_dr, _device_topology,
-                      _faces_dr, _finite_rows, _gram_schmidt_dr, _per_face_dr, _require_nonzero,
-                      _same_faces_dr, _tangents_dr, _unit_normals_dr, _vertex_normals_dr)
+                      _faces_dr, _finite_rows, _gram_schmidt_dr, _mikk_vertices_dr,
+                      _packed_vertices, _per_face_dr, _require_nonzero, _same_faces_dr,
+                      _tangents_dr, _tangents_mikktspace_dr, _unit_normals_dr,
+                      _vertex_normals_dr)
 from .topology import (TangentTopology, build_topology, cache_get, cache_put,
                        clear_topology_cache, topology_key)
 
@@ -287,13 +289,23 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
             finite = finite & same                        # (same: Bool [1], broadcast)
     else:
         fi = view(ty.UInt32, F, anywhere=True)             # only gathered from
-    if N is None:
-        Nd = _vertex_normals_dr(ty, Pd, fi, V)
-        all_ok = None if finite is None else dr.all(finite, axis=None)
+    Nd = None if N is None else view(ty.Float, N, anywhere=True)
+    if method == "mikktspace":
+        # one packed row per vertex (position, unit normal, UV): one gather per face corner
+        Nd = _vertex_normals_dr(ty, Pd, fi, V) if N is None else Nd
+        rows, all_ok = _mikk_vertices_dr(ty, Pd, UVd, Nd, V, normalise=N is not None,
+                                         check=True, also=finite)
+        dev = _device_topology(ty, topology)
+        t, w, n, index = _tangents_mikktspace_dr(ty, _packed_vertices(ty, rows, UV is not None),
+                                                 dev)
+        out = _corners_to_numpy(ty, _gram_schmidt_dr(ty, t, n)[0], w, index)
     else:
-        Nd, all_ok = _unit_normals_dr(ty, view(ty.Float, N, anywhere=True), V, check=True,
-                                      also=finite)
-    out = _corners_to_numpy(ty, *_corner_tangents_dr(ty, Pd, UVd, fi, Nd, method, topology))
+        if N is None:
+            Nd = _vertex_normals_dr(ty, Pd, fi, V)
+            all_ok = None if finite is None else dr.all(finite, axis=None)
+        else:
+            Nd, all_ok = _unit_normals_dr(ty, Nd, V, check=True, also=finite)
+        out = _corners_to_numpy(ty, *_corner_tangents_dr(ty, Pd, UVd, fi, Nd, method, None))
     # The checks are read last (no synchronisation midway): NaN/Inf input reaches the kernels
     # harmlessly (the indices were checked on the host) and raises here.
     if all_ok is not None and not bool(all_ok[0]):

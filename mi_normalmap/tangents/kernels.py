@@ -268,57 +268,127 @@ def _corner_faces(ty, fi):
     return [dr.gather(ty.UInt32, fi, f3 + k) for k in range(3)]
 
 
+#: Floats per row of the MikkTSpace corner contributions (x y z and a zero): rows of a
+#: power-of-two width travel as packets (aligned vector loads and stores plus a transpose on
+#: LLVM instead of one gather or scalar store per float; ``dr.JitFlag.PacketOps``).
+ROW = 4
+
+#: Floats per row of the packed MikkTSpace vertex buffer: position, unit normal, UV.
+VERTEX_ROW = 8
+
+
 def _gather_sum(ty, rows, table):
     """Row sums by a :class:`SumPlan` table: ``sum_j rows[table[j]]`` (Array3f, lazy).
 
-    ``rows``: flat ``Float`` buffer of x y z rows; ``table``: ``SUM_WIDTH`` UInt32 arrays,
-    :data:`SENTINEL` slots skipped (masked gathers)."""
+    ``rows``: flat ``Float`` buffer of :data:`ROW`-float rows (x y z 0); ``table``:
+    ``SUM_WIDTH`` UInt32 arrays, :data:`SENTINEL` slots skipped (masked packet gathers, which
+    read 0). The sum runs in table order, slot 0 first."""
     total = None
     for idx in table:
-        v = dr.gather(ty.Array3f, rows, idx, idx != SENTINEL)
+        v = dr.gather(ty.Array4f, rows, idx, idx != SENTINEL)
+        v = ty.Array3f(v.x, v.y, v.z)
         total = v if total is None else total + v
     return total
 
 
 def _rows(ty, v):
-    """``Array3f`` ``v`` evaluated into a flat interleaved buffer (x y z per row)."""
-    buf = dr.empty(ty.Float, 3 * dr.width(v))
-    dr.scatter(buf, v, dr.arange(ty.UInt32, dr.width(v)))
+    """``Array3f`` ``v`` evaluated into a flat buffer of :data:`ROW`-float rows (x y z 0)."""
+    buf = dr.empty(ty.Float, ROW * dr.width(v))
+    dr.scatter(buf, ty.Array4f(v.x, v.y, v.z, 0.0), dr.arange(ty.UInt32, dr.width(v)))
     dr.eval(buf)
     return buf
 
 
-def _tangents_mikktspace_dr(ty, P, UV, N, dev):
+def _mikk_vertices_dr(ty, P, UV, N, V: int, *, normalise: bool, check: bool, also=None):
+    """The packed vertex buffer the MikkTSpace kernels gather from, and its checks.
+
+    One kernel over the vertices writes row v = (p.x p.y p.z n.x n.y n.z u v) (UV 0 without
+    UVs): :data:`VERTEX_ROW` floats, so that a face gathers each of its vertices as one
+    packet instead of 8 single gathers (the same bits as gathering ``P``, ``N``, ``UV``).
+
+    Args:
+        P: flat ``Float`` [3V] positions; UV: flat ``Float`` [2V] (aligned) or None;
+        N: flat ``Float`` [3V] or ``Array3f`` [V] normals (all only gathered from).
+        normalise: normalise ``N`` here (bit-identical to :func:`_unit_normals_dr`), else
+            ``N`` is already unit (Mitsuba's generated normals).
+        check, also: as :func:`_unit_normals_dr` (the zero/finite check of the normals,
+            ``also`` folded in).
+
+    Returns:
+        ``(rows, all_ok)``: ``Float`` [8V], evaluated; Bool [1] or None.
+    """
+    v = dr.arange(ty.UInt32, V)
+    given = dr.gather(ty.Array3f, N, v) if dr.depth_v(N) == 1 else _read_anywhere(ty, N)
+    n, ok = _normalize_exact(ty, given) if normalise else (given, None)
+    if check and normalise:
+        ok &= dr.all(dr.isfinite(given))
+    p = dr.gather(ty.Array3f, P, v)
+    q = ty.Array2f(0.0, 0.0) if UV is None else dr.gather(ty.Array2f, UV, v)
+    rows = dr.empty(ty.Float, VERTEX_ROW * V)
+    dr.scatter(rows, ty.ArrayXf([p.x, p.y, p.z, n.x, n.y, n.z, q.x, q.y]), v)
+    if also is not None:
+        ok = also if ok is None else ok & also
+    if not check or ok is None:
+        dr.eval(rows)
+        return rows, None
+    dr.eval(rows, ok)                                # one kernel
+    return rows, dr.all(ok, axis=None)
+
+
+def _split_vertices(ty, P, UV, N):
+    """Vertex attributes gathered from separate arrays: ``at(i) -> (p, q, n)`` (q None
+    without UVs) and ``normal(i)``."""
+    def at(i):
+        return (dr.gather(ty.Array3f, P, i),
+                None if UV is None else dr.gather(ty.Array2f, UV, i),
+                dr.gather(ty.Array3f, N, i))
+    return at, lambda i: dr.gather(ty.Array3f, N, i)
+
+
+def _packed_vertices(ty, rows, has_uv: bool):
+    """:func:`_split_vertices` for the packed buffer of :func:`_mikk_vertices_dr`."""
+    def at(i):
+        r = dr.gather(ty.ArrayXf, rows, i, shape=(VERTEX_ROW, dr.width(i)))
+        return (ty.Array3f(r[0], r[1], r[2]), ty.Array2f(r[6], r[7]) if has_uv else None,
+                ty.Array3f(r[3], r[4], r[5]))
+
+    def normal(i):
+        return ty.Array3f(*[dr.gather(ty.Float, rows, VERTEX_ROW * i + k) for k in (3, 4, 5)])
+    return at, normal
+
+
+def _tangents_mikktspace_dr(ty, vertices, dev):
     """MikkTSpace: one kernel over the contributing faces writes each corner's projected,
     angle-weighted tangent; the group sums are gathers by the topology's :class:`SumPlan`
     (deterministic; no scatter-reduction), fused into the kernel over its pairs (the
-    result's entries). Faces come from the topology."""
-    fc, fi, G = dev["contrib"], dev["fi"], dev["n_groups"]
-    g = dev["pair_group"]
-    nc = dr.width(fc)
+    result's entries). Faces come from the topology; ``vertices``: ``(at, normal)`` of
+    :func:`_split_vertices` or :func:`_packed_vertices`."""
+    at, normal = vertices
+    G, g = dev["n_groups"], dev["pair_group"]
+    nc = dr.width(dev["contrib"])
     if nc:
-        idx = [dr.gather(ty.UInt32, fi, fc * 3 + k) for k in range(3)]
-        p = [dr.gather(ty.Array3f, P, i) for i in idx]
-        if UV is None:
+        pqn = [at(i) for i in dev["contrib_vertices"]]
+        p = [a[0] for a in pqn]
+        if pqn[0][1] is None:
             vos = p[1] - p[0]
         else:
-            q = [dr.gather(ty.Array2f, UV, i) for i in idx]
+            q = [a[1] for a in pqn]
             t21, t31 = q[1] - q[0], q[2] - q[0]
             vos = t31.y * (p[1] - p[0]) - t21.y * (p[2] - p[0])
         vos, _ = _normalize(ty, vos)
         vos = vos * dev["fsign"]
         contrib = []
         for k in range(3):
-            n = dr.gather(ty.Array3f, N, idx[k])
+            n = pqn[k][2]
             t, _ = _normalize(ty, vos - dr.dot(n, vos) * n)
             v1 = p[(k + 2) % 3] - p[k]
             v2 = p[(k + 1) % 3] - p[k]
             v1, _ = _normalize(ty, v1 - dr.dot(n, v1) * n)
             v2, _ = _normalize(ty, v2 - dr.dot(n, v2) * n)
             c = t * _angle(ty, v1, v2, mikk=True)
-            contrib += [c.x, c.y, c.z]
-        # one nested scatter: rows[3 (3 i + k) + xyz], i.e. row 3 i + k = corner k of face i
-        rows = dr.empty(ty.Float, 9 * nc)
+            contrib += [c.x, c.y, c.z, ty.Float(0.0)]
+        # one packet scatter: row 3 i + k = corner k of contributing face i, ROW floats each
+        rows = dr.empty(ty.Float, 3 * ROW * nc)
         dr.scatter(rows, ty.ArrayXf(contrib), dr.arange(ty.UInt32, nc))
         dr.eval(rows)
         for table in dev["tables"][:-1]:      # chunked levels (groups of > SUM_WIDTH corners)
@@ -329,7 +399,7 @@ def _tangents_mikktspace_dr(ty, P, UV, N, dev):
     t, _ = _normalize(ty, s)
     # G opaque, so that the kernel does not depend on the mesh
     t = dr.select(g != dr.opaque(ty.UInt32, G), t, ty.Array3f(1, 0, 0))
-    return t, dev["pair_sign"], dr.gather(ty.Array3f, N, dev["pair_vertex"]), dev["pair"]
+    return t, dev["pair_sign"], normal(dev["pair_vertex"]), dev["pair"]
 
 
 def _tangents_average_dr(ty, P, UV, fi, N):
@@ -367,7 +437,7 @@ def _tangents_dr(ty, P, UV, fi, N, method, dev=None):
     entry its Gram-Schmidt is done once, bit-identical to doing it per corner.
     """
     if method == "mikktspace":
-        return _tangents_mikktspace_dr(ty, P, UV, N, dev)
+        return _tangents_mikktspace_dr(ty, _split_vertices(ty, P, UV, N), dev)
     if method == "average":
         return _tangents_average_dr(ty, P, UV, fi, N)
     # per_face / mitsuba: the face quantities are recomputed per corner (one kernel)
@@ -383,11 +453,20 @@ def _tangents_dr(ty, P, UV, fi, N, method, dev=None):
     return s, _sign(ty, _dot(_cross(ty, n_c, s), dv)), n_c, None
 
 
+def _contrib_vertices(ty, fi, fc):
+    """``[fi[3 fc + k] for k in 0, 1, 2]``, evaluated (one kernel)."""
+    if dr.width(fc) == 0:
+        return [dr.zeros(ty.UInt32, 0) for _ in range(3)]
+    cv = [dr.gather(ty.UInt32, fi, fc * 3 + k) for k in range(3)]
+    dr.eval(*cv)
+    return cv
+
+
 def _device_topology(ty, topo: TangentTopology) -> dict:
     """The index buffers the MikkTSpace kernels need, uploaded once per backend.
 
-    Keys: ``fi`` [3F] faces, ``contrib`` [Fc] contributing faces, ``fsign`` [Fc] their UV
-    orientation, and from the topology's :class:`SumPlan`: ``tables`` (per level a list of
+    Keys: ``fi`` [3F] faces, ``contrib`` [Fc] contributing faces, ``contrib_vertices``
+    their vertices (3 arrays [Fc], evaluated), ``fsign`` [Fc] their UV orientation, and from the topology's :class:`SumPlan`: ``tables`` (per level a list of
     ``SUM_WIDTH`` UInt32 arrays), ``pair`` [3F], ``pair_group``, ``pair_vertex``,
     ``pair_sign``; ``n_groups``. All are private, aligned copies (:func:`_up`).
     """
@@ -402,6 +481,10 @@ def _device_topology(ty, topo: TangentTopology) -> dict:
         dev = {
             "fi": own(ty.UInt32, topo.faces),
             "contrib": own(ty.UInt32, fc),
+            # the contributing faces' vertices, one array per corner: read at the face
+            # kernel's own index (contiguous loads instead of gathers through ``contrib``)
+            "contrib_vertices": _contrib_vertices(ty, own(ty.UInt32, topo.faces),
+                                                  own(ty.UInt32, fc)),
             "fsign": _up(ty.Float, topo.face_sign[fc]),
             "tables": [[own(ty.UInt32, row) for row in table] for table in plan.tables],
             "pair": own(ty.UInt32, plan.pair),
