@@ -243,11 +243,19 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
         if method == "mikktspace":
             topology = _topology_for(topology, P, UV, F, N, where)
         return _np.corner_tangents(P, UV, F, N, method, topology)
+    ty = _jit(be, where)
+    # The caller's buffers are used in place where aligned: all is evaluated before return.
+    view = lambda T, a, anywhere=False: _wrap(T, a, copy=False, anywhere=anywhere)  # noqa: E731
     # A mesh seen before (same content: topology_key) takes its topology from the cache.
-    key, cached = None, False
+    key, cached, packed = None, False, None
     if method == "mikktspace" and topology is None:
         arrays = check_arrays(positions, uvs, faces, normals, where=where, finite=False,
                               face_range=False)
+        if len(arrays[2]) and arrays[3] is not None:
+            # the vertex kernel needs no topology: launched first, it runs on Dr.Jit's
+            # threads while this one hashes the arrays (its checks cover a cache hit; on a
+            # miss the host checks below come first)
+            packed = _pack_vertices(ty, view, *arrays, reuse=False, topology=None)
         if len(arrays[2]):
             key = topology_key(*arrays)
             topology = cache_get(key)
@@ -269,12 +277,6 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
     if reuse and (topology.n_vertices != V or topology.faces.shape != F.shape):
         check_arrays(positions, uvs, faces, normals, where=where)     # range errors first
         _topology_mismatch(topology, len(F), V, where)
-    ty = _jit(be, where)
-    # The caller's buffers are used in place where aligned: all is evaluated before return.
-    view = lambda T, a, anywhere=False: _wrap(T, a, copy=False, anywhere=anywhere)  # noqa: E731
-    Pd = view(ty.Float, P, anywhere=True)
-    UVd = None if UV is None else view(ty.Float, UV)
-    finite = _finite_rows(ty, V, Pd, UVd) if on_device else None
     if method == "mikktspace":
         if topology is None:
             if N is None:
@@ -283,28 +285,23 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
                 topology = build_topology(P, UV, F, N, unit=False, where=where)
             if key is not None:
                 cache_put(key, topology)
-        fi = _device_topology(ty, topology)["fi"]
-        if reuse:
-            same = _same_faces_dr(ty, view(ty.UInt32, F, anywhere=True), fi)
-            finite = finite & same                        # (same: Bool [1], broadcast)
-    else:
-        fi = view(ty.UInt32, F, anywhere=True)             # only gathered from
-    Nd = None if N is None else view(ty.Float, N, anywhere=True)
-    if method == "mikktspace":
-        # one packed row per vertex (position, unit normal, UV): one gather per face corner
-        Nd = _vertex_normals_dr(ty, Pd, fi, V) if N is None else Nd
-        rows, all_ok = _mikk_vertices_dr(ty, Pd, UVd, Nd, V, normalise=N is not None,
-                                         check=True, also=finite)
-        dev = _device_topology(ty, topology)
+        if packed is None:
+            packed = _pack_vertices(ty, view, P, UV, F, N, reuse=reuse, topology=topology)
+        rows, all_ok = packed
         t, w, n, index = _tangents_mikktspace_dr(ty, _packed_vertices(ty, rows, UV is not None),
-                                                 dev)
+                                                 _device_topology(ty, topology))
         out = _corners_to_numpy(ty, _gram_schmidt_dr(ty, t, n)[0], w, index)
     else:
+        Pd = view(ty.Float, P, anywhere=True)
+        finite = _finite_rows(ty, V, Pd, None if UV is None else view(ty.Float, UV))
+        fi = view(ty.UInt32, F, anywhere=True)             # only gathered from
         if N is None:
             Nd = _vertex_normals_dr(ty, Pd, fi, V)
-            all_ok = None if finite is None else dr.all(finite, axis=None)
+            all_ok = dr.all(finite, axis=None)
         else:
-            Nd, all_ok = _unit_normals_dr(ty, Nd, V, check=True, also=finite)
+            Nd, all_ok = _unit_normals_dr(ty, view(ty.Float, N, anywhere=True), V, check=True,
+                                          also=finite)
+        UVd = None if UV is None else view(ty.Float, UV)
         out = _corners_to_numpy(ty, *_corner_tangents_dr(ty, Pd, UVd, fi, Nd, method, None))
     # The checks are read last (no synchronisation midway): NaN/Inf input reaches the kernels
     # harmlessly (the indices were checked on the host) and raises here.
@@ -314,6 +311,27 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
             _check_topology(topology, F, V, where)
         _require_nonzero(all_ok, where, host=N)                     # else: a zero normal
     return out
+
+
+def _pack_vertices(ty, view, P, UV, F, N, *, reuse, topology):
+    """Launch the MikkTSpace vertex kernel (:func:`_mikk_vertices_dr`): ``(rows, all_ok)``.
+
+    ``all_ok`` folds in that positions and UVs are finite, and with ``reuse`` (a topology
+    the caller holds) that ``F`` equals the topology's faces (compared on the device). With
+    ``N`` None the normals are Mitsuba's, generated with the topology's faces."""
+    V = len(P)
+    Pd = view(ty.Float, P, anywhere=True)
+    UVd = None if UV is None else view(ty.Float, UV)
+    finite = _finite_rows(ty, V, Pd, UVd)
+    if reuse:
+        fi = _device_topology(ty, topology)["fi"]
+        finite = finite & _same_faces_dr(ty, view(ty.UInt32, F, anywhere=True), fi)
+    if N is None:                                   # (only with a topology: checked faces)
+        Nd = _vertex_normals_dr(ty, Pd, _device_topology(ty, topology)["fi"], V)
+    else:
+        Nd = view(ty.Float, N, anywhere=True)
+    return _mikk_vertices_dr(ty, Pd, UVd, Nd, V, normalise=N is not None, check=True,
+                             also=finite)
 
 
 def _topology_for(topology, P, UV, F, N, where):

@@ -842,7 +842,7 @@ def _hash_array(k, a, lane: int) -> tuple:
     n8 = len(b) // 8
     k.hash_words(b[:8 * n8].view(np.uint64), h)
     tail = b[8 * n8:].tobytes()
-    return ("mx", int.from_bytes(tail, "little") if tail else -1) + tuple(int(x) for x in h)
+    return ("m8", int.from_bytes(tail, "little") if tail else -1) + tuple(int(x) for x in h)
 
 
 def topology_key(P, UV, F, N) -> tuple:
@@ -851,24 +851,21 @@ def topology_key(P, UV, F, N) -> tuple:
 
     The topology depends on the faces, on which float32 values are equal and on the UV
     orientation, so any change of any value gives another key. The hash is a fast
-    non-cryptographic one (four multiply-xorshift lanes per array, ~1 ms per 10 MB, the
-    faces hashed on a second thread beside the other arrays) once the compiled builder is
-    loaded or for meshes of :data:`LAZY_MAX_FACES` faces and more, else BLAKE2b (which needs
-    no Numba; the two never give equal keys, so a mesh first seen before Numba was loaded
-    is built once more after). A collision needs two different meshes of the same shapes
+    non-cryptographic one (eight multiply-xorshift chains per array folded into four 64-bit
+    lanes; changing any single 8-byte word always changes it; on this thread) once the
+    compiled builder is loaded or for meshes of :data:`LAZY_MAX_FACES` faces and more, else
+    BLAKE2b (which needs no Numba; the two never give equal keys, so a mesh first seen
+    before Numba was loaded is built once more after). A collision needs two different meshes of the same shapes
     with equal 256-bit hashes.
     """
     k = _kernels(load=len(F) >= LAZY_MAX_FACES)
     arrays = [None if a is None else np.ascontiguousarray(a) for a in (P, UV, F, N)]
     shapes = tuple(None if a is None else (a.shape, a.dtype.str) for a in arrays)
 
-    def hash_some(idx):
-        return [None if arrays[i] is None else _hash_array(k, arrays[i], i) for i in idx]
-
-    big = sum(0 if a is None else a.nbytes for a in arrays) >= (1 << 22)
-    groups = [(2,), (0, 1, 3)] if big and _threads(len(F), None) > 1 else [(0, 1, 2, 3)]
-    hashes = dict(zip(sum(groups, ()), sum(_parallel(hash_some, [(g,) for g in groups]), [])))
-    return shapes + tuple(hashes[i] for i in range(4))
+    # on this thread only: corner_tangents launches its vertex kernel on Dr.Jit's threads
+    # first, which computes meanwhile (a second hashing thread measured slower on 2 cores)
+    return shapes + tuple(None if a is None else _hash_array(k, a, i)
+                          for i, a in enumerate(arrays))
 
 
 def cache_get(key) -> "TangentTopology | None":

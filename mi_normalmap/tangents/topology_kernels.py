@@ -595,28 +595,42 @@ def pair_table(last, pg, G, sentinel, out):
 # ---------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
 def hash_words(words, h):
-    """Fold a uint64 array into the four 64-bit lanes ``h`` (in place): four independent
-    multiply-xorshift chains over interleaved words, so that the loop runs at memory speed."""
+    """Fold a uint64 array into the four 64-bit lanes ``h`` (in place): eight independent
+    multiply-xorshift chains over interleaved words (enough in flight that the loop is bound
+    by the multiplier's throughput, not its latency), folded pairwise into the four lanes.
+    Each step is a bijection of the chain's state for a given word, so changing a single
+    word always changes the result."""
     m = np.uint64(0x9E3779B185EBCA87)
     n = words.shape[0]
     a0, a1, a2, a3 = h[0], h[1], h[2], h[3]
+    one = np.uint64(1)
+    b0, b1, b2, b3 = a0 + one, a1 + one, a2 + one, a3 + one
     s29 = np.uint64(29)
     i = 0
-    while i + 4 <= n:
+    while i + 8 <= n:
         a0 = (a0 ^ words[i]) * m
         a1 = (a1 ^ words[i + 1]) * m
         a2 = (a2 ^ words[i + 2]) * m
         a3 = (a3 ^ words[i + 3]) * m
+        b0 = (b0 ^ words[i + 4]) * m
+        b1 = (b1 ^ words[i + 5]) * m
+        b2 = (b2 ^ words[i + 6]) * m
+        b3 = (b3 ^ words[i + 7]) * m
         a0 ^= a0 >> s29
         a1 ^= a1 >> s29
         a2 ^= a2 >> s29
         a3 ^= a3 >> s29
-        i += 4
+        b0 ^= b0 >> s29
+        b1 ^= b1 >> s29
+        b2 ^= b2 >> s29
+        b3 ^= b3 >> s29
+        i += 8
     while i < n:
         a0 = (a0 ^ words[i]) * m
         a0 ^= a0 >> s29
         i += 1
-    h[0] = a0 ^ np.uint64(n)
-    h[1] = a1 * m
-    h[2] = a2
-    h[3] = a3
+    # b's folded in through a multiply (a bijection), so a change in one chain shows
+    h[0] = (a0 ^ np.uint64(n)) ^ (b0 * m)
+    h[1] = a1 ^ (b1 * m)
+    h[2] = a2 ^ (b2 * m)
+    h[3] = a3 ^ (b3 * m)
