@@ -277,6 +277,33 @@ def test_bad_values_are_reported(entry, bad):
         call()
 
 
+@pytest.mark.parametrize("fixture", ["bumpy_irregular", "zero_area_uv", "sphere_poles",
+                                     "mirrored"])
+@pytest.mark.parametrize("variant", ["given normals", "generated normals", "no uvs"])
+def test_packed_vertex_rows_give_the_split_arrays_bits(fixture, variant):
+    """``corner_tangents`` gathers position, unit normal and UV from one packed row per
+    vertex; ``corner_tangents_dr`` from the separate arrays. Both give the same bits (on
+    fixtures with GWA, degenerate and mirrored triangles)."""
+    from drjit.llvm.ad import Float, UInt32
+
+    from tests.support import DATA
+
+    d = np.load(DATA / f"mikktspace_{fixture}.npz")
+    P, UV, F, N = (np.ascontiguousarray(d[k]) for k in ("positions", "uvs", "faces",
+                                                         "normals"))
+    UV = None if variant == "no uvs" else UV
+    N = None if variant == "generated normals" else N
+    topo = T.TangentTopology.build(P, UV, F, N)
+    packed = T.corner_tangents(P, UV, F, N, topology=topo)
+    T.clear_topology_cache()
+    assert np.array_equal(packed, T.corner_tangents(P, UV, F, N))   # built inside, cached
+    flat = lambda a: None if a is None else Float(a.astype(np.float32).ravel())  # noqa: E731
+    t, w = T.corner_tangents_dr(flat(P), flat(UV), UInt32(F.astype(np.uint32).ravel()),
+                                flat(N), topology=topo)
+    split = np.concatenate([np.asarray(t).T, np.asarray(w)[:, None]], 1).reshape(-1, 3, 4)
+    np.testing.assert_array_equal(packed.view(np.uint32), split.view(np.uint32))
+
+
 @settings(max_examples=20, deadline=None)
 @given(st.integers(1, 300), st.integers(1, 900), st.integers(0, 2**32 - 1))
 def test_corner_rows_travel_as_words_bit_for_bit(n, m, seed):

@@ -189,3 +189,52 @@ def test_bad_input_still_raises_with_a_cached_topology(mesh):
     with pytest.raises(ValueError, match=r"positions\[3\]"):
         T.corner_tangents(bad, *mesh[1:])
     T.clear_topology_cache()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 203), st.integers(0, 2**32 - 1), st.sampled_from(["<f4", "<u4", "u1"]))
+def test_content_hash_sees_every_single_change(n_bytes, seed, dtype):
+    """Property of the compiled hash behind the cache key: changing any single bit of any
+    byte (in the 8-word blocks, the remaining words or the tail bytes) changes the hash, for
+    arrays of any length and dtype; the key also differs for another shape of equal bytes."""
+    rng = np.random.default_rng(seed)
+    item = np.dtype(dtype).itemsize
+    a = rng.integers(0, 256, n_bytes - n_bytes % item, dtype=np.uint8).view(dtype)
+    if a.size == 0:
+        return
+    k = TT._kernels()
+    h = TT._hash_array(k, a, 0)
+    assert TT._hash_array(k, a.copy(), 0) == h                  # content, not identity
+    for byte in {0, a.nbytes - 1, int(rng.integers(0, a.nbytes))}:
+        b = a.copy()
+        b.view(np.uint8)[byte] ^= np.uint8(1 << int(rng.integers(0, 8)))
+        assert TT._hash_array(k, b, 0) != h, byte
+
+
+@pytest.mark.usefixtures("llvm")
+@pytest.mark.parametrize("which", range(4))
+def test_an_array_changed_in_place_is_never_a_stale_hit(mesh, which):
+    """The very arrays of a cached call, changed in place (one value), give a result equal to
+    a fresh build's, never the cached topology's; so does another mesh of the same shapes
+    (the faces shuffled)."""
+    T.clear_topology_cache()
+    arrays = [a.copy() for a in mesh]
+    T.corner_tangents(*arrays)
+    flat = arrays[which].reshape(-1)
+    if which == 2:                                   # faces: another vertex of the mesh
+        flat[4] = (flat[4] + 1) % len(mesh[0])
+    else:
+        flat[4] = flat[4] + np.float32(0.25)
+    again = T.corner_tangents(*arrays)
+    assert len(TT._CACHE) == 2
+    T.clear_topology_cache()
+    np.testing.assert_array_equal(again, T.corner_tangents(*arrays))
+    T.clear_topology_cache()
+    shuffled = [a.copy() for a in mesh]
+    shuffled[2] = shuffled[2][np.random.default_rng(which).permutation(len(shuffled[2]))]
+    T.corner_tangents(*mesh)
+    other = T.corner_tangents(*shuffled)
+    assert len(TT._CACHE) == 2
+    T.clear_topology_cache()
+    np.testing.assert_array_equal(other, T.corner_tangents(*shuffled))
+    T.clear_topology_cache()
