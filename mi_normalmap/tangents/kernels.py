@@ -180,12 +180,10 @@ def _unit_normals_dr(ty, N, V: int, *, check: bool, also=None):
 
 
 def _same_faces_dr(ty, F, fi):
-    """Bool [1], launched: the flat faces ``F`` [3F] equal ``fi`` [3F] (3-wide gathers, so
-    that ``F``'s alignment does not matter)."""
-    f = dr.arange(ty.UInt32, dr.width(fi) // 3)
-    eq = [dr.gather(ty.UInt32, F, 3 * f + k) == dr.gather(ty.UInt32, fi, 3 * f + k)
-          for k in range(3)]
-    return dr.all(eq[0] & eq[1] & eq[2], axis=None)
+    """Bool [1], launched: the flat faces ``F`` [3F] equal ``fi`` [3F] (the topology's own,
+    aligned buffer, read at the kernel's index; ``F`` re-read by gathers, so that its
+    alignment does not matter: :func:`_read_anywhere`)."""
+    return dr.all(_read_anywhere(ty, F) == fi, axis=None)
 
 
 def _finite_rows(ty, V: int, P, UV):
