@@ -24,6 +24,11 @@ temporary directory unless ``--out`` is given):
    also the peak-RSS growth of a fresh process over two new-mesh calls (Numba's own import
    excluded), and the first call in a fresh Python process (Numba's import and cache load
    measured apart). Targets: new mesh <= 250 ms and >= 8x numpy at 1M; cached <= 35 ms.
+   Then the repeated calls (*cached*, *caller-held*) at 1M kernel by kernel (Dr.Jit's kernel
+   history: size, IR operations, minimum and median time). ``--before CHECKOUT`` adds the
+   repeated calls of another checkout's package (e.g. ``/work/main``, copied beside this one
+   and imported in the same process) to the same interleaved rounds, and prints this
+   version's times as a ratio of those (the first run compiles that copy's Numba functions).
 
 1. **Speed** on a torus of ``1000 x 500`` quads = 1,000,000 triangles (``--quick``:
    ``100 x 50``), in ``llvm_ad_rgb``, for every method of ``tangents.METHODS``:
@@ -342,7 +347,7 @@ KERNEL_NAMES = {
     "mitsuba": ["vertices: normals, input checks", "corners: dp_du, GS, output"],
     "average": ["vertices: normals, input checks", "faces: scatter-add dp/du, dp/dv",
                 "vertices: GS, sign", "corners: output rows"],
-    "mikktspace": ["faces: equal to the topology's?", "vertices: normals, input checks",
+    "mikktspace": ["faces: equal to the topology's?", "vertices: packed p, n, uv; checks",
                    "faces: projected, weighted tangents", "pairs: group sums (gathers), GS",
                    "corners: output rows"],
 }
@@ -396,6 +401,8 @@ FIRST_CALL_CONFIGS = {
     "numpy topology": "the call before the compiled builder: topology by the numpy builder "
                       "(MI_NORMALMAP_TOPOLOGY=numpy), math in Dr.Jit",
     "numpy": "the numpy baseline: backend='numpy' with the numpy builder, end to end",
+    "cached, before": "(--before only) 'cached' with the package of the --before checkout",
+    "caller-held, before": "(--before only) 'caller-held' with the --before checkout's package",
 }
 
 
@@ -407,7 +414,8 @@ def first_call(args: argparse.Namespace) -> list[dict]:
     if not TT.numba_available():
         print("\n(first-call section skipped: Numba not importable)")
         return []
-    rows = []
+    rows, kernel_rows = [], []
+    before = _import_before(args.before) if args.before else None
     for nu, nv in (QUICK_FIRST_CALL_TORI if args.quick else FIRST_CALL_TORI):
         inputs = as_inputs(torus(nu, nv))
         tris = inputs[2].shape[0]
@@ -442,6 +450,11 @@ def first_call(args: argparse.Namespace) -> list[dict]:
                  "caller-held": lambda: tangents.corner_tangents(*inputs, topology=topo),
                  "numpy topology": numpy_topology,
                  "numpy": lambda: numpy_topology("numpy")}
+        if before is not None:                          # the other checkout, same rounds
+            topo_before = before.TangentTopology.build(*inputs)
+            calls["cached, before"] = lambda: before.corner_tangents(*inputs)
+            calls["caller-held, before"] = lambda: before.corner_tangents(
+                *inputs, topology=topo_before)
         identical = {}
         for name, call in calls.items():               # warm-up: kernels, Numba, caches
             out = call()
@@ -490,8 +503,77 @@ def first_call(args: argparse.Namespace) -> list[dict]:
                               f"mesh there {fresh['second_ms']:.0f} ms (with Numba's load if "
                               f"the numpy builds spent its cost); imports + "
                               f"set_variant before it: {fresh['import_ms']:.0f} ms"))
+        if tris >= 10**6 or args.quick:
+            kernel_rows += repeated_kernels(calls, args.repeats, tris)
     _print_first_call(rows)
+    _print_repeated_kernels(kernel_rows)
     return rows
+
+
+def _import_before(checkout: Path):
+    """``mi_normalmap.tangents`` of another checkout (e.g. ``/work/main``), imported beside
+    this one: its package copied to a temporary directory as ``mi_normalmap_before`` (the
+    package imports itself relatively), so both run in this process, interleaved."""
+    import importlib
+    import shutil
+
+    src = Path(checkout) / "mi_normalmap"
+    if not (src / "tangents" / "api.py").is_file():
+        raise SystemExit(f"--before {checkout}: no mi_normalmap/tangents/api.py there")
+    import hashlib
+
+    # a fixed directory per checkout: Numba's on-disk cache (keyed on the copied files'
+    # path and time stamps, which copytree keeps) serves the next run too
+    tag = hashlib.sha1(str(src.resolve()).encode()).hexdigest()[:12]
+    root = Path(tempfile.gettempdir()) / f"tangents_before_{tag}"
+    shutil.copytree(src, root / "mi_normalmap_before", dirs_exist_ok=True,
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    sys.path.insert(0, str(root))
+    return importlib.import_module("mi_normalmap_before.tangents")
+
+
+def repeated_kernels(calls: dict, repeats: int, tris: int) -> list[dict]:
+    """The kernels of the repeated calls ("cached", "caller-held"), interleaved: per kernel
+    (in launch order) its size, IR operations and the minimum and median execution time
+    (Dr.Jit's kernel history) over ``repeats`` calls, and the wall time of the call."""
+    import drjit as dr
+
+    names = [n for n in ("cached", "caller-held") if n in calls]
+    runs = {n: [] for n in names}
+    walls = {n: [] for n in names}
+    for n in names:                  # the rounds before ended with the cache cleared (numpy)
+        calls[n]()
+    for _ in range(repeats):
+        for n in names:
+            dr.sync_thread()
+            t0 = time.perf_counter()
+            runs[n].append(_kernels(calls[n])[1])
+            walls[n].append(1e3 * (time.perf_counter() - t0))
+    rows = []
+    for n in names:
+        k = len(runs[n][0])
+        if any(len(r) != k for r in runs[n]):
+            raise RuntimeError(f"{n}: the repeated calls launched different kernels")
+        for i in range(k):
+            t = [r[i]["execution_time"] for r in runs[n]]
+            rows.append(dict(call=n, triangles=tris, kernel=i + 1, size=runs[n][0][i]["size"],
+                             ops=runs[n][0][i]["operation_count"], min_ms=min(t),
+                             median_ms=statistics.median(t)))
+        rows.append(dict(call=n, triangles=tris, kernel="call", size=None, ops=None,
+                         min_ms=min(walls[n]), median_ms=statistics.median(walls[n])))
+    return rows
+
+
+def _print_repeated_kernels(rows):
+    if not rows:
+        return
+    print("\n== Repeated calls, kernel by kernel (Dr.Jit kernel history; min / median ms; "
+          "'call': the whole call's wall time while recording) ==")
+    for r in rows:
+        what = (f"kernel {r['kernel']}: size {r['size']:>9,} ops {r['ops']:>4}"
+                if r["size"] is not None else f"{'whole call':<33}")
+        print(f"{r['triangles']:>10,} {r['call']:<12} {what}  {r['min_ms']:7.2f} / "
+              f"{r['median_ms']:7.2f}")
 
 
 def _fresh_process(inputs_path: Path) -> dict:
@@ -557,6 +639,15 @@ def _print_first_call(rows):
               f"({new['speedup_vs_numpy']:.1f}x); cached <= 35 ms: "
               f"{'PASS' if cached['time_ms'] <= 35 else 'FAIL'} ({cached['time_ms']:.1f} ms); "
               f"caller-held {get['caller-held']['time_ms']:.1f} ms")
+    for size in sorted({r["triangles"] for r in rows}):
+        get = {r["method"]: r for r in rows if r["triangles"] == size}
+        if "cached, before" in get:
+            print(f"same run, {size:,} triangles: cached {get['cached']['time_ms']:.1f} ms = "
+                  f"{get['cached']['time_ms'] / get['cached, before']['time_ms']:.3f}x the "
+                  f"--before checkout's ({get['cached, before']['time_ms']:.1f} ms); "
+                  f"caller-held {get['caller-held']['time_ms']:.1f} ms = "
+                  f"{get['caller-held']['time_ms'] / get['caller-held, before']['time_ms']:.3f}x "
+                  f"({get['caller-held, before']['time_ms']:.1f} ms)")
 
 
 def speed(args: argparse.Namespace) -> list[dict]:
@@ -909,6 +1000,9 @@ def _parse(argv):
                     help=argparse.SUPPRESS)
     ap.add_argument("--first-call-only", action="store_true",
                     help="only the end-to-end first-call section (printed, no CSV/PNG)")
+    ap.add_argument("--before", type=Path, default=None, metavar="CHECKOUT",
+                    help="also time the repeated calls with the mi_normalmap package of "
+                         "another checkout (e.g. /work/main), interleaved in the same rounds")
     args = ap.parse_args(argv)
     args.repeats = args.repeats or (5 if args.quick else 15)
     if args.repeats < 3:
