@@ -504,7 +504,7 @@ def first_call(args: argparse.Namespace) -> list[dict]:
                               f"the numpy builds spent its cost); imports + "
                               f"set_variant before it: {fresh['import_ms']:.0f} ms"))
         if tris >= 10**6 or args.quick:
-            kernel_rows += repeated_kernels(calls, args.repeats, tris)
+            kernel_rows += repeated_kernels(calls, args.repeats, tris, inputs)
     _print_first_call(rows)
     _print_repeated_kernels(kernel_rows)
     return rows
@@ -532,13 +532,20 @@ def _import_before(checkout: Path):
     return importlib.import_module("mi_normalmap_before.tangents")
 
 
-def repeated_kernels(calls: dict, repeats: int, tris: int) -> list[dict]:
+def repeated_kernels(calls: dict, repeats: int, tris: int, inputs) -> list[dict]:
     """The kernels of the repeated calls ("cached", "caller-held"), interleaved: per kernel
     (in launch order) its size, IR operations and the minimum and median execution time
-    (Dr.Jit's kernel history) over ``repeats`` calls, and the wall time of the call."""
+    (Dr.Jit's kernel history) over ``repeats`` calls, the wall time of the call, and the
+    cache key of ``inputs`` alone (``topology_key``, the hash the cached call computes)."""
     import drjit as dr
 
-    names = [n for n in ("cached", "caller-held") if n in calls]
+    from mi_normalmap.tangents.inputs import check_arrays
+    from mi_normalmap.tangents.topology import topology_key
+
+    arrays = check_arrays(*inputs, where="benchmark", finite=False, face_range=False)
+    calls = dict(calls, key=lambda: topology_key(*arrays))
+
+    names = [n for n in ("cached", "caller-held", "key") if n in calls]
     runs = {n: [] for n in names}
     walls = {n: [] for n in names}
     for n in names:                  # the rounds before ended with the cache cleared (numpy)
@@ -551,8 +558,8 @@ def repeated_kernels(calls: dict, repeats: int, tris: int) -> list[dict]:
             walls[n].append(1e3 * (time.perf_counter() - t0))
     rows = []
     for n in names:
-        k = len(runs[n][0])
-        if any(len(r) != k for r in runs[n]):
+        k = len(runs[n][0]) if n != "key" else 0
+        if any(len(r) != k for r in runs[n]) and n != "key":
             raise RuntimeError(f"{n}: the repeated calls launched different kernels")
         for i in range(k):
             t = [r[i]["execution_time"] for r in runs[n]]
@@ -571,7 +578,8 @@ def _print_repeated_kernels(rows):
           "'call': the whole call's wall time while recording) ==")
     for r in rows:
         what = (f"kernel {r['kernel']}: size {r['size']:>9,} ops {r['ops']:>4}"
-                if r["size"] is not None else f"{'whole call':<33}")
+                if r["size"] is not None else
+                f"{'topology_key alone' if r['call'] == 'key' else 'whole call':<33}")
         print(f"{r['triangles']:>10,} {r['call']:<12} {what}  {r['min_ms']:7.2f} / "
               f"{r['median_ms']:7.2f}")
 
