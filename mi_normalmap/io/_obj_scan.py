@@ -14,6 +14,9 @@ and every malformed statement.
 """
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 from numba import njit
 
@@ -154,20 +157,32 @@ def _number(data, i, n, pow10, defer, nd, kind, slot):
 
 
 @njit(cache=True, nogil=True)
-def scan(data, pow10):
-    """Scan the OBJ bytes ``data`` (uint8). Returns a tuple:
+def scan(data, lo, hi, pow10):
+    """Scan the bytes ``data[lo:hi]`` (uint8) of an OBJ file: the whole file, or a run of
+    whole lines of it (``lo`` is 0 or follows a line end; ``hi`` is the file's end or follows
+    a line end), so that runs can be scanned on several threads and joined (see
+    :func:`scan_obj`). Counts and indices are the run's own; byte ranges index ``data``.
+    Returns a tuple:
 
     status, v (nv, 3) f8, vt (nvt, 2) f8, vn (nvn, 3) f8, corners (C, 3) i8 (0-based, -1 where
     absent), sizes (P,) i8, polygon_usemtl (P,) i8 (index of the ``usemtl`` statement in
-    effect, -1 none), usemtl (U, 2) i8 byte ranges of the names, mtllib (L, 2) i8 ranges of
-    the rest of each ``mtllib`` line, skipped (S, 2) i8 ranges of the skipped keywords.
+    effect, -1 none before the run's first), usemtl (U, 2) i8 byte ranges of the names, mtllib
+    (L, 2) i8 ranges of the rest of each ``mtllib`` line, skipped (S, 2) i8 ranges of the
+    skipped keywords, defer (D, 4) i8 deferred numbers (pool, flat index, byte range), neg
+    (K,) i8 flat indices into ``corners`` of negative (relative) indices, and top (3,) i8 the
+    largest index per column outside ``neg`` (-1 none).
+
+    A negative index counts back from the elements defined before it. In a run that starts
+    the file (``lo == 0``) it is resolved here (or the scan gives up); in a later run it is
+    left as (elements of the run before it) + index and listed in ``neg``: the caller adds the
+    elements of the earlier runs.
     """
-    n = data.shape[0]
+    n = hi
     # Upper bounds: one statement per line. One branch-free pass (it vectorises) counts the
     # lines and finds any byte the scan does not reproduce.
     lines = 1
     odd = 0
-    for i in range(n):
+    for i in range(lo, hi):
         c = np.int32(data[i])
         eol = np.int32(c == 10) | np.int32(c == 13) | np.int32(c == 11) | np.int32(c == 12)
         lines += eol
@@ -183,16 +198,19 @@ def scan(data, pow10):
     skipped = np.empty((lines, 2), np.int64)
     defer = np.empty((3 * lines, 4), np.int64)    # (pool, flat index, start, end)
     nd = 0
-    cap = max(16, n // 4)
+    cap = max(16, (hi - lo) // 4)
     corners = np.empty((cap, 3), np.int64)
+    ncap = 16
+    neg = np.empty(ncap, np.int64)
+    nneg = 0
+    top = np.full(3, -1, np.int64)
     nv = nvt = nvn = nf = nc = nu = nl = ns = 0
     current = -1
-    i = 0
     bad = (0, v[:0], vt[:0], vn[:0], corners[:0], sizes[:0], poly_mtl[:0], usemtl[:0],
-           mtllib[:0], skipped[:0], defer[:0])
+           mtllib[:0], skipped[:0], defer[:0], neg[:0], top)
     if odd:                                      # printable ASCII, tab and line ends only
         return (GIVE_UP,) + bad[1:]
-    i = 0
+    i = lo
     while i < n:
         i = _skip_space(data, i, n)
         if i >= n:
@@ -261,10 +279,21 @@ def scan(data, pow10):
                         before = nv if col == 0 else (nvt if col == 1 else nvn)
                         if k > 0:
                             corners[nc, col] = k - 1
-                        elif before + k >= 0:
+                            top[col] = max(top[col], k - 1)
+                        elif lo == 0:
+                            if before + k < 0:
+                                return (GIVE_UP,) + bad[1:]
                             corners[nc, col] = before + k
-                        else:
-                            return (GIVE_UP,) + bad[1:]
+                            top[col] = max(top[col], before + k)
+                        else:                    # resolved by the caller
+                            corners[nc, col] = before + k
+                            if nneg >= ncap:
+                                ncap *= 2
+                                more = np.empty(ncap, np.int64)
+                                more[:nneg] = neg[:nneg]
+                                neg = more
+                            neg[nneg] = 3 * nc + col
+                            nneg += 1
                     elif col == 0:
                         return (GIVE_UP,) + bad[1:]      # no v index
                     if i < n and data[i] == 47:          # '/'
@@ -302,21 +331,105 @@ def scan(data, pow10):
             ns += 1
             i = _next_line(data, i, n)
     return (OK, v[:nv], vt[:nvt], vn[:nvn], corners[:nc], sizes[:nf], poly_mtl[:nf],
-            usemtl[:nu], mtllib[:nl], skipped[:ns], defer[:nd])
+            usemtl[:nu], mtllib[:nl], skipped[:ns], defer[:nd], neg[:nneg], top)
 
 
-def scan_obj(data: bytes):
-    """:func:`scan` of ``data``, or None where the Python path must decide (see the module
-    docstring). Names are decoded: ``(v, vt, vn, corners, sizes, polygon_material,
-    materials, mtllibs, skipped)`` with ``polygon_material`` indexing ``materials`` (names in
-    order of first ``usemtl``), ``mtllibs`` a list, ``skipped`` a dict keyword -> count."""
+#: Files from this size up are scanned as several runs of lines on threads (the scan
+#: holds no GIL); smaller ones in one run (a thread costs more than it saves there).
+THREADED_BYTES = 4 << 20
+#: Most runs (threads) one file is cut into.
+MAX_RUNS = 4
+_EOLS = (b"\n", b"\r", b"\v", b"\f")
+
+
+def default_runs(size: int) -> int:
+    """How many runs (one thread each) a file of ``size`` bytes is scanned as: one below
+    :data:`THREADED_BYTES`, else the CPU cores (at most :data:`MAX_RUNS`);
+    ``$MI_NORMALMAP_OBJ_THREADS`` overrides."""
+    env = os.environ.get("MI_NORMALMAP_OBJ_THREADS", "").strip()
+    if env.isdigit() and int(env) >= 1:
+        return int(env)
+    if size < THREADED_BYTES:
+        return 1
+    return max(1, min(os.cpu_count() or 1, MAX_RUNS))
+
+
+def cut_lines(data: bytes, runs: int) -> list[int]:
+    """Offsets ``0 = c_0 < c_1 < ... < c_k = len(data)`` that cut ``data`` into at most
+    ``runs`` runs of whole lines of about equal size: each inner cut follows a line end
+    (LF, CR, VT or FF, the bytes that end a line here) found within 1 MiB after the
+    ``j / runs`` point; a cut with no line end there is left out."""
+    n = len(data)
+    cuts = [0]
+    for j in range(1, runs):
+        p = max(n * j // runs, cuts[-1])
+        found = [q for q in (data.find(e, p, p + (1 << 20)) for e in _EOLS) if q >= 0]
+        if found and min(found) + 1 < n:
+            cuts.append(min(found) + 1)
+    cuts.append(n)
+    return sorted(set(cuts))
+
+
+def _scan_runs(buf: np.ndarray, cuts: list[int]) -> list[tuple]:
+    if len(cuts) == 2:
+        return [scan(buf, 0, buf.size, _POW10)]
+    with ThreadPoolExecutor(len(cuts) - 1) as pool:
+        return list(pool.map(lambda lo_hi: scan(buf, lo_hi[0], lo_hi[1], _POW10),
+                             zip(cuts[:-1], cuts[1:])))
+
+
+def _join(parts: list[tuple]):
+    """One :func:`scan` result (resolved, no ``neg``) from those of consecutive runs, or
+    None where a negative index reaches before the file's first element."""
+    if len(parts) == 1:
+        return parts[0][1:11] + (parts[0][12],)
+    counts = np.array([[len(p[1]), len(p[2]), len(p[3]), len(p[7])] for p in parts], np.int64)
+    base = np.zeros_like(counts)
+    base[1:] = np.cumsum(counts[:-1], axis=0)           # elements (v, vt, vn, usemtl) before
+    v, vt, vn, corners, sizes, usemtl, mtllib, skipped = (
+        np.concatenate([p[k] for p in parts]) for k in (1, 2, 3, 4, 5, 7, 8, 9))
+    top = np.max([p[12] for p in parts], axis=0)
+    flat = corners.reshape(-1)
+    start = 0
+    carry = -1                                          # the usemtl in effect before a run
+    poly_mtl, defer = [], []
+    for p, b in zip(parts, base):
+        neg = p[11] + 3 * start
+        if neg.size:
+            col = neg % 3
+            flat[neg] += b[col]
+            if flat[neg].min() < 0:
+                return None                             # the Python path names it
+            np.maximum.at(top, col, flat[neg])
+        m = p[6]
+        poly_mtl.append(np.where(m < 0, carry, m + b[3]))
+        if len(p[7]):
+            carry = int(b[3]) + len(p[7]) - 1
+        d = p[10].copy()
+        d[:, 1] += np.array([3, 2, 3], np.int64)[d[:, 0]] * b[d[:, 0]]
+        defer.append(d)
+        start += len(p[4])
+    return (v, vt, vn, corners, sizes, np.concatenate(poly_mtl), usemtl, mtllib, skipped,
+            np.concatenate(defer), top)
+
+
+def scan_obj(data: bytes, runs: int | None = None):
+    """:func:`scan` of ``data``, cut into ``runs`` runs of lines scanned on as many threads
+    (default :func:`default_runs`), or None where the Python path must decide (see the
+    module docstring). Names are decoded: ``(v, vt, vn, corners, sizes, polygon_material,
+    materials, mtllibs, skipped, top)`` with ``polygon_material`` indexing ``materials``
+    (names in order of first ``usemtl``), ``mtllibs`` a list, ``skipped`` a dict keyword ->
+    count and ``top`` (3,) the largest ``v``, ``vt``, ``vn`` index of the corners (-1 none)."""
     buf = np.frombuffer(data, np.uint8)
     if buf.size == 0:
         return None
-    (status, v, vt, vn, corners, sizes, poly_mtl, usemtl, mtllib, skipped,
-     defer) = scan(buf, _POW10)
-    if status != OK:
+    parts = _scan_runs(buf, cut_lines(data, default_runs(buf.size) if runs is None else runs))
+    if any(p[0] != OK for p in parts):
         return None
+    joined = _join(parts)
+    if joined is None:
+        return None
+    v, vt, vn, corners, sizes, poly_mtl, usemtl, mtllib, skipped, defer, top = joined
     pools = (v.reshape(-1), vt.reshape(-1), vn.reshape(-1))
     for pool, flat, start, end in defer.tolist():       # rare: tiny/huge or long numbers
         pools[pool][flat] = float(data[start:end])
@@ -330,7 +443,8 @@ def scan_obj(data: bytes):
     for r in skipped:
         key = text(r)
         counts[key] = counts.get(key, 0) + 1
-    return (v, vt, vn, corners, sizes, polygon_material, tuple(materials), mtllibs, counts)
+    return (v, vt, vn, corners, sizes, polygon_material, tuple(materials), mtllibs, counts,
+            top)
 
 
 @njit(cache=True, nogil=True)
@@ -341,8 +455,35 @@ def weld(corners, n_v, vt_span, vn_span):
     distinct ``(vt, vn)`` are sorted in place (a bucket is the few corners of one position).
 
     Returns ``(first, inverse)``: (V,) int64 index of a corner with each unique row, rows in
-    lexicographic order, and (C,) int64 the unique row of every corner."""
+    lexicographic order, and (C,) int64 the unique row of every corner.
+
+    Files with one ``(vt, vn)`` per ``v`` (``f a/a/a``, ``f a//a``, ``f a``: what exporters
+    write for meshes without seams in the index lists) take a quicker path: one pass finds
+    that (and the first corner of each ``v``), the rows are then the used ``v`` in order."""
     C = corners.shape[0]
+    first_of = np.full(n_v, -1, np.int64)
+    one = True
+    for c in range(C):
+        v = corners[c, 0]
+        f = first_of[v]
+        if f < 0:
+            first_of[v] = c
+        elif corners[c, 1] != corners[f, 1] or corners[c, 2] != corners[f, 2]:
+            one = False
+            break
+    if one:
+        rank = np.empty(n_v, np.int64)
+        first = np.empty(n_v, np.int64)
+        n = 0
+        for v in range(n_v):
+            if first_of[v] >= 0:
+                first[n] = first_of[v]
+                rank[v] = n
+                n += 1
+        inverse = np.empty(C, np.int64)
+        for c in range(C):
+            inverse[c] = rank[corners[c, 0]]
+        return first[:n], inverse
     start = np.zeros(n_v + 1, np.int64)
     for c in range(C):
         start[corners[c, 0] + 1] += 1

@@ -291,11 +291,12 @@ def _logical_lines(text: str):
         yield start, pending
 
 
-def _unique_rows(corners: np.ndarray, compiled=None) -> tuple[np.ndarray, np.ndarray]:
+def _unique_rows(corners: np.ndarray, compiled=None, top=None) -> tuple[np.ndarray, np.ndarray]:
     """``np.unique(corners, axis=0, return_inverse=True)`` for (C, 3) indices >= -1 (column 0
     >= 0): with ``compiled`` (:mod:`._obj_scan`), its O(C) ``weld``; else through one int64
-    key per row when it fits (a 1-D sort, ~10x faster than ``axis=0``)."""
-    span = corners.max(axis=0) + 2                                  # values -1 .. max
+    key per row when it fits (a 1-D sort, ~10x faster than ``axis=0``). ``top``: the
+    column maxima when known (the compiled scan's)."""
+    span = (corners.max(axis=0) if top is None else np.asarray(top)) + 2   # values -1 .. max
     if compiled is not None and float(span[1]) * float(span[2]) < 2.0**62:
         first, inverse = compiled.weld(corners, int(span[0]) - 1, int(span[1]), int(span[2]))
         return corners[first], inverse
@@ -336,8 +337,9 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
     path = Path(path)
     scanned = _compiled_scan(path)
     face_group, groups = None, None              # the compiled scan leaves groups to later
+    top = None                                   # column maxima of corners, when known
     if scanned is not None:
-        pools, corners, sizes, face_material, materials, mtllibs, skipped = scanned
+        pools, corners, sizes, face_material, materials, mtllibs, skipped, top = scanned
         if "o" not in skipped and "g" not in skipped:
             face_group, groups = np.zeros(len(sizes), np.int32), ("default",)
     else:
@@ -363,11 +365,12 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
                       "normal; the file's normals are not used", UserWarning, stacklevel=2)
         corners[:, 2] = -1
         has_vn[:] = False
+        top = None
 
     # Weld corners with equal (v, vt, vn). Vertices are numbered in lexicographic order of
     # their (v, vt, vn) triple: for files with shared indices (f a/a/a) that is the file's v
     # order, so writing and reading back keeps the vertex order.
-    source, vertex_of_corner = _unique_rows(corners, _compiled())       # (V, 3), (C,)
+    source, vertex_of_corner = _unique_rows(corners, _compiled(), top)  # (V, 3), (C,)
 
     tri_corners, polygon = fan_triangulate(sizes)
     faces = vertex_of_corner[tri_corners]
@@ -411,7 +414,7 @@ def _compiled():
 
 def _compiled_scan(path: Path):
     """The compiled scanner's result for ``path`` (:mod:`._obj_scan`, when Numba imports),
-    as (pools, corners, sizes, face_material, materials, mtllibs, skipped); None where the
+    as (pools, corners, sizes, face_material, materials, mtllibs, skipped, top); None where the
     Python path decides (unusual syntax, any error: it writes the message)."""
     _obj_scan = _compiled()
     if _obj_scan is None:
@@ -419,16 +422,15 @@ def _compiled_scan(path: Path):
     res = _obj_scan.scan_obj(path.read_bytes())
     if res is None:
         return None
-    v, vt, vn, corners, sizes, face_material, materials, mtllibs, skipped = res
+    v, vt, vn, corners, sizes, face_material, materials, mtllibs, skipped, top = res
     pools = {"v": v, "vt": vt, "vn": vn}
     if not len(sizes):
         return None
-    top = corners.max(axis=0) if corners.size else np.full(3, -1)
     for col, kind in enumerate(("v", "vt", "vn")):
         if int(top[col]) >= len(pools[kind]):
             return None                       # out of range: the Python path names it
     return (pools, corners, sizes, face_material.astype(np.int32), materials,
-            tuple(mtllibs), skipped)
+            tuple(mtllibs), skipped, top)
 
 
 def write_obj_arrays(path, positions: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None = None,

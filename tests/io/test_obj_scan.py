@@ -141,7 +141,8 @@ def test_non_ascii_and_continuations_take_the_python_path(tmp_path):
 def test_compiled_weld_equals_np_unique(n_corners, n_v, n_vt, n_vn, seed):
     """The compiled welding (buckets by v, sorted (vt, vn) inside) numbers the unique
     (v, vt, vn) rows as ``np.unique(axis=0)`` does, with the same inverse; corners without vt
-    or vn (-1) and positions with one or many (vt, vn) both occur."""
+    or vn (-1) and positions with one or many (vt, vn) both occur (one per position: the
+    quick path)."""
     from mi_normalmap.io import _obj_scan
     from mi_normalmap.io.obj import _unique_rows
 
@@ -149,8 +150,12 @@ def test_compiled_weld_equals_np_unique(n_corners, n_v, n_vt, n_vn, seed):
     v = rng.integers(0, n_v, n_corners)
     vt = rng.integers(-1, n_vt, n_corners) if n_vt else np.full(n_corners, -1)
     vn = rng.integers(-1, n_vn, n_corners) if n_vn else np.full(n_corners, -1)
-    if rng.random() < 0.3:                          # f a/a/a: one (vt, vn) per position
+    pick = rng.random()
+    if pick < 0.3:                                  # f a/a/a: one (vt, vn) per position
         vt, vn = v.copy(), v.copy()
+    elif pick < 0.5:                                # one (vt, vn) per position, other numbers
+        vt = (v * 7) % (n_vt + 1) - 1
+        vn = np.full(n_corners, -1) if n_vn == 0 else (v * 3 + 1) % n_vn
     corners = np.stack([v, vt, vn], 1).astype(np.int64)
     rows, inverse = np.unique(corners, axis=0, return_inverse=True)
     got_rows, got_inverse = _unique_rows(corners, _obj_scan)
@@ -171,3 +176,71 @@ def test_fan_triangulation_of_triangles_is_the_general_one():
     np.testing.assert_array_equal(quick, general[:7])
     np.testing.assert_array_equal(polygon, general_polygon[:7])
     assert quick.dtype == polygon.dtype == np.int64
+
+
+def _same_scan(a, b):
+    if a is None or b is None:
+        return a is None and b is None
+    return all(np.array_equal(x, y) and x.dtype == y.dtype if isinstance(x, np.ndarray)
+               else x == y for x, y in zip(a, b, strict=True))
+
+
+@pytest.mark.filterwarnings("ignore:.*face corners have no:UserWarning")
+@settings(max_examples=300, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(obj_texts(), st.integers(2, 7))
+def test_runs_on_threads_equal_one_run(tmp_path, monkeypatch, text, runs):
+    """Cut into runs of lines scanned on threads and joined (negative indices resolved across
+    runs, the usemtl in effect carried over, deferred numbers placed), the scan gives what one
+    run gives (or gives up alike); and parse_obj still equals the Python path."""
+    from mi_normalmap.io import _obj_scan
+
+    data = text.encode()
+    assert _same_scan(_obj_scan.scan_obj(data, runs), _obj_scan.scan_obj(data, 1))
+    monkeypatch.setenv("MI_NORMALMAP_OBJ_THREADS", str(runs))
+    path = tmp_path / "m.obj"
+    path.write_bytes(data)
+    assert_same(path)
+
+
+def test_runs_resolve_negative_indices_and_materials_across_cuts(tmp_path, monkeypatch):
+    """A file written with relative (negative) indices only, materials switching every few
+    faces and CRLF line ends: every cut (1 to 9 runs, several cuts at CR LF) gives the arrays
+    of the Python path."""
+    from mi_normalmap.io import _obj_scan
+
+    rng = np.random.default_rng(5)
+    lines = ["mtllib m.mtl"]
+    for q in range(300):
+        lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in rng.normal(size=(3, 3))]
+        lines += [f"vt {u:.6f} {w:.6f}" for u, w in rng.random((3, 2))]
+        lines.append(f"vn {rng.normal():.4f} {rng.normal():.4f} 1.0")
+        if q % 7 == 0:
+            lines.append(f"usemtl m{q % 3}")
+        lines.append("f -3/-3/-1 -2/-2/-1 -1/-1/-1" if q % 2 else "f -3/-1/1 -2/-2/1 -1/-3/1")
+    data = ("\r\n".join(lines) + "\r\n").encode()
+    path = tmp_path / "neg.obj"
+    path.write_bytes(data)
+    one = _obj_scan.scan_obj(data, 1)
+    assert one is not None and len(one[6]) == 3
+    for runs in range(2, 10):
+        cuts = _obj_scan.cut_lines(data, runs)
+        assert len(cuts) == runs + 1 and all(data[c - 1] in b"\r\n" for c in cuts[1:-1])
+        assert _same_scan(_obj_scan.scan_obj(data, runs), one)
+        monkeypatch.setenv("MI_NORMALMAP_OBJ_THREADS", str(runs))
+        assert_same(path)
+    # a relative index reaching before the first element of the file, in a later run
+    bad = data + b"f -1 -2 -9999\r\n"
+    for runs in (1, 2, 5):
+        assert _obj_scan.scan_obj(bad, runs) is None
+    path.write_bytes(bad)
+    monkeypatch.setenv("MI_NORMALMAP_OBJ_THREADS", "4")
+    with pytest.raises(ValueError, match="index -9999 is invalid"):
+        objio.parse_obj(path)
+
+
+def test_default_runs():
+    from mi_normalmap.io import _obj_scan
+
+    assert _obj_scan.default_runs(1000) == 1
+    assert 1 <= _obj_scan.default_runs(1 << 30) <= _obj_scan.MAX_RUNS
