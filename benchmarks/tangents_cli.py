@@ -14,6 +14,8 @@ a cache folder (``--cache``, default ``/tmp/mi_normalmap_bench``). Each command 
 new process, as a user runs it, ``--repeats`` times (median), with ``--timings``:
 
 * ``tangents torus.obj -o out.ply`` and ``tangents torus.ply -o out.ply``;
+* ``tangents torus_blender.obj -o out.ply``: the same torus as Blender's exporter writes it
+  (``o``/``s`` lines, ``%.6f``, quads whose ``v``/``vt``/``vn`` indices differ);
 * ``convert torus.obj -o scene.xml``.
 
 Printed per command: the whole command's wall time (process start to exit), and the stages
@@ -24,6 +26,13 @@ and *startup* (the rest of the wall time: Python, imports of numpy / Dr.Jit, arg
 parsing). The first stage that runs compiled code (OBJ: parse, PLY: tangents) also pays
 Numba's start (its import and the load of the cached kernels). Target: the whole command <=
 2x the tangent time, i.e. parsing must not dominate.
+
+"The tangent time" must not depend on which stage pays that start, so it is measured apart,
+in a new process per round that reads the mesh and calls ``corner_tangents`` as the command
+does: its first call (the fixed start included) and, once the compiled code is loaded, calls
+on new meshes (positions scaled: the same welds, not the cache's key). Printed ratios: wall /
+(new-mesh time + fixed start), the target's; wall / new-mesh time; and wall / the command's
+own tangents stage (the ratio printed before, for comparison).
 
 Then, where the start-up goes (one more process per command, ``python -X importtime``):
 the import time by top-level package (self times summed), and, in a separate process,
@@ -68,11 +77,38 @@ def _write_obj(path: Path, P, UV, N, F) -> None:
                                                                          "normal.png")
 
 
-def make_files(cache: Path, torus_size) -> tuple[Path, Path, int]:
+def _write_obj_blender(path: Path, nu: int, nv: int, R: float = 1.0, r: float = 0.35) -> None:
+    """The same torus as Blender's OBJ exporter writes a smooth-shaded quad mesh: a header
+    comment, ``mtllib``, ``o``, ``v`` and ``vt`` with ``%.6f``, ``vn`` with ``%.4f``, ``s 1``,
+    ``usemtl``, quads ``f v/vt/vn`` whose three indices differ (positions welded across
+    the seam, UVs not; one normal per position)."""
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")          # (nu, nv)
+    ph, th = 2 * np.pi * i / nu, 2 * np.pi * j / nv
+    ring = R + r * np.cos(th)
+    P = np.stack([ring * np.cos(ph), ring * np.sin(ph), r * np.sin(th)], -1).reshape(-1, 3)
+    N = np.stack([np.cos(th) * np.cos(ph), np.cos(th) * np.sin(ph), np.sin(th)],
+                 -1).reshape(-1, 3)
+    iu, jv = np.meshgrid(np.arange(nu + 1), np.arange(nv + 1), indexing="ij")
+    UV = np.stack([iu / nu, jv / nv], -1).reshape(-1, 2)
+    pos = lambda a, b: (a % nu) * nv + (b % nv) + 1                      # noqa: E731
+    tex = lambda a, b: a * (nv + 1) + b + 1                              # noqa: E731
+    quads = [(i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1)]
+    cols = [x.reshape(-1) for a, b in quads for x in (pos(a, b), tex(a, b), pos(a, b))]
+    with open(path, "w") as f:
+        f.write("# Blender 4.1.1\n# www.blender.org\nmtllib torus.mtl\no Torus\n")
+        np.savetxt(f, P, fmt="v %.6f %.6f %.6f")
+        np.savetxt(f, N, fmt="vn %.4f %.4f %.4f")
+        np.savetxt(f, UV, fmt="vt %.6f %.6f")
+        f.write("s 1\nusemtl bumpy\n")
+        np.savetxt(f, np.stack(cols, 1), fmt="f " + " ".join(["%d/%d/%d"] * 4))
+
+
+def make_files(cache: Path, torus_size) -> tuple[Path, Path, Path, int]:
     nu, nv = torus_size
     folder = cache / f"torus_{nu}x{nv}"
     folder.mkdir(parents=True, exist_ok=True)
     obj, ply = folder / "torus.obj", folder / "torus.ply"
+    blender = folder / "torus_blender.obj"
     P, UV, F, N = bench.as_inputs(bench.torus(nu, nv))
     if not (obj.exists() and ply.exists()):
         print(f"writing {obj} and {ply} (once) ...", flush=True)
@@ -80,7 +116,10 @@ def make_files(cache: Path, torus_size) -> tuple[Path, Path, int]:
         from mi_normalmap import meshes
 
         meshes.write_ply(ply, meshes.TriMesh(P, F, UV, N))
-    return obj, ply, len(F)
+    if not blender.exists():
+        print(f"writing {blender} (once) ...", flush=True)
+        _write_obj_blender(blender, nu, nv)
+    return obj, ply, blender, len(F)
 
 
 def run(args: list[str]) -> tuple[float, dict, str]:
@@ -138,6 +177,36 @@ print(t1 - t0, t2 - t1, t4 - t3)
 """
 
 
+_TANGENT_TIME = """
+import sys, time
+import numpy as np
+from mi_normalmap.meshes import read_mesh
+from mi_normalmap.tangents import corner_tangents
+mesh = read_mesh(sys.argv[1])
+compiled_before = "numba" in sys.modules
+def call(scale):
+    P = mesh.positions if scale == 1 else mesh.positions * np.float32(scale)
+    t0 = time.perf_counter()
+    np.asarray(corner_tangents(P, mesh.uvs, mesh.faces, mesh.normals, method="mikktspace"),
+               dtype=np.float32)
+    return time.perf_counter() - t0
+first = call(1)
+# new meshes (scaled positions: the same welds, another cache key), compiled code loaded
+warm = sorted(call(1 + 1e-6 * k) for k in range(1, 4))
+print(first, warm[1], int(compiled_before))
+"""
+
+
+def tangent_time(mesh: Path) -> tuple[float, float, bool]:
+    """In a new process that reads ``mesh`` as the command does: (the first
+    ``corner_tangents`` call, as the command makes it; the median of three calls on new
+    meshes once the compiled code is loaded; whether reading the mesh had loaded it)."""
+    res = subprocess.run([sys.executable, "-c", _TANGENT_TIME, str(mesh)], capture_output=True,
+                         text=True, cwd=ROOT, check=True)
+    first, warm, before = res.stdout.split()
+    return float(first), float(warm), before == "1"
+
+
 def numba_start() -> tuple[float, float, float]:
     """(numpy import, ``import numba``, first call of a cached kernel) in a new process."""
     res = subprocess.run([sys.executable, "-c", _NUMBA_START], capture_output=True,
@@ -191,7 +260,8 @@ def main(argv=None) -> int:
     ap.add_argument("--split-only", action="store_true",
                     help="only the in-process split_vertices comparison")
     args = ap.parse_args(argv)
-    obj, ply, tris = make_files(args.cache, (100, 50) if args.quick else bench.FULL_TORUS)
+    obj, ply, blender, tris = make_files(args.cache,
+                                         (100, 50) if args.quick else bench.FULL_TORUS)
     if args.split_only:
         split_speed(ply, args.repeats)
         return 0
@@ -200,20 +270,34 @@ def main(argv=None) -> int:
     commands = {
         "tangents OBJ -> PLY": ["tangents", obj, "-o", out / "from_obj.ply"],
         "tangents PLY -> PLY": ["tangents", ply, "-o", out / "from_ply.ply"],
+        "tangents Blender OBJ": ["tangents", blender, "-o", out / "from_blender.ply"],
         "convert OBJ -> XML": ["convert", obj, "-o", out / "scene.xml"],
     }
+    mesh_of = {"tangents Blender OBJ": blender}      # (the others: the torus of the PLY)
     load = os.getloadavg()[0]
     run(commands["tangents PLY -> PLY"])          # warm: Numba and Dr.Jit caches on disk
     results = {name: [] for name in commands}
+    times = {ply: [], blender: []}
     for _ in range(args.repeats):                  # interleaved rounds
         for name, cmd in commands.items():
             results[name].append(run(cmd)[:2])
+        for mesh in times:
+            times[mesh].append(tangent_time(mesh))
+    tt = {m: (statistics.median(t[0] for t in v), statistics.median(t[1] for t in v))
+          for m, v in times.items()}
+    start = tt[ply][0] - tt[ply][1]                # the tangents' fixed start (first - warm)
     print(f"\n== mi-normalmap on a {tris:,}-triangle torus ({obj.stat().st_size / 1e6:.0f} MB "
-          f"OBJ, {ply.stat().st_size / 1e6:.0f} MB PLY), median of {args.repeats} runs, "
-          f"one process each ==")
+          f"OBJ, {ply.stat().st_size / 1e6:.0f} MB PLY, Blender-style quad OBJ "
+          f"{blender.stat().st_size / 1e6:.0f} MB), median of {args.repeats} runs, one "
+          f"process each ==")
+    print(f"tangent time, in a new process reading the PLY (median of {args.repeats}): first "
+          f"corner_tangents call {tt[ply][0]:.3f} s = new mesh with the compiled code loaded "
+          f"{tt[ply][1]:.3f} s + fixed start {start:.3f} s (Numba's import and cache load, "
+          f"Dr.Jit's first kernels); Blender-style mesh: new mesh {tt[blender][1]:.3f} s")
     keys = ["parse", "tangents", "split", "write", "other"]
     head = (f"{'command':<22} {'wall s':>7} " + " ".join(f"{k:>9}" for k in keys)
-            + f" {'startup':>8} {'wall/tangents':>14} {'cpu s':>7}")
+            + f" {'startup':>8} {'cpu s':>7} {'/first call':>12} {'/new mesh':>10}"
+            + f" {'/stage':>7}")
     print(head)
     print("-" * len(head))
     for name, runs in results.items():
@@ -221,12 +305,21 @@ def main(argv=None) -> int:
         med = {k: statistics.median(s.get(k, 0.0) for _, s in runs)
                for k in keys + ["command", "cpu"]}
         startup = wall - med["command"]
-        ratio = wall / med["tangents"] if med["tangents"] else float("nan")
+        warm = tt[mesh_of.get(name, ply)][1]
+        stage = wall / med["tangents"] if med["tangents"] else float("nan")
         print(f"{name:<22} {wall:>7.2f} " + " ".join(f"{med[k]:>9.3f}" for k in keys)
-              + f" {startup:>8.2f} {ratio:>13.1f}x {med['cpu']:>7.2f}")
+              + f" {startup:>8.2f} {med['cpu']:>7.2f} {wall / (warm + start):>11.2f}x"
+              + f" {wall / warm:>9.2f}x {stage:>6.2f}x")
     print("stages in seconds (the command's --timings); startup = wall - the command's own "
           "time (interpreter, imports); cpu s = CPU time of the process and its children, "
-          "all threads (less sensitive to a loaded machine than wall times)")
+          "all threads (less sensitive to a loaded machine than wall times).\n"
+          "The first compiled stage pays the fixed start: for PLY the tangents, for OBJ the "
+          "parse. So the ratio is taken against a tangent time measured apart, the same for "
+          "every command: /first call = wall / (new-mesh time of the command's mesh + the "
+          "fixed start), i.e. the first corner_tangents call of a new process (the target's "
+          "ratio); /new mesh = wall / the new-mesh time alone (the fixed start counted as "
+          "overhead); /stage = wall / the command's own tangents stage (the old ratio: it "
+          "depends on which stage paid the start).")
     print(f"target: whole command <= 2x the tangent time; load average {load:.2f} before / "
           f"{os.getloadavg()[0]:.2f} after, {os.cpu_count()} CPUs (shared machine)")
 
