@@ -156,6 +156,59 @@ def _number(data, i, n, pow10, defer, nd, kind, slot):
     return x, i, st, nd
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _byte_odd_eol(c):
+    """(odd, eol) of one byte ``c``: eol for LF, CR, VT, FF; odd for what the scan does not
+    reproduce: bytes >= 127, control bytes other than tab and the line ends, ``\\``."""
+    eol = np.int32(c == 10) | np.int32(c == 13) | np.int32(c == 11) | np.int32(c == 12)
+    odd = np.int32(c >= 127) | (np.int32(c < 32) & ~(eol | np.int32(c == 9))) \
+        | np.int32(c == 92)
+    return odd, eol
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _at_least(y, t):
+    """0x80 in each byte of the uint64 ``y`` (bytes < 128) whose value is >= ``t``, else 0:
+    ``byte + 128 - t`` sets the byte's top bit exactly then, and never carries out of it."""
+    return (y + np.uint64(0x0101010101010101) * np.uint64(128 - t)) \
+        & np.uint64(0x8080808080808080)
+
+
+@njit(cache=True, nogil=True)
+def line_count(data, lo, hi):
+    """``(1 + number of line-end bytes, odd)`` over ``data[lo:hi]``: line ends are LF, CR,
+    VT, FF; ``odd`` != 0 where a byte is one the scan does not reproduce (see
+    :func:`_byte_odd_eol`; the count is exact where ``odd`` is 0). Eight bytes at a time (as one uint64: per-byte comparisons
+    without carries), the unaligned ends byte by byte."""
+    lines = 1
+    odd = np.int32(0)
+    a = min(hi, lo + (-lo) % 8)
+    b = a + (hi - a) // 8 * 8
+    for i in range(lo, a):
+        o, e = _byte_odd_eol(data[i])
+        lines += e
+        odd |= o
+    for i in range(b, hi):
+        o, e = _byte_odd_eol(data[i])
+        lines += e
+        odd |= o
+    words = data[a:b].view(np.uint64)
+    high = np.uint64(0x8080808080808080)
+    low7 = np.uint64(0x7f7f7f7f7f7f7f7f)
+    ones = np.uint64(0x0101010101010101)
+    bad = np.uint64(0)
+    count = np.uint64(0)
+    for k in range(words.shape[0]):
+        x = words[k]
+        y = x & low7
+        g9, g14, g32 = _at_least(y, 9), _at_least(y, 14), _at_least(y, 32)
+        eol = _at_least(y, 10) & ~g14                                      # 10 .. 13
+        count += ((eol >> np.uint64(7)) * ones) >> np.uint64(56)         # bytes set in eol
+        bad |= (x & high) | _at_least(y, 127) | (~g9 & high) | (g14 & ~g32) \
+            | (_at_least(y, 92) & ~_at_least(y, 93))                        # (92: '\\')
+    return lines + np.int64(count), odd | np.int32(bad != np.uint64(0))
+
+
 @njit(cache=True, nogil=True)
 def scan(data, lo, hi, pow10):
     """Scan the bytes ``data[lo:hi]`` (uint8) of an OBJ file: the whole file, or a run of
@@ -178,16 +231,8 @@ def scan(data, lo, hi, pow10):
     elements of the earlier runs.
     """
     n = hi
-    # Upper bounds: one statement per line. One branch-free pass (it vectorises) counts the
-    # lines and finds any byte the scan does not reproduce.
-    lines = 1
-    odd = 0
-    for i in range(lo, hi):
-        c = np.int32(data[i])
-        eol = np.int32(c == 10) | np.int32(c == 13) | np.int32(c == 11) | np.int32(c == 12)
-        lines += eol
-        odd |= np.int32(c >= 127) | (np.int32(c < 32) & ~(eol | np.int32(c == 9))) \
-            | np.int32(c == 92)                                             # (92: '\\')
+    # Upper bounds: one statement per line.
+    lines, odd = line_count(data, lo, hi)
     v = np.empty((lines, 3), np.float64)
     vt = np.empty((lines, 2), np.float64)
     vn = np.empty((lines, 3), np.float64)

@@ -244,3 +244,21 @@ def test_default_runs():
 
     assert _obj_scan.default_runs(1000) == 1
     assert 1 <= _obj_scan.default_runs(1 << 30) <= _obj_scan.MAX_RUNS
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=80) | st.text(st.sampled_from("v 0.5\t\n\r\x0b\x0c#/\\\x7f\x85\x1f\x08"),
+                                         max_size=80).map(str.encode),
+       st.integers(0, 80), st.integers(0, 80))
+def test_line_count_eight_bytes_at_a_time(data, a, b):
+    """The pre-pass (eight bytes per step, ends byte by byte) counts line ends and finds the
+    bytes the scan does not reproduce exactly as a byte loop does."""
+    from mi_normalmap.io import _obj_scan
+
+    lo, hi = sorted((min(a, len(data)), min(b, len(data))))
+    part = data[lo:hi]
+    odd = any(c >= 127 or c == 92 or (c < 32 and c not in (9, 10, 11, 12, 13)) for c in part)
+    lines, got_odd = _obj_scan.line_count(np.frombuffer(data, np.uint8), lo, hi)
+    assert bool(got_odd) == odd
+    if not odd:
+        assert lines == 1 + sum(c in (10, 11, 12, 13) for c in part)
