@@ -11,6 +11,10 @@ that are not plain decimals with at most 15 significant digits and a power of te
 (so that ``m * 10**e`` or ``m / 10**-e`` is one correctly rounded operation, as ``strtod``),
 and every malformed statement.
 
+:func:`scan` reads one run of whole lines; :func:`scan_obj` cuts a large file into runs
+(:func:`cut_lines`), scans them on threads and joins them. A pre-pass (:func:`line_count`,
+eight bytes per step) sizes the arrays and finds the bytes the scan does not reproduce.
+:func:`weld` numbers the corners' ``(v, vt, vn)`` rows.
 """
 from __future__ import annotations
 
