@@ -36,6 +36,7 @@ produces the error messages.
 """
 from __future__ import annotations
 
+import mmap
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -415,6 +416,17 @@ def _compiled():
     return _obj_scan
 
 
+def _mapped(path: Path):
+    """The bytes of ``path``, memory-mapped read-only (no copy: the scan's threads read the
+    page cache directly), or read where the file cannot be mapped (empty, or a special
+    file); the mapping closes when the last reference to it goes."""
+    with open(path, "rb") as f:
+        try:
+            return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except (ValueError, OSError):
+            return f.read()
+
+
 def _compiled_scan(path: Path):
     """The compiled scanner's result for ``path`` (:mod:`._obj_scan`, when Numba imports),
     as (pools, corners, sizes, face_material, materials, mtllibs, skipped, top); None where the
@@ -422,7 +434,7 @@ def _compiled_scan(path: Path):
     _obj_scan = _compiled()
     if _obj_scan is None:
         return None
-    res = _obj_scan.scan_obj(path.read_bytes())
+    res = _obj_scan.scan_obj(_mapped(path))
     if res is None:
         return None
     v, vt, vn, corners, sizes, face_material, materials, mtllibs, skipped, top = res
