@@ -6,6 +6,7 @@ Usage::
     .venv/bin/python benchmarks/tangents_cli.py --quick    # 10k triangles
     .venv/bin/python benchmarks/tangents_cli.py --repeats 3
     .venv/bin/python benchmarks/tangents_cli.py --split-only   # split_vertices, in-process
+    .venv/bin/python benchmarks/tangents_cli.py --parse-only   # OBJ parse, one run vs threads
 
 The torus of ``benchmarks/tangents.py`` (seam-duplicated vertices, analytic normals) is
 written once as an OBJ (``v``/``vt``/``vn``, ``f a/a/a``, ``%.9g``, with an MTL whose
@@ -37,8 +38,9 @@ own tangents stage (the ratio printed before, for comparison).
 Then, where the start-up goes (one more process per command, ``python -X importtime``):
 the import time by top-level package (self times summed), and, in a separate process,
 Numba's start: ``import numba`` and the first call of a cached kernel (its compiler
-context and the cache load), which the command pays in its first compiled stage. Last,
-``split_vertices`` in-process, compiled against the numpy version it replaced (kept as the
+context and the cache load), which the command pays in its first compiled stage. Then the
+OBJ parse in-process, the scan as one run against runs on threads (identical arrays
+checked). Last, ``split_vertices`` in-process, compiled against the numpy version it replaced (kept as the
 reference), with a check that both give identical arrays.
 """
 from __future__ import annotations
@@ -252,6 +254,43 @@ def split_speed(ply: Path, repeats: int) -> None:
               f"   identical: {same}")
 
 
+def parse_speed(files: list[Path], repeats: int) -> None:
+    """``parse_obj`` in this process (compiled code loaded), the scan as one run against the
+    default runs on threads (``$MI_NORMALMAP_OBJ_THREADS``), interleaved: median wall and
+    CPU seconds (all threads), and whether both give identical arrays."""
+    from mi_normalmap.io import _obj_scan
+    from mi_normalmap.io import obj as objio
+
+    runs = max(2, _obj_scan.default_runs(max(f.stat().st_size for f in files)))
+    print(f"\n== OBJ parse in-process, median of {repeats} interleaved rounds: one run vs "
+          f"{runs} runs on threads ({os.cpu_count()} CPUs) ==")
+    old = os.environ.get("MI_NORMALMAP_OBJ_THREADS")
+    try:
+        for f in files:
+            objio.parse_obj(f)                     # load the compiled code
+            times: dict[int, list] = {1: [], runs: []}
+            out = {}
+            for _ in range(repeats):
+                for k in times:
+                    os.environ["MI_NORMALMAP_OBJ_THREADS"] = str(k)
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    out[k] = objio.parse_obj(f, flip_v=True)
+                    times[k].append((time.perf_counter() - t0, time.process_time() - c0))
+            a, b = out[1], out[runs]
+            same = all(np.array_equal(getattr(a, n), getattr(b, n)) for n in
+                       ("positions", "faces", "uvs", "normals", "vertex_source", "polygon"))
+            row = "   ".join(f"{k} run{'s' if k > 1 else ''}: wall "
+                           f"{statistics.median(t[0] for t in v):.3f} s, cpu "
+                           f"{statistics.median(t[1] for t in v):.3f} s"
+                           for k, v in times.items())
+            print(f"{f.name:<20} {f.stat().st_size / 1e6:5.0f} MB   {row}   identical: {same}")
+    finally:
+        if old is None:
+            os.environ.pop("MI_NORMALMAP_OBJ_THREADS", None)
+        else:
+            os.environ["MI_NORMALMAP_OBJ_THREADS"] = old
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="10k triangles")
@@ -259,11 +298,16 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/mi_normalmap_bench"))
     ap.add_argument("--split-only", action="store_true",
                     help="only the in-process split_vertices comparison")
+    ap.add_argument("--parse-only", action="store_true",
+                    help="only the in-process OBJ parse comparison (one run vs threads)")
     args = ap.parse_args(argv)
     obj, ply, blender, tris = make_files(args.cache,
                                          (100, 50) if args.quick else bench.FULL_TORUS)
     if args.split_only:
         split_speed(ply, args.repeats)
+        return 0
+    if args.parse_only:
+        parse_speed([obj, blender], args.repeats)
         return 0
     out = obj.parent / "out"
     out.mkdir(exist_ok=True)
@@ -341,6 +385,7 @@ def main(argv=None) -> int:
           f"(compiler context + cache load) {med[2]:.3f} s")
     print("(mitsuba is imported only when a variant is asked for: convert --variant, "
           "$MI_NORMALMAP_VARIANT)")
+    parse_speed([obj, blender], args.repeats)
     split_speed(ply, args.repeats)
     return 0
 
