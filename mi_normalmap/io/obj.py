@@ -23,16 +23,20 @@ UV orientation: values are returned as written unless ``flip_v=True`` (``v -> 1 
 is what Mitsuba's ``obj`` plugin does by default (``flip_tex_coords=true``).
 
 Speed: with Numba installed, a compiled scanner (:mod:`mi_normalmap.io._obj_scan`) reads the
-file's bytes in one pass (about 1.3 s per million triangles here, in a warm process, against
-10-35 s for the Python path) and gives exactly what the Python path gives; files with
-anything it does not reproduce bit for bit (non-ASCII bytes, line continuations, any error)
-take the Python path. There, one Python pass sorts the statements; numbers are then parsed
+file's bytes and gives exactly what the Python path gives; files with anything it does not
+reproduce bit for bit (non-ASCII bytes, line continuations, any error) take the Python path.
+A file of 4 MiB or more is cut into runs of whole lines, one per CPU core (at most 4;
+``$MI_NORMALMAP_OBJ_THREADS`` sets the count), scanned on threads (the compiled scan holds
+no GIL) and joined: relative indices, the ``usemtl`` in effect and the deferred numbers are
+carried across the cuts, so the arrays are those of one run. About 0.5 s of CPU for the 116 MB
+OBJ of a million triangles, against 10-35 s for the Python path. There, one Python pass sorts the statements; numbers are then parsed
 in bulk by numpy, and so are the face corners when every corner has the same format. Files
 that mix corner formats, or hold an invalid index, take the corner-by-corner path, which also
 produces the error messages.
 """
 from __future__ import annotations
 
+import mmap
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -291,11 +295,12 @@ def _logical_lines(text: str):
         yield start, pending
 
 
-def _unique_rows(corners: np.ndarray, compiled=None) -> tuple[np.ndarray, np.ndarray]:
+def _unique_rows(corners: np.ndarray, compiled=None, top=None) -> tuple[np.ndarray, np.ndarray]:
     """``np.unique(corners, axis=0, return_inverse=True)`` for (C, 3) indices >= -1 (column 0
     >= 0): with ``compiled`` (:mod:`._obj_scan`), its O(C) ``weld``; else through one int64
-    key per row when it fits (a 1-D sort, ~10x faster than ``axis=0``)."""
-    span = corners.max(axis=0) + 2                                  # values -1 .. max
+    key per row when it fits (a 1-D sort, ~10x faster than ``axis=0``). ``top``: the
+    column maxima when known (the compiled scan's)."""
+    span = (corners.max(axis=0) if top is None else np.asarray(top)) + 2   # values -1 .. max
     if compiled is not None and float(span[1]) * float(span[2]) < 2.0**62:
         first, inverse = compiled.weld(corners, int(span[0]) - 1, int(span[1]), int(span[2]))
         return corners[first], inverse
@@ -336,8 +341,9 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
     path = Path(path)
     scanned = _compiled_scan(path)
     face_group, groups = None, None              # the compiled scan leaves groups to later
+    top = None                                   # column maxima of corners, when known
     if scanned is not None:
-        pools, corners, sizes, face_material, materials, mtllibs, skipped = scanned
+        pools, corners, sizes, face_material, materials, mtllibs, skipped, top = scanned
         if "o" not in skipped and "g" not in skipped:
             face_group, groups = np.zeros(len(sizes), np.int32), ("default",)
     else:
@@ -363,11 +369,12 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
                       "normal; the file's normals are not used", UserWarning, stacklevel=2)
         corners[:, 2] = -1
         has_vn[:] = False
+        top = None
 
     # Weld corners with equal (v, vt, vn). Vertices are numbered in lexicographic order of
     # their (v, vt, vn) triple: for files with shared indices (f a/a/a) that is the file's v
     # order, so writing and reading back keeps the vertex order.
-    source, vertex_of_corner = _unique_rows(corners, _compiled())       # (V, 3), (C,)
+    source, vertex_of_corner = _unique_rows(corners, _compiled(), top)  # (V, 3), (C,)
 
     tri_corners, polygon = fan_triangulate(sizes)
     faces = vertex_of_corner[tri_corners]
@@ -409,26 +416,36 @@ def _compiled():
     return _obj_scan
 
 
+def _mapped(path: Path):
+    """The bytes of ``path``, memory-mapped read-only (no copy: the scan's threads read the
+    page cache directly), or read where the file cannot be mapped (empty, or a special
+    file); the mapping closes when the last reference to it goes."""
+    with open(path, "rb") as f:
+        try:
+            return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except (ValueError, OSError):
+            return f.read()
+
+
 def _compiled_scan(path: Path):
     """The compiled scanner's result for ``path`` (:mod:`._obj_scan`, when Numba imports),
-    as (pools, corners, sizes, face_material, materials, mtllibs, skipped); None where the
+    as (pools, corners, sizes, face_material, materials, mtllibs, skipped, top); None where the
     Python path decides (unusual syntax, any error: it writes the message)."""
     _obj_scan = _compiled()
     if _obj_scan is None:
         return None
-    res = _obj_scan.scan_obj(path.read_bytes())
+    res = _obj_scan.scan_obj(_mapped(path))
     if res is None:
         return None
-    v, vt, vn, corners, sizes, face_material, materials, mtllibs, skipped = res
+    v, vt, vn, corners, sizes, face_material, materials, mtllibs, skipped, top = res
     pools = {"v": v, "vt": vt, "vn": vn}
     if not len(sizes):
         return None
-    top = corners.max(axis=0) if corners.size else np.full(3, -1)
     for col, kind in enumerate(("v", "vt", "vn")):
         if int(top[col]) >= len(pools[kind]):
             return None                       # out of range: the Python path names it
     return (pools, corners, sizes, face_material.astype(np.int32), materials,
-            tuple(mtllibs), skipped)
+            tuple(mtllibs), skipped, top)
 
 
 def write_obj_arrays(path, positions: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None = None,
