@@ -19,7 +19,7 @@ from tests.support import REPO
 PACKAGE = REPO / "mi_normalmap"
 
 FLOORS = {
-    "_util": 0,
+    "_util": 0, "_aot": 0,
     "variant": 1, "io": 1, "images": 1,
     "textures": 2, "tangents": 2, "plugins": 2,
     "meshes": 3, "reference": 3, "render": 3, "bake": 3, "scene_checks": 3,

@@ -15,7 +15,7 @@ and every malformed statement.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from .._aot import njit
 
 OK = 0
 GIVE_UP = 1
@@ -153,7 +153,8 @@ def _number(data, i, n, pow10, defer, nd, kind, slot):
     return x, i, st, nd
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="uint8[::1], float64[::1]")
 def scan(data, pow10):
     """Scan the OBJ bytes ``data`` (uint8). Returns a tuple:
 
@@ -333,7 +334,8 @@ def scan_obj(data: bytes):
     return (v, vt, vn, corners, sizes, polygon_material, tuple(materials), mtllibs, counts)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int64[:, ::1], int64, int64, int64")
 def weld(corners, n_v, vt_span, vn_span):
     """``np.unique(corners, axis=0, return_inverse=True)`` for (C, 3) int64 ``(v, vt, vn)``
     corners (``0 <= v < n_v``; ``-1 <= vt < vt_span - 1``, ``-1 <= vn < vn_span - 1``) without a

@@ -24,7 +24,7 @@ Functions are compiled on first use and cached on disk (``cache=True``); they re
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from .._aot import njit
 
 #: :func:`unit_tangents` status: every corner is valid.
 OK = 0
@@ -32,7 +32,8 @@ OK = 0
 INVALID = 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="float32[:, ::1], float32[:, ::1], float32[::1]")
 def unit_tangents(ct, t_out, w_out):
     """Validate and normalise (C, 4) float32 corner tangents ``ct`` (C-contiguous) into
     ``t_out`` (C, 3) and ``w_out`` (C,), as ``_check_corner_tangents`` does. Returns ``OK``, or
@@ -54,7 +55,8 @@ def unit_tangents(ct, t_out, w_out):
     return OK
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="uint32[::1], float32[:, ::1], float32[::1], int64, float32, int64[::1], int64[::1], int64[::1], int64[::1]")
 def cluster_corners(corner_vertex, t, w, nv, max_chord2, ref_of_corner, first_ref, next_ref,
                     last_ref):
     """Greedy clusters of the corners of each vertex, in one pass in corner order.
@@ -129,7 +131,8 @@ def _reference_values(ref_corner, t, w):
     return tangent, sign
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="uint32[::1], float32[:, ::1], float32[::1], int64, int64, int64[::1], int64[::1], int64[::1]")
 def number_clusters(corner_vertex, t, w, nv, most, ref_of_corner, first_ref, next_ref):
     """Output vertex of every cluster, numbered as the numpy rounds number them.
 

@@ -549,12 +549,13 @@ def numba_available() -> bool:
 
 def _kernels(load: bool = True):
     """:mod:`.topology_kernels`, or None (Numba missing, ``MI_NORMALMAP_TOPOLOGY=numpy``,
-    or not loaded yet and ``load`` is False)."""
+    or not loaded yet, ``load`` False and no ahead-of-time build to load in milliseconds)."""
     global _NUMBA
     if os.environ.get("MI_NORMALMAP_TOPOLOGY", "").lower() == "numpy":
         return None
     if _NUMBA is None:
-        if not load:
+        from .._aot import status
+        if not load and status(__name__ + "_kernels") != "ready":
             return None
         try:
             from . import topology_kernels as kernels

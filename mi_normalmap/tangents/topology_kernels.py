@@ -31,7 +31,7 @@ here, by load), which is why small meshes are built with numpy until it pays off
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from .._aot import njit
 
 F32 = np.float32
 _FLT_MIN = np.float32(np.finfo(np.float32).tiny)
@@ -45,7 +45,8 @@ _FLT_MIN = np.float32(np.finfo(np.float32).tiny)
 _POW2_INV = np.array([2.0 ** (127 - min(max(e, 1), 253)) for e in range(256)], np.float32)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="float32[:, ::1], float32[:, ::1], int64, int64")
 def unit_normals(N, out, lo, hi):
     """Rows ``lo:hi`` of the (V, 3) float32 C-contiguous ``N`` normalised as
     ``numpy_baseline.normalize`` into ``out``; returns whether every row had a non-zero
@@ -79,7 +80,8 @@ def _key_word(w):
     return np.uint32(0) if w == np.uint32(0x80000000) else w      # -0.0 == +0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="uint32[:, ::1], uint32[:, ::1], uint32[:, ::1], boolean, int64[::1], int32[::1], int64, int64")
 def weld(Pb, Nb, UVb, has_uv, table, rep, part, nparts):
     """Representative of every vertex into ``rep`` (V,) int32: the first vertex (in index
     order) with equal bit patterns of P, N (and UV) (``-0.0`` folded); :func:`weld_ids`
@@ -133,7 +135,8 @@ def weld(Pb, Nb, UVb, has_uv, table, rep, part, nparts):
             slot = base + ((slot - base + 1) & (sub - 1))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[::1]")
 def weld_ids(rep):
     """Representatives (:func:`weld`) to welded ids in place, in order of first appearance
     (as numpy's ``unique`` numbers them); returns the number of welded vertices."""
@@ -151,7 +154,8 @@ def weld_ids(rep):
 # ---------------------------------------------------------------------------------------
 # Per-triangle flags (InitTriInfo in float32, same operation order as the numpy builder)
 # ---------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="float32[:, ::1], float32[:, ::1], int32[:, ::1], boolean, boolean[::1], float32[::1], boolean[::1], int64, int64")
 def tri_flags(P, UV, F, has_uv, deg, face_sign, contrib, lo, hi):
     """``InitTriInfo`` and ``MARK_DEGENERATE`` for faces ``lo:hi``: writes ``deg`` (F,) bool,
     ``face_sign`` (F,) float32 (+1 where the UV area > 0, else -1) and ``contrib`` (F,) bool
@@ -194,7 +198,8 @@ def tri_flags(P, UV, F, has_uv, deg, face_sign, contrib, lo, hi):
     return good
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[:, ::1], int32[::1], boolean[::1], float32[::1], boolean[::1], int32[::1], int32[:, ::1], boolean[::1], boolean[::1], int64, int64, int64")
 def split_faces(F, weld_id, deg, face_sign, contrib, gf, cw, gwa, og, lo, hi, at):
     """The non-degenerate faces of ``lo:hi`` written from row ``at`` on (rows in original
     face order): ``gf`` (F,) int32 face, ``cw`` (F, 3) int32 welded corners, ``gwa`` and
@@ -213,7 +218,8 @@ def split_faces(F, weld_id, deg, face_sign, contrib, gf, cw, gwa, og, lo, hi, at
     return n_contrib
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[:, ::1], int32[::1], boolean[::1], int64")
 def degenerate_corners(F, weld_id, deg, nd):
     """The welded corners (nd, 3) int32 of the ``nd`` degenerate faces, in face order."""
     cwd = np.empty((nd, 3), np.int32)
@@ -229,7 +235,8 @@ def degenerate_corners(F, weld_id, deg, nd):
 # ---------------------------------------------------------------------------------------
 # Neighbours (BuildNeighborsFast)
 # ---------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[:, ::1], int64, int64, int32[::1]")
 def edge_counts(cw, lo, hi, counts):
     """Edges of faces ``lo:hi`` per bucket (their smaller welded vertex) into ``counts``
     (welded V,) int32 (zeroed here)."""
@@ -241,7 +248,8 @@ def edge_counts(cw, lo, hi, counts):
         counts[min(a2, a0)] += 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[:, ::1], int32[::1]")
 def bucket_starts(counts, start):
     """Exclusive prefix over buckets, parts in order inside a bucket: ``counts`` (parts,
     welded V) becomes each part's fill pointer per bucket, ``start`` (welded V + 1,) the
@@ -257,7 +265,8 @@ def bucket_starts(counts, start):
     start[nv] = run
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[:, ::1], int64, int64, int32[::1], int64[::1]")
 def fill_edges(cw, lo, hi, fill, ents):
     """Entries of the edges of faces ``lo:hi`` into their buckets (``fill``: this part's
     fill pointers, advanced). Edge k of face f (``e = 3 f + k``) is stored as
@@ -276,7 +285,8 @@ def fill_edges(cw, lo, hi, fill, ents):
                 ents[j] = (np.int64(a) << 32) | (np.int64(3 * f + k) << 1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[::1], int64[::1], int64, int64, int32[:, ::1]")
 def pair_edges(start, ents, vlo, vhi, nb):
     """``BuildNeighborsFast``'s greedy pairing inside the buckets ``vlo:vhi``: writes ``nb``
     (Fg, 3) int32 (pre-filled with -1) for the entries of those buckets only, so disjoint
@@ -306,7 +316,8 @@ def pair_edges(start, ents, vlo, vhi, nb):
 # ---------------------------------------------------------------------------------------
 # Groups (Build4RuleGroups / AssignRecur)
 # ---------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[:, ::1], boolean[::1], boolean[::1]")
 def seq_vertices(cw, gwa, seq):
     """Flags in ``seq`` (welded V,) bool the vertices of GWA faces; returns whether any."""
     seq[:] = False
@@ -350,7 +361,8 @@ def _dfs(cw, nb, gwa, orient, asg, stack, f, i, label, replay):
         top += 2
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[:, ::1], int32[:, ::1], boolean[::1], boolean[::1], boolean[::1], int32[::1], int32[::1], int64, int64")
 def group_roots(cw, nb, gwa, orient, seq, asg, stack, vlo, vhi):
     """Pass 0 of the groups at the welded vertices ``vlo:vhi`` not touched by GWA faces:
     a depth-first search (``AssignRecur``) from every unassigned non-GWA corner there, in
@@ -374,7 +386,8 @@ def group_roots(cw, nb, gwa, orient, seq, asg, stack, vlo, vhi):
     return n_seq
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[::1], boolean[::1], boolean[::1]")
 def number_groups(asg, orient, gor):
     """Seed-corner labels (:func:`group_roots`) to group ids in place, numbered in seed
     order (as the sequential search numbers them), orientations into ``gor``; returns the
@@ -391,7 +404,8 @@ def number_groups(asg, orient, gor):
     return gid
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[:, ::1], int32[:, ::1], boolean[::1], boolean[::1], boolean[::1], int32[::1], boolean[::1], int32[::1], int64")
 def replay_groups(cw, nb, gwa, orient, seq, asg, gor, stack, gid):
     """Pass 1: the groups at GWA-touched vertices, replayed in the reference order after
     the others (numbered from ``gid``), where a GWA triangle adopts the orientation of the
@@ -409,7 +423,8 @@ def replay_groups(cw, nb, gwa, orient, seq, asg, gor, stack, gid):
     return gid
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[::1], boolean[::1], int32[::1], boolean[::1], int32[:, ::1], int32[:, ::1], float32[:, ::1], int32[::1], int64, int64, int64")
 def outputs(gf, gwa, asg, gor, corner_group, corner_out, corner_sign, contrib_faces,
             lo, hi, at):
     """Rows ``lo:hi`` of the good faces into corner_group, corner_out (F, 3) int32 and
@@ -430,7 +445,8 @@ def outputs(gf, gwa, asg, gor, corner_group, corner_out, corner_sign, contrib_fa
                 else np.float32(-1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="boolean[::1], int32[:, ::1], int32[:, ::1], int32[::1], boolean[::1], int32[::1], int32[:, ::1], int32[:, ::1], float32[:, ::1]")
 def degenerate_outputs(deg, cw, cw_deg, asg, gor, first, corner_group, corner_out,
                        corner_sign):
     """``DegenEpilogue``: a degenerate face's corner takes the output of the first
@@ -460,7 +476,8 @@ def degenerate_outputs(deg, cw, cw_deg, asg, gor, first, corner_group, corner_ou
 # ---------------------------------------------------------------------------------------
 # Sum plan
 # ---------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[::1], int32[::1]")
 def level_counts(target, counts):
     """Entries per target into ``counts`` (n_targets,) int32; returns the largest count."""
     counts[:] = 0
@@ -472,7 +489,8 @@ def level_counts(target, counts):
     return mx
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[::1], int32[::1], uint32[:, :], uint32")
 def final_level(target, rank, table, sentinel):
     """The last level of ``_gather_tables`` into ``table`` (width, n_targets): column t lists
     the entries of target t in entry order. Scratch: ``rank`` (n_targets,) int32."""
@@ -484,7 +502,8 @@ def final_level(target, rank, table, sentinel):
         rank[t] += 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[::1], int32[::1], int64, uint32")
 def chunk_level(target, counts, width, sentinel):
     """A chunked level of ``_gather_tables`` (some target has more than ``width`` entries):
     (table (width, chunks) uint32, the chunks' targets, the next level's entries)."""
@@ -508,7 +527,8 @@ def chunk_level(target, counts, width, sentinel):
     return table, nxt
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[:, ::1], int32[::1], int64, int32[::1]")
 def contrib_targets(corner_group, contrib_faces, G, out):
     """Group of each contributing corner into ``out`` (3 Fc,) int32, ``3 i + k`` order
     (-1 -> ``G``)."""
@@ -520,7 +540,8 @@ def contrib_targets(corner_group, contrib_faces, G, out):
             out[3 * i + k] = G if g < 0 else g
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int32[:, ::1], int32[:, ::1], float32[:, ::1], int64, int32[::1], uint32[::1]")
 def corner_pairs(corner_out, faces, corner_sign, G, rep, pair):
     """``_corner_pairs`` of the numpy builder by counting: writes ``pair`` (3F,) uint32;
     returns (pair_group, pair_vertex, pair_sign) (pairs beyond the groups numbered in sorted
@@ -579,7 +600,8 @@ def corner_pairs(corner_out, faces, corner_sign, G, rep, pair):
     return pg, pv, ps
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="uint32[:, :], int64[::1], int64, uint32, uint32[:, :]")
 def pair_table(last, pg, G, sentinel, out):
     """``last[:, pg]`` into ``out`` (width, P), the default frame's columns (``pg == G``)
     unused."""
@@ -593,7 +615,8 @@ def pair_table(last, pg, G, sentinel, out):
 # ---------------------------------------------------------------------------------------
 # Content hash (the topology cache key)
 # ---------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="uint64[::1], uint64[::1]")
 def hash_words(words, h):
     """Fold a uint64 array into the four 64-bit lanes ``h`` (in place): four independent
     multiply-xorshift chains over interleaved words, so that the loop runs at memory speed."""
