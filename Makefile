@@ -16,8 +16,11 @@ $(STAMP): pyproject.toml scripts/setup.sh
 	touch "$(STAMP)"
 
 # The LLVM probe runs every time (about a second): the machine may have changed under us.
+# So does the check of the kernels built ahead of time (rebuilt when their sources changed;
+# a failed build leaves Numba's JIT in use, with a warning: see mi_normalmap/_aot.py).
 setup: $(STAMP)
 	bash scripts/ensure_llvm.sh "$(PY)"
+	$(PY) scripts/build_kernels.py || echo "mi-normalmap setup: kernels not built ahead of time; Numba's JIT will be used" >&2
 
 demo: setup
 	$(MI) demo --out "$(OUT)"

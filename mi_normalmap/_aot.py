@@ -180,6 +180,20 @@ def status(module_name: str) -> str:
     return "ready" if extension_path(module_name).is_file() else "missing"
 
 
+def jit_copy(module_name: str):
+    """A second copy of the kernel module ``module_name`` on Numba's JIT, whatever the first
+    one uses (named ``<module_name>__jit``; for comparing the two paths in one process)."""
+    name = module_name + "__jit"
+    if name in sys.modules:
+        return sys.modules[name]
+    _LOADED[name] = False
+    spec = importlib.util.spec_from_file_location(name, _source(module_name))
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def _no_gil_flags():
     """pycc's compiler flags with the GIL released in the Python wrapper (``nogil=True``):
     ``numba.pycc.compiler`` builds a plain ``Flags()`` (GIL held) for every entry."""

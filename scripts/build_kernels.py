@@ -25,6 +25,10 @@ def main() -> int:
     ap.add_argument("--force", action="store_true", help="rebuild modules already built")
     args = ap.parse_args()
     todo = [m for m in args.modules if args.force or _aot.status(m) != "ready"]
+    if not todo and not args.check:
+        print(f"mi-normalmap setup: {len(args.modules)} kernel modules built ahead of time, "
+              f"up to date ({_aot.build_dir()})")
+        return 0
     for m in args.modules:
         print(f"  {m}: {'to build' if m in todo else 'built'} ({_aot.extension_path(m).name})")
     if args.check:
@@ -38,6 +42,8 @@ def main() -> int:
         return m, r, time.perf_counter() - t0
 
     failed = 0
+    print(f"mi-normalmap setup: building {len(todo)} kernel modules ahead of time "
+          f"(numba.pycc, a C compiler; about a minute)")
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
         for m, r, dt in pool.map(one, todo):
             if r.returncode == 0:
