@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+JIT_ROW = "without TANGENT, kernels on Numba's JIT"
 
 CHILD = r"""
 import json, os, sys, time
@@ -93,6 +94,9 @@ else:
     out.update(times)
     out["rest of load_gltf"] = total - sum(times.values())
     t = W(); scene = mi.load_dict(d); dr.sync_thread(); out["mi.load_dict"] = W() - t
+from mi_normalmap import _aot
+out["kernels"] = ",".join(_aot.status(m) for m in _aot.KERNEL_MODULES)
+out["numba imported"] = "numba" in sys.modules
 out["load"] = os.getloadavg()[0]
 print("RESULT " + json.dumps(out))
 """
@@ -186,9 +190,13 @@ def make_assets(folder: Path, nx: int, ny: int) -> dict[str, Path]:
     return out
 
 
-def child(path: Path, mode: str) -> dict:
+def child(path: Path, mode: str, jit: bool = False) -> dict:
+    """``jit``: the kernels on Numba's JIT (``MI_NORMALMAP_AOT=0``), not built ahead of time."""
     with tempfile.TemporaryDirectory(prefix="drjit_cache_") as cache:
         env = dict(os.environ, DRJIT_CACHE_DIR=cache, PYTHONPATH=str(ROOT))
+        env.pop("MI_NORMALMAP_AOT", None)
+        if jit:
+            env["MI_NORMALMAP_AOT"] = "0"
         proc = subprocess.run([sys.executable, "-c", CHILD, str(path), mode], env=env,
                               capture_output=True, text=True, check=False)
     line = next((s for s in proc.stdout.splitlines() if s.startswith("RESULT ")), None)
@@ -205,9 +213,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="100 x 100 quads instead of 708 x 707")
     ap.add_argument("--repeats", type=int, default=3, help="cold rounds (default 3)")
+    ap.add_argument("--no-jit", action="store_true",
+                    help="skip the row with the kernels on Numba's JIT (MI_NORMALMAP_AOT=0)")
     args = ap.parse_args(argv)
     nx, ny = (100, 100) if args.quick else (708, 707)
-    targets = {"with TANGENT": 1.0, "without TANGENT": 1.5}
+    targets = {"with TANGENT": 1.0, "without TANGENT": 1.5, JIT_ROW: 1.5}
     # An installed package has its bytecode compiled (pip does it at install), and so do
     # mitsuba and pygltflib here; this environment sets PYTHONDONTWRITEBYTECODE=1, so without
     # this every fresh process would compile our modules from source inside the timed call.
@@ -216,6 +226,8 @@ def main(argv=None) -> int:
     compileall.compile_dir(str(ROOT / "mi_normalmap"), quiet=1)
     with tempfile.TemporaryDirectory(prefix="gltf_bench_") as tmp:
         files = make_assets(Path(tmp), nx, ny)
+        if not args.no_jit:                          # the same file, kernels on the JIT
+            files[JIT_ROW] = files["without TANGENT"]
         print(f"asset: {2 * nx * ny:,} triangles; cores: {os.cpu_count()}; "
               f"load average before: {os.getloadavg()[0]:.2f}; mi_normalmap bytecode "
               f"compiled beforehand (as installed)")
@@ -223,7 +235,7 @@ def main(argv=None) -> int:
         for _ in range(args.repeats):                  # interleaved: ratios from one minute
             runs["floor"].append(child(Path(tmp) / "sheet.ply", "ply"))
             for name, path in files.items():
-                runs[name].append(child(path, "call"))
+                runs[name].append(child(path, "call", jit=name == JIT_ROW))
         ply = runs["floor"]
         floor = _med(ply, "cold")
         print(f"\nfloor: Mitsuba's own ply plugin, the same mesh (with tangent attributes) "
@@ -247,11 +259,17 @@ def main(argv=None) -> int:
                   f"(load_gltf: {_med(rs, 'warm_dict'):.3f} s)")
             print(f"  setup (import mitsuba, set_variant, register; not in the above): median "
                   f"{_med(rs, 'setup'):.3f} s")
-            stages = child(path, "stages")
+            stages = child(path, "stages", jit=name == JIT_ROW)
+            print(f"  kernels (topology, split, OBJ scan): {rs[0]['kernels']}; Numba imported: "
+                  f"{rs[0]['numba imported']}")
             print("  stages (one fresh process, cold, wall):")
             for key, value in stages.items():
-                if key not in ("setup", "load"):
+                if key not in ("setup", "load", "kernels", "numba imported"):
                     print(f"    {key:<28s} {value:7.3f} s")
+        if JIT_ROW in runs:
+            a, j = _med(runs["without TANGENT"], "cold"), _med(runs[JIT_ROW], "cold")
+            print(f"\nwithout TANGENT, kernels built ahead of time vs on Numba's JIT: cold "
+                  f"median {a:.3f} vs {j:.3f} s: {j - a:+.3f} s saved, {j / a:.2f}x")
         print("\ntargets (cold median, 2 cores):")
         for line in verdicts:
             print("  " + line)

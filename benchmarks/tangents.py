@@ -478,28 +478,33 @@ def first_call(args: argparse.Namespace) -> list[dict]:
                 if kind:
                     r["peak_mem_mb"] = _child_rss(path, kind)
                     r["mem_kind"] = "peak RSS (VmHWM) growth, fresh process, 2 calls"
-        fresh = _fresh_process(path)
-        numba = (f"Numba loaded by the call (import + cache load alone: "
-                 f"{fresh['numba_ms']:.0f} ms)" if fresh["numba_loaded"] else
-                 f"Numba not loaded: numpy builder (loading Numba alone: "
-                 f"{fresh['numba_ms']:.0f} ms)")
-        rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
-                         method="fresh process", time_ms=fresh["first_ms"],
-                         speedup_vs_numpy=numpy_ms / fresh["first_ms"],
-                         note=f"first call in a new Python process; {numba}; the next new "
-                              f"mesh there {fresh['second_ms']:.0f} ms (with Numba's load if "
-                              f"the numpy builds spent its cost); imports + "
-                              f"set_variant before it: {fresh['import_ms']:.0f} ms"))
+        for jit in (False, True):       # kernels built ahead of time, then on Numba's JIT
+            fresh = _fresh_process(path, jit)
+            numba = (f"Numba loaded by the call (import + cache load alone: "
+                     f"{fresh['numba_ms']:.0f} ms)" if fresh["numba_loaded"] else
+                     f"Numba not loaded (loading it alone: {fresh['numba_ms']:.0f} ms)")
+            rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
+                             method="fresh process, JIT" if jit else "fresh process",
+                             time_ms=fresh["first_ms"],
+                             speedup_vs_numpy=numpy_ms / fresh["first_ms"],
+                             note=f"first call in a new Python process; topology kernels: "
+                                  f"{fresh['kernels']}; {numba}; the next new "
+                                  f"mesh there {fresh['second_ms']:.0f} ms; imports + "
+                                  f"set_variant before it: {fresh['import_ms']:.0f} ms"))
     _print_first_call(rows)
     return rows
 
 
-def _fresh_process(inputs_path: Path) -> dict:
+def _fresh_process(inputs_path: Path, jit: bool = False) -> dict:
     """Times, in a new Python process: imports + set_variant, the Numba import and cache
-    load, and the first ``corner_tangents`` call on the mesh of ``inputs_path``."""
+    load, and the first ``corner_tangents`` call on the mesh of ``inputs_path``; ``jit``:
+    the compiled kernels on Numba's JIT (``MI_NORMALMAP_AOT=0``), not built ahead of time."""
     cmd = [sys.executable, str(Path(__file__).resolve()), "--_fresh-child",
            "--_inputs", str(inputs_path)]
-    res = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT)
+    env = {k: v for k, v in os.environ.items() if k != "MI_NORMALMAP_AOT"}
+    if jit:
+        env["MI_NORMALMAP_AOT"] = "0"
+    res = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT, env=env)
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
@@ -516,19 +521,24 @@ def _fresh_child(inputs_path: str) -> None:
     tangents.corner_tangents(*inputs)
     first_ms = 1e3 * (time.perf_counter() - t0)
     numba_loaded = "numba" in sys.modules
+    from mi_normalmap import _aot
+
+    kernels = _aot.status(_aot.KERNEL_MODULES[0])
     tangents.clear_topology_cache()
     t0 = time.perf_counter()
     tangents.corner_tangents(*inputs)                 # a new mesh in the same process
     second_ms = 1e3 * (time.perf_counter() - t0)
     # Numba's import and cache load alone, measured in a third process
-    code = ("import time; t=time.perf_counter(); import numba; "
+    code = ("import os, time; os.environ['MI_NORMALMAP_AOT'] = '0'; "
+            "t=time.perf_counter(); import numba; "
             "from mi_normalmap.tangents import topology_kernels as k; "
             "k.weld, k.tri_flags, k.pair_edges, k.group_roots, k.outputs; "
             "print(1e3*(time.perf_counter()-t))")
     numba_ms = float(subprocess.run([sys.executable, "-c", code], capture_output=True,
                                     text=True, check=True).stdout.split()[-1])
     print(json.dumps({"import_ms": import_ms, "first_ms": first_ms, "numba_ms": numba_ms,
-                      "second_ms": second_ms, "numba_loaded": numba_loaded}))
+                      "second_ms": second_ms, "numba_loaded": numba_loaded,
+                      "kernels": kernels}))
 
 
 def _print_first_call(rows):

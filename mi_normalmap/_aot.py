@@ -19,7 +19,8 @@ into one extension module per kernel module with ``numba.pycc``; that extension 
 NumPy only, not Numba. When a kernel module is imported, :func:`njit` looks for the extension
 built from *this* source: its file name carries a hash of the kernel module's bytes, of this
 module's :data:`FORMAT`, of NumPy's version and of the Python version, so an edited kernel, an
-upgraded NumPy or another interpreter finds no file. Then:
+upgraded NumPy, another interpreter or another CPU model finds no file (the code is compiled
+for this machine's CPU, as the JIT compiles it). Then:
 
 * **extension found**: every ``aot`` function is the extension's function (the GIL released
   while it runs, like ``nogil=True``); a helper stays a plain Python function (it is compiled
@@ -42,6 +43,7 @@ Imports nothing of the package, Numba only for the JIT path and for building.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.machinery
 import importlib.util
@@ -51,7 +53,7 @@ import warnings
 from pathlib import Path
 
 #: Bumped when what is baked into an extension changes (the hash of every file changes).
-FORMAT = 1
+FORMAT = 2
 #: The kernel modules :func:`build` compiles (each uses :func:`njit` with ``aot``).
 KERNEL_MODULES = (
     "mi_normalmap.tangents.topology_kernels",
@@ -82,12 +84,33 @@ def build_dir() -> Path:
     return Path(os.environ.get("MI_NORMALMAP_AOT_DIR") or DEFAULT_DIR)
 
 
+@functools.lru_cache(maxsize=1)
+def _cpu_id() -> str:
+    """What identifies this machine's CPU model and features (Linux: the first processor's
+    vendor, family, model and flags in /proc/cpuinfo), or "" where that cannot be read."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            first = f.read(1 << 16).split("\n\n", 1)[0]
+    except OSError:
+        return ""
+    keep = ("vendor_id", "cpu family", "model", "model name", "flags", "Features",
+            "CPU implementer", "CPU part")
+    return "\n".join(line for line in first.splitlines()
+                     if line.partition(":")[0].strip() in keep)
+
+
+def _target_cpu() -> str:
+    """LLVM's CPU for the build: this machine's (``host``, as the JIT compiles for) where its
+    identity is known and goes into the hash, else a generic one of the architecture."""
+    return "host" if _cpu_id() else ""
+
+
 def _key(module_name: str, source: Path) -> str:
     import numpy as np
 
     h = hashlib.blake2b(digest_size=8)
     h.update(f"{FORMAT}|{module_name}|{np.__version__}|{sys.implementation.cache_tag}|"
-             .encode())
+             f"{_cpu_id()}|".encode())
     h.update(source.read_bytes())
     return h.hexdigest()
 
@@ -124,7 +147,7 @@ def _load(module_name: str):
     if ext is not None:
         return ext
     ext = False
-    if _wanted() and not _FORCE_JIT[0]:
+    if _wanted():
         path = extension_path(module_name)
         why = None
         if path.is_file():
@@ -156,7 +179,7 @@ def njit(*, aot: str | None = None, **options):
     point called from Python (None: a helper only compiled code calls)."""
     def decorate(func):
         module_name = func.__module__
-        ext = _load(module_name)
+        ext = None if _FORCE_JIT[0] else _load(module_name)
         if ext:
             if aot is None:
                 return func
@@ -180,18 +203,23 @@ def status(module_name: str) -> str:
     return "ready" if extension_path(module_name).is_file() else "missing"
 
 
+_COPIES: dict[str, object] = {}
+
+
 def jit_copy(module_name: str):
-    """A second copy of the kernel module ``module_name`` on Numba's JIT, whatever the first
-    one uses (named ``<module_name>__jit``; for comparing the two paths in one process)."""
-    name = module_name + "__jit"
-    if name in sys.modules:
-        return sys.modules[name]
-    _LOADED[name] = False
-    spec = importlib.util.spec_from_file_location(name, _source(module_name))
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    """A second copy of the kernel module ``module_name`` on Numba's JIT, whatever the one
+    imported uses (for comparing the two paths in one process). It has the same name (not in
+    ``sys.modules``), so its functions share Numba's disk cache with a JIT process's."""
+    if module_name not in _COPIES:
+        spec = importlib.util.spec_from_file_location(module_name, _source(module_name))
+        mod = importlib.util.module_from_spec(spec)
+        forced, _FORCE_JIT[0] = _FORCE_JIT[0], True
+        try:
+            spec.loader.exec_module(mod)
+        finally:
+            _FORCE_JIT[0] = forced
+        _COPIES[module_name] = mod
+    return _COPIES[module_name]
 
 
 def _no_gil_flags():
@@ -232,6 +260,7 @@ def build(module_name: str, out_dir: Path | None = None) -> Path:
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=".build-") as tmp:
         cc = CC(name, source_module=mod)
         cc.output_dir = tmp
+        cc.target_cpu = _target_cpu()
         for fname, (disp, aot) in sorted(_ENTRIES.get(module_name, {}).items()):
             cc.export(fname, f"({aot},)")(disp.py_func)
         with warnings.catch_warnings():

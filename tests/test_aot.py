@@ -49,7 +49,8 @@ FIXTURES = sorted(p.stem.removeprefix("mikktspace_") for p in DATA.glob("mikktsp
 
 
 def _entry_points(mod) -> list[str]:
-    return sorted(_aot._ENTRIES[mod.__name__])
+    return sorted(n for n, (disp, _) in _aot._ENTRIES[mod.__name__].items()
+                  if getattr(mod, n) is disp)
 
 
 @pytest.fixture(scope="module")

@@ -107,6 +107,7 @@ def test_small_meshes_use_numpy_until_numba_pays_off(monkeypatch):
     d = np.load(DATA / "mikktspace_grid.npz")
     P, UV, F, N = _prepared(d["positions"], d["uvs"], d["faces"], d["normals"])
     kernels = TT._kernels()
+    monkeypatch.setenv("MI_NORMALMAP_AOT", "0")      # no ahead-of-time build to load at once
     monkeypatch.setattr(TT, "_NUMBA", None)          # as in a process that has not loaded it
     monkeypatch.setattr(TT, "_NUMPY_SPENT", [0.0])
     small = TT.build_topology(P, UV, F, N)
