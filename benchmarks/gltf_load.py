@@ -35,6 +35,12 @@ What is printed:
   of ``load_gltf`` (``TriMesh`` checks, signs, framing), then ``mi.load_dict`` (Mitsuba's
   scene build: the acceleration structure).
 
+* **kernels on Numba's JIT** (``--no-jit`` drops it): the file without TANGENT once more with
+  ``MI_NORMALMAP_AOT=0``, i.e. the compiled kernels on Numba's JIT (import, compiler start,
+  cache loads in the call) instead of the extensions ``make setup`` builds ahead of time; and
+  the **fixed start** alone: a fresh process's first topology, sum plan and split of a
+  2-face quad, both ways (see docs/tangents.md).
+
 The machine's load average is printed beside the figures: these machines are shared.
 """
 from __future__ import annotations
@@ -82,6 +88,17 @@ elif mode == "ply":
         dr.sync_thread()
         out[key], out[key + "_cpu"] = W() - t, C() - c
         del scene
+elif mode == "start":         # the compiled kernels' fixed start: first use on a 2-face quad
+    t = W()
+    from mi_normalmap.meshes import TriMesh, split_vertices
+    from mi_normalmap.tangents import topology as TT
+    P = np.float32([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    F = np.int32([[0, 1, 2], [0, 2, 3]])
+    N = np.tile(np.float32([0, 0, 1]), (4, 1))
+    topo = TT.build_topology(P, P[:, :2].copy(), F, N, impl="numba")
+    TT.sum_plan(topo, impl="numba")
+    split_vertices(TriMesh(P, F, P[:, :2], N), np.tile(np.float32([1, 0, 0, 1]), (2, 3, 1)))
+    out["start"] = W() - t
 else:
     from mi_normalmap._util import recording
     t = W(); import pygltflib; out["import pygltflib"] = W() - t
@@ -232,8 +249,13 @@ def main(argv=None) -> int:
               f"load average before: {os.getloadavg()[0]:.2f}; mi_normalmap bytecode "
               f"compiled beforehand (as installed)")
         runs: dict[str, list] = {"floor": [], **{name: [] for name in files}}
+        starts: dict[str, list] = {"ahead of time": [], "Numba's JIT": []}
         for _ in range(args.repeats):                  # interleaved: ratios from one minute
             runs["floor"].append(child(Path(tmp) / "sheet.ply", "ply"))
+            if not args.no_jit:
+                for key in starts:
+                    starts[key].append(child(Path(tmp) / "sheet.ply", "start",
+                                             jit=key != "ahead of time"))
             for name, path in files.items():
                 runs[name].append(child(path, "call", jit=name == JIT_ROW))
         ply = runs["floor"]
@@ -264,8 +286,14 @@ def main(argv=None) -> int:
                   f"{rs[0]['numba imported']}")
             print("  stages (one fresh process, cold, wall):")
             for key, value in stages.items():
-                if key not in ("setup", "load", "kernels", "numba imported"):
+                if key not in ("setup", "load", "kernels", "numba imported", "start"):
                     print(f"    {key:<28s} {value:7.3f} s")
+        if starts["ahead of time"]:
+            print("\nfixed start of the compiled kernels in a fresh process (after set-up): "
+                  "first topology + sum plan + split_vertices on a 2-face quad, median:")
+            for key, rs in starts.items():
+                print(f"  kernels {key + ':':<15s} {_med(rs, 'start'):.3f} s "
+                      f"(kernels {rs[0]['kernels']}; Numba imported: {rs[0]['numba imported']})")
         if JIT_ROW in runs:
             a, j = _med(runs["without TANGENT"], "cold"), _med(runs[JIT_ROW], "cold")
             print(f"\nwithout TANGENT, kernels built ahead of time vs on Numba's JIT: cold "

@@ -23,8 +23,9 @@ upgraded NumPy, another interpreter or another CPU model finds no file (the code
 for this machine's CPU, as the JIT compiles it). Then:
 
 * **extension found**: every ``aot`` function is the extension's function (the GIL released
-  while it runs, like ``nogil=True``); a helper stays a plain Python function (it is compiled
-  into the entry points that call it). Numba is not imported.
+  while it runs, like ``nogil=True``); a helper is compiled into the entry points that call
+  it (called from Python, which only a forgotten ``aot`` makes happen, it runs on the JIT
+  with a warning). Numba is not imported.
 * **not found** (never built, stale, or ``MI_NORMALMAP_AOT=0``): Numba's JIT, exactly as
   before (``numba.njit(**options)``, cached on disk), with a one-time
   :class:`AOTFallbackWarning` saying why and how to rebuild (none when ``MI_NORMALMAP_AOT=0``
@@ -173,6 +174,25 @@ def _load(module_name: str):
     return ext
 
 
+class _Helper:
+    """A function without ``aot`` while its module runs from the extension: compiled into
+    the entry points that call it, so Python should never call it. If Python does (an entry
+    point that lacks its ``aot`` types), the call runs on a JIT copy of the module
+    (:func:`jit_copy`), with a warning saying what to add."""
+
+    def __init__(self, func):
+        self.py_func = func
+        self.__name__ = func.__name__
+        self.__doc__ = func.__doc__
+
+    def __call__(self, *args, **kwargs):
+        warnings.warn(f"mi-normalmap: {self.py_func.__module__}.{self.__name__} is called "
+                      "from Python but has no aot= argument types, so it is not in the "
+                      "ahead-of-time build: Numba's JIT runs it; add aot=... to its @njit",
+                      AOTFallbackWarning, stacklevel=2)
+        return getattr(jit_copy(self.py_func.__module__), self.__name__)(*args, **kwargs)
+
+
 def njit(*, aot: str | None = None, **options):
     """Decorator for a kernel function: the ahead-of-time built one where it exists (see the
     module doc), else ``numba.njit(**options)``. ``aot``: the argument types of an entry
@@ -182,7 +202,7 @@ def njit(*, aot: str | None = None, **options):
         ext = None if _FORCE_JIT[0] else _load(module_name)
         if ext:
             if aot is None:
-                return func
+                return _Helper(func)
             return getattr(ext, func.__name__)
         import numba
 

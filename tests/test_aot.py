@@ -362,3 +362,15 @@ def test_the_extension_releases_the_gil(pair):
         sys.setswitchinterval(old)
     inside = sum(1 for s in stamps for a, b in window if a < s < b)
     assert inside > 0, (len(stamps), window)
+
+
+def test_a_helper_called_from_python_runs_on_the_jit_with_a_warning(pair):
+    """An entry point that lacks its ``aot`` types is a helper in the extension's module:
+    called from Python it still gives the JIT's result, and says what is missing."""
+    aot, jit = pair[TOPO]
+    helper = aot._key_word                              # a helper: no aot types
+    assert isinstance(helper, _aot._Helper)
+    words = [np.uint32(0x80000000), np.uint32(7), np.uint32(0)]
+    with pytest.warns(_aot.AOTFallbackWarning, match="no aot= argument types"):
+        got = [int(helper(w)) for w in words]
+    assert got == [int(jit._key_word(w)) for w in words] == [0, 7, 0]
