@@ -215,11 +215,12 @@ def njit(*, aot: str | None = None, **options):
 
 def status(module_name: str) -> str:
     """``"aot"`` or ``"jit"`` for an imported kernel module, else ``"ready"`` (its extension
-    exists for the current source) or ``"missing"``; imports nothing."""
+    exists for the current source), ``"missing"`` or ``"off"`` (``MI_NORMALMAP_AOT=0``);
+    imports nothing."""
     if module_name in _LOADED:
         return "aot" if _LOADED[module_name] else "jit"
     if not _wanted():
-        return "missing"
+        return "off"
     return "ready" if extension_path(module_name).is_file() else "missing"
 
 

@@ -24,7 +24,7 @@ def main() -> int:
     ap.add_argument("--check", action="store_true", help="report, build nothing")
     ap.add_argument("--force", action="store_true", help="rebuild modules already built")
     args = ap.parse_args()
-    todo = [m for m in args.modules if args.force or _aot.status(m) != "ready"]
+    todo = [m for m in args.modules if args.force or not _aot.extension_path(m).is_file()]
     if not todo and not args.check:
         print(f"mi-normalmap setup: {len(args.modules)} kernel modules built ahead of time, "
               f"up to date ({_aot.build_dir()})")
