@@ -19,7 +19,8 @@ by vertex; here one pass in corner order does it, without a sort:
 The float32 arithmetic is the numpy code's, in the same order: the tangent length
 ``sqrt((x*x + y*y) + z*z)`` and the squared chord ``(dx*dx + dy*dy) + dz*dz`` as numpy's
 ``einsum`` sums three products, divisions and comparisons in float32, no fused multiply-add.
-Functions are compiled on first use and cached on disk (``cache=True``); they release the GIL.
+Built ahead of time by ``make setup`` (:mod:`mi_normalmap._aot`), else compiled by Numba on
+first use and cached on disk (``cache=True``); they release the GIL either way.
 """
 from __future__ import annotations
 

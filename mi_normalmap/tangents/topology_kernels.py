@@ -22,10 +22,12 @@ the steps that can be split take a range (of faces, of welded vertices or of has
 sub-tables) whose writes no other range touches, so :func:`~.topology.build_topology` runs
 the ranges on several threads (:mod:`.parallel`) and gets the one-thread arrays bit for bit;
 the steps that renumber (``weld_ids``, ``number_groups``) are short sequential passes.
-Functions are compiled on first use and cached on disk (``cache=True``), so only the first
-call after installing the package pays the compilation (tens of seconds on a busy 2-core
-machine); a new process pays Numba's import and the cache load once (0.8-2.7 s measured
-here, by load), which is why small meshes are built with numpy until it pays off.
+The entry points (``aot=``: their argument types) are built ahead of time by ``make setup``
+into an extension that a new process loads in milliseconds without importing Numba
+(:mod:`mi_normalmap._aot`). Without it they are compiled by Numba's JIT on first use and
+cached on disk (``cache=True``); a new process then pays Numba's import and the cache load
+once (0.8-2.7 s measured here, by load), which is why small meshes are built with numpy
+until it pays off in that case.
 
 """
 from __future__ import annotations
