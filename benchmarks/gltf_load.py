@@ -35,6 +35,12 @@ What is printed:
   of ``load_gltf`` (``TriMesh`` checks, signs, framing), then ``mi.load_dict`` (Mitsuba's
   scene build: the acceleration structure).
 
+* **kernels on Numba's JIT** (``--no-jit`` drops it): the file without TANGENT once more with
+  ``MI_NORMALMAP_AOT=0``, i.e. the compiled kernels on Numba's JIT (import, compiler start,
+  cache loads in the call) instead of the extensions ``make setup`` builds ahead of time; and
+  the **fixed start** alone: a fresh process's first topology, sum plan and split of a
+  2-face quad, both ways (see docs/tangents.md).
+
 The machine's load average is printed beside the figures: these machines are shared.
 """
 from __future__ import annotations
@@ -51,6 +57,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+JIT_ROW = "without TANGENT, kernels on Numba's JIT"
 
 CHILD = r"""
 import json, os, sys, time
@@ -81,6 +88,17 @@ elif mode == "ply":
         dr.sync_thread()
         out[key], out[key + "_cpu"] = W() - t, C() - c
         del scene
+elif mode == "start":         # the compiled kernels' fixed start: first use on a 2-face quad
+    t = W()
+    from mi_normalmap.meshes import TriMesh, split_vertices
+    from mi_normalmap.tangents import topology as TT
+    P = np.float32([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    F = np.int32([[0, 1, 2], [0, 2, 3]])
+    N = np.tile(np.float32([0, 0, 1]), (4, 1))
+    topo = TT.build_topology(P, P[:, :2].copy(), F, N, impl="numba")
+    TT.sum_plan(topo, impl="numba")
+    split_vertices(TriMesh(P, F, P[:, :2], N), np.tile(np.float32([1, 0, 0, 1]), (2, 3, 1)))
+    out["start"] = W() - t
 else:
     from mi_normalmap._util import recording
     t = W(); import pygltflib; out["import pygltflib"] = W() - t
@@ -93,6 +111,9 @@ else:
     out.update(times)
     out["rest of load_gltf"] = total - sum(times.values())
     t = W(); scene = mi.load_dict(d); dr.sync_thread(); out["mi.load_dict"] = W() - t
+from mi_normalmap import _aot
+out["kernels"] = ",".join(_aot.status(m) for m in _aot.KERNEL_MODULES)
+out["numba imported"] = "numba" in sys.modules
 out["load"] = os.getloadavg()[0]
 print("RESULT " + json.dumps(out))
 """
@@ -186,9 +207,13 @@ def make_assets(folder: Path, nx: int, ny: int) -> dict[str, Path]:
     return out
 
 
-def child(path: Path, mode: str) -> dict:
+def child(path: Path, mode: str, jit: bool = False) -> dict:
+    """``jit``: the kernels on Numba's JIT (``MI_NORMALMAP_AOT=0``), not built ahead of time."""
     with tempfile.TemporaryDirectory(prefix="drjit_cache_") as cache:
         env = dict(os.environ, DRJIT_CACHE_DIR=cache, PYTHONPATH=str(ROOT))
+        env.pop("MI_NORMALMAP_AOT", None)
+        if jit:
+            env["MI_NORMALMAP_AOT"] = "0"
         proc = subprocess.run([sys.executable, "-c", CHILD, str(path), mode], env=env,
                               capture_output=True, text=True, check=False)
     line = next((s for s in proc.stdout.splitlines() if s.startswith("RESULT ")), None)
@@ -205,9 +230,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="100 x 100 quads instead of 708 x 707")
     ap.add_argument("--repeats", type=int, default=3, help="cold rounds (default 3)")
+    ap.add_argument("--no-jit", action="store_true",
+                    help="skip the row with the kernels on Numba's JIT (MI_NORMALMAP_AOT=0)")
     args = ap.parse_args(argv)
     nx, ny = (100, 100) if args.quick else (708, 707)
-    targets = {"with TANGENT": 1.0, "without TANGENT": 1.5}
+    targets = {"with TANGENT": 1.0, "without TANGENT": 1.5, JIT_ROW: 1.5}
     # An installed package has its bytecode compiled (pip does it at install), and so do
     # mitsuba and pygltflib here; this environment sets PYTHONDONTWRITEBYTECODE=1, so without
     # this every fresh process would compile our modules from source inside the timed call.
@@ -216,14 +243,21 @@ def main(argv=None) -> int:
     compileall.compile_dir(str(ROOT / "mi_normalmap"), quiet=1)
     with tempfile.TemporaryDirectory(prefix="gltf_bench_") as tmp:
         files = make_assets(Path(tmp), nx, ny)
+        if not args.no_jit:                          # the same file, kernels on the JIT
+            files[JIT_ROW] = files["without TANGENT"]
         print(f"asset: {2 * nx * ny:,} triangles; cores: {os.cpu_count()}; "
               f"load average before: {os.getloadavg()[0]:.2f}; mi_normalmap bytecode "
               f"compiled beforehand (as installed)")
         runs: dict[str, list] = {"floor": [], **{name: [] for name in files}}
+        starts: dict[str, list] = {"ahead of time": [], "Numba's JIT": []}
         for _ in range(args.repeats):                  # interleaved: ratios from one minute
             runs["floor"].append(child(Path(tmp) / "sheet.ply", "ply"))
+            if not args.no_jit:
+                for key in starts:
+                    starts[key].append(child(Path(tmp) / "sheet.ply", "start",
+                                             jit=key != "ahead of time"))
             for name, path in files.items():
-                runs[name].append(child(path, "call"))
+                runs[name].append(child(path, "call", jit=name == JIT_ROW))
         ply = runs["floor"]
         floor = _med(ply, "cold")
         print(f"\nfloor: Mitsuba's own ply plugin, the same mesh (with tangent attributes) "
@@ -247,11 +281,23 @@ def main(argv=None) -> int:
                   f"(load_gltf: {_med(rs, 'warm_dict'):.3f} s)")
             print(f"  setup (import mitsuba, set_variant, register; not in the above): median "
                   f"{_med(rs, 'setup'):.3f} s")
-            stages = child(path, "stages")
+            stages = child(path, "stages", jit=name == JIT_ROW)
+            print(f"  kernels (topology, split, OBJ scan): {rs[0]['kernels']}; Numba imported: "
+                  f"{rs[0]['numba imported']}")
             print("  stages (one fresh process, cold, wall):")
             for key, value in stages.items():
-                if key not in ("setup", "load"):
+                if key not in ("setup", "load", "kernels", "numba imported", "start"):
                     print(f"    {key:<28s} {value:7.3f} s")
+        if starts["ahead of time"]:
+            print("\nfixed start of the compiled kernels in a fresh process (after set-up): "
+                  "first topology + sum plan + split_vertices on a 2-face quad, median:")
+            for key, rs in starts.items():
+                print(f"  kernels {key + ':':<15s} {_med(rs, 'start'):.3f} s "
+                      f"(kernels {rs[0]['kernels']}; Numba imported: {rs[0]['numba imported']})")
+        if JIT_ROW in runs:
+            a, j = _med(runs["without TANGENT"], "cold"), _med(runs[JIT_ROW], "cold")
+            print(f"\nwithout TANGENT, kernels built ahead of time vs on Numba's JIT: cold "
+                  f"median {a:.3f} vs {j:.3f} s: {j - a:+.3f} s saved, {j / a:.2f}x")
         print("\ntargets (cold median, 2 cores):")
         for line in verdicts:
             print("  " + line)

@@ -22,7 +22,7 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from numba import njit
+from .._aot import njit
 
 OK = 0
 GIVE_UP = 1
@@ -178,7 +178,8 @@ def _at_least(y, t):
         & np.uint64(0x8080808080808080)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="uint8[::1], int64, int64")
 def line_count(data, lo, hi):
     """``(1 + number of line-end bytes, odd)`` over ``data[lo:hi]``: line ends are LF, CR,
     VT, FF; ``odd`` != 0 where a byte is one the scan does not reproduce (see
@@ -213,7 +214,8 @@ def line_count(data, lo, hi):
     return lines + np.int64(count), odd | np.int32(bad != np.uint64(0))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="uint8[::1], int64, int64, float64[::1]")
 def scan(data, lo, hi, pow10):
     """Scan the bytes ``data[lo:hi]`` (uint8) of an OBJ file: the whole file, or a run of
     whole lines of it (``lo`` is 0 or follows a line end; ``hi`` is the file's end or follows
@@ -496,7 +498,8 @@ def scan_obj(data: bytes, runs: int | None = None):
             top)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True,
+      aot="int64[:, ::1], int64, int64, int64")
 def weld(corners, n_v, vt_span, vn_span):
     """``np.unique(corners, axis=0, return_inverse=True)`` for (C, 3) int64 ``(v, vt, vn)``
     corners (``0 <= v < n_v``; ``-1 <= vt < vt_span - 1``, ``-1 <= vn < vn_span - 1``) without a
