@@ -36,8 +36,8 @@ from ..io.exr import read_exr, write_exr
 from .jobs import SweepJob
 from .session import SceneSession
 
-__all__ = ["DEFAULT_COMPRESSION", "HEADER_FIELDS", "is_complete", "render_frame", "render_job",
-           "scene_label", "write_frame"]
+__all__ = ["DEFAULT_COMPRESSION", "HEADER_FIELDS", "frame_header", "is_complete",
+           "render_frame", "render_job", "scene_label", "write_frame", "write_frame_files"]
 
 #: EXR header attributes a sweep writes.
 HEADER_FIELDS = ("job", "params", "xml_params", "spp", "seed", "variant", "scene",
@@ -111,29 +111,63 @@ def render_frame(session: SceneSession, job: SweepJob, reference=None):
     return image, seconds, _reference_error(reference, job, image)
 
 
-def write_frame(out_dir, job: SweepJob, key: str, ctx: Mapping, image, seconds: float,
-                error, *, preview: bool = False,
-                compression: str = DEFAULT_COMPRESSION) -> dict:
-    """Write ``job``'s PNG (with ``preview``; else remove a left-over one), then its EXR
-    (module docstring); return its manifest row. ``ctx``: ``variant``, ``scene``,
-    ``scene_hash``; ``compression``: as :func:`mi_normalmap.io.exr.write_exr`."""
+def frame_header(job: SweepJob, key: str, ctx: Mapping, seconds: float) -> dict:
+    """The EXR header of ``job``'s frame (:data:`HEADER_FIELDS`; ``png_sha256`` is set by
+    :func:`write_frame_files`). ``ctx``: ``variant``, ``scene``, ``scene_hash``."""
     import drjit as dr
     import mitsuba as mi
 
+    return {"job": job.name, "params": _json(job.updates),
+            "xml_params": _json(job.xml_params), "spp": job.spp, "seed": str(job.seed),
+            "variant": ctx["variant"], "scene": ctx["scene"], "scene_hash": ctx["scene_hash"],
+            "job_key": key, "png_sha256": "", "render_time_s": float(seconds),
+            "mitsuba_version": mi.__version__, "drjit_version": dr.__version__,
+            "mi_normalmap_version": _version()}
+
+
+def write_frame_files(out_dir, name: str, image, meta: Mapping, *, preview: bool = False,
+                      compression: str = DEFAULT_COMPRESSION) -> dict:
+    """Write job ``name``'s PNG (with ``preview``; else remove a left-over one), then its EXR
+    with header ``meta`` (module docstring); return the header written. Numpy and OpenEXR
+    only (no Mitsuba): the writer process (:mod:`~mi_normalmap.batch.writer`) runs it."""
     out = Path(out_dir)
-    png = out / f"{job.name}.png"
+    png = out / f"{name}.png"
     if preview:
         png_hash = _sha256(write_png_preview(png, image, compress_level=_PNG_LEVEL))
     else:
         png.unlink(missing_ok=True)  # an old render's preview must not outlive its EXR
         png_hash = ""
-    meta = {"job": job.name, "params": _json(job.updates), "xml_params": _json(job.xml_params),
-            "spp": job.spp, "seed": str(job.seed), "variant": ctx["variant"],
-            "scene": ctx["scene"], "scene_hash": ctx["scene_hash"], "job_key": key,
-            "png_sha256": png_hash, "render_time_s": float(seconds),
-            "mitsuba_version": mi.__version__, "drjit_version": dr.__version__,
-            "mi_normalmap_version": _version()}
-    write_exr(out / f"{job.name}.exr", image, metadata=meta, compression=compression)
+    meta = {**meta, "png_sha256": png_hash}
+    write_exr(out / f"{name}.exr", image, metadata=meta, compression=compression)
+    return meta
+
+
+def write_frame(out_dir, job: SweepJob, key: str, ctx: Mapping, image, seconds: float,
+                error, *, preview: bool = False,
+                compression: str = DEFAULT_COMPRESSION, writer=None) -> dict:
+    """Write ``job``'s files (:func:`write_frame_files`); return its manifest row.
+
+    ``ctx``: ``variant``, ``scene``, ``scene_hash``; ``compression``: as
+    :func:`mi_normalmap.io.exr.write_exr`; ``writer``: a started
+    :class:`~mi_normalmap.batch.writer.WriterProcess` to write them, used once it is ready
+    (before that, and after it died, the files are written here; a death warns once)."""
+    meta = frame_header(job, key, ctx, seconds)
+    done = False
+    if writer is not None and writer.ready():
+        from .writer import WriterDied
+
+        try:
+            writer.write(out_dir, job.name, image, meta, preview=preview,
+                         compression=compression)
+            done = True
+        except WriterDied as exc:
+            import warnings
+
+            warnings.warn(f"{exc} while writing {job.name}; this frame and the rest are "
+                          "written by the sweep itself", RuntimeWarning, stacklevel=2)
+    if not done:
+        write_frame_files(out_dir, job.name, image, meta, preview=preview,
+                          compression=compression)
     return _row(job, "rendered", key, ctx, seconds=float(seconds), error=error,
                 worker=f"{socket.gethostname()}:{os.getpid()}")
 

@@ -20,6 +20,7 @@ from .jobs import _file_hash, job_key, normalize_jobs, scene_content_hash
 from .manifest import (MANIFEST_NAME, FolderLock, Manifest, ManifestWriter, read_manifest,
                        rows_by_name)
 from .session import SceneSession
+from .writer import MIN_JOBS, WRITERS, WriterProcess
 
 __all__ = ["render_sweep"]
 
@@ -46,7 +47,8 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                  params: Mapping[str, str] | None = None, variant: str | None = None,
                  force: bool = False, keep_going: bool = False,
                  session: SceneSession | None = None, preview: bool = False,
-                 compression: str = DEFAULT_COMPRESSION, outputs: str = "shared") -> Manifest:
+                 compression: str = DEFAULT_COMPRESSION, outputs: str = "shared",
+                 writer: str = "auto") -> Manifest:
     """Render one image per job of ``scene`` into ``out_dir``; resumable. See docs/batch.md.
 
     Args:
@@ -80,6 +82,13 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
         outputs: with an executor, who writes the files: ``"shared"`` (the workers, into
             ``out_dir`` on storage every host sees) or ``"client"`` (the workers return the
             pixels and this process writes them: clusters without shared storage).
+        writer: locally, who encodes and writes the files while the next jobs render:
+            ``"process"`` (a child process, :mod:`~mi_normalmap.batch.writer`: the EXR
+            encoding then never holds this process's GIL, which the render loop needs),
+            ``"thread"`` (a thread of this process), ``"auto"`` (the default: a process for
+            :data:`~mi_normalmap.batch.writer.MIN_JOBS` jobs to render or more, else a
+            thread). Not used with an executor (the workers write, or this process with
+            ``outputs="client"``).
 
     Returns:
         :class:`Manifest`, rows in job order.
@@ -96,6 +105,9 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                          f"{', '.join(COMPRESSIONS)}")
     if outputs not in ("shared", "client"):
         raise ValueError(f"render_sweep: outputs={outputs!r}; accepted: 'shared', 'client'")
+    if writer not in WRITERS:
+        raise ValueError(f"render_sweep: writer={writer!r}; accepted: "
+                         f"{', '.join(map(repr, WRITERS))}")
     if not isinstance(preview, bool):
         raise TypeError(f"render_sweep: preview={preview!r}; accepted: True or False")
     jobs = normalize_jobs(jobs, spp=spp, seed=seed)
@@ -139,7 +151,7 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
             contexts.append({**ctx, "scene_hash": hashes[hkey]})
         rows: list = [None] * len(jobs)
         previous = rows_by_name(read_manifest(out / MANIFEST_NAME))
-        writer = ManifestWriter(out / MANIFEST_NAME)
+        rows_out = ManifestWriter(out / MANIFEST_NAME)
         todo = []
         try:
             for job, key, jctx in zip(jobs, keys, contexts):
@@ -152,7 +164,7 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                 rows[job.index] = _row(job, "skipped", key, jctx, error=err, seconds=(
                     seconds if isinstance(seconds, float) else None))
                 if previous.get(job.name, {}).get("key") != key:
-                    writer.append(rows[job.index])  # rendered, but its row was lost
+                    rows_out.append(rows[job.index])  # rendered, but its row was lost
             bar = _bar(len(jobs), len(jobs) - len(todo), progress)
             try:
                 if not todo:
@@ -163,15 +175,16 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                     finished = run_on_dask(executor, scene, load_params, variant, todo, out,
                                            reference, keep_going, writing, outputs)
                 else:
-                    finished = _run_here(session, todo, out, reference, keep_going, writing)
+                    finished = _run_here(session, todo, out, reference, keep_going, writing,
+                                         writer)
                 for row in finished:
                     rows[row["index"]] = row
-                    writer.append(row)
+                    rows_out.append(row)
                     bar.update(1)
             finally:
                 bar.close()
         finally:
-            writer.close()
+            rows_out.close()
             if not remote and session is not None:
                 session.reset()
         _clean_temporaries(out)
@@ -183,14 +196,44 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
 WRITE_QUEUE = 4
 
 
-def _run_here(session, todo, out, reference, keep_going, files):
+def _start_writer(writer: str, n: int):
+    """The writer process for ``n`` jobs to render (``None``: write in a thread)."""
+    if writer == "thread" or (writer == "auto" and n < MIN_JOBS):
+        return None
+    try:
+        return WriterProcess(wait_ready=writer == "process")
+    except OSError as exc:
+        if writer == "process":
+            raise
+        import warnings
+
+        warnings.warn(f"render_sweep: no writer process ({exc}); the files are written by a "
+                      "thread", RuntimeWarning, stacklevel=3)
+        return None
+
+
+def _run_here(session, todo, out, reference, keep_going, files, writer="thread"):
     """Yield the rows of ``todo`` rendered in this process, in order.
 
     The files of rendered jobs are written by one background thread while the next jobs
-    render (Dr.Jit's kernels release the GIL, so do ``fsync`` and the file writes), at most
-    :data:`WRITE_QUEUE` jobs pending; a job's row is yielded once its EXR is in place.
+    render, at most :data:`WRITE_QUEUE` jobs pending; a job's row is yielded once its EXR is
+    in place. The thread writes them itself or hands them to a writer process (``writer``,
+    :mod:`~mi_normalmap.batch.writer`; started here, in the sweep's thread, so that its
+    parent-death signal follows this thread); Dr.Jit's kernels release the GIL, so do the
+    socket, ``fsync`` and file writes, OpenEXR's encoding does not.
     ``files``: ``preview`` and ``compression`` of :func:`write_frame`.
     """
+    proc = _start_writer(writer, len(todo))
+    if proc is not None:
+        files = {**files, "writer": proc}
+    try:
+        yield from _render_and_write(session, todo, out, reference, keep_going, files)
+    finally:
+        if proc is not None:
+            proc.close()
+
+
+def _render_and_write(session, todo, out, reference, keep_going, files):
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
