@@ -351,9 +351,11 @@ def test_values_are_bounded(tmp_path, monkeypatch):
         batch.normalize_jobs(itertools.repeat({}), spp=1)
 
 
-def test_killed_process_resumes(tmp_path):
+@pytest.mark.parametrize("writer", ["thread", "process"])
+def test_killed_process_resumes(tmp_path, writer):
     """A sweep process killed with SIGKILL mid-run (no cleanup possible) leaves only complete
-    outputs and no manifest row without its file; rerunning renders exactly the missing jobs."""
+    outputs and no manifest row without its file; rerunning renders exactly the missing jobs.
+    With either writer (a thread of the sweep, or a writer process)."""
     scene = write_scene(tmp_path, res=64)
     out = tmp_path / "out"
     script = textwrap.dedent(f"""
@@ -361,7 +363,8 @@ def test_killed_process_resumes(tmp_path):
         mi.set_variant("scalar_rgb")
         from mi_normalmap import batch
         jobs = [{{"light.intensity.value": float(k)}} for k in range(1, 9)]
-        m = batch.render_sweep({str(scene)!r}, jobs, {str(out)!r}, spp=16, progress=False)
+        m = batch.render_sweep({str(scene)!r}, jobs, {str(out)!r}, spp=16, progress=False,
+                               writer={writer!r})
         print("rendered", m.count("rendered"), "skipped", m.count("skipped"))
     """)
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
