@@ -13,7 +13,9 @@
    Bare loop and sweeps alternate ``--rounds`` times (order reversed every other round);
    the overhead is the median of the per-round ratios sweep / bare (a shared machine
    drifts), in wall time (the target) and in this process's CPU time (less sensitive to
-   other processes). "no files" is the same sweep with the writing of its files taken out;
+   other processes; here it includes the sweep's writer process). "thread" is the same sweep
+   with its files written by a thread of this process (``writer="thread"``, the previous
+   way), "no files" the same sweep with the writing of its files taken out;
    with ``--options`` also ZIP / RLE compression, the PNG preview, preview + ZIP (the old
    default) and the default without ``fsync``. Kernels: Dr.Jit's kernel history over the
    sweeps, counting kernels compiled (not a cache hit) and kernels whose hash the first job
@@ -93,12 +95,20 @@ def bare_loop(session, values, spp) -> tuple[float, float]:
 OPTIONS = {
     "default": {},
     "no files": None,
+    "thread": {"writer": "thread"},
     "zip": {"compression": "zip"},
     "rle": {"compression": "rle"},
     "preview": {"preview": True},
     "preview+zip": {"preview": True, "compression": "zip"},
-    "no fsync": {"_no_fsync": True},
+    "no fsync": {"_no_fsync": True, "writer": "thread"},  # the patch reaches this process only
 }
+
+
+def _cpu() -> float:
+    """CPU seconds of this process and of its reaped children (the sweep's writer process is
+    reaped before render_sweep returns)."""
+    t = os.times()
+    return time.process_time() + t.children_user + t.children_system
 
 
 def overhead(kind, jobs, args, session, options):
@@ -131,16 +141,17 @@ def overhead(kind, jobs, args, session, options):
         if OPTIONS[option] is None:  # updates, keys, manifest rows only
             local.write_frame = lambda out_dir, job, key, ctx, *rest, **kw: frames._row(
                 job, "rendered", key, ctx)
+            kw["writer"] = "thread"
         if kw.pop("_no_fsync", False):
             _util.os.fsync = lambda fd: None
         folder = out / option.replace(" ", "_").replace("+", "_")
         shutil.rmtree(folder, ignore_errors=True)  # a user's first sweep into a new folder
         try:
-            start, cpu0 = time.perf_counter(), time.process_time()
+            start, cpu0 = time.perf_counter(), _cpu()
             manifest = batch.render_sweep(SCENE, jobs, folder, spp=args.spp, session=session,
                                           progress=False, params=session.load_params, **kw)
             seconds = ((time.perf_counter() - start) / len(jobs),
-                       (time.process_time() - cpu0) / len(jobs))
+                       (_cpu() - cpu0) / len(jobs))
         finally:
             local.write_frame, _util.os.fsync = real_write, real_fsync
         assert manifest.ok and manifest.count("rendered") == len(jobs)
@@ -422,16 +433,19 @@ def main(argv=None) -> int:
         print(f"\n1. {n} frames of rotating.xml at {args.res}x{args.res}, {args.spp} spp, "
               "llvm_ad_rgb")
         session = batch.SceneSession(SCENE, params)
-        options = ["default", "no files"] + ([o for o in OPTIONS if o not in
-                                              ("default", "no files")] if args.options else [])
+        options = ["default", "thread", "no files"] + (
+            [o for o in OPTIONS if o not in ("default", "thread", "no files")]
+            if args.options else [])
         results = [overhead("light", light_jobs(n), args, session, options),
                    overhead("rotation", rotation_jobs(n, ROTATION_AXIS), args, session,
                             options)]
         print(f"{args.rounds} rounds of (bare loop, sweeps), interleaved; per frame, medians; "
               "overhead = median of the per-round ratios sweep / bare (beside it: ratio of "
               "the minima, and each round's ratio). default = EXR (no compression) + manifest "
-              "row per frame, no PNG preview")
-        print("CPU = CPU time of this process (all threads) per frame, and its overhead "
+              "row per frame, no PNG preview, written by the writer process (writer='auto', "
+              f"{n} jobs); thread = the same, written by a thread of this process")
+        print("CPU = CPU time of this process (all threads) and of its writer process per "
+              "frame, and its overhead "
               "(median of the per-round ratios): less sensitive to other processes' load")
         print(f"{'sweep':9} {'files':12} {'ms/frame':>9} {'overhead':>9} {'(minima)':>9} "
               f"{'CPU ms':>7} {'CPU ovh':>8} {'KB/frame':>9}  rounds")
@@ -454,9 +468,12 @@ def main(argv=None) -> int:
                   f"({r['launches']} launches)")
         for r in results:
             d = r["options"]["default"]
+            t = r["options"]["thread"]
             print(f"HEADLINE {r['kind']} sweep (EXR + manifest row per frame): overhead "
                   f"{100 * d['overhead']:.1f}% wall, {100 * d['cpu_overhead']:.1f}% CPU time, "
-                  f"vs the bare mi.render loop (target <= 5%)")
+                  f"vs the bare mi.render loop (target <= 5%); with the writer thread instead "
+                  f"of the process {100 * t['overhead']:.1f}% wall, "
+                  f"{100 * t['cpu_overhead']:.1f}% CPU")
         reload_s = reload_per_frame(args, args.reload_frames)
         rot = results[1]["options"]["default"]["ms"] / 1e3
         print(f"old way, XML reloaded per frame ($angle, {args.reload_frames} frames): "

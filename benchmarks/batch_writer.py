@@ -4,8 +4,12 @@ The rotation sweep of ``benchmarks/batch.py`` (rotating.xml, 256 x 256, 16 spp, 
 ``quad.to_world`` updated in place), with a background thread that gets each frame's pixels:
 ``bare`` (no thread), ``exr`` (our ``write_exr``, OpenEXR, no compression), ``raw`` (the bytes
 + fsync, nothing that holds the GIL long), ``gil`` (a 3 ms pure-Python busy loop: holds the
-GIL), ``mitsuba`` (``mi.Bitmap.write``). Prints per-frame wall and CPU ms, medians of 3
-interleaved rounds. Run: ``python benchmarks/batch_writer.py bare,exr,raw,gil`` (~1.5 min).
+GIL), ``mitsuba`` (``mi.Bitmap.write``), ``process`` (the thread hands the pixels to the
+sweep's writer process, :class:`mi_normalmap.batch.writer.WriterProcess`, which runs our
+``write_exr``; started and ready before the clock starts; its CPU time is added to this
+process's). Prints per-frame wall and CPU ms, medians of 3 interleaved rounds, and the ratio
+to ``bare`` of the same round. Run: ``python benchmarks/batch_writer.py bare,exr,raw,gil``
+(~1.5 min), ``python benchmarks/batch_writer.py bare,exr,process`` (~1 min).
 """
 import sys, time, os, threading, queue
 from pathlib import Path
@@ -16,6 +20,7 @@ import drjit as dr, mitsuba as mi
 import batch as B
 from mi_normalmap import batch
 from mi_normalmap.io.exr import write_exr
+from mi_normalmap.batch.writer import WriterProcess
 session = batch.SceneSession(B.SCENE, {"width": 256, "height": 256, "angle": 0})
 from mi_normalmap.scenes.chapter import ROTATION_AXIS
 jobs = B.rotation_jobs(40, ROTATION_AXIS)
@@ -26,8 +31,14 @@ vals = B._mitsuba_values(session, sweep_jobs)
 params = session.params
 import tempfile
 OUT = tempfile.mkdtemp(prefix="batch_writer_")
+def child_cpu(pid):
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 def loop(mode):
     q = queue.Queue(4); th = None
+    proc = None
+    if mode == "process":
+        proc = WriterProcess(wait_ready=True); proc.ready(wait=True); c_child = child_cpu(proc.pid)
     def worker():
         while True:
             item = q.get()
@@ -44,6 +55,8 @@ def loop(mode):
                 t = time.perf_counter()
                 while time.perf_counter() - t < 0.003:
                     pass
+            elif mode == "process":
+                proc.write(OUT, f"p{i}", img, {"a": "b"}, preview=False, compression="none")
             elif mode == "exr_nofsync":
                 write_exr(f"{OUT}/f{i}.exr", img, metadata={"a": "b"}, compression="none")
     if mode != "bare":
@@ -58,11 +71,17 @@ def loop(mode):
         else:
             q.put((i, np.array(img)))
     if th: q.put(None); th.join()
-    return (time.perf_counter() - t0) / len(vals) * 1e3, (time.process_time() - c0) / len(vals) * 1e3
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    if proc is not None:
+        cpu += child_cpu(proc.pid) - c_child; proc.close()
+    return wall / len(vals) * 1e3, cpu / len(vals) * 1e3
 loop("bare"); loop("exr")
 res = {m: [] for m in (sys.argv[1] if len(sys.argv) > 1 else "bare,exr,raw,gil").split(",")}
 for r in range(3):
     for m in res:
         res[m].append(loop(m if m != "numpy" else "numpy"))
 for m, v in res.items():
-    print(f"{m:8s}", "wall ms", np.median([a for a, b in v]).round(1), "cpu ms", np.median([b for a, b in v]).round(1), os.getloadavg()[0])
+    ratio = ""
+    if "bare" in res and m != "bare":
+        ratio = f"  wall vs bare (median of rounds) {100 * (np.median([a / b[0] for (a, _), b in zip(v, res['bare'])]) - 1):+.1f} %"
+    print(f"{m:8s}", "wall ms", np.median([a for a, b in v]).round(1), "cpu ms", np.median([b for a, b in v]).round(1), ratio, "load", os.getloadavg()[0])

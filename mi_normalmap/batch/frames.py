@@ -149,23 +149,12 @@ def write_frame(out_dir, job: SweepJob, key: str, ctx: Mapping, image, seconds: 
 
     ``ctx``: ``variant``, ``scene``, ``scene_hash``; ``compression``: as
     :func:`mi_normalmap.io.exr.write_exr`; ``writer``: a started
-    :class:`~mi_normalmap.batch.writer.WriterProcess` to write them, used once it is ready
-    (before that, and after it died, the files are written here; a death warns once)."""
+    :class:`~mi_normalmap.batch.writer.WriterProcess` to write them
+    (:meth:`~mi_normalmap.batch.writer.WriterProcess.try_write`; before it is ready and after
+    it died, the files are written here)."""
     meta = frame_header(job, key, ctx, seconds)
-    done = False
-    if writer is not None and writer.ready():
-        from .writer import WriterDied
-
-        try:
-            writer.write(out_dir, job.name, image, meta, preview=preview,
-                         compression=compression)
-            done = True
-        except WriterDied as exc:
-            import warnings
-
-            warnings.warn(f"{exc} while writing {job.name}; this frame and the rest are "
-                          "written by the sweep itself", RuntimeWarning, stacklevel=2)
-    if not done:
+    if writer is None or not writer.try_write(out_dir, job.name, image, meta,
+                                              preview=preview, compression=compression):
         write_frame_files(out_dir, job.name, image, meta, preview=preview,
                           compression=compression)
     return _row(job, "rendered", key, ctx, seconds=float(seconds), error=error,

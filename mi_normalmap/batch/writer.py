@@ -13,7 +13,7 @@ How the child is made, and why so:
   threads hold locks the child could never release, and would inherit the folder lock's file
   descriptor (an orphan would keep the folder locked). ``Popen`` closes every descriptor but
   the socket (``close_fds``), and, unlike a ``multiprocessing`` spawn or forkserver context,
-  does not import the user's ``__main__`` in the child (an unguarded script would run again).
+  does not import the user's main module in the child (an unguarded script would run again).
   The start costs ~0.25 s of wall time and ~0.3 s of CPU time (numpy and OpenEXR imports; the
   child imports neither Mitsuba nor Dr.Jit); it overlaps the first renders: until the child
   says it is ready, frames are written in this process as before (``wait=False``). So that a
@@ -88,11 +88,9 @@ class WriterProcess:
     """
 
     def __init__(self, wait_ready: bool = False):
-        import mi_normalmap
-
         parent, child = socket.socketpair()
         env = dict(os.environ)
-        root = str(Path(mi_normalmap.__file__).resolve().parents[1])
+        root = str(Path(__file__).resolve().parents[2])  # the folder holding mi_normalmap/
         env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]]
                                                       if env.get("PYTHONPATH") else []))
         kw = {"process_group": 0} if sys.version_info >= (3, 11) else {"start_new_session": True}
@@ -145,6 +143,23 @@ class WriterProcess:
         if status == "error":
             raise value
         return value
+
+    def try_write(self, out_dir, name: str, image, meta: dict, *, preview: bool,
+                  compression: str) -> bool:
+        """:meth:`write` if the child is ready: ``True`` once it has written the files;
+        ``False`` when it is not ready (still starting, or ended: the caller writes them; the
+        end warns once, ``RuntimeWarning``). The child's write errors are raised."""
+        if not self.ready():
+            return False
+        try:
+            self.write(out_dir, name, image, meta, preview=preview, compression=compression)
+        except WriterDied as exc:
+            import warnings
+
+            warnings.warn(f"{exc} while writing {name}; this frame and the rest are written "
+                          "by the sweep itself", RuntimeWarning, stacklevel=2)
+            return False
+        return True
 
     def _died(self) -> None:
         self._ready = False
