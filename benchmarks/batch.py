@@ -190,6 +190,26 @@ def overhead(kind, jobs, args, session, options):
             "launches": len(history)}
 
 
+def writer_start(reps: int = 5) -> dict:
+    """The sweep's writer process: wall time from start to ready (its imports), its CPU time
+    then (from /proc), and the time to stop and reap it; medians of ``reps``."""
+    from mi_normalmap.batch.writer import WriterProcess
+
+    ready, cpu, stop = [], [], []
+    for _ in range(reps):
+        t = time.perf_counter()
+        proc = WriterProcess()
+        proc.ready(wait=True)
+        ready.append(time.perf_counter() - t)
+        f = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        cpu.append((int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK"))
+        t = time.perf_counter()
+        proc.close()
+        stop.append(time.perf_counter() - t)
+    return {"ready_ms": statistics.median(ready) * 1e3, "cpu_ms": statistics.median(cpu) * 1e3,
+            "stop_ms": statistics.median(stop) * 1e3}
+
+
 def file_costs(session, job, args, reps: int = 20) -> list[dict]:
     """CPU time (this thread) and size of each file a frame can have, for one rendered frame
     of the sweep: the PNG preview, the EXR under each compression, and the fsync of an
@@ -462,6 +482,9 @@ def main(argv=None) -> int:
         for f in file_costs(session, batch.normalize_jobs(light_jobs(1), spp=args.spp)[0], args):
             print(f"  {f['file']:28} CPU {f['cpu_ms']:6.2f} ms  wall {f['wall_ms']:6.2f} ms  "
                   f"{f['bytes'] / 1024:7.0f} KB")
+        w = writer_start()
+        print(f"writer process: start to ready {w['ready_ms']:.0f} ms wall, {w['cpu_ms']:.0f} ms "
+              f"CPU (its imports; overlapped with the first renders), stop {w['stop_ms']:.1f} ms")
         for r in results:
             print(f"{r['kind']} sweeps: kernels compiled after the first job {r['compiled']}, "
                   f"kernel hashes the first job did not launch {r['new_kernels']} "
