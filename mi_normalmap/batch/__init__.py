@@ -7,6 +7,8 @@
 * :mod:`~mi_normalmap.batch.session`: the loaded scene and its in-place updates;
 * :mod:`~mi_normalmap.batch.local`: one job to files (PNG, then EXR with its header) and
   the sweep itself;
+* :mod:`~mi_normalmap.batch.writer`: the writer process that encodes and writes a long
+  sweep's files, so that the encoding never holds the sweep's GIL;
 * :mod:`~mi_normalmap.batch.manifest`: the folder's lock, the JSON Lines manifest, the
   returned :class:`Manifest`;
 * :mod:`~mi_normalmap.batch.dask`: the ``distributed`` executor (imported when used).

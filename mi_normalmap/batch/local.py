@@ -166,6 +166,7 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                 if previous.get(job.name, {}).get("key") != key:
                     rows_out.append(rows[job.index])  # rendered, but its row was lost
             bar = _bar(len(jobs), len(jobs) - len(todo), progress)
+            finished = []
             try:
                 if not todo:
                     finished = []
@@ -183,6 +184,8 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                     bar.update(1)
             finally:
                 bar.close()
+                if hasattr(finished, "close"):  # a generator: its writer stops before the lock
+                    finished.close()
         finally:
             rows_out.close()
             if not remote and session is not None:
