@@ -184,7 +184,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                                       force=args.force, keep_going=args.keep_going,
                                       reference=args.reference, progress=not args.quiet,
                                       preview=args.preview, compression=args.exr_compression,
-                                      outputs=args.outputs)
+                                      outputs=args.outputs, writer=args.writer)
     except KeyError as exc:  # an unknown traverse name
         raise UserError(exc.args[0] if exc.args else str(exc)) from None
     if not args.quiet:
@@ -542,6 +542,9 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=_exr_compressions(),
                    help="lossless EXR compression (default: none, the fastest; zip: ~35%% "
                         "smaller, ~3x the CPU time)")
+    w.add_argument("--writer", default="auto", choices=("auto", "process", "thread"),
+                   help="who encodes and writes the files while the next jobs render, "
+                        "locally: a writer process (auto: for 32 jobs or more) or a thread")
     w.add_argument("--force", action="store_true", help="re-render complete outputs too")
     w.add_argument("--keep-going", dest="keep_going", action="store_true",
                    help="record a failing job and continue")

@@ -277,6 +277,25 @@ def test_sweep_verb_preview_and_exr_compression(tmp_path, capsys):
     _assert_user_error(info.value.code, capsys.readouterr().err, "lzma", "none")
 
 
+def test_sweep_verb_writer(tmp_path, capsys):
+    """--writer process and --writer thread write the same EXRs; another value is a one-line
+    error."""
+    from tests.batch.helpers import write_scene
+
+    scene = write_scene(tmp_path)
+    base = ["sweep", scene, "--param", "light.intensity.value", "--values", "1,2", "--spp", 2,
+            "--variant", "scalar_rgb", "-q"]
+    for kind in ("process", "thread"):
+        code, _, err = _run(base + ["-o", tmp_path / kind, "--writer", kind], capsys)
+        assert code == 0, err
+    for name in ("frame_0000", "frame_0001"):
+        np.testing.assert_array_equal(exr.read_exr(tmp_path / "process" / f"{name}.exr")[0],
+                                      exr.read_exr(tmp_path / "thread" / f"{name}.exr")[0])
+    with pytest.raises(SystemExit) as info:
+        _run(base + ["-o", tmp_path / "c", "--writer", "fork"], capsys)
+    _assert_user_error(info.value.code, capsys.readouterr().err, "fork", "thread")
+
+
 def test_convert_verb_writes_a_renderable_scene(tmp_path, capsys):
     """convert: the shipped barrel (OBJ + MTL with normal maps) becomes an XML scene with one
     PLY per material, which the render verb renders; a non-.xml output is refused."""
