@@ -205,7 +205,7 @@ def _start_writer(writer: str, n: int):
         return None
     try:
         return WriterProcess(wait_ready=writer == "process")
-    except OSError as exc:
+    except (OSError, ValueError) as exc:  # no interpreter to run, no fd passing
         if writer == "process":
             raise
         import warnings

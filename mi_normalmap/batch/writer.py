@@ -80,8 +80,9 @@ class WriterDied(RuntimeError):
 class WriterProcess:
     """One child process that writes frames (:func:`write_frame_files`) one at a time.
 
-    Use from one thread at a time (the sweep's writer thread). ``start()`` in the thread that
-    outlives the child (module docstring); :meth:`write` sends a frame and waits for the reply;
+    Use from one thread at a time (the sweep's writer thread). Constructing it starts the
+    child: do it in a thread that outlives the child (module docstring, the death signal);
+    :meth:`write` sends a frame and waits for the reply;
     :meth:`close` stops the child and reaps it. ``wait_ready=False``: :meth:`ready` says
     ``False`` until the child has started (the caller writes those frames itself); ``True``:
     it waits for the start.
@@ -126,8 +127,8 @@ class WriterProcess:
         """Write job ``name``'s files in the child; its EXR header (with ``png_sha256``).
 
         Raises:
-            WriterDied: the child ended before replying; no file of this frame was renamed
-                into place by it after that (the sweep writes the frame itself).
+            WriterDied: the child ended before replying (it may have renamed this frame's
+                files into place or not: the sweep writes the frame again, the same bytes).
             Exception: what the write raised in the child (re-raised here).
         """
         if not self.ready(wait=True):
