@@ -77,6 +77,9 @@ def _tmp_prefix(name: str, limit: int) -> str:
 
 
 def _pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs on this machine. A zombie (killed, not yet reaped: in a
+    container whose init does not reap orphans it stays so) counts as dead: it writes nothing
+    more."""
     if pid <= 0:
         return False
     try:
@@ -84,8 +87,15 @@ def _pid_alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     except PermissionError:  # someone else's live process
+        pass
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            state = f.read().rpartition(b")")[2].split()[:1]
+    except FileNotFoundError:
+        return not os.path.isdir("/proc/self")  # procfs: it ended just now; else unknown
+    except OSError:
         return True
-    return True
+    return state not in ([b"Z"], [b"X"])
 
 
 def clean_stale_temporaries(path) -> list[Path]:

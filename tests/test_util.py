@@ -53,6 +53,31 @@ def test_stale_temporaries_are_removed_only_when_their_writer_is_gone(tmp_path):
     assert all(p.exists() for p in keep)
 
 
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="zombies are read from /proc")
+def test_a_zombie_writer_counts_as_gone(tmp_path):
+    """A writer killed but not yet reaped (a zombie: an orphan in a container whose init does
+    not reap stays one) writes nothing more, so its temporary is stale; a live one is kept."""
+    zombie = subprocess.Popen([sys.executable, "-c", "pass"])
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        deadline = time.monotonic() + 30
+        while open(f"/proc/{zombie.pid}/stat", "rb").read().rpartition(b")")[2].split()[0] \
+                != b"Z":                                    # exited, not reaped (no wait yet)
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert not U._pid_alive(zombie.pid) and U._pid_alive(live.pid)
+        target = tmp_path / "out.exr"
+        gone = tmp_path / f".out.exr.{zombie.pid}.{'e' * 12}.tmp"
+        kept = tmp_path / f".out.exr.{live.pid}.{'f' * 12}.tmp"
+        for p in (gone, kept):
+            p.write_bytes(b"x")
+        assert U.clean_stale_temporaries(target) == [gone] and kept.exists()
+    finally:
+        live.kill()
+        live.wait()
+        zombie.wait()
+
+
 def test_check_writable(tmp_path):
     """A new file in a folder (existing or to be made), or an existing file: accepted. A
     directory, a parent that is a file, a folder that cannot be written: refused, naming it."""
