@@ -101,6 +101,9 @@ def cos_power_variants(dr, Float, shading):
         "dr.power(cos2, 0.5 p)": lambda s, c, p: dr.power(c, 0.5 * p),
         "exp_nonpositive(0.5 p log_unit(1 - sin2, sin2))":
             lambda s, c, p: shading._exp_nonpositive(0.5 * p * shading._log_unit(1.0 - s, s)),
+        "exp2_nonpositive((0.5 p) log2_unit(1 - sin2, sin2))":
+            lambda s, c, p: shading._exp2_nonpositive(
+                (0.5 * p) * shading._log2_unit(1.0 - s, s, normal=True)),
         "shading._cos_power (masks included)":
             lambda s, c, p: shading._cos_power(s, c, True, p),
     }

@@ -177,8 +177,8 @@ def _build(mi, dr):
             diffuse, specular = self._lobes(ctx)
             kd, ks, p = self._inputs(si, active)
             value, _ = shading.blinnphong_eval_pdf(si.wi, wo, kd, ks, p, 0.0, diffuse,
-                                                   specular)
-            return dr.select(active, value, 0.0)
+                                                   specular, active)
+            return value
 
         def pdf(self, ctx, si, wo, active=True):
             diffuse, specular = self._lobes(ctx)
@@ -186,20 +186,19 @@ def _build(mi, dr):
                 return dr.zeros(mi.Float, dr.width(wo))
             kd, ks, p = self._inputs(si, active)
             q = shading.specular_probability(kd, ks, diffuse, specular)
-            _, pdf = shading.blinnphong_eval_pdf(si.wi, wo, kd, ks, p, q, diffuse, specular)
-            return dr.select(active, pdf, 0.0)
+            _, pdf = shading.blinnphong_eval_pdf(si.wi, wo, kd, ks, p, q, diffuse, specular,
+                                                 active)
+            return pdf
 
         def eval_pdf(self, ctx, si, wo, active=True):
             diffuse, specular = self._lobes(ctx)
             kd, ks, p = self._inputs(si, active)
             if diffuse or specular:
                 q = shading.specular_probability(kd, ks, diffuse, specular)
-                value, pdf = shading.blinnphong_eval_pdf(si.wi, wo, kd, ks, p, q, diffuse,
-                                                         specular)
-            else:
-                value = shading.blinnphong_eval(si.wi, wo, kd, ks, p, diffuse, specular)
-                pdf = dr.zeros(mi.Float, dr.width(wo))
-            return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
+                return shading.blinnphong_eval_pdf(si.wi, wo, kd, ks, p, q, diffuse,
+                                                   specular, active)
+            value = shading.blinnphong_eval(si.wi, wo, kd, ks, p, diffuse, specular)
+            return dr.select(active, value, 0.0), dr.zeros(mi.Float, dr.width(wo))
 
         def sample(self, ctx, si, sample1, sample2, active=True):
             diffuse, specular = self._lobes(ctx)

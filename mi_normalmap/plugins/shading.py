@@ -134,6 +134,69 @@ def _exp_nonpositive(y):
     return dr.select(low, 0.0, poly * scale)
 
 
+#: ``P(t^2) ~ (2 / ln 2) atanh(t) / t`` on ``|t| <= 3 - 2 sqrt(2)`` (the range of
+#: :func:`_log2_unit`): a least-squares fit in float64 at Chebyshev nodes, coefficients rounded
+#: to float32; relative error 1.3e-8 (the atanh series needs one more term for that).
+_LOG2_P = (2.885390043258667, 0.9617988467216492, 0.5767150521278381, 0.4317205548286438)
+#: ``2^r ~ 1 + r Q(r)`` on ``|r| <= 1/2`` (the range of :func:`_exp2_nonpositive`): fitted as
+#: ``_LOG2_P``, relative error 1.6e-8 (Taylor needs degree 7 for that); exactly 1 at ``r = 0``.
+_EXP2_Q = (0.6931471824645996, 0.24022647738456726, 0.05550329014658928, 0.009618373587727547,
+           0.0013399848248809576, 0.00015370704932138324)
+
+
+def _horner(x, coefficients):
+    """``c0 + c1 x + c2 x^2 + ...`` by Horner's rule (fused multiply-adds)."""
+    out = coefficients[-1]
+    for c in reversed(coefficients[:-1]):
+        out = dr.fma(x, out, c)
+    return out
+
+
+def _log2_unit(u, x=None, normal=False):
+    """``log2(u)`` for ``0 < u <= 1`` (JIT arrays): :func:`_log_unit`'s reduction in base 2.
+
+    ``u = m 2^e`` with ``m`` in ``[sqrt(1/2), sqrt(2))``, ``t = (m - 1) / (m + 1)`` and
+    ``log2(u) = e + t P(t^2)`` (``P``: :data:`_LOG2_P`, the ``ln 2`` folded in), one
+    multiply-add for ``e`` instead of two multiplies and a multiply-add. ``x`` as in
+    :func:`_log_unit` (``u = 1 - x`` rounded: a few ulps relative accuracy for tiny ``x``).
+    ``normal=True`` promises ``u >= 2^-126`` (e.g. ``u = 1 - x`` with float ``x < 1``, which is
+    at least ``2^-24``) and skips the clamp. No special values: the callers mask ``u = 0``.
+    """
+    Float = type(u)
+    Int = dr.int32_array_t(Float)
+    if not normal:
+        u = dr.maximum(u, _FLT_MIN)
+    bits = dr.reinterpret_array(Int, dr.detach(u))
+    e = (bits - _SQRT_HALF_BITS) >> 23
+    scale = dr.reinterpret_array(Float, (127 - e) << 23)  # 2^-e, exact
+    m = u * scale
+    if x is None:
+        num, den = m - 1.0, m + 1.0
+    else:
+        near = e == 0
+        num = dr.select(near, -x, m - 1.0)
+        den = dr.select(near, 2.0 - x, m + 1.0)
+    t = num / den
+    return dr.fma(t, _horner(t * t, _LOG2_P), Float(e))
+
+
+def _exp2_nonpositive(y):
+    """``2^y`` for ``y <= 0`` (JIT arrays): ``y = n + r``, ``n = round(y)`` (``r = y - n`` is
+    exact, ``|r| <= 1/2``), ``2^r = 1 + r Q(r)`` (:data:`_EXP2_Q`, degree 6), times ``2^n``
+    from bits; no Cody-Waite split and no ``1 / ln 2`` multiply, unlike
+    :func:`_exp_nonpositive`. Exactly 1 at ``y = 0``; 0 below ``2^-126`` (``y < -126.5``).
+    AD sees the polynomial's derivative (``2^y ln 2`` to float precision)."""
+    Float = type(y)
+    Int = dr.int32_array_t(Float)
+    n = dr.detach(dr.round(y))
+    low = n < -126.0
+    r = y - n
+    poly = dr.fma(r, _horner(r, _EXP2_Q), 1.0)
+    k = Int(dr.select(low, 0.0, n))
+    scale = dr.reinterpret_array(Float, (k + 127) << 23)  # 2^n, exact
+    return dr.select(low, 0.0, poly * scale)
+
+
 def _upper_hemisphere(wi, wo):
     """Mask: both directions strictly above the local horizon (``cos_theta > 0``)."""
     return (wi.z > 0.0) & (wo.z > 0.0)
@@ -175,12 +238,13 @@ def _cos_power(sin2, cos2, valid, p):
 
 def _cos_power_sin2(sin2, positive, p):
     """``(1 - sin2) ** (p / 2)`` where ``positive`` (which must imply ``sin2 < 1``), else 1 for
-    ``p = 0`` and 0 for ``p > 0``. JIT variants: :func:`_log_unit` and
-    :func:`_exp_nonpositive` (the same accuracy as ``dr.log``/``dr.exp`` here, fewer
-    operations); scalar variants: ``dr.exp`` of :func:`_log1m`."""
+    ``p = 0`` and 0 for ``p > 0``. JIT variants: ``2^((p / 2) log2(1 - sin2))`` by
+    :func:`_log2_unit` and :func:`_exp2_nonpositive` (the same accuracy as ``dr.log`` /
+    ``dr.exp`` here, fewer operations); scalar variants: ``dr.exp`` of :func:`_log1m`."""
     x = dr.select(positive, sin2, 0.0)
     if dr.is_jit_v(x):
-        value = _exp_nonpositive(0.5 * p * _log_unit(1.0 - x, x))
+        # x < 1 (a float), so 1 - x >= 2^-24 is a normal float.
+        value = _exp2_nonpositive((0.5 * p) * _log2_unit(1.0 - x, x, normal=True))
     else:
         value = dr.exp(0.5 * p * _log1m(x))
     return dr.select(positive, value, dr.select(p == 0.0, 1.0, 0.0))
@@ -269,10 +333,11 @@ def specular_probability(kd, ks, diffuse=True, specular=True):
         return dr.mean(kd, axis=0) * 0.0
     if not diffuse:
         return dr.mean(ks, axis=0) * 0.0 + 1.0
-    kd_mean = dr.maximum(dr.mean(kd, axis=0), 0.0)
-    ks_mean = dr.maximum(dr.mean(ks, axis=0), 0.0)
-    total = kd_mean + ks_mean
-    return dr.select(total > 0.0, ks_mean / dr.select(total > 0.0, total, 1.0), 0.5)
+    # The means' common 1 / channels cancels in the ratio: sums.
+    kd_sum = dr.maximum(dr.sum(kd, axis=0), 0.0)
+    ks_sum = dr.maximum(dr.sum(ks, axis=0), 0.0)
+    total = kd_sum + ks_sum
+    return dr.select(total > 0.0, ks_sum / dr.select(total > 0.0, total, 1.0), 0.5)
 
 
 #: ``dot(wo, h)`` at or below this gives the Blinn lobe no density: the half-vector Jacobian
@@ -306,7 +371,7 @@ def blinnphong_pdf(wi, wo, p, q):
     return dr.select(valid, (1.0 - q) * diffuse + q * specular, 0.0)
 
 
-def blinnphong_eval_pdf(wi, wo, kd, ks, p, q, diffuse=True, specular=True):
+def blinnphong_eval_pdf(wi, wo, kd, ks, p, q, diffuse=True, specular=True, active=None):
     """:func:`blinnphong_eval` and :func:`blinnphong_pdf` in one pass: ``(value, pdf)``.
 
     The same values as the two functions (tested to float precision), with the work they
@@ -320,36 +385,44 @@ def blinnphong_eval_pdf(wi, wo, kd, ks, p, q, diffuse=True, specular=True):
     Args:
         wi, wo, kd, ks, p, diffuse, specular: as :func:`blinnphong_f`.
         q: probability of the Blinn lobe (:func:`specular_probability`).
+        active: optional ``mi.Bool``; lanes where it is false get 0 in both outputs (one
+            mask with the horizon test instead of a second select in the caller).
 
     Returns:
         ``(mi.Spectrum, mi.Float)``: ``f(wi, wo) cos_theta(wo)`` and the solid-angle density of
         :func:`sample_blinnphong` choosing ``wo``; both 0 unless both directions are above the
-        horizon.
+        horizon (and ``active``).
     """
     up = _upper_hemisphere(wi, wo)
+    if active is not None:
+        up = up & active
     s = wi + wo
     tangential = dr.fma(s.x, s.x, s.y * s.y)
     length2 = dr.fma(s.z, s.z, tangential)
     inv_len = dr.rsqrt(dr.select(up, length2, 1.0))
     sin2 = dr.minimum(tangential * (inv_len * inv_len), 1.0)
     # sin2 rounds to 1 only where cos2 is ~0 (below 1e-7): the power is 0 there (1 for p = 0).
-    cos_p = _cos_power_sin2(sin2, up & (sin2 < 1.0), p)
-    cos_wo = dr.maximum(wo.z, 0.0)
+    # Lanes outside `up` are finite here and masked below.
+    cos_p = _cos_power_sin2(sin2, sin2 < 1.0, p)
+    cos_wo = wo.z  # > 0 wherever `up` holds (the only lanes kept)
+    diffuse_cos = cos_wo * _INV_PI
     if diffuse and specular:
-        f = dr.fma(ks, (p + 8.0) * _INV_8PI * cos_p, kd * _INV_PI)
+        value = dr.fma(ks, ((p + 8.0) * _INV_8PI) * (cos_p * cos_wo), kd * diffuse_cos)
     elif diffuse:
-        f = kd * _INV_PI
+        value = kd * diffuse_cos
     elif specular:
-        f = ks * ((p + 8.0) * _INV_8PI * cos_p)
+        value = ks * (((p + 8.0) * _INV_8PI) * (cos_p * cos_wo))
     else:
-        f = kd * 0.0
-    value = dr.select(up, f * cos_wo, 0.0)
+        value = kd * 0.0
+    value = dr.select(up, value, 0.0)
     wo_dot_h = dr.dot(wo, s) * inv_len
     usable = wo_dot_h > _MIN_WO_DOT_H
     # D(h) / (4 dot(wo, h)) with D(h) = (p + 1) / (2 pi) cos^p.
     lobe_pdf = dr.select(usable, (p + 1.0) * (0.125 * _INV_PI) * cos_p
                          / dr.select(usable, wo_dot_h, 1.0), 0.0)
-    pdf = dr.select(up, (1.0 - q) * (cos_wo * _INV_PI) + q * lobe_pdf, 0.0)
+    # (1 - q) diffuse + q lobe with one multiply-add (not d + q (lobe - d), which loses the
+    # lobe's tail to cancellation where q = 1).
+    pdf = dr.select(up, dr.fma(q, lobe_pdf, (1.0 - q) * diffuse_cos), 0.0)
     return value, pdf
 
 
@@ -367,7 +440,7 @@ def _blinn_cos_theta(ux, p):
     positive = ux > 0.0
     u = dr.select(positive, ux, 1.0)
     if dr.is_jit_v(u):
-        value = _exp_nonpositive(_log_unit(dr.minimum(u, 1.0)) / (p + 1.0))
+        value = _exp2_nonpositive(_log2_unit(dr.minimum(u, 1.0)) / (p + 1.0))
     else:
         value = dr.exp(dr.log(u) / (p + 1.0))
     return dr.select(positive, value, 0.0)
