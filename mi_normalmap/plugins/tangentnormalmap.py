@@ -139,7 +139,7 @@ from __future__ import annotations
 import math
 import re
 
-from . import perturb
+from . import mesh_attributes, perturb
 from ._variant_class import per_variant
 
 __all__ = ["plugin_class", "XML_TYPE", "TANGENT_MODES"]
@@ -153,6 +153,11 @@ TANGENT_MODES = ("auto", "face")
 #: Mesh attributes read with ``tangents="auto"`` (both are needed).
 TANGENT_ATTRIBUTE = "vertex_tangent"
 SIGN_ATTRIBUTE = "vertex_tsign"
+_ATTRIBUTES = (TANGENT_ATTRIBUTE, SIGN_ATTRIBUTE)
+#: JIT variants read the tangent attributes by direct gathers where at most this many meshes
+#: reachable through ``si.shape`` hold them (each adds its gathers to every call); with more,
+#: through the shape pointer's attribute calls.
+_DIRECT_MESHES = 4
 
 _DOC = __doc__
 
@@ -287,17 +292,38 @@ def _build(mi, dr):
             shape = si.shape
             if not jit and shape is None:
                 return h, None
-            # Mitsuba's own vectorised attribute calls on the shape pointer: derivatives flow
-            # through them to the attribute buffers, both ways (a Python dr.dispatch reading
-            # both attributes at once isolates the gradients: forward-mode AD through a mesh's
-            # vertex_tangent failed).
-            has = (shape.has_attribute(TANGENT_ATTRIBUTE, active)
-                   & shape.has_attribute(SIGN_ATTRIBUTE, active))
-            if not jit and not has:
-                return h, None
-            mask = active & has
-            tangent = shape.eval_attribute_3(TANGENT_ATTRIBUTE, si, mask)
-            tsign = shape.eval_attribute_1(SIGN_ATTRIBUTE, si, mask)
+            meshes = (mesh_attributes.meshes_with(shape, _ATTRIBUTES, _DIRECT_MESHES)
+                      if jit else None)
+            if meshes is not None:
+                # Every mesh the pointer can reach that holds both attributes, read by direct
+                # gathers (one face and barycentric lookup for both attributes, no call
+                # through the pointer); lanes on any other shape keep the per-face frame.
+                if not meshes:
+                    return h, None
+                tangent = tsign = has = None
+                for mesh in meshes:
+                    lanes = active & (shape == mi.ShapePtr(mesh))
+                    t, sign = mesh_attributes.interpolate_vertex_attributes(
+                        mesh, ((TANGENT_ATTRIBUTE, 3), (SIGN_ATTRIBUTE, 1)), si, lanes)
+                    if tangent is None:
+                        tangent, tsign, has = t, sign, lanes
+                    else:
+                        tangent = dr.select(lanes, t, tangent)
+                        tsign = dr.select(lanes, sign, tsign)
+                        has = has | lanes
+            else:
+                # Mitsuba's own vectorised attribute calls on the shape pointer (scalar
+                # variants, and JIT ones where too many meshes hold tangents): derivatives flow
+                # through them to the attribute buffers, both ways (a Python dr.dispatch
+                # reading the attributes isolates the gradients: forward-mode AD through a
+                # mesh's vertex_tangent fails).
+                has = (shape.has_attribute(TANGENT_ATTRIBUTE, active)
+                       & shape.has_attribute(SIGN_ATTRIBUTE, active))
+                if not jit and not has:
+                    return h, None
+                mask = active & has
+                tangent = shape.eval_attribute_3(TANGENT_ATTRIBUTE, si, mask)
+                tsign = shape.eval_attribute_1(SIGN_ATTRIBUTE, si, mask)
             c, s, ok = perturb.local_tangent(tangent, si.sh_frame)
             ok = ok & active & has
             w = dr.select(tsign < 0.0, mi.Float(-1.0), mi.Float(1.0))
