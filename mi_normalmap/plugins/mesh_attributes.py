@@ -47,7 +47,7 @@ def interpolate_vertex_attributes(mesh, names_dims, si, active):
     a11, a12, a22 = dr.dot(du, du), dr.dot(du, dv), dr.dot(dv, dv)
     inv_det = dr.rcp(a11 * a22 - a12 * a12)
     u = dr.fma(a22, b1, -(a12 * b2)) * inv_det
-    v = dr.fma(-a12, b1, a22 * b2) * inv_det
+    v = dr.fma(-a12, b1, a11 * b2) * inv_det
     w = 1.0 - u - v
     out = []
     for name, dim in names_dims:
