@@ -57,7 +57,11 @@ file, so ``+dp/dv`` points *down* the picture: an ``"opengl"`` map's ``y`` is ta
   Gram-Schmidt-orthogonalised against the shading normal, and ``w = sign(vertex_tsign)``
   (``bitangent = tsign * cross(normal, tangent)``, MikkTSpace's sign, relative to the UVs as
   Mitsuba holds them). A tangent that is zero or (within 6e-4 degrees) parallel to the normal
-  falls back to the per-face frame.
+  falls back to the per-face frame. In JIT variants, where at most 4 meshes alive in the
+  process hold both attributes, they are read by gathers from those meshes' buffers (one face
+  and barycentric lookup for both attributes; derivatives reach the buffers in both AD
+  modes); with more such meshes, through the shape pointer's ``eval_attribute_*`` calls: the
+  same values, a slower render (each call is a function call in the kernel).
 
 Spaces: ``vertex_tangent`` is read in the space of the mesh's ``vertex_positions``, which is
 world space: Mitsuba's mesh loaders bake ``to_world`` into positions and normals, but never
