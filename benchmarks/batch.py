@@ -13,9 +13,10 @@
    Bare loop and sweeps alternate ``--rounds`` times (order reversed every other round);
    the overhead is the median of the per-round ratios sweep / bare (a shared machine
    drifts), in wall time (the target) and in this process's CPU time (less sensitive to
-   other processes; here it includes the sweep's writer process). "thread" is the same sweep
-   with its files written by a thread of this process (``writer="thread"``, the previous
-   way), "no files" the same sweep with the writing of its files taken out;
+   other processes; it includes a writer process where one runs). The default
+   (``writer="auto"``) writes the files by a thread of this process on CPU variants;
+   "process" is the same sweep with its files written by a writer process
+   (``writer="process"``), "no files" the same sweep with the writing of its files taken out;
    with ``--options`` also ZIP / RLE compression, the PNG preview, preview + ZIP (the old
    default) and the default without ``fsync``. Kernels: Dr.Jit's kernel history over the
    sweeps, counting kernels compiled (not a cache hit) and kernels whose hash the first job
@@ -95,7 +96,7 @@ def bare_loop(session, values, spp) -> tuple[float, float]:
 OPTIONS = {
     "default": {},
     "no files": None,
-    "thread": {"writer": "thread"},
+    "process": {"writer": "process"},
     "zip": {"compression": "zip"},
     "rle": {"compression": "rle"},
     "preview": {"preview": True},
@@ -453,8 +454,8 @@ def main(argv=None) -> int:
         print(f"\n1. {n} frames of rotating.xml at {args.res}x{args.res}, {args.spp} spp, "
               "llvm_ad_rgb")
         session = batch.SceneSession(SCENE, params)
-        options = ["default", "thread", "no files"] + (
-            [o for o in OPTIONS if o not in ("default", "thread", "no files")]
+        options = ["default", "process", "no files"] + (
+            [o for o in OPTIONS if o not in ("default", "process", "no files")]
             if args.options else [])
         results = [overhead("light", light_jobs(n), args, session, options),
                    overhead("rotation", rotation_jobs(n, ROTATION_AXIS), args, session,
@@ -462,8 +463,8 @@ def main(argv=None) -> int:
         print(f"{args.rounds} rounds of (bare loop, sweeps), interleaved; per frame, medians; "
               "overhead = median of the per-round ratios sweep / bare (beside it: ratio of "
               "the minima, and each round's ratio). default = EXR (no compression) + manifest "
-              "row per frame, no PNG preview, written by the writer process (writer='auto', "
-              f"{n} jobs); thread = the same, written by a thread of this process")
+              "row per frame, no PNG preview, writer='auto' ({n} jobs: a thread of this process "
+              "on CPU variants); process = the same, written by a writer process")
         print("CPU = CPU time of this process (all threads) and of its writer process per "
               "frame, and its overhead "
               "(median of the per-round ratios): less sensitive to other processes' load")
@@ -491,11 +492,11 @@ def main(argv=None) -> int:
                   f"({r['launches']} launches)")
         for r in results:
             d = r["options"]["default"]
-            t = r["options"]["thread"]
+            t = r["options"]["process"]
             print(f"HEADLINE {r['kind']} sweep (EXR + manifest row per frame): overhead "
                   f"{100 * d['overhead']:.1f}% wall, {100 * d['cpu_overhead']:.1f}% CPU time, "
-                  f"vs the bare mi.render loop (target <= 5%); with the writer thread instead "
-                  f"of the process {100 * t['overhead']:.1f}% wall, "
+                  f"vs the bare mi.render loop (target <= 5%); with a writer process instead "
+                  f"{100 * t['overhead']:.1f}% wall, "
                   f"{100 * t['cpu_overhead']:.1f}% CPU")
         reload_s = reload_per_frame(args, args.reload_frames)
         rot = results[1]["options"]["default"]["ms"] / 1e3

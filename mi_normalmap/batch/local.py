@@ -20,7 +20,8 @@ from .jobs import _file_hash, job_key, normalize_jobs, scene_content_hash
 from .manifest import (MANIFEST_NAME, FolderLock, Manifest, ManifestWriter, read_manifest,
                        rows_by_name)
 from .session import SceneSession
-from .writer import MIN_JOBS, WRITERS, WriterProcess
+from . import writer as _writer
+from .writer import WRITERS, WriterProcess
 
 __all__ = ["render_sweep"]
 
@@ -85,9 +86,9 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
         writer: locally, who encodes and writes the files while the next jobs render:
             ``"process"`` (a child process, :mod:`~mi_normalmap.batch.writer`: the EXR
             encoding then never holds this process's GIL, which the render loop needs),
-            ``"thread"`` (a thread of this process), ``"auto"`` (the default: a process for
-            :data:`~mi_normalmap.batch.writer.MIN_JOBS` jobs to render or more, else a
-            thread). Not used with an executor (the workers write, or this process with
+            ``"thread"`` (a thread of this process), ``"auto"`` (the default: a process in
+            GPU variants for :data:`~mi_normalmap.batch.writer.MIN_JOBS` jobs to render or
+            more, else a thread: :func:`~mi_normalmap.batch.writer.auto_uses_process`). Not used with an executor (the workers write, or this process with
             ``outputs="client"``).
 
     Returns:
@@ -201,7 +202,10 @@ WRITE_QUEUE = 4
 
 def _start_writer(writer: str, n: int):
     """The writer process for ``n`` jobs to render (``None``: write in a thread)."""
-    if writer == "thread" or (writer == "auto" and n < MIN_JOBS):
+    import mitsuba as mi
+
+    if writer == "thread" or (writer == "auto"
+                              and not _writer.auto_uses_process(mi.variant() or "", n)):
         return None
     try:
         return WriterProcess(wait_ready=writer == "process")

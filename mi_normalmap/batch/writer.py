@@ -17,8 +17,9 @@ How the child is made, and why so:
   The start costs ~0.25 s of wall time and ~0.3 s of CPU time (numpy and OpenEXR imports; the
   child imports neither Mitsuba nor Dr.Jit); it overlaps the first renders: until the child
   says it is ready, frames are written in this process as before (``wait=False``). So that a
-  short sweep does not pay it, the sweep starts a child only for :data:`MIN_JOBS` or more jobs
-  to render (``writer="auto"``).
+  short sweep does not pay it, ``writer="auto"`` starts a child only for :data:`MIN_JOBS` or
+  more jobs to render, and only in GPU variants (:func:`auto_uses_process`: on a CPU variant
+  the render already uses every core, and the process measured no better than the thread).
 * The child lives in its own process group (a Ctrl-C at the terminal reaches the sweep only;
   the child also ignores SIGINT), so the sweep decides when it stops: after a Ctrl-C the frame
   being written is finished and renamed, then the child is told to stop (its socket closes).
@@ -56,15 +57,29 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FAULT_ENV", "MIN_JOBS", "WRITERS", "WriterDied", "WriterProcess"]
+__all__ = ["FAULT_ENV", "MIN_JOBS", "WRITERS", "WriterDied", "WriterProcess", "auto_uses_process"]
 
-#: ``writer=`` of :func:`mi_normalmap.batch.render_sweep`: ``"auto"`` (a child process for
-#: :data:`MIN_JOBS` jobs or more, else a thread), ``"process"``, ``"thread"``.
+#: ``writer=`` of :func:`mi_normalmap.batch.render_sweep`: ``"auto"`` (see
+#: :func:`auto_uses_process`), ``"process"``, ``"thread"``.
 WRITERS = ("auto", "process", "thread")
 #: Jobs to render from which ``writer="auto"`` starts a writer process. Its start costs ~0.3 s
 #: of CPU time; the GIL it frees is worth ~5-10 ms per frame in the rotation sweep of
 #: ``benchmarks/batch.py`` (47 ms frames): it pays off after some 30-60 frames.
 MIN_JOBS = 32
+
+
+def auto_uses_process(variant: str, jobs: int) -> bool:
+    """Whether ``writer="auto"`` writes the ``jobs`` frames of a sweep in ``variant`` by a
+    writer process: only in GPU variants (``cuda_*``), for :data:`MIN_JOBS` jobs or more.
+
+    A CPU variant's render keeps every core busy (Dr.Jit's thread pool has one thread per
+    core), so the child's work (the socket copy and the encoding, a few ms of CPU time per
+    frame) is taken from the render whatever the GIL does: on 2 cores ``benchmarks/batch.py``
+    measured the process no better than the thread in the rotation sweep and worse in the
+    light sweep (docs/batch.md). A GPU render leaves the CPU free, and there the GIL an
+    in-process encoder holds delays the next kernel launches: that is the case the process is
+    for (reasoned, not measured here: no GPU was lent). ``writer="process"`` forces it."""
+    return variant.startswith("cuda") and jobs >= MIN_JOBS
 #: The test seam (module docstring).
 FAULT_ENV = "MI_NORMALMAP_WRITER_FAULT"
 

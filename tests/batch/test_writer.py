@@ -1,7 +1,7 @@
 """The sweep's writer process (mi_normalmap.batch.writer): the same files as the writer thread,
 failures in the child reach the sweep (through the FAULT_ENV seam: a monkeypatch does not reach
 an exec'd child), a killed child loses nothing, a killed sweep leaves no orphan child, Ctrl-C
-stops the sweep and not the child; ``writer="auto"`` starts a child only for long sweeps."""
+stops the sweep and not the child; ``writer="auto"`` starts a child only for long sweeps in GPU variants."""
 from __future__ import annotations
 
 import os
@@ -74,16 +74,26 @@ def test_process_writes_the_files_the_thread_writes(scalar, tmp_path, monkeypatc
     assert again.count("skipped") == len(JOBS) and len(spawns.pids) == 1  # nothing to write
 
 
-def test_auto_starts_a_process_only_for_long_sweeps(scalar, tmp_path, monkeypatch):
+def test_auto_uses_a_process_only_for_long_gpu_sweeps():
+    """On a CPU variant the render uses every core, so ``auto`` keeps the thread (measured no
+    worse); a process only for long sweeps in cuda variants."""
+    n = writer.MIN_JOBS
+    assert writer.auto_uses_process("cuda_ad_rgb", n)
+    assert not writer.auto_uses_process("cuda_ad_rgb", n - 1)
+    for variant in ("llvm_ad_rgb", "scalar_rgb", "llvm_mono", ""):
+        assert not writer.auto_uses_process(variant, 10 * n)
+
+
+def test_auto_starts_a_process_only_where_it_pays(scalar, tmp_path, monkeypatch):
     scene = write_scene(tmp_path)
     spawns = Spawns(monkeypatch)
-    monkeypatch.setattr(local, "MIN_JOBS", len(JOBS) + 1)
-    sweep(scene, tmp_path / "short", writer="auto")
+    monkeypatch.setattr(writer, "MIN_JOBS", 1)
+    sweep(scene, tmp_path / "cpu", writer="auto")             # a CPU variant: the thread
     assert spawns.pids == []
-    monkeypatch.setattr(local, "MIN_JOBS", len(JOBS))
+    monkeypatch.setattr(writer, "auto_uses_process", lambda variant, jobs: True)
     sweep(scene, tmp_path / "long", writer="auto")
     assert len(spawns.pids) == 1
-    same_files(tmp_path / "short", tmp_path / "long", NAMES)
+    same_files(tmp_path / "cpu", tmp_path / "long", NAMES)
 
 
 def test_bad_writer_is_refused(scalar, tmp_path):
