@@ -95,19 +95,7 @@ def _log_unit(u, x=None):
     No special values: the callers mask ``u = 0``.
     """
     Float = type(u)
-    Int = dr.int32_array_t(Float)
-    u = dr.maximum(u, _FLT_MIN)
-    bits = dr.reinterpret_array(Int, dr.detach(u))
-    e = (bits - _SQRT_HALF_BITS) >> 23
-    scale = dr.reinterpret_array(Float, (127 - e) << 23)  # 2^-e, exact
-    m = u * scale
-    if x is None:
-        num, den = m - 1.0, m + 1.0
-    else:
-        near = e == 0
-        num = dr.select(near, -x, m - 1.0)
-        den = dr.select(near, 2.0 - x, m + 1.0)
-    t = num / den
+    t, e = _reduce_unit(u, x, clamp=True)
     t2 = t * t
     series = dr.fma(t2, dr.fma(t2, dr.fma(t2, dr.fma(t2, 1.0 / 9.0, 1.0 / 7.0), 1.0 / 5.0),
                                1.0 / 3.0), 1.0)
@@ -162,9 +150,18 @@ def _log2_unit(u, x=None, normal=False):
     ``normal=True`` promises ``u >= 2^-126`` (e.g. ``u = 1 - x`` with float ``x < 1``, which is
     at least ``2^-24``) and skips the clamp. No special values: the callers mask ``u = 0``.
     """
+    t, e = _reduce_unit(u, x, clamp=not normal)
+    return dr.fma(t, _horner(t * t, _LOG2_P), type(u)(e))
+
+
+def _reduce_unit(u, x, clamp):
+    """``(t, e)`` of ``u = m 2^e``, ``m`` in ``[sqrt(1/2), sqrt(2))``, ``t = (m - 1) / (m + 1)``
+    (``e`` an int32 array): the reduction :func:`_log_unit` and :func:`_log2_unit` share, with
+    their ``x`` (``u = 1 - x`` rounded) and, with ``clamp``, ``u`` read as at least the smallest
+    normal float."""
     Float = type(u)
     Int = dr.int32_array_t(Float)
-    if not normal:
+    if clamp:
         u = dr.maximum(u, _FLT_MIN)
     bits = dr.reinterpret_array(Int, dr.detach(u))
     e = (bits - _SQRT_HALF_BITS) >> 23
@@ -176,8 +173,7 @@ def _log2_unit(u, x=None, normal=False):
         near = e == 0
         num = dr.select(near, -x, m - 1.0)
         den = dr.select(near, 2.0 - x, m + 1.0)
-    t = num / den
-    return dr.fma(t, _horner(t * t, _LOG2_P), Float(e))
+    return num / den, e
 
 
 def _exp2_nonpositive(y):
