@@ -88,7 +88,8 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
             encoding then never holds this process's GIL, which the render loop needs),
             ``"thread"`` (a thread of this process), ``"auto"`` (the default: a process in
             GPU variants for :data:`~mi_normalmap.batch.writer.MIN_JOBS` jobs to render or
-            more, else a thread: :func:`~mi_normalmap.batch.writer.auto_uses_process`). Not used with an executor (the workers write, or this process with
+            more, else a thread: :func:`~mi_normalmap.batch.writer.auto_uses_process`).
+            Not used with an executor (the workers write, or this process with
             ``outputs="client"``).
 
     Returns:
@@ -169,14 +170,12 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
             bar = _bar(len(jobs), len(jobs) - len(todo), progress)
             finished = []
             try:
-                if not todo:
-                    finished = []
-                elif remote:
+                if todo and remote:
                     from .dask import run_on_dask
 
                     finished = run_on_dask(executor, scene, load_params, variant, todo, out,
                                            reference, keep_going, writing, outputs)
-                else:
+                elif todo:
                     finished = _run_here(session, todo, out, reference, keep_going, writing,
                                          writer)
                 for row in finished:

@@ -74,9 +74,9 @@ def auto_uses_process(variant: str, jobs: int) -> bool:
 
     A CPU variant's render keeps every core busy (Dr.Jit's thread pool has one thread per
     core), so the child's work (the socket copy and the encoding, a few ms of CPU time per
-    frame) is taken from the render whatever the GIL does: on 2 cores ``benchmarks/batch.py``
-    measured the process no better than the thread in the rotation sweep and worse in the
-    light sweep (docs/batch.md). A GPU render leaves the CPU free, and there the GIL an
+    frame) is taken from the render whatever the GIL does: on 2 cores, three quiet runs of
+    ``benchmarks/batch.py`` and ``benchmarks/batch_writer.py`` showed no consistent gain from
+    the process, and more CPU time in every run (docs/batch.md). A GPU render leaves the CPU free, and there the GIL an
     in-process encoder holds delays the next kernel launches: that is the case the process is
     for (reasoned, not measured here: no GPU was lent). ``writer="process"`` forces it."""
     return variant.startswith("cuda") and jobs >= MIN_JOBS
