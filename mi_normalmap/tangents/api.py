@@ -290,7 +290,7 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
         rows, all_ok = packed
         t, w, n, index = _tangents_mikktspace_dr(ty, _packed_vertices(ty, rows, UV is not None),
                                                  _device_topology(ty, topology))
-        out = _corners_to_numpy(ty, _gram_schmidt_dr(ty, t, n)[0], w, index)
+        out = _corners_to_numpy(ty, _gram_schmidt_dr(ty, t, n, fast=True)[0], w, index)
     else:
         Pd = view(ty.Float, P, anywhere=True)
         finite = _finite_rows(ty, V, Pd, None if UV is None else view(ty.Float, UV))
@@ -351,7 +351,7 @@ def _corner_tangents_dr(ty, P, UV, fi, N, method, topology):
     """
     dev = _device_topology(ty, topology) if method == "mikktspace" else None
     t, w, n, index = _tangents_dr(ty, P, UV, fi, N, method, dev)
-    t, _ = _gram_schmidt_dr(ty, t, n)
+    t, _ = _gram_schmidt_dr(ty, t, n, fast=method == "mikktspace")
     return t, w, index
 
 

@@ -51,6 +51,17 @@ def _normalize(ty, v):
     return dr.select(ok, u * inv, v), ok
 
 
+def _unit_fast(ty, v):
+    """(v / |v|, ok) by one ``rsqrt`` where ``|v|^2 > FLT_MIN`` (ok); ``v`` unchanged elsewhere.
+
+    Not scale-safe (:func:`_normalize` is): for vectors whose scale is known, unit ones or
+    ones scaled by a power of two beforehand, where ``|v|^2 <= FLT_MIN`` means ``v`` is zero
+    to float32 precision. The guard keeps gradients finite where ``v`` is zero."""
+    s = dr.squared_norm(v)
+    ok = s > _FLT_MIN
+    return dr.select(ok, v * dr.rsqrt(dr.select(ok, s, 1.0)), v), ok
+
+
 def _normalize_exact(ty, v):
     """:func:`_normalize` with the numpy baseline's arithmetic (``x x + y y + z z`` without
     fused multiply-adds): bit-identical to :func:`~.numpy_baseline.normalize`, so that
@@ -78,6 +89,16 @@ def _angle(ty, a, b, *, mikk: bool):
     return dr.replace_grad(value, _safe_angle_grad(ty, a, b))
 
 
+def _mikk_weight(ty, cos, a, b):
+    """MikkTSpace's angle weight ``acos(clamp(cos))`` for ``cos`` the cosine between ``a``
+    and ``b`` (any lengths); gradients (where ``a`` or ``b`` carries any) from the stable
+    ``atan2`` form (:func:`_safe_angle_grad`, scale-invariant)."""
+    value = dr.acos(dr.clip(cos, -1.0, 1.0))
+    if dr.grad_enabled(a) or dr.grad_enabled(b):
+        value = dr.replace_grad(value, _safe_angle_grad(ty, a, b))
+    return value
+
+
 def _coordinate_system_dr(ty, n):
     sign = dr.copysign(1.0, n.z)
     a = -1.0 / (sign + n.z)
@@ -87,12 +108,17 @@ def _coordinate_system_dr(ty, n):
     return s, t
 
 
-def _gram_schmidt_dr(ty, t, n, w=None):
+def _gram_schmidt_dr(ty, t, n, w=None, *, fast: bool = False):
+    """``(T, B)`` of :func:`~.api.gram_schmidt`; ``fast``: the two normalisations by
+    :func:`_unit_fast` (the same frames to a few ulps: where the result is kept, ``|p|^2 >
+    2^-24 |ts|^2`` and ``ts`` has its largest component in [1, 2), so ``|p|^2`` is a normal
+    float)."""
+    unit = _unit_fast if fast else _normalize
     ts = t * _pow2_inv(ty, _max3(t))
     p = ts - dr.dot(ts, n) * n
     fallback = dr.squared_norm(dr.detach(p)) <= _GS_REL2 * dr.squared_norm(dr.detach(ts))
-    u, _ = _normalize(ty, p)
-    u, _ = _normalize(ty, u - dr.dot(u, n) * n)
+    u, _ = unit(ty, p)
+    u, _ = unit(ty, u - dr.dot(u, n) * n)
     u = dr.select(fallback, _coordinate_system_dr(ty, n)[0], u)
     b = _cross(ty, n, u)
     return u, (b if w is None else w * b)
@@ -367,23 +393,40 @@ def _tangents_mikktspace_dr(ty, vertices, dev):
     if nc:
         pqn = [at(i) for i in dev["contrib_vertices"]]
         p = [a[0] for a in pqn]
+        e01, e02, e12 = p[1] - p[0], p[2] - p[0], p[2] - p[1]
+        # the edges scaled once per face by a power of two (exact), largest component in
+        # [1, 2): the projected edges' squared norms below are normal floats unless an edge
+        # is zero to float32 precision against the face's longest (then weight pi/2, as for
+        # a zero edge)
+        sc = _pow2_inv(ty, dr.maximum(dr.maximum(_max3(e01), _max3(e02)), _max3(e12)))
+        e01, e02, e12 = e01 * sc, e02 * sc, e12 * sc
         if pqn[0][1] is None:
-            vos = p[1] - p[0]
+            vos = e01
         else:
             q = [a[1] for a in pqn]
             t21, t31 = q[1] - q[0], q[2] - q[0]
-            vos = t31.y * (p[1] - p[0]) - t21.y * (p[2] - p[0])
-        vos, _ = _normalize(ty, vos)
-        vos = vos * dev["fsign"]
+            vos = t31.y * e01 - t21.y * e02
+        # MikkTSpace normalises vos; only its direction counts (t below is normalised), so a
+        # power of two brings it to the same range instead (largest component in [1, 2))
+        vos = vos * _pow2_inv(ty, _max3(vos))
+        fsign = dev["fsign"]
+        # corner k: (p[k+2] - p[k], p[k+1] - p[k]) (fl(a - b) = -fl(b - a): the same bits)
+        edges = ((e02, e01), (-e01, e12), (-e12, -e02))
         contrib = []
         for k in range(3):
             n = pqn[k][2]
-            t, _ = _normalize(ty, vos - dr.dot(n, vos) * n)
-            v1 = p[(k + 2) % 3] - p[k]
-            v2 = p[(k + 1) % 3] - p[k]
-            v1, _ = _normalize(ty, v1 - dr.dot(n, v1) * n)
-            v2, _ = _normalize(ty, v2 - dr.dot(n, v2) * n)
-            c = t * _angle(ty, v1, v2, mikk=True)
+            t = vos - dr.dot(n, vos) * n
+            v1, v2 = (v - dr.dot(n, v) * n for v in edges[k])
+            # MikkTSpace's weight acos(dot(v1 / |v1|, v2 / |v2|)), one rsqrt for both norms
+            s12 = dr.squared_norm(v1) * dr.squared_norm(v2)
+            ok = s12 > _FLT_MIN
+            cos = dr.select(ok, dr.dot(v1, v2) * dr.rsqrt(dr.select(ok, s12, 1.0)), 0.0)
+            ang = _mikk_weight(ty, cos, v1, v2)
+            # the face's UV orientation times t / |t| times the weight (zero where t is:
+            # MikkTSpace keeps a zero t)
+            st = dr.squared_norm(t)
+            okt = st > _FLT_MIN
+            c = t * dr.select(okt, (fsign * ang) * dr.rsqrt(dr.select(okt, st, 1.0)), 0.0)
             contrib += [c.x, c.y, c.z, ty.Float(0.0)]
         # one packet scatter: row 3 i + k = corner k of contributing face i, ROW floats each
         rows = dr.empty(ty.Float, 3 * ROW * nc)
@@ -394,9 +437,9 @@ def _tangents_mikktspace_dr(ty, vertices, dev):
         s = _gather_sum(ty, rows, dev["tables"][-1])
     else:                                     # no contributing face: all defaults
         s = dr.zeros(ty.Array3f, dr.width(g))
-    t, _ = _normalize(ty, s)
+    # the sum is not normalised: the Gram-Schmidt after it (``fast``) scales it itself
     # G opaque, so that the kernel does not depend on the mesh
-    t = dr.select(g != dr.opaque(ty.UInt32, G), t, ty.Array3f(1, 0, 0))
+    t = dr.select(g != dr.opaque(ty.UInt32, G), s, ty.Array3f(1, 0, 0))
     return t, dev["pair_sign"], normal(dev["pair_vertex"]), dev["pair"]
 
 
