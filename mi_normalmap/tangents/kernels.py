@@ -415,8 +415,8 @@ def _tangents_mikktspace_dr(ty, vertices, dev):
         contrib = []
         for k in range(3):
             n = pqn[k][2]
-            t = vos - dr.dot(n, vos) * n
-            v1, v2 = (v - dr.dot(n, v) * n for v in edges[k])
+            # projections onto the plane of n, each coordinate one fused multiply-add
+            t, v1, v2 = (dr.fma(n, -dr.dot(n, v), v) for v in (vos, *edges[k]))
             # MikkTSpace's weight acos(dot(v1 / |v1|, v2 / |v2|)), one rsqrt for both norms
             s12 = dr.squared_norm(v1) * dr.squared_norm(v2)
             ok = s12 > _FLT_MIN
