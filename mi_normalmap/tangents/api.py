@@ -33,7 +33,7 @@ from .kernels import (_as_vec_dr, _check_finite_dr, _coordinate_system_dr, _devi
                       _faces_dr, _finite_rows, _gram_schmidt_dr, _mikk_vertices_dr,
                       _packed_vertices, _per_face_dr, _require_nonzero, _same_faces_dr,
                       _tangents_dr, _tangents_mikktspace_dr, _unit_normals_dr,
-                      _vertex_normals_dr)
+                      _uv_anywhere, _vertex_normals_dr)
 from .topology import (TangentTopology, build_topology, cache_get, cache_put,
                        clear_topology_cache, topology_key)
 
@@ -321,7 +321,8 @@ def _pack_vertices(ty, view, P, UV, F, N, *, reuse, topology):
     ``N`` None the normals are Mitsuba's, generated with the topology's faces."""
     V = len(P)
     Pd = view(ty.Float, P, anywhere=True)
-    UVd = None if UV is None else view(ty.Float, UV)
+    # read where it lies (no aligned copy of the caller's buffer)
+    UVd = None if UV is None else _uv_anywhere(ty, view(ty.Float, UV, anywhere=True))
     finite = _finite_rows(ty, V, Pd, UVd)
     if reuse:
         fi = _device_topology(ty, topology)["fi"]

@@ -214,12 +214,27 @@ def _same_faces_dr(ty, F, fi):
 
 def _finite_rows(ty, V: int, P, UV):
     """Bool [V], lazy: vertex v's position (and UV) are finite. ``P``/``UV``: flat ``Float``
-    buffers [3V]/[2V] (or None), gathered from, so their alignment does not matter."""
+    buffers [3V]/[2V] (or None), gathered from, so their alignment does not matter; ``UV``
+    may also be the lazy ``Array2f`` of :func:`_uv_anywhere`."""
     v = dr.arange(ty.UInt32, V)
     ok = dr.all(dr.isfinite(dr.gather(ty.Array3f, P, v)))
     if UV is not None:
-        ok &= dr.all(dr.isfinite(dr.gather(ty.Array2f, UV, v)))
+        ok &= dr.all(dr.isfinite(_uv_rows(ty, UV, v)))
     return ok
+
+
+def _uv_rows(ty, UV, v):
+    """``Array2f`` UVs of the vertices ``v = arange(V)``: ``UV`` itself when nested, else
+    gathered from the flat (aligned) buffer [2V] as 2-float packets."""
+    return UV if dr.depth_v(UV) > 1 else dr.gather(ty.Array2f, UV, v)
+
+
+def _uv_anywhere(ty, UV):
+    """``Array2f`` [V], lazy, of the flat UV buffer ``UV`` [2V] at any alignment: two single
+    gathers per vertex (no packet, whose load would compile the buffer's alignment into the
+    kernel: :func:`~.backend._wrap`), so the caller's buffer needs no aligned copy."""
+    i = (dr.arange(ty.UInt32, dr.width(UV) // 2) ^ dr.opaque(ty.UInt32, 0)) * 2
+    return ty.Array2f(dr.gather(ty.Float, UV, i), dr.gather(ty.Float, UV, i + 1))
 
 
 def _require_nonzero(all_ok, where: str, host=None) -> None:
@@ -326,12 +341,14 @@ def _rows(ty, v):
 def _mikk_vertices_dr(ty, P, UV, N, V: int, *, normalise: bool, check: bool, also=None):
     """The packed vertex buffer the MikkTSpace kernels gather from, and its checks.
 
-    One kernel over the vertices writes row v = (p.x p.y p.z n.x n.y n.z u v) (UV 0 without
-    UVs): :data:`VERTEX_ROW` floats, so that a face gathers each of its vertices as one
+    One kernel over the vertices writes row v = (p.x p.y p.z u n.x n.y n.z v) (UV 0 without
+    UVs; the normal in the row's second half, so that the pair kernel reads it as one aligned
+    4-float packet): :data:`VERTEX_ROW` floats, so that a face gathers each of its vertices as one
     packet instead of 8 single gathers (the same bits as gathering ``P``, ``N``, ``UV``).
 
     Args:
-        P: flat ``Float`` [3V] positions; UV: flat ``Float`` [2V] (aligned) or None;
+        P: flat ``Float`` [3V] positions; UV: flat ``Float`` [2V] (aligned), the
+            ``Array2f`` [V] of :func:`_uv_anywhere` or None;
         N: flat ``Float`` [3V] or ``Array3f`` [V] normals (all only gathered from).
         normalise: normalise ``N`` here (bit-identical to :func:`_unit_normals_dr`), else
             ``N`` is already unit (Mitsuba's generated normals).
@@ -347,9 +364,9 @@ def _mikk_vertices_dr(ty, P, UV, N, V: int, *, normalise: bool, check: bool, als
     if check and normalise:
         ok &= dr.all(dr.isfinite(given))
     p = dr.gather(ty.Array3f, P, v)
-    q = ty.Array2f(0.0, 0.0) if UV is None else dr.gather(ty.Array2f, UV, v)
+    q = ty.Array2f(0.0, 0.0) if UV is None else _uv_rows(ty, UV, v)
     rows = dr.empty(ty.Float, VERTEX_ROW * V)
-    dr.scatter(rows, ty.ArrayXf([p.x, p.y, p.z, n.x, n.y, n.z, q.x, q.y]), v)
+    dr.scatter(rows, ty.ArrayXf([p.x, p.y, p.z, q.x, n.x, n.y, n.z, q.y]), v)
     if also is not None:
         ok = also if ok is None else ok & also
     if not check or ok is None:
@@ -373,11 +390,12 @@ def _packed_vertices(ty, rows, has_uv: bool):
     """:func:`_split_vertices` for the packed buffer of :func:`_mikk_vertices_dr`."""
     def at(i):
         r = dr.gather(ty.ArrayXf, rows, i, shape=(VERTEX_ROW, dr.width(i)))
-        return (ty.Array3f(r[0], r[1], r[2]), ty.Array2f(r[6], r[7]) if has_uv else None,
-                ty.Array3f(r[3], r[4], r[5]))
+        return (ty.Array3f(r[0], r[1], r[2]), ty.Array2f(r[3], r[7]) if has_uv else None,
+                ty.Array3f(r[4], r[5], r[6]))
 
-    def normal(i):
-        return ty.Array3f(*[dr.gather(ty.Float, rows, VERTEX_ROW * i + k) for k in (3, 4, 5)])
+    def normal(i):                     # the row's second half: one 4-float packet
+        n = dr.gather(ty.Array4f, rows, 2 * i + 1)
+        return ty.Array3f(n.x, n.y, n.z)
     return at, normal
 
 
