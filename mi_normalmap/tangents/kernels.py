@@ -89,11 +89,31 @@ def _angle(ty, a, b, *, mikk: bool):
     return dr.replace_grad(value, _safe_angle_grad(ty, a, b))
 
 
+def _acos(x):
+    """``acos(x)`` for float32 ``x`` in [-1, 1]: Dr.Jit's float32 ``acos`` (Cephes: the same
+    polynomial and branches) with its ``sqrt`` taken as ``u * rsqrt(u)``, which costs a
+    fraction of a vector square root on CPUs (measured: the face kernel's three ``acos``
+    were ~30% of it). Error <= 4.4e-7 absolute, 2.4e-7 relative, about 2 ulps (Dr.Jit's:
+    3.0e-7, 1.4e-7; measured on 2e6 points of [-1, 1] against numpy's float64). Values only
+    (its ``rsqrt`` guard is not differentiable): callers detach the argument."""
+    xa = dr.abs(x)
+    big = xa > 0.5
+    u = 0.5 * (1.0 - xa)
+    z = dr.select(big, u, x * x)
+    r = dr.select(big, u * dr.rsqrt(dr.select(u > 0, u, 1.0)), xa)     # sqrt(u) where big
+    p = dr.fma(dr.fma(dr.fma(dr.fma(4.2163199048e-2, z, 2.4181311049e-2), z, 4.5470025998e-2),
+                      z, 7.4953002686e-2), z, 1.666675242e-1)
+    p = dr.fma(p, z * r, r)
+    twice = p + p
+    return dr.select(big, dr.select(x < 0, np.pi - twice, twice),
+                     0.5 * np.pi - dr.copysign(p, x))
+
+
 def _mikk_weight(ty, cos, a, b):
     """MikkTSpace's angle weight ``acos(clamp(cos))`` for ``cos`` the cosine between ``a``
-    and ``b`` (any lengths); gradients (where ``a`` or ``b`` carries any) from the stable
-    ``atan2`` form (:func:`_safe_angle_grad`, scale-invariant)."""
-    value = dr.acos(dr.clip(cos, -1.0, 1.0))
+    and ``b`` (any lengths; :func:`_acos`); gradients (where ``a`` or ``b`` carries any) from
+    the stable ``atan2`` form (:func:`_safe_angle_grad`, scale-invariant)."""
+    value = _acos(dr.clip(dr.detach(cos), -1.0, 1.0))
     if dr.grad_enabled(a) or dr.grad_enabled(b):
         value = dr.replace_grad(value, _safe_angle_grad(ty, a, b))
     return value
