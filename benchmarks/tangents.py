@@ -455,11 +455,19 @@ def first_call(args: argparse.Namespace) -> list[dict]:
             calls["cached, before"] = lambda: before.corner_tangents(*inputs)
             calls["caller-held, before"] = lambda: before.corner_tangents(
                 *inputs, topology=topo_before)
-        identical = {}
+        notes = {}
         for name, call in calls.items():               # warm-up: kernels, Numba, caches
             out = call()
-            identical[name] = (bool(np.array_equal(out, ref)) if name != "numpy" else
-                               bool(np.array_equal(out[..., 3], ref[..., 3])))
+            same_w = bool(np.array_equal(out[..., 3], ref[..., 3]))
+            if name == "numpy":
+                notes[name] = f"same w as Dr.Jit: {same_w}"
+            elif name.endswith(", before"):            # today's results against that checkout's
+                notes[name] = (f"differs from the caller-held result by <= "
+                               f"{angle_deg(*(x[..., :3].astype(np.float64) for x in (out, ref))).max():.1e} deg; "
+                               f"same w: {same_w}")
+            else:
+                notes[name] = ("identical to the caller-held result"
+                               if np.array_equal(out, ref) else "DIFFERS")
         rounds = max(3, args.repeats // (3 if tris >= 10**6 else 1))
         times = {name: [] for name in calls}
         cpu = {name: [] for name in calls}
@@ -479,9 +487,7 @@ def first_call(args: argparse.Namespace) -> list[dict]:
             rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
                              method=name, time_ms=ms, speedup_vs_numpy=numpy_ms / ms,
                              device_ms=1e3 * statistics.median(cpu[name]),
-                             note=("identical to the caller-held result" if identical[name]
-                                   else "DIFFERS") if name != "numpy" else
-                             f"same w as Dr.Jit: {identical[name]}"))
+                             note=notes[name]))
         path = Path(tempfile.mkdtemp(prefix="tangents_bench_")) / "torus.npz"
         np.savez(path, **dict(zip(("positions", "uvs", "faces", "normals"), inputs)))
         if tris >= 10**6 or args.quick:
@@ -656,7 +662,8 @@ def _print_first_call(rows):
               f"{'PASS' if new['speedup_vs_numpy'] >= 8 else 'FAIL'} "
               f"({new['speedup_vs_numpy']:.1f}x); cached <= 35 ms: "
               f"{'PASS' if cached['time_ms'] <= 35 else 'FAIL'} ({cached['time_ms']:.1f} ms); "
-              f"caller-held {get['caller-held']['time_ms']:.1f} ms")
+              f"caller-held <= 35 ms: {'PASS' if get['caller-held']['time_ms'] <= 35 else 'FAIL'}"
+              f" ({get['caller-held']['time_ms']:.1f} ms)")
     for size in sorted({r["triangles"] for r in rows}):
         get = {r["method"]: r for r in rows if r["triangles"] == size}
         if "cached, before" in get:
