@@ -104,6 +104,9 @@ TOL = SimpleNamespace(
     # measured <= 1e-5 degree, except where average's sum partly cancels (mirrored seam,
     # measured 1.6e-3 degree): the summation-order difference is amplified by 1/|sum|.
     impl_angle_deg=1e-2,
+    # the MikkTSpace weight's float32 acos (Cephes polynomial, sqrt as u * rsqrt(u)) vs numpy's
+    # float64 arccos on [-1, 1]: about 2 ulps of pi (measured 4.4e-7; Dr.Jit's own 3.0e-7).
+    acos_f32=5e-7,
     # our mitsuba_frame vs Mitsuba's own si.sh_frame: the specified bound 1e-5.
     sh_frame=1e-5,
     # AD vs central differences of float32 tangents (step ~1e-4 per coordinate): measured

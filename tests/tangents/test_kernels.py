@@ -337,3 +337,90 @@ def test_corner_rows_travel_as_words_bit_for_bit(n, m, seed):
     np.testing.assert_array_equal(out.reshape(-1, 4).view(np.uint32),
                                   rows[index].view(np.uint32))
     dr.sync_thread()
+
+
+def test_mikktspace_acos_is_float32_accurate():
+    """The MikkTSpace weight's acos (Dr.Jit's float32 polynomial, its square root taken as
+    u * rsqrt(u)) is within a few ulps of numpy's float64 arccos on all of [-1, 1], exact at
+    both ends, finite everywhere, and odd around pi/2 (acos(-x) = pi - acos(x))."""
+    from mi_normalmap.tangents.backend import _jit
+    from mi_normalmap.tangents.kernels import _acos
+
+    ty = _jit("llvm", "test")
+    edges = [1, -1, 0, -0.0, 0.5, -0.5, np.nextafter(np.float32(0.5), np.float32(1)),
+             1 - 2.0 ** -24, -1 + 2.0 ** -24, 1e-38, 1 - 2.0 ** -12]
+    x = np.concatenate([np.linspace(-1, 1, 400_001), edges]).astype(np.float32)
+    got = np.asarray(_acos(ty.Float(x)))
+    assert np.isfinite(got).all()
+    err = np.abs(got.astype(np.float64) - np.arccos(x.astype(np.float64)))
+    assert err.max() <= TOL.acos_f32
+    assert got[-11] == 0 and got[-10] == np.float32(np.pi)
+    np.testing.assert_allclose(np.asarray(_acos(ty.Float(-x))), np.float32(np.pi) - got,
+                               atol=2 * TOL.acos_f32)
+
+
+def _slivers(seed: int, n: int = 12):
+    """A jittered, bumpy (n x n)-quad grid with UVs off its positions, a few sliver faces
+    (one vertex moved to 1e-3 .. 1e-2 of an edge from a neighbour; thinner ones make the
+    acos weights ill-conditioned for any float32 implementation) and vertex normals tilted
+    up to ~80 degrees off the surface: float32 P, UV, N and int faces."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.arange(n + 1.0), np.arange(n + 1.0), indexing="ij")
+    P = np.stack([x + 0.3 * rng.random(x.shape), y + 0.3 * rng.random(x.shape),
+                  0.5 * np.sin(x) * np.cos(0.7 * y)], -1).reshape(-1, 3)
+    UV = (P[:, :2] + 0.2 * rng.normal(size=(len(P), 2))) / n
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    F = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                        np.stack([a, c, d], -1).reshape(-1, 3)])
+    for v in rng.choice(len(P) - n - 2, 8, replace=False):       # slivers: v next to v + 1
+        P[v] = P[v + 1] + 10.0 ** rng.uniform(-3, -2) * rng.normal(size=3)
+    N = np.array([[0, 0, 1.0]]) + 2.5 * rng.normal(size=(len(P), 3)) * [1, 1, 0.2]
+    return P.astype(np.float32), UV.astype(np.float32), F, N.astype(np.float32)
+
+
+def _mikktspace_f64(P, UV, F, N, topo):
+    """The MikkTSpace tangents of the numpy baseline's formulas in float64 (angles by atan2),
+    on ``topo``'s groups: the reference the float32 implementations are measured against."""
+    def unit(v):
+        n = np.linalg.norm(v, axis=-1, keepdims=True)
+        return np.where(n > 0, v / np.where(n > 0, n, 1), v)
+
+    def flat(v, n):                                     # v projected onto n's plane, unit
+        return unit(v - (v * n).sum(-1, keepdims=True) * n)
+
+    P, UV, N = P.astype(np.float64), UV.astype(np.float64), unit(N.astype(np.float64))
+    fc = topo.contrib_faces
+    p, q = [P[F[fc, k]] for k in range(3)], [UV[F[fc, k]] for k in range(3)]
+    vos = (q[2] - q[0])[:, 1:] * (p[1] - p[0]) - (q[1] - q[0])[:, 1:] * (p[2] - p[0])
+    vos = unit(vos) * topo.face_sign[fc][:, None]
+    acc = np.zeros((topo.n_groups + 1, 3))
+    acc[-1] = (1, 0, 0)                                  # the default frame (group -1)
+    for k in range(3):
+        n = N[F[fc, k]]
+        v1, v2 = flat(p[(k + 2) % 3] - p[k], n), flat(p[(k + 1) % 3] - p[k], n)
+        angle = np.arctan2(np.linalg.norm(np.cross(v1, v2), axis=-1), (v1 * v2).sum(-1))
+        np.add.at(acc, topo.corner_group.reshape(-1, 3)[fc, k], flat(vos, n) * angle[:, None])
+    return flat(acc[topo.corner_out.reshape(-1)], N[F.reshape(-1)])
+
+
+@pytest.mark.parametrize("scale", [1e-20, 1.0, 1e20])
+@pytest.mark.parametrize("seed", range(4))
+def test_mikktspace_kernels_stay_accurate_on_slivers_and_tilted_normals(seed, scale):
+    """Where the face kernel's shortcuts are weakest (one power-of-two scale per face instead
+    of one per vector, norms by rsqrt, the cosine from both squared norms at once, the acos's
+    root by rsqrt; the group sum not normalised before the Gram-Schmidt): sliver faces,
+    normals far off the faces, positions at 1e-20 / 1e20. The Dr.Jit tangents are within
+    TOL.impl_angle_deg of the same formulas in float64 (measured <= 7e-3 deg here, as the
+    numpy baseline's own float32 error: the acos weights of the slivers are ill-conditioned),
+    and their w equal the numpy baseline's."""
+    P, UV, F, N = _slivers(seed)
+    P = P * np.float32(scale)
+    topo = T.TangentTopology.build(P, UV, F, N)
+    a = T.corner_tangents(P, UV, F, N)
+    b = T.corner_tangents(P, UV, F, N, backend="numpy")
+    ref = _mikktspace_f64(P, UV, F, N, topo)
+    t = a[..., :3].reshape(-1, 3).astype(np.float64)
+    angle = np.degrees(np.arctan2(np.linalg.norm(np.cross(t, ref), axis=1), (t * ref).sum(1)))
+    assert angle.max() <= TOL.impl_angle_deg
+    np.testing.assert_array_equal(a[..., 3], b[..., 3])
