@@ -462,8 +462,8 @@ def first_call(args: argparse.Namespace) -> list[dict]:
             if name == "numpy":
                 notes[name] = f"same w as Dr.Jit: {same_w}"
             elif name.endswith(", before"):            # today's results against that checkout's
-                notes[name] = (f"differs from the caller-held result by <= "
-                               f"{angle_deg(*(x[..., :3].astype(np.float64) for x in (out, ref))).max():.1e} deg; "
+                dev = angle_deg(*(x[..., :3].astype(np.float64) for x in (out, ref))).max()
+                notes[name] = (f"differs from the caller-held result by <= {dev:.1e} deg; "
                                f"same w: {same_w}")
             else:
                 notes[name] = ("identical to the caller-held result"

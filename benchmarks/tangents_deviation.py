@@ -10,11 +10,12 @@ with given and generated normals, ``corner_tangents(P, UV, F, N, method="mikktsp
 this checkout against the same call with the package of ``CHECKOUT`` (copied beside this one
 and imported in the same process, as ``tangents.py --before`` does): the largest and mean
 angle between the tangents (degrees, float64), the fraction of output floats with equal
-bits, whether every sign ``w`` is equal, and how many corners differ by more than 1e-3 deg. Where a fixture has the real MikkTSpace's
-tangents (npm ``mikktspace`` 1.1.1; given normals, UVs), the largest angle of each version
-against them and whether ``w`` equals theirs; up to 200k triangles, the same against the numpy
-baseline (``backend="numpy"``). The tests' bounds for these: ``TOL.mikk_angle_deg`` (0.05 deg
-against the real MikkTSpace, w identical) and ``TOL.impl_angle_deg`` (0.01 deg against numpy).
+bits, whether every sign ``w`` is equal, and how many corners differ by more than 1e-3 deg.
+Where a fixture has the real MikkTSpace's tangents (npm ``mikktspace`` 1.1.1; given normals,
+UVs), the largest angle of each version against them and whether ``w`` equals theirs; up to
+200k triangles, the same against the numpy baseline (``backend="numpy"``). The tests' bounds
+for these: ``TOL.mikk_angle_deg`` (0.05 deg against the real MikkTSpace, w identical) and
+``TOL.impl_angle_deg`` (0.01 deg against numpy).
 """
 from __future__ import annotations
 

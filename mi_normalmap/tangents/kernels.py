@@ -545,7 +545,8 @@ def _device_topology(ty, topo: TangentTopology) -> dict:
     """The index buffers the MikkTSpace kernels need, uploaded once per backend.
 
     Keys: ``fi`` [3F] faces, ``contrib`` [Fc] contributing faces, ``contrib_vertices``
-    their vertices (3 arrays [Fc], evaluated), ``fsign`` [Fc] their UV orientation, and from the topology's :class:`SumPlan`: ``tables`` (per level a list of
+    their vertices (3 arrays [Fc], evaluated), ``fsign`` [Fc] their UV orientation, and
+    from the topology's :class:`SumPlan`: ``tables`` (per level a list of
     ``SUM_WIDTH`` UInt32 arrays), ``pair`` [3F], ``pair_group``, ``pair_vertex``,
     ``pair_sign``; ``n_groups``. All are private, aligned copies (:func:`_up`).
     """
