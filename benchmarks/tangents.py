@@ -536,7 +536,14 @@ def _import_before(checkout: Path):
     shutil.copytree(src, root / "mi_normalmap_before", dirs_exist_ok=True,
                     ignore=shutil.ignore_patterns("__pycache__"))
     sys.path.insert(0, str(root))
-    return importlib.import_module("mi_normalmap_before.tangents")
+    mod = importlib.import_module("mi_normalmap_before.tangents")
+    # the copy has no ahead-of-time build (its name differs), so below the lazy-load size it
+    # would key its cache by BLAKE2b (~2 / 24 ms at 10k / 100k triangles) where this checkout
+    # hashes with its compiled kernels: load the copy's (Numba's JIT) so both hash alike
+    topology = importlib.import_module("mi_normalmap_before.tangents.topology")
+    if hasattr(topology, "_kernels"):
+        topology._kernels(load=True)
+    return mod
 
 
 def repeated_kernels(calls: dict, repeats: int, tris: int, inputs) -> list[dict]:
