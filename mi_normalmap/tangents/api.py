@@ -228,9 +228,10 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
 
     Cost on the JIT backends: on the host one ``isfinite`` pass per array, a min/max of the
     faces, for ``"mikktspace"`` a comparison with the topology's faces, and copies only of
-    inputs that are not float32 / 32-bit ints or (UVs, faces) not 64-byte aligned; the
-    normals are normalised and checked on the device; the kernels read the numpy buffers
-    in place and write the result in its final layout (docs/tangents.md, "Speed").
+    inputs that are not float32 / 32-bit ints or (UVs except for ``"mikktspace"``, faces)
+    not 64-byte aligned; the normals are normalised and checked on the device; the kernels
+    read the numpy buffers in place and write the result in its final layout
+    (docs/tangents.md, "Speed").
     """
     where = "corner_tangents"
     _check_method(method, topology, where)
