@@ -27,7 +27,8 @@ temporary directory unless ``--out`` is given):
    Then the repeated calls (*cached*, *caller-held*) at 1M kernel by kernel (Dr.Jit's kernel
    history: size, IR operations, minimum and median time). ``--before CHECKOUT`` adds the
    repeated calls of another checkout's package (e.g. ``/work/main``, copied beside this one
-   and imported in the same process) to the same interleaved rounds, and prints this
+   and imported in the same process) to the same interleaved rounds (right after this
+   checkout's repeated calls), each with its deviation from this checkout's result, and prints this
    version's times as a ratio of those (the first run compiles that copy's Numba functions).
 
 1. **Speed** on a torus of ``1000 x 500`` quads = 1,000,000 triangles (``--quick``:
@@ -452,9 +453,15 @@ def first_call(args: argparse.Namespace) -> list[dict]:
                  "numpy": lambda: numpy_topology("numpy")}
         if before is not None:                          # the other checkout, same rounds
             topo_before = before.TangentTopology.build(*inputs)
-            calls["cached, before"] = lambda: before.corner_tangents(*inputs)
-            calls["caller-held, before"] = lambda: before.corner_tangents(
-                *inputs, topology=topo_before)
+            # right after this checkout's repeated calls, not after the numpy baseline: a
+            # call that follows the numpy baseline's runs measured slower (10k: 6.4 against
+            # 2.5 ms minimum), which had counted against the other checkout's rows alone
+            order = list(calls)
+            at = order.index("caller-held") + 1
+            extra = {"cached, before": lambda: before.corner_tangents(*inputs),
+                     "caller-held, before": lambda: before.corner_tangents(
+                         *inputs, topology=topo_before)}
+            calls = {k: ({**calls, **extra})[k] for k in order[:at] + list(extra) + order[at:]}
         notes = {}
         for name, call in calls.items():               # warm-up: kernels, Numba, caches
             out = call()
