@@ -28,8 +28,9 @@ temporary directory unless ``--out`` is given):
    history: size, IR operations, minimum and median time). ``--before CHECKOUT`` adds the
    repeated calls of another checkout's package (e.g. ``/work/main``, copied beside this one
    and imported in the same process) to the same interleaved rounds (right after this
-   checkout's repeated calls), each with its deviation from this checkout's result, and prints this
-   version's times as a ratio of those (the first run compiles that copy's Numba functions).
+   checkout's repeated calls), each with its deviation from this checkout's result, and
+   prints this version's times as a ratio of those (the first run compiles that copy's Numba
+   functions).
 
 1. **Speed** on a torus of ``1000 x 500`` quads = 1,000,000 triangles (``--quick``:
    ``100 x 50``), in ``llvm_ad_rgb``, for every method of ``tangents.METHODS``:
