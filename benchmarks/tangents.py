@@ -27,8 +27,10 @@ temporary directory unless ``--out`` is given):
    Then the repeated calls (*cached*, *caller-held*) at 1M kernel by kernel (Dr.Jit's kernel
    history: size, IR operations, minimum and median time). ``--before CHECKOUT`` adds the
    repeated calls of another checkout's package (e.g. ``/work/main``, copied beside this one
-   and imported in the same process) to the same interleaved rounds, and prints this
-   version's times as a ratio of those (the first run compiles that copy's Numba functions).
+   and imported in the same process) to the same interleaved rounds (right after this
+   checkout's repeated calls), each with its deviation from this checkout's result, and
+   prints this version's times as a ratio of those (the first run compiles that copy's Numba
+   functions).
 
 1. **Speed** on a torus of ``1000 x 500`` quads = 1,000,000 triangles (``--quick``:
    ``100 x 50``), in ``llvm_ad_rgb``, for every method of ``tangents.METHODS``:
@@ -452,14 +454,28 @@ def first_call(args: argparse.Namespace) -> list[dict]:
                  "numpy": lambda: numpy_topology("numpy")}
         if before is not None:                          # the other checkout, same rounds
             topo_before = before.TangentTopology.build(*inputs)
-            calls["cached, before"] = lambda: before.corner_tangents(*inputs)
-            calls["caller-held, before"] = lambda: before.corner_tangents(
-                *inputs, topology=topo_before)
-        identical = {}
+            # right after this checkout's repeated calls, not after the numpy baseline: a
+            # call that follows the numpy baseline's runs measured slower (10k: 6.4 against
+            # 2.5 ms minimum), which had counted against the other checkout's rows alone
+            order = list(calls)
+            at = order.index("caller-held") + 1
+            extra = {"cached, before": lambda: before.corner_tangents(*inputs),
+                     "caller-held, before": lambda: before.corner_tangents(
+                         *inputs, topology=topo_before)}
+            calls = {k: ({**calls, **extra})[k] for k in order[:at] + list(extra) + order[at:]}
+        notes = {}
         for name, call in calls.items():               # warm-up: kernels, Numba, caches
             out = call()
-            identical[name] = (bool(np.array_equal(out, ref)) if name != "numpy" else
-                               bool(np.array_equal(out[..., 3], ref[..., 3])))
+            same_w = bool(np.array_equal(out[..., 3], ref[..., 3]))
+            if name == "numpy":
+                notes[name] = f"same w as Dr.Jit: {same_w}"
+            elif name.endswith(", before"):            # today's results against that checkout's
+                dev = angle_deg(*(x[..., :3].astype(np.float64) for x in (out, ref))).max()
+                notes[name] = (f"differs from the caller-held result by <= {dev:.1e} deg; "
+                               f"same w: {same_w}")
+            else:
+                notes[name] = ("identical to the caller-held result"
+                               if np.array_equal(out, ref) else "DIFFERS")
         rounds = max(3, args.repeats // (3 if tris >= 10**6 else 1))
         times = {name: [] for name in calls}
         cpu = {name: [] for name in calls}
@@ -479,9 +495,7 @@ def first_call(args: argparse.Namespace) -> list[dict]:
             rows.append(dict(section="first_call", mesh="torus", segments=nu, triangles=tris,
                              method=name, time_ms=ms, speedup_vs_numpy=numpy_ms / ms,
                              device_ms=1e3 * statistics.median(cpu[name]),
-                             note=("identical to the caller-held result" if identical[name]
-                                   else "DIFFERS") if name != "numpy" else
-                             f"same w as Dr.Jit: {identical[name]}"))
+                             note=notes[name]))
         path = Path(tempfile.mkdtemp(prefix="tangents_bench_")) / "torus.npz"
         np.savez(path, **dict(zip(("positions", "uvs", "faces", "normals"), inputs)))
         if tris >= 10**6 or args.quick:
@@ -530,7 +544,14 @@ def _import_before(checkout: Path):
     shutil.copytree(src, root / "mi_normalmap_before", dirs_exist_ok=True,
                     ignore=shutil.ignore_patterns("__pycache__"))
     sys.path.insert(0, str(root))
-    return importlib.import_module("mi_normalmap_before.tangents")
+    mod = importlib.import_module("mi_normalmap_before.tangents")
+    # the copy has no ahead-of-time build (its name differs), so below the lazy-load size it
+    # would key its cache by BLAKE2b (~2 / 24 ms at 10k / 100k triangles) where this checkout
+    # hashes with its compiled kernels: load the copy's (Numba's JIT) so both hash alike
+    topology = importlib.import_module("mi_normalmap_before.tangents.topology")
+    if hasattr(topology, "_kernels"):
+        topology._kernels(load=True)
+    return mod
 
 
 def repeated_kernels(calls: dict, repeats: int, tris: int, inputs) -> list[dict]:
@@ -656,7 +677,8 @@ def _print_first_call(rows):
               f"{'PASS' if new['speedup_vs_numpy'] >= 8 else 'FAIL'} "
               f"({new['speedup_vs_numpy']:.1f}x); cached <= 35 ms: "
               f"{'PASS' if cached['time_ms'] <= 35 else 'FAIL'} ({cached['time_ms']:.1f} ms); "
-              f"caller-held {get['caller-held']['time_ms']:.1f} ms")
+              f"caller-held <= 35 ms: {'PASS' if get['caller-held']['time_ms'] <= 35 else 'FAIL'}"
+              f" ({get['caller-held']['time_ms']:.1f} ms)")
     for size in sorted({r["triangles"] for r in rows}):
         get = {r["method"]: r for r in rows if r["triangles"] == size}
         if "cached, before" in get:

@@ -33,7 +33,7 @@ from .kernels import (_as_vec_dr, _check_finite_dr, _coordinate_system_dr, _devi
                       _faces_dr, _finite_rows, _gram_schmidt_dr, _mikk_vertices_dr,
                       _packed_vertices, _per_face_dr, _require_nonzero, _same_faces_dr,
                       _tangents_dr, _tangents_mikktspace_dr, _unit_normals_dr,
-                      _vertex_normals_dr)
+                      _uv_anywhere, _vertex_normals_dr)
 from .topology import (TangentTopology, build_topology, cache_get, cache_put,
                        clear_topology_cache, topology_key)
 
@@ -228,9 +228,10 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
 
     Cost on the JIT backends: on the host one ``isfinite`` pass per array, a min/max of the
     faces, for ``"mikktspace"`` a comparison with the topology's faces, and copies only of
-    inputs that are not float32 / 32-bit ints or (UVs, faces) not 64-byte aligned; the
-    normals are normalised and checked on the device; the kernels read the numpy buffers
-    in place and write the result in its final layout (docs/tangents.md, "Speed").
+    inputs that are not float32 / 32-bit ints or (UVs except for ``"mikktspace"``, faces)
+    not 64-byte aligned; the normals are normalised and checked on the device; the kernels
+    read the numpy buffers in place and write the result in its final layout
+    (docs/tangents.md, "Speed").
     """
     where = "corner_tangents"
     _check_method(method, topology, where)
@@ -290,7 +291,7 @@ def corner_tangents(positions, uvs, faces, normals=None, method: str = "mikktspa
         rows, all_ok = packed
         t, w, n, index = _tangents_mikktspace_dr(ty, _packed_vertices(ty, rows, UV is not None),
                                                  _device_topology(ty, topology))
-        out = _corners_to_numpy(ty, _gram_schmidt_dr(ty, t, n)[0], w, index)
+        out = _corners_to_numpy(ty, _gram_schmidt_dr(ty, t, n, fast=True)[0], w, index)
     else:
         Pd = view(ty.Float, P, anywhere=True)
         finite = _finite_rows(ty, V, Pd, None if UV is None else view(ty.Float, UV))
@@ -321,7 +322,8 @@ def _pack_vertices(ty, view, P, UV, F, N, *, reuse, topology):
     ``N`` None the normals are Mitsuba's, generated with the topology's faces."""
     V = len(P)
     Pd = view(ty.Float, P, anywhere=True)
-    UVd = None if UV is None else view(ty.Float, UV)
+    # read where it lies (no aligned copy of the caller's buffer)
+    UVd = None if UV is None else _uv_anywhere(ty, view(ty.Float, UV, anywhere=True))
     finite = _finite_rows(ty, V, Pd, UVd)
     if reuse:
         fi = _device_topology(ty, topology)["fi"]
@@ -351,7 +353,7 @@ def _corner_tangents_dr(ty, P, UV, fi, N, method, topology):
     """
     dev = _device_topology(ty, topology) if method == "mikktspace" else None
     t, w, n, index = _tangents_dr(ty, P, UV, fi, N, method, dev)
-    t, _ = _gram_schmidt_dr(ty, t, n)
+    t, _ = _gram_schmidt_dr(ty, t, n, fast=method == "mikktspace")
     return t, w, index
 
 

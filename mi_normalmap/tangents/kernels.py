@@ -51,6 +51,17 @@ def _normalize(ty, v):
     return dr.select(ok, u * inv, v), ok
 
 
+def _unit_fast(ty, v):
+    """(v / |v|, ok) by one ``rsqrt`` where ``|v|^2 > FLT_MIN`` (ok); ``v`` unchanged elsewhere.
+
+    Not scale-safe (:func:`_normalize` is): for vectors whose scale is known, unit ones or
+    ones scaled by a power of two beforehand, where ``|v|^2 <= FLT_MIN`` means ``v`` is zero
+    to float32 precision. The guard keeps gradients finite where ``v`` is zero."""
+    s = dr.squared_norm(v)
+    ok = s > _FLT_MIN
+    return dr.select(ok, v * dr.rsqrt(dr.select(ok, s, 1.0)), v), ok
+
+
 def _normalize_exact(ty, v):
     """:func:`_normalize` with the numpy baseline's arithmetic (``x x + y y + z z`` without
     fused multiply-adds): bit-identical to :func:`~.numpy_baseline.normalize`, so that
@@ -78,6 +89,36 @@ def _angle(ty, a, b, *, mikk: bool):
     return dr.replace_grad(value, _safe_angle_grad(ty, a, b))
 
 
+def _acos(x):
+    """``acos(x)`` for float32 ``x`` in [-1, 1]: Dr.Jit's float32 ``acos`` (Cephes: the same
+    polynomial and branches) with its ``sqrt`` taken as ``u * rsqrt(u)``, which costs a
+    fraction of a vector square root on CPUs (measured: the face kernel's three ``acos``
+    were ~30% of it). Error <= 4.4e-7 absolute, 2.4e-7 relative, about 2 ulps (Dr.Jit's:
+    3.0e-7, 1.4e-7; measured on 2e6 points of [-1, 1] against numpy's float64). Values only
+    (its ``rsqrt`` guard is not differentiable): callers detach the argument."""
+    xa = dr.abs(x)
+    big = xa > 0.5
+    u = 0.5 * (1.0 - xa)
+    z = dr.select(big, u, x * x)
+    r = dr.select(big, u * dr.rsqrt(dr.select(u > 0, u, 1.0)), xa)     # sqrt(u) where big
+    p = dr.fma(dr.fma(dr.fma(dr.fma(4.2163199048e-2, z, 2.4181311049e-2), z, 4.5470025998e-2),
+                      z, 7.4953002686e-2), z, 1.666675242e-1)
+    p = dr.fma(p, z * r, r)
+    twice = p + p
+    return dr.select(big, dr.select(x < 0, np.pi - twice, twice),
+                     0.5 * np.pi - dr.copysign(p, x))
+
+
+def _mikk_weight(ty, cos, a, b):
+    """MikkTSpace's angle weight ``acos(clamp(cos))`` for ``cos`` the cosine between ``a``
+    and ``b`` (any lengths; :func:`_acos`); gradients (where ``a`` or ``b`` carries any) from
+    the stable ``atan2`` form (:func:`_safe_angle_grad`, scale-invariant)."""
+    value = _acos(dr.clip(dr.detach(cos), -1.0, 1.0))
+    if dr.grad_enabled(a) or dr.grad_enabled(b):
+        value = dr.replace_grad(value, _safe_angle_grad(ty, a, b))
+    return value
+
+
 def _coordinate_system_dr(ty, n):
     sign = dr.copysign(1.0, n.z)
     a = -1.0 / (sign + n.z)
@@ -87,12 +128,17 @@ def _coordinate_system_dr(ty, n):
     return s, t
 
 
-def _gram_schmidt_dr(ty, t, n, w=None):
+def _gram_schmidt_dr(ty, t, n, w=None, *, fast: bool = False):
+    """``(T, B)`` of :func:`~.api.gram_schmidt`; ``fast``: the two normalisations by
+    :func:`_unit_fast` (the same frames to a few ulps: where the result is kept, ``|p|^2 >
+    2^-24 |ts|^2`` and ``ts`` has its largest component in [1, 2), so ``|p|^2`` is a normal
+    float)."""
+    unit = _unit_fast if fast else _normalize
     ts = t * _pow2_inv(ty, _max3(t))
     p = ts - dr.dot(ts, n) * n
     fallback = dr.squared_norm(dr.detach(p)) <= _GS_REL2 * dr.squared_norm(dr.detach(ts))
-    u, _ = _normalize(ty, p)
-    u, _ = _normalize(ty, u - dr.dot(u, n) * n)
+    u, _ = unit(ty, p)
+    u, _ = unit(ty, u - dr.dot(u, n) * n)
     u = dr.select(fallback, _coordinate_system_dr(ty, n)[0], u)
     b = _cross(ty, n, u)
     return u, (b if w is None else w * b)
@@ -188,12 +234,27 @@ def _same_faces_dr(ty, F, fi):
 
 def _finite_rows(ty, V: int, P, UV):
     """Bool [V], lazy: vertex v's position (and UV) are finite. ``P``/``UV``: flat ``Float``
-    buffers [3V]/[2V] (or None), gathered from, so their alignment does not matter."""
+    buffers [3V]/[2V] (or None), gathered from, so their alignment does not matter; ``UV``
+    may also be the lazy ``Array2f`` of :func:`_uv_anywhere`."""
     v = dr.arange(ty.UInt32, V)
     ok = dr.all(dr.isfinite(dr.gather(ty.Array3f, P, v)))
     if UV is not None:
-        ok &= dr.all(dr.isfinite(dr.gather(ty.Array2f, UV, v)))
+        ok &= dr.all(dr.isfinite(_uv_rows(ty, UV, v)))
     return ok
+
+
+def _uv_rows(ty, UV, v):
+    """``Array2f`` UVs of the vertices ``v = arange(V)``: ``UV`` itself when nested, else
+    gathered from the flat (aligned) buffer [2V] as 2-float packets."""
+    return UV if dr.depth_v(UV) > 1 else dr.gather(ty.Array2f, UV, v)
+
+
+def _uv_anywhere(ty, UV):
+    """``Array2f`` [V], lazy, of the flat UV buffer ``UV`` [2V] at any alignment: two single
+    gathers per vertex (no packet, whose load would compile the buffer's alignment into the
+    kernel: :func:`~.backend._wrap`), so the caller's buffer needs no aligned copy."""
+    i = (dr.arange(ty.UInt32, dr.width(UV) // 2) ^ dr.opaque(ty.UInt32, 0)) * 2
+    return ty.Array2f(dr.gather(ty.Float, UV, i), dr.gather(ty.Float, UV, i + 1))
 
 
 def _require_nonzero(all_ok, where: str, host=None) -> None:
@@ -300,12 +361,14 @@ def _rows(ty, v):
 def _mikk_vertices_dr(ty, P, UV, N, V: int, *, normalise: bool, check: bool, also=None):
     """The packed vertex buffer the MikkTSpace kernels gather from, and its checks.
 
-    One kernel over the vertices writes row v = (p.x p.y p.z n.x n.y n.z u v) (UV 0 without
-    UVs): :data:`VERTEX_ROW` floats, so that a face gathers each of its vertices as one
+    One kernel over the vertices writes row v = (p.x p.y p.z u n.x n.y n.z v) (UV 0 without
+    UVs; the normal in the row's second half, so that the pair kernel reads it as one aligned
+    4-float packet): :data:`VERTEX_ROW` floats, so that a face gathers each of its vertices as one
     packet instead of 8 single gathers (the same bits as gathering ``P``, ``N``, ``UV``).
 
     Args:
-        P: flat ``Float`` [3V] positions; UV: flat ``Float`` [2V] (aligned) or None;
+        P: flat ``Float`` [3V] positions; UV: flat ``Float`` [2V] (aligned), the
+            ``Array2f`` [V] of :func:`_uv_anywhere` or None;
         N: flat ``Float`` [3V] or ``Array3f`` [V] normals (all only gathered from).
         normalise: normalise ``N`` here (bit-identical to :func:`_unit_normals_dr`), else
             ``N`` is already unit (Mitsuba's generated normals).
@@ -321,9 +384,9 @@ def _mikk_vertices_dr(ty, P, UV, N, V: int, *, normalise: bool, check: bool, als
     if check and normalise:
         ok &= dr.all(dr.isfinite(given))
     p = dr.gather(ty.Array3f, P, v)
-    q = ty.Array2f(0.0, 0.0) if UV is None else dr.gather(ty.Array2f, UV, v)
+    q = ty.Array2f(0.0, 0.0) if UV is None else _uv_rows(ty, UV, v)
     rows = dr.empty(ty.Float, VERTEX_ROW * V)
-    dr.scatter(rows, ty.ArrayXf([p.x, p.y, p.z, n.x, n.y, n.z, q.x, q.y]), v)
+    dr.scatter(rows, ty.ArrayXf([p.x, p.y, p.z, q.x, n.x, n.y, n.z, q.y]), v)
     if also is not None:
         ok = also if ok is None else ok & also
     if not check or ok is None:
@@ -347,11 +410,12 @@ def _packed_vertices(ty, rows, has_uv: bool):
     """:func:`_split_vertices` for the packed buffer of :func:`_mikk_vertices_dr`."""
     def at(i):
         r = dr.gather(ty.ArrayXf, rows, i, shape=(VERTEX_ROW, dr.width(i)))
-        return (ty.Array3f(r[0], r[1], r[2]), ty.Array2f(r[6], r[7]) if has_uv else None,
-                ty.Array3f(r[3], r[4], r[5]))
+        return (ty.Array3f(r[0], r[1], r[2]), ty.Array2f(r[3], r[7]) if has_uv else None,
+                ty.Array3f(r[4], r[5], r[6]))
 
-    def normal(i):
-        return ty.Array3f(*[dr.gather(ty.Float, rows, VERTEX_ROW * i + k) for k in (3, 4, 5)])
+    def normal(i):                     # the row's second half: one 4-float packet
+        n = dr.gather(ty.Array4f, rows, 2 * i + 1)
+        return ty.Array3f(n.x, n.y, n.z)
     return at, normal
 
 
@@ -367,23 +431,40 @@ def _tangents_mikktspace_dr(ty, vertices, dev):
     if nc:
         pqn = [at(i) for i in dev["contrib_vertices"]]
         p = [a[0] for a in pqn]
+        e01, e02, e12 = p[1] - p[0], p[2] - p[0], p[2] - p[1]
+        # the edges scaled once per face by a power of two (exact), largest component in
+        # [1, 2): the projected edges' squared norms below are normal floats unless an edge
+        # is zero to float32 precision against the face's longest (then weight pi/2, as for
+        # a zero edge)
+        sc = _pow2_inv(ty, dr.maximum(dr.maximum(_max3(e01), _max3(e02)), _max3(e12)))
+        e01, e02, e12 = e01 * sc, e02 * sc, e12 * sc
         if pqn[0][1] is None:
-            vos = p[1] - p[0]
+            vos = e01
         else:
             q = [a[1] for a in pqn]
             t21, t31 = q[1] - q[0], q[2] - q[0]
-            vos = t31.y * (p[1] - p[0]) - t21.y * (p[2] - p[0])
-        vos, _ = _normalize(ty, vos)
-        vos = vos * dev["fsign"]
+            vos = t31.y * e01 - t21.y * e02
+        # MikkTSpace normalises vos; only its direction counts (t below is normalised), so a
+        # power of two brings it to the same range instead (largest component in [1, 2))
+        vos = vos * _pow2_inv(ty, _max3(vos))
+        fsign = dev["fsign"]
+        # corner k: (p[k+2] - p[k], p[k+1] - p[k]) (fl(a - b) = -fl(b - a): the same bits)
+        edges = ((e02, e01), (-e01, e12), (-e12, -e02))
         contrib = []
         for k in range(3):
             n = pqn[k][2]
-            t, _ = _normalize(ty, vos - dr.dot(n, vos) * n)
-            v1 = p[(k + 2) % 3] - p[k]
-            v2 = p[(k + 1) % 3] - p[k]
-            v1, _ = _normalize(ty, v1 - dr.dot(n, v1) * n)
-            v2, _ = _normalize(ty, v2 - dr.dot(n, v2) * n)
-            c = t * _angle(ty, v1, v2, mikk=True)
+            # projections onto the plane of n, each coordinate one fused multiply-add
+            t, v1, v2 = (dr.fma(n, -dr.dot(n, v), v) for v in (vos, *edges[k]))
+            # MikkTSpace's weight acos(dot(v1 / |v1|, v2 / |v2|)), one rsqrt for both norms
+            s12 = dr.squared_norm(v1) * dr.squared_norm(v2)
+            ok = s12 > _FLT_MIN
+            cos = dr.select(ok, dr.dot(v1, v2) * dr.rsqrt(dr.select(ok, s12, 1.0)), 0.0)
+            ang = _mikk_weight(ty, cos, v1, v2)
+            # the face's UV orientation times t / |t| times the weight (zero where t is:
+            # MikkTSpace keeps a zero t)
+            st = dr.squared_norm(t)
+            okt = st > _FLT_MIN
+            c = t * dr.select(okt, (fsign * ang) * dr.rsqrt(dr.select(okt, st, 1.0)), 0.0)
             contrib += [c.x, c.y, c.z, ty.Float(0.0)]
         # one packet scatter: row 3 i + k = corner k of contributing face i, ROW floats each
         rows = dr.empty(ty.Float, 3 * ROW * nc)
@@ -394,9 +475,9 @@ def _tangents_mikktspace_dr(ty, vertices, dev):
         s = _gather_sum(ty, rows, dev["tables"][-1])
     else:                                     # no contributing face: all defaults
         s = dr.zeros(ty.Array3f, dr.width(g))
-    t, _ = _normalize(ty, s)
+    # the sum is not normalised: the Gram-Schmidt after it (``fast``) scales it itself
     # G opaque, so that the kernel does not depend on the mesh
-    t = dr.select(g != dr.opaque(ty.UInt32, G), t, ty.Array3f(1, 0, 0))
+    t = dr.select(g != dr.opaque(ty.UInt32, G), s, ty.Array3f(1, 0, 0))
     return t, dev["pair_sign"], normal(dev["pair_vertex"]), dev["pair"]
 
 
@@ -464,7 +545,8 @@ def _device_topology(ty, topo: TangentTopology) -> dict:
     """The index buffers the MikkTSpace kernels need, uploaded once per backend.
 
     Keys: ``fi`` [3F] faces, ``contrib`` [Fc] contributing faces, ``contrib_vertices``
-    their vertices (3 arrays [Fc], evaluated), ``fsign`` [Fc] their UV orientation, and from the topology's :class:`SumPlan`: ``tables`` (per level a list of
+    their vertices (3 arrays [Fc], evaluated), ``fsign`` [Fc] their UV orientation, and
+    from the topology's :class:`SumPlan`: ``tables`` (per level a list of
     ``SUM_WIDTH`` UInt32 arrays), ``pair`` [3F], ``pair_group``, ``pair_vertex``,
     ``pair_sign``; ``n_groups``. All are private, aligned copies (:func:`_up`).
     """
