@@ -14,10 +14,36 @@ Everything here is Dr.Jit arithmetic on the mesh's buffers as ``mi.traverse`` ho
 through Mitsuba's own attribute calls. The barycentric coordinates are Mitsuba 3.9.1's: a least
 squares fit of ``si.p`` in the triangle's plane, so the values equal ``eval_attribute_*`` to
 float rounding (tested).
+
+A faster read for renders that do not differentiate the mesh: :func:`face_table` turns the
+attributes into one row of ``4 (C + 1)`` floats per triangle (``C`` channels): the triangle's
+first corner ``P0`` and, per channel, its value there and its gradient over the triangle, so
+that ``value = x0 + a . (p - P0)``, which is what barycentric interpolation over a flat
+triangle is. :func:`interpolate_face_table` reads a row by ``si.prim_index`` (``C + 1``
+packet gathers of 4 floats: no face lookup, no vertex lookups, no barycentric solve) and
+evaluates it with ``3 C`` fused multiply-adds. The rows are computed by Dr.Jit in float64
+from the mesh's buffers (one kernel, on a thread of its own: Mitsuba calls the BSDF while
+tracing, where no kernel can run) and rounded once to float32, so they equal Mitsuba's
+``eval_attribute_*`` to float rounding (tested, also far from the origin); they are a copy, so
+the table is used only where no buffer it is built from is attached to the AD graph (there
+the gathers above are, and derivatives reach the buffers), and it is rebuilt when a buffer is
+replaced (``mi.traverse`` updates replace the variable; the cache compares Dr.Jit variable
+indices, holding the buffers it was built from, so an index cannot be recycled under it).
 """
 from __future__ import annotations
 
-__all__ = ["interpolate_vertex_attributes", "mesh_buffers", "meshes_with"]
+from collections import OrderedDict
+
+__all__ = ["interpolate_vertex_attributes", "mesh_buffers", "meshes_with", "face_table",
+           "interpolate_face_table", "TABLE_MAX_FACES", "TABLES_KEPT"]
+
+#: Meshes with more triangles get no :func:`face_table` (it holds 20 floats a triangle for a
+#: tangent and its sign: 160 MiB at this size); they keep the vertex gathers.
+TABLE_MAX_FACES = 1 << 21
+#: :func:`face_table` keeps the tables of this many (mesh buffers, attributes) combinations,
+#: the least recently used dropped first.
+TABLES_KEPT = 8
+_TABLES: OrderedDict = OrderedDict()
 
 
 def interpolate_vertex_attributes(mesh, names_dims, si, active):
@@ -94,3 +120,164 @@ def meshes_with(shape_ptr, attributes, limit):
 
     dr.dispatch(shape_ptr, visit)
     return found if len(found) <= limit else None
+
+
+def face_table(mesh, names_dims):
+    """Per-triangle affine rows of the vertex attributes ``names_dims`` of ``mesh``, for
+    :func:`interpolate_face_table`, or ``None`` where the table must not or cannot be used.
+
+    For triangle ``f`` with corners ``i0, i1, i2`` at ``P0, P1, P2`` and Mitsuba's barycentric
+    coordinates ``u = r_u . (p - P0)``, ``v = r_v . (p - P0)`` (the least-squares fit of
+    ``p`` in the triangle's plane: ``r_u = (a22 e1 - a12 e2) / det``, ``r_v = (a11 e2 - a12
+    e1) / det``, ``e1 = P1 - P0``, ``e2 = P2 - P0``, ``a_jk = e_j . e_k``), a channel with corner
+    values ``x0, x1, x2`` is ``x0 + u (x1 - x0) + v (x2 - x0) = x0 + a . (p - P0)`` with
+    ``a = (x1 - x0) r_u + (x2 - x0) r_v``. Row ``f`` holds ``(P0, 0)`` and then
+    ``(a.x, a.y, a.z, x0)`` of every channel in order (``dim`` channels per attribute):
+    ``4 (C + 1)`` floats, ``C = sum(dim)``. Computed by one Dr.Jit kernel in float64, rounded
+    to float32 (``P0`` exactly: it is a float32 vertex). A degenerate triangle (``det = 0``) gets NaN gradients,
+    as Mitsuba's formula gives NaN there.
+
+    Args:
+        mesh: a ``mi.Mesh`` (or a plugin-loaded mesh reaching Python as ``mi.Shape``) holding
+            every named attribute as a vertex attribute.
+        names_dims: ``[(name, dim), ...]``, ``dim`` 1 or 3.
+
+    Returns:
+        ``mi.Float`` of ``4 (C + 1) F`` values (``F`` triangles; row-major, cached, see
+        :data:`TABLES_KEPT`), or ``None`` where a buffer (faces, positions, an attribute)
+        is attached to the AD graph (has a gradient or derives from one: the table is a
+        copy, so derivatives would not reach the buffers), is not evaluated (reading it
+        would launch a kernel while Mitsuba traces a call), the call is being recorded by
+        ``dr.freeze`` (a replay would not see a rebuilt table), or the mesh has more than
+        :data:`TABLE_MAX_FACES` triangles.
+    """
+    import drjit as dr
+
+    names = [name for name, _ in names_dims]
+    buffers = mesh_buffers(mesh, names)
+    sources = (buffers["faces"], buffers["vertex_positions"], *(buffers[n] for n in names))
+    if any(b.index_ad != 0 or b.state != dr.VarState.Evaluated for b in sources):
+        return None
+    if dr.flag(dr.JitFlag.FreezingScope):
+        return None             # a frozen function would replay a stale table
+    if dr.width(sources[0]) > 3 * TABLE_MAX_FACES:
+        return None
+    key = (tuple(names_dims), tuple(b.index for b in sources))
+    hit = _TABLES.get(key)
+    if hit is not None:
+        _TABLES.move_to_end(key)
+        return hit[1]
+    table = _build_face_table(*sources, [dim for _, dim in names_dims])
+    # The entry holds the source buffers, so that their variable indices (the key) stay
+    # theirs while it lives.
+    _TABLES[key] = (sources, table)
+    while len(_TABLES) > TABLES_KEPT:
+        _TABLES.popitem(last=False)
+    return table
+
+
+def _build_face_table(faces, positions, *attributes_and_dims):
+    """:func:`face_table`'s rows as a ``mi.Float``, computed by Dr.Jit in float64 on another
+    thread (see :func:`_outside_the_trace`)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    *attributes, dims = attributes_and_dims
+    sources = [dr.detach(b) for b in (faces, positions, *attributes)]
+
+    def build():
+        faces, positions, *attributes = sources
+        count = dr.width(faces) // 3
+        index = dr.arange(mi.UInt32, count)
+        f = dr.gather(mi.Vector3u, faces, index)
+        p0 = dr.gather(mi.Vector3f, positions, f.x)
+        q0 = mi.Vector3d(p0)
+        e1 = mi.Vector3d(dr.gather(mi.Vector3f, positions, f.y)) - q0
+        e2 = mi.Vector3d(dr.gather(mi.Vector3f, positions, f.z)) - q0
+        a11, a12, a22 = dr.dot(e1, e1), dr.dot(e1, e2), dr.dot(e2, e2)
+        inv_det = 1.0 / (a11 * a22 - a12 * a12)
+        r_u = (a22 * e1 - a12 * e2) * inv_det
+        r_v = (a11 * e2 - a12 * e1) * inv_det
+        values = [p0.x, p0.y, p0.z, mi.Float(0.0)]
+        for buffer, dim in zip(attributes, dims):
+            for c in range(dim):
+                x0, x1, x2 = (dr.float64_array_t(mi.Float)(
+                    dr.gather(mi.Float, buffer, corner * dim + c)) for corner in f)
+                a = mi.Vector3f((x1 - x0) * r_u + (x2 - x0) * r_v)
+                values += [a.x, a.y, a.z, mi.Float(x0)]
+        # One scatter of whole rows (a single kernel; packet stores).
+        row = _array_x(mi.Float)(values)
+        table = dr.empty(mi.Float, len(values) * count)
+        dr.scatter(table, row, index)
+        return table
+
+    return _outside_the_trace(build)
+
+
+def _array_x(float_type):
+    """The dynamic-size array of ``float_type``'s backend (e.g. ``drjit.llvm.ad.ArrayXf``)."""
+    import importlib
+
+    return importlib.import_module(float_type.__module__).ArrayXf
+
+
+def _outside_the_trace(fn):
+    """``fn()`` evaluated on a new thread, which waits for its kernels.
+
+    Mitsuba traces a BSDF inside a symbolic call, where Dr.Jit launches no kernel and adds the
+    call's mask to every gather; a thread has its own Dr.Jit state, outside that scope, so
+    there the table's kernel runs as at top level. Exceptions are re-raised here.
+    """
+    import threading
+
+    import drjit as dr
+
+    out = []
+
+    def run():
+        try:
+            value = fn()
+            dr.eval(value)
+            dr.sync_thread()
+            out.append((True, value))
+        except BaseException as error:          # re-raised on the calling thread
+            out.append((False, error))
+
+    worker = threading.Thread(target=run, name="mi_normalmap face table")
+    worker.start()
+    worker.join()
+    ok, value = out[0]
+    if not ok:
+        raise value
+    return value
+
+
+def interpolate_face_table(table, names_dims, si, active):
+    """The attributes ``names_dims`` at ``si`` from a :func:`face_table` row: the same
+    values as :func:`interpolate_vertex_attributes` (float rounding), no derivatives.
+
+    Args:
+        table: ``mi.Float`` from :func:`face_table` for the same ``names_dims``.
+        names_dims: ``[(name, dim), ...]`` as given to :func:`face_table`.
+        si: ``mi.SurfaceInteraction3f`` on the table's mesh (world space).
+        active: ``mi.Bool`` lanes to read (others read nothing and give 0).
+
+    Returns:
+        a list: ``mi.Vector3f`` for ``dim`` 3, ``mi.Float`` for ``dim`` 1, in the given order.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    channels = sum(dim for _, dim in names_dims)
+    base = si.prim_index * (channels + 1)
+    p0 = dr.gather(mi.Vector4f, table, base, active)           # one 16-byte packet per row
+    rel = mi.Vector3f(si.p.x - p0.x, si.p.y - p0.y, si.p.z - p0.z)
+    values = []
+    for k in range(channels):
+        row = dr.gather(mi.Vector4f, table, base + (k + 1), active)
+        values.append(dr.fma(row.x, rel.x, dr.fma(row.y, rel.y, dr.fma(row.z, rel.z, row.w))))
+    out, k = [], 0
+    for _, dim in names_dims:
+        out.append(mi.Vector3f(*values[k:k + 3]) if dim == 3 else values[k])
+        k += dim
+    return out

@@ -58,10 +58,18 @@ file, so ``+dp/dv`` points *down* the picture: an ``"opengl"`` map's ``y`` is ta
   (``bitangent = tsign * cross(normal, tangent)``, MikkTSpace's sign, relative to the UVs as
   Mitsuba holds them). A tangent that is zero or (within 6e-4 degrees) parallel to the normal
   falls back to the per-face frame. In JIT variants, where at most 4 meshes alive in the
-  process hold both attributes, they are read by gathers from those meshes' buffers (one face
-  and barycentric lookup for both attributes; derivatives reach the buffers in both AD
-  modes); with more such meshes, through the shape pointer's ``eval_attribute_*`` calls: the
-  same values, a slower render (each call is a function call in the kernel).
+  process hold both attributes, they are read from those meshes' buffers, with no call
+  through the shape pointer: in ``llvm_*`` variants from a per-triangle table built from the
+  buffers the first time a render sees them (20 floats a triangle: the first corner and the
+  attributes' values and gradients over the triangle, read as 5 packets of 4 floats and
+  evaluated with 12 multiply-adds), else by gathers of the face, its corners and their
+  attributes with Mitsuba's barycentric fit. Both give Mitsuba's values to float rounding.
+  The table is a copy: where a buffer it is made from carries a gradient (a differentiated
+  render) the gathers are read, so derivatives reach the buffers in both AD modes; a buffer
+  replaced through ``mi.traverse`` gets a new table at the next render, with no new kernel.
+  Meshes over 2M triangles, and calls recorded by ``dr.freeze``, read the gathers. With more
+  than 4 such meshes, the attributes go through the shape pointer's ``eval_attribute_*``
+  calls: the same values, a slower render (each call is a function call in the kernel).
 
 Spaces: ``vertex_tangent`` is read in the space of the mesh's ``vertex_positions``, which is
 world space: Mitsuba's mesh loaders bake ``to_world`` into positions and normals, but never
@@ -158,10 +166,15 @@ TANGENT_MODES = ("auto", "face")
 TANGENT_ATTRIBUTE = "vertex_tangent"
 SIGN_ATTRIBUTE = "vertex_tsign"
 _ATTRIBUTES = (TANGENT_ATTRIBUTE, SIGN_ATTRIBUTE)
+_NAMES_DIMS = ((TANGENT_ATTRIBUTE, 3), (SIGN_ATTRIBUTE, 1))
 #: JIT variants read the tangent attributes by direct gathers where at most this many meshes
 #: reachable through ``si.shape`` hold them (each adds its gathers to every call); with more,
 #: through the shape pointer's attribute calls.
 _DIRECT_MESHES = 4
+#: ``llvm_*`` variants read the attributes of such a mesh from its per-triangle affine table
+#: (:func:`mesh_attributes.face_table`) where no buffer it is built from is being
+#: differentiated; ``False`` keeps the vertex gathers everywhere (tests compare the two).
+_FACE_TABLES = True
 
 _DOC = __doc__
 
@@ -255,6 +268,7 @@ def _texture_axis_signs(mi, texture) -> tuple[float, float]:
 def _build(mi, dr):
     """Define the ``tangentnormalmap`` class for the active variant (see :func:`per_variant`)."""
     jit = dr.is_jit_v(mi.Float)
+    llvm = jit and dr.backend_v(mi.Float) == dr.JitBackend.LLVM
 
     class TangentNormalMap(mi.BSDF):
         def __init__(self, props):
@@ -307,8 +321,14 @@ def _build(mi, dr):
                 tangent = tsign = has = None
                 for mesh in meshes:
                     lanes = active & (shape == mi.ShapePtr(mesh))
-                    t, sign = mesh_attributes.interpolate_vertex_attributes(
-                        mesh, ((TANGENT_ATTRIBUTE, 3), (SIGN_ATTRIBUTE, 1)), si, lanes)
+                    table = (mesh_attributes.face_table(mesh, _NAMES_DIMS)
+                             if llvm and _FACE_TABLES else None)
+                    if table is not None:
+                        t, sign = mesh_attributes.interpolate_face_table(
+                            table, _NAMES_DIMS, si, lanes)
+                    else:
+                        t, sign = mesh_attributes.interpolate_vertex_attributes(
+                            mesh, _NAMES_DIMS, si, lanes)
                     if tangent is None:
                         tangent, tsign, has = t, sign, lanes
                     else:
