@@ -24,7 +24,11 @@ of wall time, each with its distribution-free 95 % confidence interval, and the 
 ratio of minima, with the targets: per-face frames within 1.2x; tangent attributes within
 1.4x, stretch 1.1x. A last table repeats the ratios with each configuration's fixed
 per-render CPU cost (tracing, cache lookup, launch; measured on a 4 x 4 film at 1 spp)
-subtracted: the per-sample cost, what a large render sees.
+subtracted: the per-sample cost, what a large render sees. Then, for ``tangentnormalmap auto``:
+how its renders read the tangent attributes (traced reads of the face table / of the vertex
+gathers; ``llvm_*`` variants read the table), the table's build time, and a re-render after
+the tangents are turned by 90 degrees about the normals through ``mi.traverse`` (JIT kernels
+compiled, expected 0, and how much the image changed: the new tangents must be seen).
 
 Method (``benchmarks/_harness.py``, shared with ``render_speed.py``): each configuration runs in its own worker process
 (Mitsuba dispatches BSDF calls over every BSDF instance alive in a process, so scenes loaded
@@ -51,6 +55,9 @@ CONFIGURATIONS = {
     "tangentnormalmap face, mesh": ("mesh", "tangentnormalmap", "face"),
     "tangentnormalmap auto, mesh": ("mesh", "tangentnormalmap", "auto"),
 }
+
+#: The configuration that reads the tangent attributes.
+AUTO = "tangentnormalmap auto, mesh"
 
 #: (configuration, baseline, target ratio)
 RATIOS = [
@@ -141,6 +148,7 @@ def _worker(name: str, res: int, spp: int, grid: int) -> int:
     import numpy as np
 
     mi, dr = harness.start_mitsuba("llvm_ad_rgb")
+    reads = _count_attribute_reads()
     scene = mi.load_dict(scene_dict(mi, np, name, res, grid))
 
     def render(seed):
@@ -149,8 +157,56 @@ def _worker(name: str, res: int, spp: int, grid: int) -> int:
     def fixed(_):
         return harness.fixed_cost(mi, dr, scene, mi.load_dict(sensor_dict(mi, 4)))
 
+    def update(_):
+        """Turn the tangents by 90 degrees about the normals via mi.traverse, re-render."""
+        before = np.array(mi.render(scene, spp=spp, seed=7))
+        params = mi.traverse(scene)
+        key = next(k for k in params.keys() if k.endswith(".vertex_tangent"))
+        tangent = np.array(params[key]).reshape(-1, 3)
+        normal = np.array(params[key.replace("vertex_tangent", "vertex_normals")]).reshape(-1, 3)
+        params[key] = mi.Float(np.cross(normal, tangent).ravel())
+        params.update()
+        dr.kernel_history_clear()
+        with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+            after = np.array(mi.render(scene, spp=spp, seed=7))
+            counts = harness.compiled_kernels(dr, dr.kernel_history())
+        change = float(np.abs(after - before).mean() / np.abs(before).mean())
+        return {**counts, "change": change, **reads}
+
     return harness.serve({"first": lambda _: render(0),
-                          "render": lambda rest: render(int(rest[0])), "fixed": fixed})
+                          "render": lambda rest: render(int(rest[0])), "fixed": fixed,
+                          "reads": lambda _: dict(reads), "update": update})
+
+
+def _count_attribute_reads() -> dict:
+    """Count (in this worker) how often the plugin traces each direct attribute read, and
+    time the face tables it builds: ``{"table": n, "gathers": n, "build_ms": [..]}``."""
+    import time
+
+    from mi_normalmap.plugins import mesh_attributes
+
+    reads = {"table": 0, "gathers": 0, "build_ms": []}
+
+    def counted(key, fn):
+        def wrapped(*args, **kwargs):
+            reads[key] += 1
+            return fn(*args, **kwargs)
+        return wrapped
+
+    def timed(fn):
+        def wrapped(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = fn(*args, **kwargs)
+            reads["build_ms"].append(1e3 * (time.perf_counter() - t0))
+            return out
+        return wrapped
+
+    mesh_attributes.interpolate_face_table = counted(
+        "table", mesh_attributes.interpolate_face_table)
+    mesh_attributes.interpolate_vertex_attributes = counted(
+        "gathers", mesh_attributes.interpolate_vertex_attributes)
+    mesh_attributes._build_face_table = timed(mesh_attributes._build_face_table)
+    return reads
 
 
 def main(argv=None) -> int:
@@ -164,6 +220,8 @@ def main(argv=None) -> int:
     with harness.workers(__file__, names, options) as started:
         first, times = harness.interleaved(started, args.rounds, cpu=cpu, trace=trace)
         fixed = {name: w.ask("fixed") for name, w in started.items()}
+        reads = started[AUTO].ask("reads")
+        update = started[AUTO].ask("update")
 
     print(f"llvm_ad_rgb, {args.res}x{args.res}, {args.spp} spp, direct integrator, point light "
           f"+ constant environment, nested roughplastic; mesh: {2 * args.grid ** 2} triangles; "
@@ -184,6 +242,15 @@ def main(argv=None) -> int:
     for a, b, target in RATIOS:
         print(f"{a + ' / ' + b:<58}{harness.format_ci(harness.ratio_ci(per_sample, a, b)):>26}"
               f"{target:>9}")
+    print()
+    builds = ", ".join(f"{ms:.1f}" for ms in reads["build_ms"]) or "none"
+    print(f"{AUTO}: attribute reads traced over all renders: face table {reads['table']}, "
+          f"vertex gathers {reads['gathers']}; face tables built [ms]: {builds}")
+    print(f"  re-render after turning vertex_tangent by 90 degrees via mi.traverse: JIT kernels "
+          f"compiled / from disk cache / in-memory hits {update['compiled']} / "
+          f"{update['disk']} / {update['hits']} (expected 0 compiled), mean image change "
+          f"{100 * update['change']:.1f} % (expected > 0), tables built since: "
+          f"{len(update['build_ms']) - len(reads['build_ms'])}")
     return 0
 
 
