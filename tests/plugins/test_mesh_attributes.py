@@ -286,6 +286,46 @@ def test_render_with_direct_reads_equals_the_pointer_path(llvm, monkeypatch):
                                    atol=TOL.f32 * 10 * images["pointer"].max(), err_msg=path)
 
 
+def test_two_meshes_each_read_from_their_own_table(llvm, monkeypatch):
+    """Two tangent meshes side by side (different tessellations, one BSDF): on the table path
+    every traced read covers both meshes (a table each, lanes chosen by shape), and the
+    image equals the pointer path's (TOL.f32 relative to the peak)."""
+    import mitsuba as mi
+
+    from mi_normalmap.textures import height_to_normal
+
+    run = _paths(monkeypatch)
+    yy, xx = np.mgrid[0:16, 0:16] + 0.5
+    rgb = (height_to_normal(np.sin(2 * np.pi * xx / 16) * np.sin(2 * np.pi * yy / 8),
+                            strength=3.0, wrap="repeat") * 0.5 + 0.5).astype(np.float32)
+    bsdf = mi.load_dict({"type": "tangentnormalmap",
+                         "normalmap": {"type": "bitmap", "data": mi.TensorXf(rgb), "raw": True},
+                         "bsdf": {"type": "blinnphong", "exponent": 30.0}})
+    shapes = {}
+    for name, n, dx in (("left", 6, -1.05), ("right", 3, 1.05)):
+        split, t, w = _patch(n)
+        moved = meshes.TriMesh(split.positions + [dx, 0.0, 0.0], split.faces, split.uvs)
+        shapes[name] = meshes.to_mitsuba(moved, t, w, name=name)
+        shapes[name].set_bsdf(bsdf)
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "direct"},
+        "sensor": {"type": "perspective", "fov": 60,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0.0, -0.5, 2.6],
+                                                              target=[0, 0, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 32, "height": 16,
+                            "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": 4}},
+        **shapes,
+        "light": {"type": "point", "position": [0.0, 1.0, 2.5],
+                  "intensity": {"type": "uniform", "value": 8.0}},
+        "sky": {"type": "constant", "radiance": {"type": "uniform", "value": 0.2}}})
+    table, counts = run(lambda: np.array(mi.render(scene, seed=2)), "table")
+    pointer, _ = run(lambda: np.array(mi.render(scene, seed=2)), "pointer")
+    assert counts["gathers"] == 0 and counts["table"] >= 4      # 2 calls x 2 meshes
+    assert pointer[:, :16].max() > 0.05 and pointer[:, 16:].max() > 0.05
+    np.testing.assert_allclose(table, pointer, rtol=0, atol=TOL.f32 * 10 * pointer.max())
+
+
 def test_the_table_follows_a_traverse_update_without_compiling(llvm, monkeypatch):
     """After a render on the table path, a new ``vertex_tangent`` set through mi.traverse
     (the tangents turned by 90 degrees about the normal: a different image) is seen by the
