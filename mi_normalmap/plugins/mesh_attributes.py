@@ -35,7 +35,7 @@ from __future__ import annotations
 from collections import OrderedDict
 
 __all__ = ["interpolate_vertex_attributes", "mesh_buffers", "meshes_with", "face_table",
-           "interpolate_face_table", "TABLE_MAX_FACES", "TABLES_KEPT"]
+           "face_tables", "interpolate_face_table", "TABLE_MAX_FACES", "TABLES_KEPT"]
 
 #: Meshes with more triangles get no :func:`face_table` (it holds 20 floats a triangle for a
 #: tangent and its sign: 160 MiB at this size); they keep the vertex gathers.
@@ -134,8 +134,8 @@ def face_table(mesh, names_dims):
     ``a = (x1 - x0) r_u + (x2 - x0) r_v``. Row ``f`` holds ``(P0, 0)`` and then
     ``(a.x, a.y, a.z, x0)`` of every channel in order (``dim`` channels per attribute):
     ``4 (C + 1)`` floats, ``C = sum(dim)``. Computed by one Dr.Jit kernel in float64, rounded
-    to float32 (``P0`` exactly: it is a float32 vertex). A degenerate triangle (``det = 0``) gets NaN gradients,
-    as Mitsuba's formula gives NaN there.
+    to float32 (``P0`` exactly: it is a float32 vertex). A degenerate triangle (``det = 0``)
+    gets NaN gradients, as Mitsuba's formula gives NaN there.
 
     Args:
         mesh: a ``mi.Mesh`` (or a plugin-loaded mesh reaching Python as ``mi.Shape``) holding
@@ -151,29 +151,49 @@ def face_table(mesh, names_dims):
         ``dr.freeze`` (a replay would not see a rebuilt table), or the mesh has more than
         :data:`TABLE_MAX_FACES` triangles.
     """
+    return _face_table(mesh, names_dims)[0]
+
+
+def face_tables(meshes, names_dims):
+    """``[face_table(mesh, names_dims) for mesh in meshes]``, and the cache keeps, of the
+    tables for ``names_dims``, only these: a caller passing every mesh it can reach (as
+    ``tangentnormalmap`` does with :func:`meshes_with`'s list: every mesh alive holding the
+    attributes) frees the tables, and the buffers they hold, of meshes deleted or updated
+    since."""
+    names_dims = tuple(names_dims)
+    found = [_face_table(mesh, names_dims) for mesh in meshes]
+    keep = {key for _, key in found}
+    for key in [k for k in _TABLES if k[0] == names_dims and k not in keep]:
+        del _TABLES[key]
+    return [table for table, _ in found]
+
+
+def _face_table(mesh, names_dims):
+    """``(table or None, cache key or None)`` of :func:`face_table`."""
     import drjit as dr
 
+    names_dims = tuple(names_dims)
     names = [name for name, _ in names_dims]
     buffers = mesh_buffers(mesh, names)
     sources = (buffers["faces"], buffers["vertex_positions"], *(buffers[n] for n in names))
     if any(b.index_ad != 0 or b.state != dr.VarState.Evaluated for b in sources):
-        return None
+        return None, None
     if dr.flag(dr.JitFlag.FreezingScope):
-        return None             # a frozen function would replay a stale table
+        return None, None       # a frozen function would replay a stale table
     if dr.width(sources[0]) > 3 * TABLE_MAX_FACES:
-        return None
-    key = (tuple(names_dims), tuple(b.index for b in sources))
+        return None, None
+    key = (names_dims, tuple(b.index for b in sources))
     hit = _TABLES.get(key)
     if hit is not None:
         _TABLES.move_to_end(key)
-        return hit[1]
+        return hit[1], key
     table = _build_face_table(*sources, [dim for _, dim in names_dims])
     # The entry holds the source buffers, so that their variable indices (the key) stay
     # theirs while it lives.
     _TABLES[key] = (sources, table)
     while len(_TABLES) > TABLES_KEPT:
         _TABLES.popitem(last=False)
-    return table
+    return table, key
 
 
 def _build_face_table(faces, positions, *attributes_and_dims):

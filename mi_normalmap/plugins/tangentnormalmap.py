@@ -313,16 +313,17 @@ def _build(mi, dr):
             meshes = (mesh_attributes.meshes_with(shape, _ATTRIBUTES, _DIRECT_MESHES)
                       if jit else None)
             if meshes is not None:
-                # Every mesh the pointer can reach that holds both attributes, read by direct
-                # gathers (one face and barycentric lookup for both attributes, no call
-                # through the pointer); lanes on any other shape keep the per-face frame.
+                # Every mesh the pointer can reach that holds both attributes, read without a
+                # call through the pointer: from its face table (llvm, no buffer being
+                # differentiated) or by gathers (one face and barycentric lookup for both
+                # attributes); lanes on any other shape keep the per-face frame.
                 if not meshes:
                     return h, None
                 tangent = tsign = has = None
-                for mesh in meshes:
+                tables = (mesh_attributes.face_tables(meshes, _NAMES_DIMS)
+                          if llvm and _FACE_TABLES else [None] * len(meshes))
+                for mesh, table in zip(meshes, tables):
                     lanes = active & (shape == mi.ShapePtr(mesh))
-                    table = (mesh_attributes.face_table(mesh, _NAMES_DIMS)
-                             if llvm and _FACE_TABLES else None)
                     if table is not None:
                         t, sign = mesh_attributes.interpolate_face_table(
                             table, _NAMES_DIMS, si, lanes)

@@ -143,7 +143,8 @@ def test_face_table_is_as_accurate_as_mitsuba_far_from_the_origin(llvm, offset, 
 def test_face_table_is_cached_rebuilt_on_update_and_refused_for_ad(llvm, monkeypatch):
     """face_table: the same buffers give the same table without rebuilding; a new
     ``vertex_tangent`` through mi.traverse gives a new table holding the new values; a
-    buffer with a gradient, and a mesh over TABLE_MAX_FACES triangles, get none."""
+    buffer with a gradient, and a mesh over TABLE_MAX_FACES triangles, get none;
+    face_tables keeps only the tables of the meshes it is given."""
     import mitsuba as mi
 
     from mi_normalmap.plugins import mesh_attributes
@@ -174,6 +175,12 @@ def test_face_table_is_cached_rebuilt_on_update_and_refused_for_ad(llvm, monkeyp
     dr.disable_grad(params[key])
     params.update()
     assert mesh_attributes.face_table(mesh, ATTRS) is not None
+    assert len(built) == 2          # same values as before the gradient: the cached table
+    other = mi.load_dict({"type": "scene", "o": meshes.to_mitsuba(split, t, w, name="o")})
+    assert mesh_attributes.face_tables([other.shapes()[0]], ATTRS)[0] is not None
+    assert len(built) == 3
+    mesh_attributes.face_table(mesh, ATTRS)                 # dropped above: built again
+    assert len(built) == 4
     monkeypatch.setattr(mesh_attributes, "TABLE_MAX_FACES", 2 * 3 * 3 - 1)
     assert mesh_attributes.face_table(mesh, ATTRS) is None
 
