@@ -148,8 +148,8 @@ def face_table(mesh, names_dims):
         is attached to the AD graph (has a gradient or derives from one: the table is a
         copy, so derivatives would not reach the buffers), is not evaluated (reading it
         would launch a kernel while Mitsuba traces a call), the call is being recorded by
-        ``dr.freeze`` (a replay would not see a rebuilt table), or the mesh has more than
-        :data:`TABLE_MAX_FACES` triangles.
+        ``dr.freeze`` (a replay would not see a rebuilt table), or the mesh has no triangle
+        or more than :data:`TABLE_MAX_FACES`.
     """
     return _face_table(mesh, names_dims)[0]
 
@@ -180,7 +180,7 @@ def _face_table(mesh, names_dims):
         return None, None
     if dr.flag(dr.JitFlag.FreezingScope):
         return None, None       # a frozen function would replay a stale table
-    if dr.width(sources[0]) > 3 * TABLE_MAX_FACES:
+    if not 0 < dr.width(sources[0]) <= 3 * TABLE_MAX_FACES:
         return None, None
     key = (names_dims, tuple(b.index for b in sources))
     hit = _TABLES.get(key)

@@ -60,9 +60,9 @@ file, so ``+dp/dv`` points *down* the picture: an ``"opengl"`` map's ``y`` is ta
   falls back to the per-face frame. In JIT variants, where at most 4 meshes alive in the
   process hold both attributes, they are read from those meshes' buffers, with no call
   through the shape pointer: in ``llvm_*`` variants from a per-triangle table built from the
-  buffers the first time a render sees them (20 floats a triangle: the first corner and the
-  attributes' values and gradients over the triangle, read as 5 packets of 4 floats and
-  evaluated with 12 multiply-adds), else by gathers of the face, its corners and their
+  buffers the first time a render sees them (20 floats, 80 bytes, a triangle, kept while the
+  mesh lives: the first corner and the attributes' values and gradients over the triangle,
+  read as 5 packets of 4 floats and evaluated with 12 multiply-adds), else by gathers of the face, its corners and their
   attributes with Mitsuba's barycentric fit. Both give Mitsuba's values to float rounding.
   The table is a copy: where a buffer it is made from carries a gradient (a differentiated
   render) the gathers are read, so derivatives reach the buffers in both AD modes; a buffer
