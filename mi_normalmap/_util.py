@@ -33,8 +33,8 @@ import numpy as np
 
 __all__ = ["ArgumentTypeError", "Checks", "as_image", "atomic_write", "available_memory",
            "channels3", "check_choice", "check_integer", "check_writable",
-           "clean_stale_temporaries", "first_index", "format_times", "one_line", "recording",
-           "shipped_scenes_dir", "stage"]
+           "clean_stale_temporaries", "clean_stale_temporaries_in", "first_index",
+           "format_times", "one_line", "recording", "shipped_scenes_dir", "stage"]
 
 
 def one_line(error, *, with_type: bool = False) -> str:
@@ -107,8 +107,17 @@ def clean_stale_temporaries(path) -> list[Path]:
     that vanished or could not be removed.
     """
     path = Path(path)
-    directory = path.parent
-    prefix = _tmp_prefix(path.name, _name_max(directory))
+    return _remove_stale(path.parent, _tmp_prefix(path.name, _name_max(path.parent)))
+
+
+def clean_stale_temporaries_in(directory) -> list[Path]:
+    """:func:`clean_stale_temporaries` for every name at once: remove the stale temporaries
+    of :func:`atomic_write` in ``directory`` (one scan; for a writer that writes many files
+    into a folder it owns, such as a sweep, instead of a scan per file)."""
+    return _remove_stale(Path(directory), None)
+
+
+def _remove_stale(directory: Path, prefix: str | None) -> list[Path]:
     removed = []
     try:
         entries = list(os.scandir(directory))
@@ -117,7 +126,8 @@ def clean_stale_temporaries(path) -> list[Path]:
     now = time.time()
     for entry in entries:
         m = _TMP.match(entry.name)
-        if not m or m["name"] != prefix or int(m["pid"]) == os.getpid():
+        if not m or (prefix is not None and m["name"] != prefix) or \
+                int(m["pid"]) == os.getpid():
             continue
         try:
             st = entry.stat(follow_symlinks=False)
@@ -181,22 +191,28 @@ def check_writable(path, what: str = "output") -> Path:
     return p
 
 
-def atomic_write(path, write: Callable[[object], None]) -> Path:
-    """Call ``write(fileobj)`` on a fresh temporary file beside ``path``, then rename it.
+def atomic_write(path, write: Callable[[object], None], *, clean_stale: bool = True) -> Path:
+    """Call ``write(fileobj)`` on a fresh temporary file beside ``path``, ``fsync`` it, then
+    rename it over ``path``.
 
     The temporary ``.NAME.PID.RANDOM.tmp`` (``NAME`` shortened when the whole would exceed
     the file system's name limit, so any valid ``path`` works) is created with ``O_EXCL`` and
     mode ``0o666`` filtered by the umask (so the result has the permissions of an ordinary new
     file). On any exception, including KeyboardInterrupt, it is removed and the exception
     re-raised; ``path`` is untouched. Temporaries of ``path`` left by a killed writer are
-    removed first (:func:`clean_stale_temporaries`).
+    removed first (:func:`clean_stale_temporaries`, a scan of the directory), unless
+    ``clean_stale=False``: for a caller that cleans the whole folder itself
+    (:func:`clean_stale_temporaries_in`, once for many files). The rename is not followed by
+    an ``fsync`` of the directory: a caller that needs the new name itself to survive a power
+    loss fsyncs the directory afterwards (once for many files).
     """
     path = Path(path)
     directory = path.parent
     if not directory.is_dir():
         raise FileNotFoundError(errno.ENOENT, f"output directory does not exist (writing {path})",
                                 str(directory))
-    clean_stale_temporaries(path)
+    if clean_stale:
+        clean_stale_temporaries(path)
     prefix = _tmp_prefix(path.name, _name_max(directory))
     tmp = directory / f".{prefix}.{os.getpid()}.{secrets.token_hex(6)}.tmp"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)

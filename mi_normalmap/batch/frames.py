@@ -31,8 +31,9 @@ from typing import Mapping
 
 import numpy as np
 
+from .._util import atomic_write
 from ..images import write_png_preview
-from ..io.exr import read_exr, write_exr
+from ..io.exr import encode_exr, read_exr
 from .jobs import SweepJob
 from .session import SceneSession
 
@@ -129,7 +130,13 @@ def write_frame_files(out_dir, name: str, image, meta: Mapping, *, preview: bool
                       compression: str = DEFAULT_COMPRESSION) -> dict:
     """Write job ``name``'s PNG (with ``preview``; else remove a left-over one), then its EXR
     with header ``meta`` (module docstring); return the header written. Numpy and OpenEXR
-    only (no Mitsuba): the writer process (:mod:`~mi_normalmap.batch.writer`) runs it."""
+    only (no Mitsuba): the writer process (:mod:`~mi_normalmap.batch.writer`) runs it.
+
+    The EXR is encoded in memory (:func:`~mi_normalmap.io.exr.encode_exr`), written to its
+    temporary file with one system call, ``fsync``-ed and renamed into place. The folder is
+    not scanned for stale temporaries per file (``clean_stale=False``): the sweep that owns
+    the folder removes them once, before its first job and after its last
+    (:func:`mi_normalmap._util.clean_stale_temporaries_in`)."""
     out = Path(out_dir)
     png = out / f"{name}.png"
     if preview:
@@ -138,7 +145,8 @@ def write_frame_files(out_dir, name: str, image, meta: Mapping, *, preview: bool
         png.unlink(missing_ok=True)  # an old render's preview must not outlive its EXR
         png_hash = ""
     meta = {**meta, "png_sha256": png_hash}
-    write_exr(out / f"{name}.exr", image, metadata=meta, compression=compression)
+    data = encode_exr(image, metadata=meta, compression=compression)
+    atomic_write(out / f"{name}.exr", lambda f: f.write(data), clean_stale=False)
     return meta
 
 

@@ -8,11 +8,11 @@ and appends one manifest row per finished job.
 from __future__ import annotations
 
 import os
-import re
 import sys
 from pathlib import Path
 from typing import Iterable, Mapping
 
+from .._util import clean_stale_temporaries_in
 from ..io.exr import COMPRESSIONS, read_exr
 from .frames import (DEFAULT_COMPRESSION, _reference_error, _row, is_complete, render_frame,
                      scene_label, write_frame)
@@ -25,14 +25,13 @@ from .writer import WRITERS, WriterProcess
 
 __all__ = ["render_sweep"]
 
-_TMP = re.compile(r"^\..+\.(exr|png)\.[0-9a-f]{12}\.tmp$")
-
 
 def _clean_temporaries(out: Path) -> None:
-    """Remove temporary files of atomic writes left by killed processes (we hold the lock)."""
-    for p in out.iterdir():
-        if _TMP.match(p.name):
-            p.unlink(missing_ok=True)
+    """Remove the temporaries of atomic writes left in ``out`` by killed processes (their
+    writer's pid is gone, or they are a day old; :func:`clean_stale_temporaries_in`): once
+    before the first job and once after the last, while the sweep holds the folder's lock.
+    The files of a sweep are written without a scan per file."""
+    clean_stale_temporaries_in(out)
 
 
 def _bar(total: int, initial: int, progress: bool):
@@ -190,7 +189,7 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
             rows_out.close()
             if not remote and session is not None:
                 session.reset()
-        _clean_temporaries(out)
+            _clean_temporaries(out)
     return Manifest(out, out / MANIFEST_NAME, tuple(rows))
 
 

@@ -88,7 +88,12 @@ class ManifestWriter:
     """Appends rows to a manifest: one write + flush per row, ``fsync`` at most every
     ``sync_every_s`` seconds and on close (a killed *process* loses nothing flushed; a lost
     machine loses at most the last seconds of rows, whose jobs the resume then skips by
-    their EXR headers and records again)."""
+    their EXR headers and records again).
+
+    Each sync first ``fsync``-s the folder itself, then the manifest: the renames that put
+    the rows' EXRs in place (each EXR's bytes were ``fsync``-ed before its rename) are on
+    disk before the rows that name them, so a synced row never outlives its file's name.
+    """
 
     def __init__(self, path, sync_every_s: float = 2.0):
         self.path = Path(path)
@@ -97,6 +102,10 @@ class ManifestWriter:
         self._f = open(self.path, "a", encoding="utf-8")
         if needs_newline:
             self._f.write("\n")
+        try:
+            self._dir = os.open(self.path.parent, os.O_RDONLY)
+        except OSError:  # a platform without directory descriptors
+            self._dir = None
         self._sync_every = sync_every_s
         self._last_sync = time.monotonic()
 
@@ -104,14 +113,27 @@ class ManifestWriter:
         self._f.write(json.dumps(row, sort_keys=False, separators=(",", ":")) + "\n")
         self._f.flush()
         if time.monotonic() - self._last_sync > self._sync_every:
-            os.fsync(self._f.fileno())
-            self._last_sync = time.monotonic()
+            self._sync()
+
+    def _sync(self) -> None:
+        if self._dir is not None:
+            try:
+                os.fsync(self._dir)
+            except OSError:  # a file system that cannot sync a directory
+                pass
+        os.fsync(self._f.fileno())
+        self._last_sync = time.monotonic()
 
     def close(self) -> None:
         if not self._f.closed:
             self._f.flush()
-            os.fsync(self._f.fileno())
-            self._f.close()
+            try:
+                self._sync()
+            finally:
+                self._f.close()
+                if self._dir is not None:
+                    os.close(self._dir)
+                    self._dir = None
 
 
 @dataclass(frozen=True)

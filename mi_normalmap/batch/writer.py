@@ -41,11 +41,12 @@ after the child has replied that its EXR is in place.
 
 Test seam: :data:`FAULT_ENV` (an environment variable, which reaches the child where a
 monkeypatch in the test process cannot): ``"raise:NAME"`` (writing job ``NAME`` raises
-``OSError``), ``"kill:NAME"`` (the child writes part of ``NAME``'s EXR temporary file, then
-SIGKILLs itself), ``"sleep:SECONDS"`` (the child sleeps before every write).
+``OSError``), ``"kill:NAME"`` (the child writes half of ``NAME``'s EXR into its temporary
+file, then SIGKILLs itself), ``"sleep:SECONDS"`` (the child sleeps before every write).
 """
 from __future__ import annotations
 
+import io
 import os
 import pickle
 import signal
@@ -219,12 +220,21 @@ def _fault():
     return action, arg
 
 
-def _half_then_die(self, f):
-    """The ``kill:NAME`` fault in place of OpenEXR's ``File.write``: part of the file, then
-    SIGKILL (a writer killed mid-encode)."""
-    f.write(b"v/1\x01" + b"\0" * 4096)
-    f.flush()
-    os.kill(os.getpid(), signal.SIGKILL)
+def _half_then_die(path, write, **kw):
+    """The ``kill:NAME`` fault in place of :func:`~mi_normalmap._util.atomic_write` for the
+    EXR: half of the encoded file into its temporary, then SIGKILL (a writer killed
+    mid-write leaves a partial temporary)."""
+    from .. import _util
+
+    def half(f):
+        buf = io.BytesIO()
+        write(buf)
+        data = buf.getbuffer()
+        f.write(data[: len(data) // 2])
+        f.flush()
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    return _util.atomic_write(path, half, **kw)
 
 
 def _serve() -> None:
@@ -234,8 +244,9 @@ def _serve() -> None:
     fd, parent = int(sys.argv[1]), int(sys.argv[2])
     _die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    import OpenEXR  # imported before "ready": the first write pays nothing
+    import OpenEXR  # noqa: F401  imported before "ready": the first write pays nothing
 
+    from . import frames
     from .frames import write_frame_files
 
     conn = Connection(fd)
@@ -258,7 +269,7 @@ def _serve() -> None:
             if action == "raise" and arg == name:
                 raise OSError(28, f"No space left on device (simulated by {FAULT_ENV})")
             if action == "kill" and arg == name:
-                OpenEXR.File.write = _half_then_die
+                frames.atomic_write = _half_then_die
             reply = ("ok", write_frame_files(out_dir, name, pixels, meta, preview=preview,
                                              compression=compression))
         except Exception as exc:  # sent back, raised in the sweep

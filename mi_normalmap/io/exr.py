@@ -28,12 +28,19 @@ Python     EXR attribute type                   read back as
 ``bool`` is refused (it would read back as ``int``).
 
 Writes are atomic: the bytes go to a hidden temporary file in the target's directory, which
-is renamed over the target (:func:`os.replace`) only when complete. A failed write leaves
-any previous file untouched and no temporary file behind.
+is ``fsync``-ed and renamed over the target (:func:`os.replace`) only when complete. A failed
+write leaves any previous file untouched and no temporary file behind.
+
+An image of up to :data:`IN_MEMORY_BYTES` of float32 pixels is encoded in memory first
+(:func:`encode_exr`) and written with one system call: OpenEXR's stream into a Python file
+object makes one call back into Python per scanline (256 for a 256 x 256 frame), which cost
+more than the encoding itself (docs/batch.md, "Speed"). Larger images are streamed to the
+file (no second copy in memory). Both give the same bytes.
 """
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import sys
 import tempfile
@@ -44,10 +51,13 @@ import numpy as np
 
 from .._util import as_image, atomic_write, channels3
 
-__all__ = ["COMPRESSIONS", "read_exr", "read_exr_named", "write_exr"]
+__all__ = ["COMPRESSIONS", "IN_MEMORY_BYTES", "encode_exr", "read_exr", "read_exr_named",
+           "write_exr"]
 
 #: Compression names accepted by :func:`write_exr` (all lossless for float32 pixels).
 COMPRESSIONS = ("zip", "piz", "zips", "rle", "none")
+#: Pixel bytes up to which :func:`write_exr` encodes in memory, then writes (module docstring).
+IN_MEMORY_BYTES = 64 * 2 ** 20
 
 #: Header attributes that describe the file's structure; they are not user metadata.
 _STRUCTURAL = frozenset({
@@ -115,6 +125,32 @@ def _channel_names(channels, n: int) -> tuple[str, ...]:
     return names
 
 
+def _exr_file(image, metadata, channels, compression, func: str):
+    """``(OpenEXR.File, pixel bytes)`` of ``image`` with header ``metadata`` (checked)."""
+    import OpenEXR
+
+    arr = channels3(as_image(image, "image", func))
+    names = _channel_names(channels, arr.shape[2])
+    header = {"compression": _compression(compression), "type": OpenEXR.scanlineimage}
+    for key, value in (metadata or {}).items():
+        header[key] = _metadata_attribute(key, value)
+    # one contiguous plane per channel: the binding reads a strided view as if contiguous
+    pixels = {name: np.ascontiguousarray(arr[:, :, i], dtype=np.float32)
+              for i, name in enumerate(names)}
+    return OpenEXR.File(header, pixels), arr.shape[0] * arr.shape[1] * arr.shape[2] * 4
+
+
+def encode_exr(image, metadata: Mapping[str, str | int | float] | None = None,
+               channels: Sequence[str] | None = None, *, compression: str = "zip"
+               ) -> memoryview:
+    """The bytes of the OpenEXR file :func:`write_exr` writes for these arguments (the same
+    checks and errors), encoded in memory: a read-only ``memoryview``."""
+    exr, _ = _exr_file(image, metadata, channels, compression, "encode_exr")
+    data = io.BytesIO()
+    exr.write(data)
+    return data.getbuffer().toreadonly()
+
+
 def write_exr(path, image, metadata: Mapping[str, str | int | float] | None = None,
               channels: Sequence[str] | None = None, *, compression: str = "zip") -> Path:
     """Write ``image`` to ``path`` as a single-part, scanline, float32 OpenEXR file; atomic.
@@ -138,17 +174,12 @@ def write_exr(path, image, metadata: Mapping[str, str | int | float] | None = No
         ValueError: wrong image shape, bad channel names or metadata, unknown compression.
         FileNotFoundError: the destination directory does not exist.
     """
-    import OpenEXR
-
-    arr = channels3(as_image(image, "image", "write_exr"))
-    names = _channel_names(channels, arr.shape[2])
-    header = {"compression": _compression(compression), "type": OpenEXR.scanlineimage}
-    for key, value in (metadata or {}).items():
-        header[key] = _metadata_attribute(key, value)
-    pixels = {name: np.ascontiguousarray(arr[:, :, i], dtype=np.float32)
-              for i, name in enumerate(names)}
-    exr = OpenEXR.File(header, pixels)
-    return atomic_write(Path(path), exr.write)
+    exr, size = _exr_file(image, metadata, channels, compression, "write_exr")
+    if size > IN_MEMORY_BYTES:
+        return atomic_write(Path(path), exr.write)
+    data = io.BytesIO()
+    exr.write(data)
+    return atomic_write(Path(path), lambda f: f.write(data.getbuffer()))
 
 
 @contextlib.contextmanager
