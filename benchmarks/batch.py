@@ -35,6 +35,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import shutil
 import statistics
@@ -65,34 +66,69 @@ def rotation_jobs(n, axis):
 # ---------------------------------------------------------------------------------------
 # 1. Overhead and kernels
 # ---------------------------------------------------------------------------------------
+def hand_loop(session, jobs, spp):
+    """What a user writes for the same images without the sweep: per job, the same update as
+    a Mitsuba value (``mi.Point3f`` for a light position; for a rotation the rotation times
+    the loaded ``to_world``), ``params.update()``, ``mi.render`` with the sweep's seed (0), and
+    the image as a numpy array. Returns ``step(job) -> image``."""
+    import mitsuba as mi
+
+    params, scene = session.params, session.scene
+    loaded = {}
+    for k, v in session.originals.items():
+        if k.endswith(".to_world"):  # a transform: its loaded matrix
+            loaded[k] = mi.ScalarTransform4f(np.array(v.matrix, dtype=np.float64).reshape(4, 4))
+
+    def step(job):
+        for key, value in job.items():
+            if key.endswith(".rotate"):
+                target = key[: -len(".rotate")] + ".to_world"
+                *axis, angle = value
+                params[target] = mi.ScalarTransform4f().rotate(axis, angle) @ loaded[target]
+            else:
+                params[key] = mi.Point3f(*value)
+        params.update()
+        return np.array(mi.render(scene, spp=spp, seed=0))
+
+    return step
+
+
 def _mitsuba_values(session, jobs):
-    """Each job's updates as the Mitsuba values a hand-written loop would assign."""
+    """Each job's updates as the Mitsuba values of the sweep's own conversion (for
+    ``batch_writer.py``)."""
     return [{k if not k.endswith(".rotate") else k[:-7] + ".to_world": session._convert(k, v)
              for k, v in j.updates.items()} for j in jobs]
 
 
-def bare_loop(session, values, spp) -> tuple[float, float]:
-    """Seconds per frame of the hand-written loop on the loaded scene: wall, and CPU time
-    of this process (all its threads)."""
+def bare_block(session, jobs, spp) -> tuple[float, float, np.ndarray]:
+    """Wall and CPU seconds per frame of :func:`hand_loop` over ``jobs`` (the first image)."""
     import drjit as dr
-    import mitsuba as mi
 
-    params = session.params
+    step = hand_loop(session, jobs, spp)
     dr.sync_thread()
-    start, cpu = time.perf_counter(), time.process_time()
-    for i, v in enumerate(values):
-        for k, x in v.items():
-            params[k] = x
-        params.update()
-        img = mi.render(session.scene, spp=spp, seed=0)
-        dr.eval(img)
-        dr.sync_thread()
-    return ((time.perf_counter() - start) / len(values),
-            (time.process_time() - cpu) / len(values))
+    start, cpu = time.perf_counter(), _cpu()
+    first = None
+    for job in jobs:
+        image = step(job)
+        first = image if first is None else first
+    wall, used = time.perf_counter() - start, _cpu() - cpu
+    _restore(session)
+    return wall / len(jobs), used / len(jobs), first
 
 
-#: The sweep's file options measured beside the default (``--options``): name -> keywords of
-#: render_sweep; ``None`` = the same sweep with the writing of its files taken out.
+def _restore(session) -> None:
+    """The swept parameters back to their loaded values (after a hand loop; not timed)."""
+    from mi_normalmap.batch.session import _copy
+
+    for target, value in session.originals.items():
+        session.params[target] = _copy(value)
+    session.params.update()
+    session._touched = set()
+
+
+#: The arms of the overhead comparison: name -> keywords of render_sweep; ``None`` = the
+#: same sweep with the writing of its files taken out. "default", "no files" always run;
+#: the others with ``--options``.
 OPTIONS = {
     "default": {},
     "no files": None,
@@ -103,27 +139,65 @@ OPTIONS = {
     "preview+zip": {"preview": True, "compression": "zip"},
     "no fsync": {"_no_fsync": True, "writer": "thread"},  # the patch reaches this process only
 }
+#: The control arm: the hand loop run a second time in the same round (an A/A comparison:
+#: its ratio to the first must be 1 within the interval, else the run cannot resolve 5 %).
+CONTROL = "bare again"
 
 
 def _cpu() -> float:
-    """CPU seconds of this process and of its reaped children (the sweep's writer process is
-    reaped before render_sweep returns)."""
+    """CPU seconds of this process (all its threads) and of its reaped children (a writer
+    process is reaped before render_sweep returns)."""
     t = os.times()
     return time.process_time() + t.children_user + t.children_system
 
 
-def overhead(kind, jobs, args, session, options):
-    """The bare loop and one sweep per entry of ``options`` (names of :data:`OPTIONS`),
-    interleaved ``--rounds`` times, the order reversed every other round (the machine's
-    drift hits all alike); per option the median over rounds of sweep / bare of that round."""
-    import drjit as dr
-
+def _timed_sweep(option, jobs, folder, args, session):
+    """One render_sweep of ``jobs`` into a new ``folder`` with the keywords of ``option``:
+    wall and CPU seconds per frame, and the bytes written per frame."""
     from mi_normalmap import _util, batch
     from mi_normalmap.batch import frames, local
 
+    kw = dict(OPTIONS[option] or {})
+    real_write, real_fsync = local.write_frame, _util.os.fsync
+    if OPTIONS[option] is None:  # updates, keys, manifest rows only
+        local.write_frame = lambda out_dir, job, key, ctx, *rest, **kw: frames._row(
+            job, "rendered", key, ctx)
+        kw["writer"] = "thread"
+    if kw.pop("_no_fsync", False):
+        _util.os.fsync = lambda fd: None
+    shutil.rmtree(folder, ignore_errors=True)  # a user's sweep into a new folder
+    try:
+        start, cpu0 = time.perf_counter(), _cpu()
+        manifest = batch.render_sweep(SCENE, jobs, folder, spp=args.spp, session=session,
+                                      progress=False, params=session.load_params, **kw)
+        wall, used = time.perf_counter() - start, _cpu() - cpu0
+    finally:
+        local.write_frame, _util.os.fsync = real_write, real_fsync
+    assert manifest.ok and manifest.count("rendered") == len(jobs)
+    size = sum(p.stat().st_size for p in folder.iterdir() if p.suffix in (".exr", ".png"))
+    return wall / len(jobs), used / len(jobs), size / len(jobs)
+
+
+def _ci(values):
+    """(median, low, high) of ``values`` with the distribution-free interval of _harness."""
+    from _harness import median_ci
+
+    return median_ci(values)
+
+
+def overhead(kind, jobs, args, session, options):
+    """Paired blocks: per round, ``--block`` consecutive jobs of ``jobs`` (the next block
+    every round, cycling), run as the hand loop, as the hand loop again (the control), and
+    as one render_sweep per entry of ``options`` (each into a new folder), in a shuffled
+    order (fixed seed). Per arm the per-round ratios arm / hand loop (wall and CPU time),
+    their median and a distribution-free 95 % interval."""
+    import random
+
+    import drjit as dr
+    from mi_normalmap import batch
+
     sweep_jobs = batch.normalize_jobs(jobs, spp=args.spp)
     session.prepare({k for j in sweep_jobs for k in j.updates})
-    values = _mitsuba_values(session, sweep_jobs)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()
     session.render(sweep_jobs[0])  # compile (or load from the disk cache)
@@ -131,64 +205,100 @@ def overhead(kind, jobs, args, session, options):
     first = {k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT}
     out = Path(args.out) / kind
     shutil.rmtree(out, ignore_errors=True)
-    times = {"bare": [], **{o: [] for o in options}}
-    cpu = {"bare": [], **{o: [] for o in options}}
+    arms = ["bare", CONTROL, *options]
+    wall = {a: [] for a in arms}
+    cpu = {a: [] for a in arms}
+    sizes = {o: 0.0 for o in options}
     history = []
-    files = {}
-
-    def timed_sweep(option):
-        kw = dict(OPTIONS[option] or {})
-        real_write, real_fsync = local.write_frame, _util.os.fsync
-        if OPTIONS[option] is None:  # updates, keys, manifest rows only
-            local.write_frame = lambda out_dir, job, key, ctx, *rest, **kw: frames._row(
-                job, "rendered", key, ctx)
-            kw["writer"] = "thread"
-        if kw.pop("_no_fsync", False):
-            _util.os.fsync = lambda fd: None
-        folder = out / option.replace(" ", "_").replace("+", "_")
-        shutil.rmtree(folder, ignore_errors=True)  # a user's first sweep into a new folder
-        try:
-            start, cpu0 = time.perf_counter(), _cpu()
-            manifest = batch.render_sweep(SCENE, jobs, folder, spp=args.spp, session=session,
-                                          progress=False, params=session.load_params, **kw)
-            seconds = ((time.perf_counter() - start) / len(jobs),
-                       (_cpu() - cpu0) / len(jobs))
-        finally:
-            local.write_frame, _util.os.fsync = real_write, real_fsync
-        assert manifest.ok and manifest.count("rendered") == len(jobs)
-        sizes = [p.stat().st_size for p in folder.iterdir() if p.suffix in (".exr", ".png")]
-        files[option] = sum(sizes) / len(jobs)
-        return seconds
-
+    rng = random.Random(1)
+    block = min(args.block, len(jobs))
+    check = None
     for r in range(args.rounds):
-        order = ["bare", *options]
-        for name in (order if r % 2 == 0 else order[::-1]):
-            if name == "bare":
-                wall, used = bare_loop(session, values, args.spp)
-                session.reset()
+        lo = (r * block) % len(jobs)
+        part = [jobs[(lo + i) % len(jobs)] for i in range(block)]
+        order = arms[:]
+        rng.shuffle(order)
+        for name in order:
+            gc.collect()  # no collection of an earlier block's garbage inside this one
+            if name in ("bare", CONTROL):
+                w, c, image = bare_block(session, part, args.spp)
+                check = (image, r) if name == "bare" else check
             else:
                 dr.kernel_history()
-                wall, used = timed_sweep(name)
+                folder = out / name.replace(" ", "_").replace("+", "_")
+                w, c, sizes[name] = _timed_sweep(name, part, folder, args, session)
                 history += [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
-            times[name].append(wall)
-            cpu[name].append(used)
+            wall[name].append(w)
+            cpu[name].append(c)
     dr.set_flag(dr.JitFlag.KernelHistory, False)
-    bare = times["bare"]
+    # fairness: the hand loop's image of the last round's first job against the sweep's EXR
+    from mi_normalmap.io.exr import read_exr
+
+    swept = read_exr(out / "default" / "frame_0000.exr")[0]
+    diff = float(np.max(np.abs(swept - check[0])))
     rows = {}
-    for o in options:
-        ratios = [s / b for s, b in zip(times[o], bare)]
-        rows[o] = {"ms": statistics.median(times[o]) * 1e3,
-                   "cpu_overhead": statistics.median(
-                       [s / b for s, b in zip(cpu[o], cpu["bare"])]) - 1,
-                   "cpu_ms": statistics.median(cpu[o]) * 1e3,
-                   "overhead": statistics.median(ratios) - 1,
-                   "overhead_min": min(times[o]) / min(bare) - 1, "ratios": ratios,
-                   "bytes": files[o], "fps": 1 / statistics.median(times[o])}
-    return {"kind": kind, "bare_ms": statistics.median(bare) * 1e3, "options": rows,
-            "bare_cpu_ms": statistics.median(cpu["bare"]) * 1e3,
+    for o in [CONTROL, *options]:
+        rw = _ci([a / b - 1 for a, b in zip(wall[o], wall["bare"])])
+        rc = _ci([a / b - 1 for a, b in zip(cpu[o], cpu["bare"])])
+        rows[o] = {"ms": statistics.median(wall[o]) * 1e3,
+                   "cpu_ms": statistics.median(cpu[o]) * 1e3, "wall": rw, "cpu": rc,
+                   "bytes": sizes.get(o, 0.0), "fps": 1 / statistics.median(wall[o])}
+    return {"kind": kind, "bare_ms": statistics.median(wall["bare"]) * 1e3, "options": rows,
+            "bare_cpu_ms": statistics.median(cpu["bare"]) * 1e3, "block": block,
+            "rounds": args.rounds, "image_diff": diff,
             "compiled": sum(not k["cache_hit"] for k in history),
             "new_kernels": len({k["hash"] for k in history} - first),
             "launches": len(history)}
+
+
+def verdict(r, target=0.05) -> str:
+    """The HEADLINE verdict of one sweep kind against ``target`` (wall time)."""
+    med, lo, hi = r["options"]["default"]["wall"]
+    _, clo, chi = r["options"][CONTROL]["wall"]
+    if not (clo <= 0 <= chi) or chi - clo > target:
+        return (f"NOT RESOLVED (the control's interval [{100 * clo:+.1f}, {100 * chi:+.1f}] % "
+                "does not hold 0 or is wider than the target: too noisy; more --rounds or a "
+                "quieter machine)")
+    if hi <= target:
+        return f"MET (the interval's upper end {100 * hi:+.1f} % <= {100 * target:.0f} %)"
+    if lo > target:
+        return f"NOT MET (the interval's lower end {100 * lo:+.1f} % > {100 * target:.0f} %)"
+    return (f"UNDECIDED (the interval [{100 * lo:+.1f}, {100 * hi:+.1f}] % holds "
+            f"{100 * target:.0f} %)")
+
+
+def fixed_costs(args, session, reps: int = 9) -> dict:
+    """The sweep's bookkeeping without render and files (render_frame returns the last
+    image, write_frame only makes the row): seconds per render_sweep call of 1 job and of
+    ``--block`` jobs, medians of ``reps``; their difference gives the cost per job, the rest
+    the fixed cost per call (lock, keys, scene hash, manifest, scans of the folder)."""
+    from mi_normalmap.batch import frames, local
+
+    image = np.zeros((args.res, args.res, 3), np.float32)
+    real_render, real_write = local.render_frame, local.write_frame
+    local.render_frame = lambda session, job, reference=None: (image, 0.0, None)
+    local.write_frame = lambda out_dir, job, key, ctx, *rest, **kw: frames._row(
+        job, "rendered", key, ctx)
+    from mi_normalmap import batch
+
+    times = {}
+    try:
+        for n in (1, args.block):
+            jobs = light_jobs(n)
+            t = []
+            for k in range(reps + 1):  # the first call warms up, not counted
+                folder = Path(args.out) / "fixed"
+                shutil.rmtree(folder, ignore_errors=True)
+                start = time.perf_counter()
+                batch.render_sweep(SCENE, jobs, folder, spp=args.spp, session=session,
+                                   progress=False, params=session.load_params)
+                t.append(time.perf_counter() - start)
+            times[n] = statistics.median(t[1:])
+    finally:
+        local.render_frame, local.write_frame = real_render, real_write
+    per_job = (times[args.block] - times[1]) / max(args.block - 1, 1)
+    return {"call_1": times[1], "call_block": times[args.block], "per_job": per_job,
+            "fixed": times[1] - per_job}
 
 
 def writer_start(reps: int = 5) -> dict:
@@ -213,10 +323,13 @@ def writer_start(reps: int = 5) -> dict:
 
 def file_costs(session, job, args, reps: int = 20) -> list[dict]:
     """CPU time (this thread) and size of each file a frame can have, for one rendered frame
-    of the sweep: the PNG preview, the EXR under each compression, and the fsync of an
-    atomic write (the same EXR written with and without it)."""
+    of the sweep: the PNG preview, the EXR under each compression, without fsync, the way
+    it was written before (streamed into a Python file object, a scan of the folder per
+    file), and the sweep's own write of a frame (header included)."""
     from mi_normalmap import _util
+    from mi_normalmap.batch import frames
     from mi_normalmap.images import write_png_preview
+    from mi_normalmap.io import exr
     from mi_normalmap.io.exr import COMPRESSIONS, write_exr
 
     image = session.render(job)
@@ -224,6 +337,10 @@ def file_costs(session, job, args, reps: int = 20) -> list[dict]:
     out = Path(args.out) / "files"
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
+    for k in range(args.frames):  # a sweep folder's worth of files for the per-file scan
+        (out / f"frame_{k:04d}.exr").write_bytes(b"")
+    meta = {f: "x" * 64 for f in frames.HEADER_FIELDS if f != "render_time_s"}
+    meta["render_time_s"] = 0.05
 
     def cost(write, path):
         write(path)  # warm
@@ -234,16 +351,23 @@ def file_costs(session, job, args, reps: int = 20) -> list[dict]:
                 "wall_ms": (time.perf_counter() - wall) / reps * 1e3,
                 "bytes": path.stat().st_size}
 
+    def streamed(p):
+        f, _ = exr._exr_file(image, meta, None, "none", "write_exr")
+        _util.atomic_write(p, f.write)
+
     rows = [{"file": "PNG preview (zlib level 1)",
              **cost(lambda p: write_png_preview(p, image, compress_level=1), out / "f.png")}]
     for c in ("none", *[c for c in COMPRESSIONS if c != "none"]):
         rows.append({"file": f"EXR {c}",
                      **cost(lambda p: write_exr(p, image, compression=c), out / f"{c}.exr")})
+    rows.append({"file": "EXR none, streamed (before)", **cost(streamed, out / "s.exr")})
+    rows.append({"file": "sweep frame (header, EXR)", **cost(
+        lambda p: frames.write_frame_files(p.parent, p.stem, image, meta), out / "w.exr")})
     real = _util.os.fsync
     _util.os.fsync = lambda fd: None
     try:
-        rows.append({"file": "EXR none, no fsync",
-                     **cost(lambda p: write_exr(p, image, compression="none"), out / "n.exr")})
+        rows.append({"file": "sweep frame, no fsync", **cost(
+            lambda p: frames.write_frame_files(p.parent, p.stem, image, meta), out / "n.exr")})
     finally:
         _util.os.fsync = real
     return rows
@@ -417,7 +541,10 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--spp", type=int, default=16)
-    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=20,
+                    help="paired blocks per sweep kind (default 20)")
+    ap.add_argument("--block", type=int, default=20,
+                    help="jobs per block: each arm renders this many per round (default 20)")
     ap.add_argument("--options", action="store_true",
                     help="also measure the other file options (zip, rle, preview, no fsync)")
     ap.add_argument("--noop-jobs", dest="noop_jobs", type=int, default=1000)
@@ -454,50 +581,66 @@ def main(argv=None) -> int:
         print(f"\n1. {n} frames of rotating.xml at {args.res}x{args.res}, {args.spp} spp, "
               "llvm_ad_rgb")
         session = batch.SceneSession(SCENE, params)
-        options = ["default", "process", "no files"] + (
-            [o for o in OPTIONS if o not in ("default", "process", "no files")]
-            if args.options else [])
+        options = ["default", "no files"] + (
+            [o for o in OPTIONS if o not in ("default", "no files")] if args.options else [])
         results = [overhead("light", light_jobs(n), args, session, options),
                    overhead("rotation", rotation_jobs(n, ROTATION_AXIS), args, session,
                             options)]
-        print(f"{args.rounds} rounds of (bare loop, sweeps), interleaved; per frame, medians; "
-              "overhead = median of the per-round ratios sweep / bare (beside it: ratio of "
-              "the minima, and each round's ratio). default = EXR (no compression) + manifest "
-              "row per frame, no PNG preview, writer='auto' ({n} jobs: a thread of this process "
-              "on CPU variants); process = the same, written by a writer process")
-        print("CPU = CPU time of this process (all threads) and of its writer process per "
-              "frame, and its overhead "
-              "(median of the per-round ratios): less sensitive to other processes' load")
-        print(f"{'sweep':9} {'files':12} {'ms/frame':>9} {'overhead':>9} {'(minima)':>9} "
-              f"{'CPU ms':>7} {'CPU ovh':>8} {'KB/frame':>9}  rounds")
+        block = results[0]["block"]
+        print(f"{args.rounds} rounds per sweep; each round takes the next {block} of the {n} "
+              f"jobs and runs them as: the hand loop (per job: the update as a Mitsuba value, "
+              f"params.update(), mi.render, the image as numpy), the hand loop again "
+              f"('{CONTROL}', the control), and one render_sweep of those {block} jobs per "
+              "arm into a new folder, in a shuffled order. default = render_sweep as a user "
+              "calls it (EXR without compression + manifest row per job, no PNG preview, "
+              "writer thread); no files = the same with the files' writing taken out.")
+        print("overhead = median over rounds of (arm / hand loop of the same round) - 1, "
+              "[distribution-free 95 % interval of that median]; wall time (the target) and "
+              "CPU time of this process, all threads (+ a writer process where one runs)")
+        print(f"{'sweep':9} {'arm':12} {'ms/frame':>9} {'wall overhead [95% CI]':>26} "
+              f"{'CPU ms':>7} {'CPU overhead [95% CI]':>26} {'KB/frame':>9}")
+
+        def pct(t):
+            return f"{100 * t[0]:+6.1f}% [{100 * t[1]:+5.1f}, {100 * t[2]:+5.1f}]"
+
         for r in results:
-            print(f"{r['kind']:9} {'bare loop':12} {r['bare_ms']:9.1f} {'':9} {'':9} "
+            print(f"{r['kind']:9} {'hand loop':12} {r['bare_ms']:9.1f} {'':26} "
                   f"{r['bare_cpu_ms']:7.1f}")
             for o, x in r["options"].items():
-                print(f"{'':9} {o:12} {x['ms']:9.1f} {100 * x['overhead']:8.1f}% "
-                      f"{100 * x['overhead_min']:8.1f}% {x['cpu_ms']:7.1f} "
-                      f"{100 * x['cpu_overhead']:7.1f}% {x['bytes'] / 1024:9.0f}  "
-                      + " ".join(f"{v:.3f}" for v in x["ratios"]))
+                print(f"{'':9} {o:12} {x['ms']:9.1f} {pct(x['wall']):>26} {x['cpu_ms']:7.1f} "
+                      f"{pct(x['cpu']):>26} {x['bytes'] / 1024:9.0f}")
+        for r in results:
+            print(f"{r['kind']} fairness: the hand loop's image vs the sweep's EXR of the same "
+                  f"job: max |difference| {r['image_diff']:.3g}")
+        fc = fixed_costs(args, session)
+        print(f"sweep bookkeeping without render or files: {1e3 * fc['fixed']:.1f} ms per "
+              f"render_sweep call + {1e3 * fc['per_job']:.2f} ms per job (calls of 1 and "
+              f"{block} jobs: {1e3 * fc['call_1']:.1f} / {1e3 * fc['call_block']:.1f} ms); the "
+              f"fixed part is in every {block}-job block above, i.e. "
+              f"{100 * fc['fixed'] / block / (results[0]['bare_ms'] / 1e3):.1f} % of a light "
+              f"frame there, {100 * fc['fixed'] / n / (results[0]['bare_ms'] / 1e3):.1f} % in "
+              f"one {n}-job sweep")
         print(f"\nper-frame files of one {args.res}x{args.res} frame, written alone "
               "(CPU time of the writing thread, wall time, size):")
         for f in file_costs(session, batch.normalize_jobs(light_jobs(1), spp=args.spp)[0], args):
-            print(f"  {f['file']:28} CPU {f['cpu_ms']:6.2f} ms  wall {f['wall_ms']:6.2f} ms  "
+            print(f"  {f['file']:30} CPU {f['cpu_ms']:6.2f} ms  wall {f['wall_ms']:6.2f} ms  "
                   f"{f['bytes'] / 1024:7.0f} KB")
-        w = writer_start()
-        print(f"writer process: start to ready {w['ready_ms']:.0f} ms wall, {w['cpu_ms']:.0f} ms "
-              f"CPU (its imports; overlapped with the first renders), stop {w['stop_ms']:.1f} ms")
+        if args.options:
+            w = writer_start()
+            print(f"writer process: start to ready {w['ready_ms']:.0f} ms wall, "
+                  f"{w['cpu_ms']:.0f} ms CPU (its imports; overlapped with the first renders), "
+                  f"stop {w['stop_ms']:.1f} ms")
         for r in results:
             print(f"{r['kind']} sweeps: kernels compiled after the first job {r['compiled']}, "
                   f"kernel hashes the first job did not launch {r['new_kernels']} "
                   f"({r['launches']} launches)")
         for r in results:
-            d = r["options"]["default"]
-            t = r["options"]["process"]
-            print(f"HEADLINE {r['kind']} sweep (EXR + manifest row per frame): overhead "
-                  f"{100 * d['overhead']:.1f}% wall, {100 * d['cpu_overhead']:.1f}% CPU time, "
-                  f"vs the bare mi.render loop (target <= 5%); with a writer process instead "
-                  f"{100 * t['overhead']:.1f}% wall, "
-                  f"{100 * t['cpu_overhead']:.1f}% CPU")
+            d, c = r["options"]["default"], r["options"][CONTROL]
+            nf = r["options"]["no files"]
+            print(f"HEADLINE {r['kind']} sweep (EXR + manifest row per frame) vs the hand loop: "
+                  f"overhead {pct(d['wall'])} wall, {pct(d['cpu'])} CPU ({r['rounds']} paired "
+                  f"blocks of {r['block']} frames); control {pct(c['wall'])}; no files "
+                  f"{pct(nf['wall'])}; target <= 5 %: {verdict(r)}")
         reload_s = reload_per_frame(args, args.reload_frames)
         rot = results[1]["options"]["default"]["ms"] / 1e3
         print(f"old way, XML reloaded per frame ($angle, {args.reload_frames} frames): "

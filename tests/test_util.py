@@ -53,6 +53,22 @@ def test_stale_temporaries_are_removed_only_when_their_writer_is_gone(tmp_path):
     assert all(p.exists() for p in keep)
 
 
+def test_stale_temporaries_of_every_name_are_removed_in_one_scan(tmp_path):
+    """clean_stale_temporaries_in: the same rule for every name in the folder at once (dead
+    writer or older than STALE_TMP_AGE_S); live writers' and look-alike files are kept."""
+    dead, alive = _dead_pid(), os.getppid()
+    stale = [tmp_path / f".a.exr.{dead}.{'a' * 12}.tmp", tmp_path / f".b.png.{dead}.{'b' * 12}.tmp"]
+    old_live = tmp_path / f".c.exr.{alive}.{'c' * 12}.tmp"
+    keep = [tmp_path / f".d.exr.{alive}.{'d' * 12}.tmp", tmp_path / f".e.exr.{dead}.notours.tmp",
+            tmp_path / "f.exr.tmp", tmp_path / "g.exr"]
+    for p in stale + [old_live] + keep:
+        p.write_bytes(b"x")
+    past = time.time() - U.STALE_TMP_AGE_S - 10
+    os.utime(old_live, (past, past))
+    assert sorted(U.clean_stale_temporaries_in(tmp_path)) == sorted(stale + [old_live])
+    assert all(p.exists() for p in keep)
+
+
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="zombies are read from /proc")
 def test_a_zombie_writer_counts_as_gone(tmp_path):
     """A writer killed but not yet reaped (a zombie: an orphan in a container whose init does

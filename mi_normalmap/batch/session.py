@@ -90,6 +90,7 @@ class SceneSession:
         self.xml_params = dict(xml_params)
         self.params = mi.traverse(self.scene)
         self.originals: dict = {}
+        self._matrices: dict = {}  # id of a loaded transform in originals -> its numpy matrix
         self._touched: set[str] = set()
         self._memory_checked: set[int] = set()  # spp values whose film memory was checked
         self.prepare(self._swept)
@@ -104,10 +105,12 @@ class SceneSession:
 
         changed = False
         for key in keys:
-            target = self._check(target_key(key), key)
-            self._swept.add(key)
-            if target in self.originals:
+            target = target_key(key)
+            if target in self.originals:  # checked and kept already (every job after the first)
+                self._swept.add(key)
                 continue
+            target = self._check(target, key)
+            self._swept.add(key)
             value = self.params[target]
             if not isinstance(value, (bool, int, float, str)):
                 # traverse hands out references to the plugin's own members: keep a copy,
@@ -195,7 +198,10 @@ class SceneSession:
         axis = axis / np.linalg.norm(axis)
         rot = np.array(mi.ScalarTransform4f().rotate(axis.tolist(), float(angle)).matrix,
                        dtype=np.float64)
-        loaded = np.array(orig.matrix, dtype=np.float64).reshape(4, 4)
+        loaded = self._matrices.get(id(orig))
+        if loaded is None:  # the loaded matrix read back once per parameter, not per job
+            loaded = self._matrices[id(orig)] = np.array(orig.matrix,
+                                                         dtype=np.float64).reshape(4, 4)
         return type(orig)(type(orig.matrix)(rot @ loaded))
 
     def _image_file(self, orig, name):

@@ -433,3 +433,62 @@ def test_film_memory_is_checked_once_per_load_and_spp(scalar, tmp_path, monkeypa
     manifest = sweep(scene, jobs, tmp_path / "out")
     assert manifest.count("rendered") == len(jobs)
     assert [(a[0], a[1]) for a in calls] == [(8, 8), (8, 8), (6, 6)]
+
+
+def _dead_pid() -> int:
+    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    return int(proc.stdout)
+
+
+def test_stale_temporaries_are_removed_once_per_sweep_not_per_file(scalar, tmp_path,
+                                                                  monkeypatch):
+    """Temporaries of dead writers in the folder, of any name (also of jobs this sweep does
+    not write), are gone after the sweep; a fresh one of a live writer is kept. The folder
+    is scanned before the first job and after the last, never per written file."""
+    from mi_normalmap import _util
+
+    scene = write_scene(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    dead, alive = _dead_pid(), os.getppid()
+    stale = [out / f".frame_0000.exr.{dead}.{'a' * 12}.tmp",
+             out / f".frame_0099.exr.{dead}.{'b' * 12}.tmp",
+             out / f".frame_0099.png.{dead}.{'c' * 12}.tmp"]
+    live = out / f".frame_0001.exr.{alive}.{'d' * 12}.tmp"
+    for p in stale + [live]:
+        p.write_bytes(b"v/1\x01")
+    per_file, per_folder = [], []
+    real = _util.clean_stale_temporaries_in
+    monkeypatch.setattr(_util, "clean_stale_temporaries",
+                        lambda path: per_file.append(path) or [])
+    monkeypatch.setattr(local, "clean_stale_temporaries_in",
+                        lambda d: per_folder.append(d) or real(d))
+    m = sweep(scene, [{"light.intensity.value": float(k)} for k in range(1, 4)], out)
+    assert m.count("rendered") == 3
+    assert not any(p.exists() for p in stale) and live.exists()
+    assert per_file == [] and per_folder == [out, out]
+
+
+def test_the_manifest_sync_syncs_the_folder_first(tmp_path, monkeypatch):
+    """Every sync of the manifest fsyncs the folder (the renames of the EXRs its rows name)
+    before the manifest itself; on append (when due) and on close."""
+    import stat as st
+
+    from mi_normalmap.batch.manifest import ManifestWriter
+
+    synced = []
+    real = os.fsync
+
+    def record(fd):
+        synced.append("dir" if st.S_ISDIR(os.fstat(fd).st_mode) else "file")
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", record)
+    w = ManifestWriter(tmp_path / "manifest.jsonl", sync_every_s=0.0)
+    time.sleep(0.01)
+    w.append({"name": "a"})
+    assert synced == ["dir", "file"]
+    w.close()
+    assert synced == ["dir", "file"] * 2
+    assert [r["name"] for r in manifest_lines(tmp_path)] == ["a"]

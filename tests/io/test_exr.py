@@ -490,3 +490,25 @@ def test_side_by_side_bad_input(kwargs, match):
     """Empty input, label count mismatch and negative gaps are refused."""
     with pytest.raises(ValueError, match=match):
         side_by_side(**kwargs)
+
+
+@pytest.mark.parametrize("compression", ["none", "zip"])
+def test_in_memory_and_streamed_writes_give_the_same_file(tmp_path, monkeypatch, compression):
+    """An image up to IN_MEMORY_BYTES is encoded in memory and written with one call, a
+    larger one streamed to the file: both give the same bytes, those of encode_exr, and read
+    back bit for bit with the header; a failed streamed write leaves nothing."""
+    img = np.random.default_rng(3).random((37, 29, 3)).astype(np.float32)
+    meta = {"job": "a", "n": 3, "t": 0.25}
+    write_exr(tmp_path / "mem.exr", img, meta, compression=compression)
+    monkeypatch.setattr(exr, "IN_MEMORY_BYTES", img.nbytes - 1)
+    write_exr(tmp_path / "stream.exr", img, meta, compression=compression)
+    data = (tmp_path / "mem.exr").read_bytes()
+    assert data == (tmp_path / "stream.exr").read_bytes()
+    assert data == bytes(exr.encode_exr(img, meta, compression=compression))
+    back, got = read_exr(tmp_path / "stream.exr")
+    np.testing.assert_array_equal(back, img)
+    assert got == meta
+    _fail_exr(monkeypatch)
+    with pytest.raises(OSError, match="simulated"):
+        write_exr(tmp_path / "broken.exr", img)
+    assert _dir_listing(tmp_path) == {"mem.exr", "stream.exr"}
