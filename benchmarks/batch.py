@@ -189,8 +189,9 @@ def overhead(kind, jobs, args, session, options):
     """Paired blocks: per round, ``--block`` consecutive jobs of ``jobs`` (the next block
     every round, cycling), run as the hand loop, as the hand loop again (the control), and
     as one render_sweep per entry of ``options`` (each into a new folder), in a shuffled
-    order (fixed seed). Per arm the per-round ratios arm / hand loop (wall and CPU time),
-    their median and a distribution-free 95 % interval."""
+    order (fixed seed). Per arm the per-round ratios (wall and CPU time) to the round's hand
+    loops (the control: to the first; a sweep: to the mean of the two), their median and a
+    distribution-free 95 % interval."""
     import random
 
     import drjit as dr
@@ -237,9 +238,14 @@ def overhead(kind, jobs, args, session, options):
     swept = read_exr(out / "default" / "frame_0000.exr")[0]
     diff = float(np.max(np.abs(swept - check[0])))
     rows = {}
+    # the control against the first hand loop; the sweeps against the mean of the round's two
+    # hand loops (half the variance of one)
+    base_w = [(a + b) / 2 for a, b in zip(wall["bare"], wall[CONTROL])]
+    base_c = [(a + b) / 2 for a, b in zip(cpu["bare"], cpu[CONTROL])]
     for o in [CONTROL, *options]:
-        rw = _ci([a / b - 1 for a, b in zip(wall[o], wall["bare"])])
-        rc = _ci([a / b - 1 for a, b in zip(cpu[o], cpu["bare"])])
+        bw, bc = (wall["bare"], cpu["bare"]) if o == CONTROL else (base_w, base_c)
+        rw = _ci([a / b - 1 for a, b in zip(wall[o], bw)])
+        rc = _ci([a / b - 1 for a, b in zip(cpu[o], bc)])
         rows[o] = {"ms": statistics.median(wall[o]) * 1e3,
                    "cpu_ms": statistics.median(cpu[o]) * 1e3, "wall": rw, "cpu": rc,
                    "bytes": sizes.get(o, 0.0), "fps": 1 / statistics.median(wall[o])}
@@ -594,7 +600,8 @@ def main(argv=None) -> int:
               "arm into a new folder, in a shuffled order. default = render_sweep as a user "
               "calls it (EXR without compression + manifest row per job, no PNG preview, "
               "writer thread); no files = the same with the files' writing taken out.")
-        print("overhead = median over rounds of (arm / hand loop of the same round) - 1, "
+        print("overhead = median over rounds of (arm / hand loop of the same round) - 1 (a "
+              "sweep: over the mean of the round's two hand loops), "
               "[distribution-free 95 % interval of that median]; wall time (the target) and "
               "CPU time of this process, all threads (+ a writer process where one runs)")
         print(f"{'sweep':9} {'arm':12} {'ms/frame':>9} {'wall overhead [95% CI]':>26} "
