@@ -1,26 +1,28 @@
 """Sweeps on a loaded scene: overhead, kernel reuse, frames per second, and error vs spp vs time.
 
-    python benchmarks/batch.py [--frames 100] [--res 256] [--spp 16] [--rounds 3] [--options]
-                               [--out out/bench_batch] [--no-dask] [--no-chart]
-                               [--only-chart] [--only-bookkeeping]
+    python benchmarks/batch.py [--frames 100] [--res 256] [--spp 16] [--rounds 20]
+                               [--block 20] [--options] [--out out/bench_batch] [--no-dask]
+                               [--no-chart] [--only-chart] [--only-bookkeeping]
 
 1. Overhead (llvm_ad_rgb): ``--frames`` jobs of ``scenes/rotating.xml`` (the brick quad under
    ``tangentnormalmap``) at ``--res``, once a light sweep (``light.position``) and once a
-   rotation sweep (``quad.rotate``). Per frame: :func:`mi_normalmap.batch.render_sweep` as a
-   user calls it, into a new folder (update, render, EXR + manifest row; the default: no PNG
-   preview, EXR without compression) against a bare warm loop on the same loaded scene
-   (``params[k] = v; params.update(); mi.render; dr.eval; dr.sync_thread()``, no files).
-   Bare loop and sweeps alternate ``--rounds`` times (order reversed every other round);
-   the overhead is the median of the per-round ratios sweep / bare (a shared machine
-   drifts), in wall time (the target) and in this process's CPU time (less sensitive to
-   other processes; it includes a writer process where one runs). The default
-   (``writer="auto"``) writes the files by a thread of this process on CPU variants;
-   "process" is the same sweep with its files written by a writer process
-   (``writer="process"``), "no files" the same sweep with the writing of its files taken out;
-   with ``--options`` also ZIP / RLE compression, the PNG preview, preview + ZIP (the old
-   default) and the default without ``fsync``. Kernels: Dr.Jit's kernel history over the
-   sweeps, counting kernels compiled (not a cache hit) and kernels whose hash the first job
-   did not launch. Beside it, the old way: the XML reloaded with ``$angle`` for every frame.
+   rotation sweep (``quad.rotate``), on one loaded :class:`~mi_normalmap.batch.SceneSession`.
+   Paired blocks: each of ``--rounds`` rounds takes the next ``--block`` jobs and runs them as
+   the hand loop a user writes for the same images (:func:`hand_loop`: the update as a
+   Mitsuba value, ``params.update()``, ``mi.render``, the image as numpy; no files), the
+   hand loop again (the control: an A/A comparison), and one
+   :func:`mi_normalmap.batch.render_sweep` per arm into a new folder: "default" as a user
+   calls it (EXR without compression + manifest row per job, writer thread on CPU
+   variants), "no files" (the writing of its files taken out); with ``--options`` also a
+   writer process, ZIP / RLE, the PNG preview, preview + ZIP and the default without
+   ``fsync``. Arms in a shuffled order per round. Per arm: the median over rounds of the
+   ratio to the round's hand loops (the control to the first, a sweep to the mean of both)
+   with a distribution-free 95 % interval, in wall time (the target) and in process CPU
+   time; a HEADLINE line per sweep with the verdict against 5 % (:func:`verdict`). Beside
+   it: the hand loop's image against the sweep's EXR of the same job, the sweeps' fixed
+   cost per call, each file's cost alone, kernels compiled after the first job (Dr.Jit's
+   kernel history over all sweep blocks), and the old way: the XML reloaded with ``$angle``
+   for every frame.
 2. Frames per second: a fresh sweep (scene load and first compile included), the warm sweep
    of 1., and a ``distributed.LocalCluster`` of 2 worker processes (1 thread each) on loopback,
    cold (workers load the scene and compile) and warm (scenes cached in the workers).
