@@ -143,8 +143,9 @@ def _exr_file(image, metadata, channels, compression, func: str):
 def encode_exr(image, metadata: Mapping[str, str | int | float] | None = None,
                channels: Sequence[str] | None = None, *, compression: str = "zip"
                ) -> memoryview:
-    """The bytes of the OpenEXR file :func:`write_exr` writes for these arguments (the same
-    checks and errors), encoded in memory: a read-only ``memoryview``."""
+    """The bytes of the OpenEXR file :func:`write_exr` writes for these arguments, encoded
+    in memory: a read-only ``memoryview``. The same checks and errors as :func:`write_exr`
+    (their messages name it)."""
     exr, _ = _exr_file(image, metadata, channels, compression, "encode_exr")
     data = io.BytesIO()
     exr.write(data)
