@@ -30,9 +30,37 @@ import sys
 import time
 from pathlib import Path
 
-from ._util import one_line as _one_line
-
 __all__ = ["main", "build_parser"]
+
+
+def _one_line(exc, **kwargs) -> str:
+    # imported on use: ``_util`` imports numpy, which must not be loaded before main() has
+    # chosen the BLAS threads (:func:`_one_blas_thread`)
+    from ._util import one_line
+
+    return one_line(exc, **kwargs)
+
+
+#: Commands that do no linear algebra on large matrices (their numpy work is element-wise).
+_NO_BLAS_COMMANDS = ("tangents", "convert")
+
+
+def _one_blas_thread(argv: list[str]) -> None:
+    """For ``tangents`` and ``convert``, start numpy's OpenBLAS with one thread.
+
+    OpenBLAS starts a thread per core when numpy is imported, and each one spins for about
+    0.1 s before it sleeps: on a 2-core machine that is a core taken from the command's
+    start (imports, the backend probe, the parse) for nothing, since these commands make no
+    BLAS call (measured: benchmarks/tangents_cli.py, docs/tangents.md). Only before numpy is
+    imported and only where the user has not chosen (``$OPENBLAS_NUM_THREADS`` set wins);
+    the backend probe's child process inherits it.
+    """
+    if "numpy" in sys.modules or not argv or argv[0] not in _NO_BLAS_COMMANDS:
+        return
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+        if var in os.environ:
+            return
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
 EXIT_USAGE = 2
 
@@ -775,6 +803,7 @@ def main(argv: list[str] | None = None) -> int:
     A user's mistake is one line on stderr and status 2 (:data:`EXIT_USAGE`); Ctrl-C is one
     line and status 130 (outputs are written atomically, so nothing partial is left).
     """
+    _one_blas_thread(sys.argv[1:] if argv is None else list(argv))
     try:
         return _main(argv)
     except KeyboardInterrupt:

@@ -978,3 +978,48 @@ def test_to_mitsuba_snaps_signs_within_rounding_of_one(scalar):
     np.testing.assert_array_equal(got, [1.0, -1.0, 1.0])
     with pytest.raises(ValueError, match=r"tsign contains 0\.5; accepted values: -1 and \+1"):
         to_mitsuba(mesh, np.tile([1.0, 0, 0], (3, 1)), [0.5, 1.0, 1.0])
+
+
+@pytest.mark.parametrize("index_type", ["char", "uchar", "short", "ushort", "int", "uint",
+                                        "float", "double"])
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian"])
+def test_read_ply_triangles_give_what_the_fan_path_gives(tmp_path, index_type, fmt):
+    """A triangles-only PLY takes its faces straight from the index list (no fan gather):
+    the same uint32 faces as triangulating it as fans, for every index type (float index
+    lists keep the fan path's conversion), and the same error for a negative index."""
+    from mi_normalmap.io._polygons import fan_triangulate
+
+    faces = np.array([[0, 1, 2], [2, 1, 3], [3, 1, 0]])
+    head = (f"ply\nformat {fmt} 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+            f"property float z\nelement face {len(faces)}\n"
+            f"property list uchar {index_type} vertex_indices\nend_header\n").encode()
+    pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], np.float32)
+    for bad in (False, True):
+        f = faces.copy()
+        if bad and index_type in ("char", "short", "int", "float", "double"):
+            f[1, 2] = -1
+        elif bad:
+            continue
+        if fmt == "ascii":
+            body = "".join(" ".join(map(str, p)) + "\n" for p in pos.tolist())
+            body += "".join("3 " + " ".join(map(str, r)) + "\n" for r in f.tolist())
+            data = head + body.encode()
+        else:
+            code = {"char": "b", "uchar": "B", "short": "h", "ushort": "H", "int": "i",
+                    "uint": "I", "float": "f", "double": "d"}[index_type]
+            data = head + pos.tobytes() + b"".join(struct.pack("<B3" + code, 3, *r)
+                                                    for r in f.tolist())
+        path = tmp_path / f"t_{fmt}_{index_type}_{bad}.ply"
+        path.write_bytes(data)
+        lists = plyio.read_ply_elements(path)[1]["face"]["vertex_indices"]
+        tri, _ = fan_triangulate(lists.counts)
+        try:
+            want = TriMesh(pos, lists.values.astype(np.int64)[tri]).faces
+        except ValueError as exc:
+            with pytest.raises(ValueError) as got:
+                read_ply(path)
+            assert str(got.value) == f"{path}: {exc}"
+            continue
+        got = read_ply(path).faces
+        assert got.dtype == want.dtype == np.uint32
+        np.testing.assert_array_equal(got, want)

@@ -202,3 +202,77 @@ def test_numpy_path_when_asked(monkeypatch):
     out = split_vertices(mesh, d["tangents"])
     monkeypatch.delenv("MI_NORMALMAP_SPLIT")
     np.testing.assert_array_equal(out[0].faces, split_vertices(mesh, d["tangents"])[0].faces)
+
+
+def _torus_case():
+    from mi_normalmap.tangents import corner_tangents
+
+    P, UV, F = _torus(40, 20, False)
+    mesh = TriMesh(P, F, UV, None)
+    corner = np.asarray(corner_tangents(mesh.positions, mesh.uvs, mesh.faces, None,
+                                        method="mikktspace"), np.float32)
+    return mesh, corner
+
+
+def _status(mesh, corner, tol=ANGLE_TOL_DEG):
+    k = tm._split_kernels()
+    nv = mesh.vertex_count
+    return k.one_cluster_per_vertex(np.ascontiguousarray(corner.reshape(-1, 4), np.float32),
+                                    mesh.faces.reshape(-1), nv, tm._split_args(mesh, tol),
+                                    np.empty(nv, np.int64), np.empty((nv, 3), np.float32),
+                                    np.empty(nv, np.float32))
+
+
+def test_no_split_pass_decides_only_when_no_vertex_splits():
+    """The one-pass kernel for meshes that need no split says OK exactly when the general
+    kernels find one cluster per vertex, SPLIT otherwise (also when the only split is at the
+    very last corner), INVALID for a corner the checks refuse; the results equal numpy's
+    either way."""
+    k = tm._split_kernels()
+    mesh, corner = _torus_case()
+    assert _status(mesh, corner) == k.OK
+    assert_same_split(mesh, corner)
+    for c in (0, corner.shape[0] * 3 - 1):              # the first corner, the last corner
+        bent = corner.copy().reshape(-1, 4)
+        bent[c, 3] = -bent[c, 3]                          # opposite sign: its own cluster
+        bent = bent.reshape(corner.shape)
+        last = mesh.faces.reshape(-1)[c]
+        shared = np.count_nonzero(mesh.faces.reshape(-1) == last) > 1
+        assert _status(mesh, bent) == (k.SPLIT if shared else k.OK)
+        new = assert_same_split(mesh, bent)
+        assert (new["tangents"].shape[0] > mesh.vertex_count) == shared
+    bad = corner.copy()
+    bad[-1, -1, 0] = np.nan
+    assert _status(mesh, bad) == k.INVALID
+    bad[0, 0, 3] = -bad[0, 0, 3]                          # a split before the bad corner
+    with pytest.raises(ValueError) as ref:
+        tm._split_vertices_numpy(mesh, bad)
+    with pytest.raises(ValueError) as new:
+        split_vertices(mesh, bad)
+    assert str(new.value) == str(ref.value)
+
+
+def test_unused_vertices_on_the_no_split_pass():
+    """A vertex no face uses gets Mitsuba's tangent of its normal and sign +1, as numpy."""
+    P = [[0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 5, 5], [1, 1, 0]]
+    F = [[0, 1, 2], [1, 4, 2]]
+    mesh = TriMesh(P, F, None, [[0, 0, 1], [0, 0, 1], [0, 0, 1], [0.0, 1.0, 0.0], [0, 0, 1]])
+    corner = np.r_[1.0, 0, 0, -1] * np.ones((2, 3, 4))
+    assert _status(mesh, corner) == tm._split_kernels().OK
+    new = assert_same_split(mesh, corner)
+    assert new["tsign"][3] == 1.0 and new["tsign"][0] == -1.0
+
+
+def test_split_copies_unless_told_not_to():
+    """split_vertices returns new arrays; the tangents file's private call (copy=False)
+    keeps the input's arrays when nothing splits, with the same values."""
+    mesh, corner = _torus_case()
+    out, t, s = split_vertices(mesh, corner)
+    shared, t2, s2 = tm._split_vertices(mesh, corner, ANGLE_TOL_DEG, False, copy=False)
+    for name in ("positions", "faces", "uvs"):
+        a, b = getattr(out, name), getattr(shared, name)
+        assert not np.shares_memory(a, getattr(mesh, name)), name
+        assert b is getattr(mesh, name), name
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(t, t2)
+    np.testing.assert_array_equal(s, s2)

@@ -441,7 +441,8 @@ def write_ply_arrays(path, vertex: Mapping[str, np.ndarray], faces: np.ndarray,
 
     def write(f) -> None:
         f.write(("\n".join(head) + "\n").encode("ascii"))
-        f.write(vrec.tobytes())
-        f.write(frec.tobytes())
+        # the records' own buffers (C-contiguous), not tobytes() copies of them
+        f.write(memoryview(vrec).cast("B"))
+        f.write(memoryview(frec).cast("B"))
 
     return atomic_write(path, write)

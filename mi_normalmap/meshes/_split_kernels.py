@@ -31,6 +31,8 @@ from .._aot import njit
 OK = 0
 #: :func:`unit_tangents` status: some corner is not (the numpy checks then name it).
 INVALID = 1
+#: :func:`one_cluster_per_vertex` status: some vertex needs more than one cluster.
+SPLIT = 2
 
 
 @njit(cache=True, nogil=True,
@@ -53,6 +55,66 @@ def unit_tangents(ct, t_out, w_out):
         t_out[c, 1] = y / length
         t_out[c, 2] = z / length
         w_out[c] = w
+    return OK
+
+
+@njit(cache=True, nogil=True,
+      aot="float32[:, ::1], uint32[::1], int64, float32, int64[::1], float32[:, ::1], float32[::1]")
+def one_cluster_per_vertex(ct, corner_vertex, nv, max_chord2, first_ref, tangent, sign):
+    """The case of a mesh that needs no split, in one pass and O(V) memory: every corner
+    checked as :func:`unit_tangents` checks it, normalised the same way, and compared with
+    the first corner of its vertex as :func:`cluster_corners` compares it.
+
+    Args:
+        ct: (C, 4) float32 corner tangents (xyz, w), C-contiguous.
+        corner_vertex: (C,) vertex of each corner (the faces, flattened).
+        nv: vertex count.
+        max_chord2: float32 squared chord of the angle tolerance.
+        first_ref: (nv,) int64 out: first corner of each vertex, -1 where no face uses it.
+        tangent: (nv, 3) float32 out: the unit tangent of that corner (zeros if unused).
+        sign: (nv,) float32 out: its sign ``w`` (+1 if unused).
+
+    Returns:
+        ``OK`` when every corner joins the cluster of its vertex's first corner (then the
+        outputs are :func:`number_clusters`' ``ref_corner``, ``tangent`` and ``sign``, and the
+        labels are the vertices); ``SPLIT`` at the first corner that does not (the outputs are
+        then partial: run :func:`unit_tangents` and the general kernels); ``INVALID`` at the
+        first corner :func:`unit_tangents` refuses.
+    """
+    for v in range(nv):
+        first_ref[v] = -1
+        tangent[v, 0] = np.float32(0.0)
+        tangent[v, 1] = np.float32(0.0)
+        tangent[v, 2] = np.float32(0.0)
+        sign[v] = np.float32(1.0)
+    C = ct.shape[0]
+    for c in range(C):
+        x, y, z, w = ct[c, 0], ct[c, 1], ct[c, 2], ct[c, 3]
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z) and np.isfinite(w)):
+            return INVALID
+        if w != np.float32(1.0) and w != np.float32(-1.0):
+            return INVALID
+        length = np.sqrt((x * x + y * y) + z * z)
+        if not (length > np.float32(0.0)) or not np.isfinite(length):
+            return INVALID
+        tx = x / length
+        ty = y / length
+        tz = z / length
+        v = corner_vertex[c]
+        if first_ref[v] < 0:
+            first_ref[v] = c
+            tangent[v, 0] = tx
+            tangent[v, 1] = ty
+            tangent[v, 2] = tz
+            sign[v] = w
+            continue
+        if sign[v] != w:
+            return SPLIT
+        dx = tx - tangent[v, 0]
+        dy = ty - tangent[v, 1]
+        dz = tz - tangent[v, 2]
+        if not ((dx * dx + dy * dy) + dz * dz <= max_chord2):
+            return SPLIT
     return OK
 
 

@@ -16,7 +16,7 @@ from .._util import atomic_write, stage
 from ..io import obj as objio
 from ..io import ply as plyio
 from ..io._polygons import fan_triangulate
-from .trimesh import ANGLE_TOL_DEG, TriMesh, _vertex_attribute, split_vertices
+from .trimesh import ANGLE_TOL_DEG, TriMesh, _split_vertices, _vertex_attribute
 
 __all__ = [
     "MESH_EXTENSIONS",
@@ -148,8 +148,13 @@ def read_ply(path, *, flip_v: bool = False, return_attributes: bool = False):
         bad = int(np.flatnonzero(lists.counts < 3)[0])
         raise ValueError(f"{path}: PLY face {bad} has {int(lists.counts[bad])} corners; "
                          "faces need at least 3")
-    tri, _ = fan_triangulate(lists.counts)
-    faces = lists.values.astype(np.int64)[tri]
+    values = lists.values
+    if (values.dtype.kind in "iu" and values.dtype.itemsize <= 4 and len(values) == 3 * len(lists.counts)
+            and int(lists.counts.max()) == 3):
+        faces = values.reshape(-1, 3)           # triangles only: TriMesh makes them uint32
+    else:
+        tri, _ = fan_triangulate(lists.counts)
+        faces = values.astype(np.int64)[tri]
     try:
         mesh = TriMesh(positions, faces, uvs, normals)
     except (TypeError, ValueError) as exc:
@@ -380,8 +385,8 @@ def compute_tangents_file(in_path, out_path, method: str = "mikktspace", *,
             write_npz(out_path, mesh, corner)
         count_out = mesh.vertex_count
     else:
-        with stage("split"):
-            split, t, s = split_vertices(mesh, corner, angle_tol_deg=angle_tol_deg)
+        with stage("split"):                   # (no copies: the arrays are only written)
+            split, t, s = _split_vertices(mesh, corner, angle_tol_deg, False, copy=False)
         with stage("write"):
             write_ply(out_path, split, t, s)
         count_out = split.vertex_count

@@ -298,7 +298,8 @@ def split_vertices(mesh: TriMesh, corner_tangents, *, angle_tol_deg: float = ANG
 
     Compiled (Numba, :mod:`mi_normalmap.meshes._split_kernels`): one pass in corner order,
     O(corners) for meshes whose vertices have few clusters (no sort; a mesh that needs no
-    split costs one comparison per corner). Without Numba a vectorised numpy version with
+    split costs one comparison per corner and allocates only per-vertex arrays; the general
+    kernels run when some vertex needs a second cluster). Without Numba a vectorised numpy version with
     the same result runs (one pass over the remaining corners per round).
 
     Args:
@@ -320,6 +321,13 @@ def split_vertices(mesh: TriMesh, corner_tangents, *, angle_tol_deg: float = ANG
         ValueError: ``corner_tangents`` has the wrong shape, a non-finite value, a zero
             tangent or a sign other than +-1, or ``angle_tol_deg`` is negative or not finite.
     """
+    return _split_vertices(mesh, corner_tangents, angle_tol_deg, return_source, copy=True)
+
+
+def _split_vertices(mesh: TriMesh, corner_tangents, angle_tol_deg, return_source, *, copy):
+    """:func:`split_vertices`; ``copy=False``: a mesh that needs no split comes back with
+    the input's own arrays (for a caller that only writes them out, such as
+    :func:`mi_normalmap.meshes.compute_tangents_file`)."""
     k = _split_kernels()
     if k is None:
         return _split_vertices_numpy(mesh, corner_tangents, angle_tol_deg=angle_tol_deg,
@@ -330,11 +338,33 @@ def split_vertices(mesh: TriMesh, corner_tangents, *, angle_tol_deg: float = ANG
         _check_corner_tangents(ct, mesh.face_count)                  # raises, naming the shape
     ct = np.ascontiguousarray(ct).reshape(-1, 4)
     n_corners, nv = ct.shape[0], mesh.vertex_count
+    corner_vertex = mesh.faces.reshape(-1)
+    # First the common case, no vertex splits: one pass, O(V) new memory (in a new process
+    # every new array is paid in page faults: the general kernels' ~170 MB for 1M triangles
+    # cost more than their work). Any corner that starts a second cluster: the general path.
+    first_ref = np.empty(nv, np.int64)
+    out_tangent = np.empty((nv, 3), np.float32)
+    out_sign = np.empty(nv, np.float32)
+    if k.one_cluster_per_vertex(ct, corner_vertex, nv, max_chord2, first_ref, out_tangent,
+                                out_sign) == k.OK:
+        normals = _mesh_normals(mesh)
+        if copy:
+            positions, out_normals = mesh.positions.copy(), normals.copy()
+            uvs = None if mesh.uvs is None else mesh.uvs.copy()
+            faces = mesh.faces.copy()
+        else:
+            positions, out_normals, uvs, faces = mesh.positions, normals, mesh.uvs, mesh.faces
+        unused = np.flatnonzero(first_ref < 0)
+        if unused.size:                                  # vertices no face uses
+            out_tangent[unused] = _coordinate_tangent(out_normals[unused])
+        out = TriMesh._checked(positions, faces, uvs, out_normals)
+        if return_source:
+            return out, out_tangent, out_sign, np.arange(nv)
+        return out, out_tangent, out_sign
     tangent = np.empty((n_corners, 3), np.float32)
     w = np.empty(n_corners, np.float32)
     if k.unit_tangents(ct, tangent, w) != k.OK:        # numpy's checks name the corner
         tangent, w = _check_corner_tangents(ct.reshape(-1, 3, 4), mesh.face_count)
-    corner_vertex = mesh.faces.reshape(-1)
     ref_of_corner = np.empty(n_corners, np.int64)
     first_ref = np.empty(nv, np.int64)
     next_ref = np.empty(n_corners, np.int64)
