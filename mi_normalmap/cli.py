@@ -62,6 +62,22 @@ def _one_blas_thread(argv: list[str]) -> None:
             return
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
+
+def _probe_at_start(argv: list[str]) -> None:
+    """Start the backend probe (:func:`_probe_early`) as the first thing ``tangents`` and
+    ``convert`` of an OBJ (without a chosen variant) do, before the parser and its imports: the probe
+    is a child process of ~0.3 s that the tangents wait for, and with a PLY input the parse
+    ends before it does. The command's own :func:`_probe_early` then finds it running."""
+    if not argv or argv[0] not in _NO_BLAS_COMMANDS or {"-h", "--help"} & set(argv):
+        return
+    from .variant import ENV_VAR
+
+    if argv[0] == "convert" and (os.environ.get(ENV_VAR) or any(
+            a == "--variant" or a.startswith("--variant=") for a in argv)
+            or not any(a.lower().endswith(".obj") for a in argv[1:])):
+        return                     # (glTF: tangents only when the file has none)
+    _probe_early()
+
 EXIT_USAGE = 2
 
 
@@ -803,7 +819,9 @@ def main(argv: list[str] | None = None) -> int:
     A user's mistake is one line on stderr and status 2 (:data:`EXIT_USAGE`); Ctrl-C is one
     line and status 130 (outputs are written atomically, so nothing partial is left).
     """
-    _one_blas_thread(sys.argv[1:] if argv is None else list(argv))
+    args = sys.argv[1:] if argv is None else list(argv)
+    _one_blas_thread(args)
+    _probe_at_start(args)
     try:
         return _main(argv)
     except KeyboardInterrupt:
