@@ -376,8 +376,13 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
     # order, so writing and reading back keeps the vertex order.
     source, vertex_of_corner = _unique_rows(corners, _compiled(), top)  # (V, 3), (C,)
 
-    tri_corners, polygon = fan_triangulate(sizes)
-    faces = vertex_of_corner[tri_corners]
+    if len(sizes) and int(sizes.min()) == 3 and int(sizes.max()) == 3:
+        # triangles only: the corners are the faces already (no fan gather, no copy)
+        faces = vertex_of_corner.reshape(-1, 3)
+        polygon = np.arange(len(sizes), dtype=np.int64)
+    else:
+        tri_corners, polygon = fan_triangulate(sizes)
+        faces = vertex_of_corner[tri_corners]
 
     positions = pools["v"][source[:, 0]].astype(np.float32)
     uvs = normals = None

@@ -262,3 +262,23 @@ def test_line_count_eight_bytes_at_a_time(data, a, b):
     assert bool(got_odd) == odd
     if not odd:
         assert lines == 1 + sum(c in (10, 11, 12, 13) for c in part)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_triangles_only_faces_are_the_welded_corners(tmp_path, monkeypatch, compiled):
+    """A file of triangles only takes its faces from the welded corners without the fan
+    gather: the same int64 (F, 3) faces and polygon numbers as the fan path gives, which the
+    same file with one quad (fan path) shows on its triangles."""
+    if not compiled:
+        monkeypatch.setattr(objio, "_compiled", lambda: None)
+    head = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\n"
+    tris = "f 1/1 2/2 3/3\nf 2/2 4/4 3/3\nf -1/-1 -3/-2 -4/-4\nf 3/1 2/2 4/3\n"
+    (tmp_path / "t.obj").write_text(head + tris)
+    (tmp_path / "q.obj").write_text(head + tris + "f 1/1 2/2 4/4 3/3\n")
+    t, q = objio.parse_obj(tmp_path / "t.obj"), objio.parse_obj(tmp_path / "q.obj")
+    assert t.faces.dtype == np.int64 and t.faces.shape == (4, 3) and t.faces.flags.c_contiguous
+    np.testing.assert_array_equal(t.polygon, np.arange(4))
+    assert t.polygon.dtype == q.polygon.dtype
+    np.testing.assert_array_equal(t.faces, q.faces[:4])
+    np.testing.assert_array_equal(t.vertex_source, q.vertex_source)
+    np.testing.assert_array_equal(q.polygon, [0, 1, 2, 3, 4, 4])
