@@ -63,7 +63,8 @@ from .._util import check_integer, stage
 from ..io import obj as objio
 from ..io.mtl import MtlMaterial, MtlTexture, parse_mtl
 from ..io.validate import check_image
-from ..meshes import TriMesh, split_vertices, to_mitsuba, write_ply
+from ..meshes import ANGLE_TOL_DEG, TriMesh, to_mitsuba, write_ply
+from ..meshes.trimesh import _split_vertices
 from .. import tangents as _tangents   # lazy package: its modules load on first use
 from ..io.scene_xml import Matrix, Param
 from ..io.scene_xml import write_scene_xml as write_xml
@@ -255,7 +256,9 @@ def read_model(path, *, split_objects: bool = False) -> Model:
             mesh = _submesh(positions, faces[mask], uvs, normals)
             tangents = tsign = None
             if mat is not None and mat.normal is not None:
-                mesh, tangents, tsign = split_vertices(mesh, corner[mask])
+                # no copies where nothing splits: the part's mesh is new or the model's own
+                mesh, tangents, tsign = _split_vertices(mesh, corner[mask], ANGLE_TOL_DEG, False,
+                                                        copy=False)
         parts.append(ModelPart(name, mat, mesh, tangents, tsign, grp))
     bounds = np.stack([positions.min(axis=0), positions.max(axis=0)]).astype(np.float64)
     return Model(path, tuple(parts), bounds)
