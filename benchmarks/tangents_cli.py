@@ -124,12 +124,13 @@ def make_files(cache: Path, torus_size) -> tuple[Path, Path, Path, int]:
     return obj, ply, blender, len(F)
 
 
-def run(args: list[str]) -> tuple[float, dict, str]:
-    """Wall time of one CLI process and the stages its ``--timings`` line reports."""
+def run(args: list[str], root: Path = ROOT) -> tuple[float, dict, str]:
+    """Wall time of one CLI process and the stages its ``--timings`` line reports
+    (``root``: the source tree whose ``mi_normalmap`` runs, first on ``sys.path``)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     res = subprocess.run([sys.executable, "-c", CLI, *map(str, args), "--timings"],
-                         capture_output=True, text=True, cwd=ROOT)
+                         capture_output=True, text=True, cwd=root)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if res.returncode != 0:
@@ -300,6 +301,11 @@ def main(argv=None) -> int:
                     help="only the in-process split_vertices comparison")
     ap.add_argument("--parse-only", action="store_true",
                     help="only the in-process OBJ parse comparison (one run vs threads)")
+    ap.add_argument("--before", type=Path, default=None,
+                    help="a source tree of an earlier version (e.g. `git worktree add` or "
+                         "`git archive` of main, with its kernels built in "
+                         "mi_normalmap/_built): its commands run in the same rounds, "
+                         "interleaved, and a table compares the two")
     args = ap.parse_args(argv)
     obj, ply, blender, tris = make_files(args.cache,
                                          (100, 50) if args.quick else bench.FULL_TORUS)
@@ -321,10 +327,15 @@ def main(argv=None) -> int:
     load = os.getloadavg()[0]
     run(commands["tangents PLY -> PLY"])          # warm: Numba and Dr.Jit caches on disk
     results = {name: [] for name in commands}
+    earlier = {name: [] for name in commands}
+    if args.before is not None:
+        run(commands["tangents PLY -> PLY"], args.before)
     times = {ply: [], blender: []}
     for _ in range(args.repeats):                  # interleaved rounds
         for name, cmd in commands.items():
             results[name].append(run(cmd)[:2])
+            if args.before is not None:
+                earlier[name].append(run(cmd, args.before)[:2])
         for mesh in times:
             times[mesh].append(tangent_time(mesh))
     tt = {m: (statistics.median(t[0] for t in v), statistics.median(t[1] for t in v))
@@ -341,9 +352,10 @@ def main(argv=None) -> int:
     keys = ["parse", "tangents", "split", "write", "other"]
     head = (f"{'command':<22} {'wall s':>7} " + " ".join(f"{k:>9}" for k in keys)
             + f" {'startup':>8} {'cpu s':>7} {'/first call':>12} {'/new mesh':>10}"
-            + f" {'/stage':>7}")
+            + f" {'/stage':>7}  verdict (wall <= 2x first call)")
     print(head)
     print("-" * len(head))
+    verdicts = {}
     for name, runs in results.items():
         wall = statistics.median(w for w, _ in runs)
         med = {k: statistics.median(s.get(k, 0.0) for _, s in runs)
@@ -351,9 +363,11 @@ def main(argv=None) -> int:
         startup = wall - med["command"]
         warm = tt[mesh_of.get(name, ply)][1]
         stage = wall / med["tangents"] if med["tangents"] else float("nan")
+        ratio = wall / (warm + start)
+        verdicts[name] = (ratio, wall, 2.0 * (warm + start))
         print(f"{name:<22} {wall:>7.2f} " + " ".join(f"{med[k]:>9.3f}" for k in keys)
-              + f" {startup:>8.2f} {med['cpu']:>7.2f} {wall / (warm + start):>11.2f}x"
-              + f" {wall / warm:>9.2f}x {stage:>6.2f}x")
+              + f" {startup:>8.2f} {med['cpu']:>7.2f} {ratio:>11.2f}x"
+              + f" {wall / warm:>9.2f}x {stage:>6.2f}x  {'MET' if ratio <= 2.0 else 'NOT met'}")
     print("stages in seconds (the command's --timings); startup = wall - the command's own "
           "time (interpreter, imports); cpu s = CPU time of the process and its children, "
           "all threads (less sensitive to a loaded machine than wall times).\n"
@@ -366,6 +380,22 @@ def main(argv=None) -> int:
           "depends on which stage paid the start).")
     print(f"target: whole command <= 2x the tangent time; load average {load:.2f} before / "
           f"{os.getloadavg()[0]:.2f} after, {os.cpu_count()} CPUs (shared machine)")
+    if args.before is not None:
+        print(f"\n== the same rounds, interleaved: {args.before} (before) against this tree "
+              f"(medians of {args.repeats}) ==")
+        print(f"{'command':<22} {'wall before':>12} {'wall now':>9} {'ratio':>6} "
+              f"{'cpu before':>11} {'cpu now':>8} " + " ".join(f"{k + ' b/n':>15}" for k in keys[:4]))
+        for name in commands:
+            med = lambda rows, k: statistics.median(  # noqa: E731
+                (w if k == "wall" else s.get(k, 0.0)) for w, s in rows)
+            b, n = earlier[name], results[name]
+            print(f"{name:<22} {med(b, 'wall'):>12.2f} {med(n, 'wall'):>9.2f} "
+                  f"{med(n, 'wall') / med(b, 'wall'):>5.2f}x {med(b, 'cpu'):>11.2f} "
+                  f"{med(n, 'cpu'):>8.2f} " + " ".join(
+                      f"{med(b, k):>7.3f}/{med(n, k):<7.3f}" for k in keys[:4]))
+    print("verdict per command: " + "; ".join(
+        f"{name}: {'MET' if r <= 2.0 else 'NOT met'} ({r:.2f}x, {w:.2f} s against "
+        f"{budget:.2f} s)" for name, (r, w, budget) in verdicts.items()))
 
     print("\n== start-up: import seconds by top-level package (-X importtime self times, "
           "one run each) ==")
