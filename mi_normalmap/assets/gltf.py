@@ -64,7 +64,9 @@ from ..io import gltf as gio
 from ..io.exr import write_exr
 from ..io.scene_xml import LookAt, Matrix
 from ..io.scene_xml import write_scene_xml as write_xml
-from ..meshes import SIGN_TOL, TriMesh, split_vertices, to_mitsuba, transform_mesh, write_ply
+from ..meshes import (ANGLE_TOL_DEG, SIGN_TOL, TriMesh, to_mitsuba, transform_mesh,
+                      write_ply)
+from ..meshes.trimesh import _split_vertices
 from ..render import mitsuba_values
 from .. import tangents as _tangents   # lazy package: MikkTSpace loads only when computed
 from ..variant import require_variant
@@ -187,8 +189,9 @@ def _part(path: Path, prim: gio.GltfPrimitive, material, mode: str, name: str) -
         with stage("tangents"):
             corner = _tangents.corner_tangents(mesh.positions, mesh.uvs, mesh.faces,
                                                mesh.normals, method="mikktspace")
-        with stage("split"):
-            mesh, tangents, tsign = split_vertices(mesh, corner)
+        with stage("split"):                 # (no copies of the local mesh's arrays)
+            mesh, tangents, tsign = _split_vertices(mesh, corner, ANGLE_TOL_DEG, False,
+                                                    copy=False)
         source = "mikktspace"
     if not np.array_equal(prim.world, np.eye(4)):
         try:
