@@ -276,3 +276,52 @@ def test_split_copies_unless_told_not_to():
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(t, t2)
     np.testing.assert_array_equal(s, s2)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(split_cases())
+def test_split_few_equals_the_general_kernels(case):
+    """``split_few`` (per-vertex arrays + the corners that leave their vertex's first
+    cluster), which split_vertices runs for meshes that split, gives the general kernels'
+    arrays (``unit_tangents`` + ``cluster_corners`` + ``number_clusters``) bit for bit."""
+    k = tm._split_kernels()
+    mesh, corner, tol = case
+    ct = np.ascontiguousarray(corner.reshape(-1, 4), np.float32)
+    cv, nv, chord = mesh.faces.reshape(-1), mesh.vertex_count, tm._split_args(mesh, tol)
+    t, w = np.empty((len(ct), 3), np.float32), np.empty(len(ct), np.float32)
+    status, *few = k.split_few(ct, cv, nv, chord)
+    if k.unit_tangents(ct, t, w) != k.OK:
+        assert status in (k.INVALID, k.SPLIT)
+        return
+    if status == k.SPLIT:                   # many corners split: left to the general kernels
+        assert len(few[0]) == 0
+        return
+    assert status == k.OK
+    ref_of, first, nxt = (np.empty(n, np.int64) for n in (len(ct), nv, len(ct)))
+    most = k.cluster_corners(cv, t, w, nv, chord, ref_of, first, nxt, np.empty(nv, np.int64))
+    general = k.number_clusters(cv, t, w, nv, most, ref_of, first, nxt)
+    for name, a, b in zip(("labels", "source", "ref_corner", "tangent", "sign"), few, general):
+        assert a.dtype == b.dtype and a.shape == b.shape, name
+        np.testing.assert_array_equal(a.view(np.uint8), b.view(np.uint8), err_msg=name)
+
+
+@pytest.mark.parametrize("split_share", [0.0, 0.02, 0.1, 0.3, 1.0])
+def test_split_paths_by_how_many_corners_split(split_share):
+    """Whichever kernel runs (no split; ``split_few`` for a few seams; the general kernels
+    once more than an eighth of the corners leave their first cluster), the arrays are
+    numpy's."""
+    P, UV, F = _torus(30, 15, False)
+    mesh = TriMesh(P, F, UV, None)
+    rng = np.random.default_rng(3)
+    corner = np.zeros((len(F), 3, 4), np.float32)
+    corner[..., 0], corner[..., 3] = 1.0, 1.0
+    bent = rng.random(len(F)) < split_share                  # faces with their own tangent
+    corner[bent, :, :3] = rng.normal(size=(int(bent.sum()), 1, 3))
+    k = tm._split_kernels()
+    status = k.split_few(np.ascontiguousarray(corner.reshape(-1, 4)), mesh.faces.reshape(-1),
+                         mesh.vertex_count, tm._split_args(mesh, ANGLE_TOL_DEG))[0]
+    if split_share <= 0.02:
+        assert status == k.OK
+    elif split_share >= 0.3:
+        assert status == k.SPLIT
+    assert_same_split(mesh, corner)

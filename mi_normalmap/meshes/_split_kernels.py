@@ -254,3 +254,170 @@ def number_clusters(corner_vertex, t, w, nv, most, ref_of_corner, first_ref, nex
         labels[c] = label_of_ref[ref_of_corner[c]]
     tangent, sign = _reference_values(ref_corner, t, w)
     return labels, source, ref_corner, tangent, sign
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _unit(ct, c):
+    """(tx, ty, tz, w, ok) of corner ``c``: :func:`unit_tangents`' checks and arithmetic."""
+    x, y, z, w = ct[c, 0], ct[c, 1], ct[c, 2], ct[c, 3]
+    zero = np.float32(0.0)
+    if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z) and np.isfinite(w)):
+        return zero, zero, zero, w, False
+    if w != np.float32(1.0) and w != np.float32(-1.0):
+        return zero, zero, zero, w, False
+    length = np.sqrt((x * x + y * y) + z * z)
+    if not (length > zero) or not np.isfinite(length):
+        return zero, zero, zero, w, False
+    return x / length, y / length, z / length, w, True
+
+
+@njit(cache=True, nogil=True,
+      aot="float32[:, ::1], uint32[::1], int64, float32")
+def split_few(ct, corner_vertex, nv, max_chord2):
+    """:func:`unit_tangents` + :func:`cluster_corners` + :func:`number_clusters` in memory
+    that grows with the corners that split, not with all corners: the case of meshes whose
+    vertices mostly keep one cluster (a few seams).
+
+    One pass in corner order compares each corner with the first corner of its vertex
+    (cluster 0, per-vertex arrays); the corners that do not join it (the *rest*, in corner
+    order) then go through the clusters ``1, 2, ...`` of their vertex exactly as in
+    :func:`cluster_corners` (the greedy rule: the first cluster, in order of creation, whose
+    reference matches; else a new one). Output vertices are numbered as
+    :func:`number_clusters` numbers them.
+
+    Args:
+        ct: (C, 4) float32 corner tangents (xyz, w), C-contiguous.
+        corner_vertex: (C,) vertex of each corner (the faces, flattened).
+        nv: vertex count.
+        max_chord2: float32 squared chord of the angle tolerance.
+
+    Returns:
+        ``(status, labels, source, ref_corner, tangent, sign)``: ``status`` ``OK``,
+        ``INVALID`` (a corner :func:`unit_tangents` refuses) or ``SPLIT`` (more than an
+        eighth of the corners leave their first cluster: the general kernels are quicker
+        there), the arrays then empty; and :func:`number_clusters`' arrays (unused
+        vertices: tangent zeros, sign +1).
+    """
+    C = ct.shape[0]
+    first_ref = np.full(nv, -1, np.int64)
+    t0 = np.zeros((nv, 3), np.float32)
+    s0 = np.ones(nv, np.float32)
+    rest = np.empty(64, np.int64)
+    nrest = 0
+    most_rest = max(64, C // 8)
+    for c in range(C):
+        tx, ty, tz, w, ok = _unit(ct, c)
+        if not ok:
+            return (INVALID, np.empty(0, np.uint32), np.empty(0, np.int64),
+                    np.empty(0, np.int64), np.empty((0, 3), np.float32),
+                    np.empty(0, np.float32))
+        v = corner_vertex[c]
+        if first_ref[v] < 0:
+            first_ref[v] = c
+            t0[v, 0] = tx
+            t0[v, 1] = ty
+            t0[v, 2] = tz
+            s0[v] = w
+            continue
+        if s0[v] == w:
+            dx = tx - t0[v, 0]
+            dy = ty - t0[v, 1]
+            dz = tz - t0[v, 2]
+            if (dx * dx + dy * dy) + dz * dz <= max_chord2:
+                continue
+        if nrest >= most_rest:                    # many splits: the general kernels
+            return (SPLIT, np.empty(0, np.uint32), np.empty(0, np.int64),
+                    np.empty(0, np.int64), np.empty((0, 3), np.float32),
+                    np.empty(0, np.float32))
+        if nrest >= rest.shape[0]:
+            grown = np.empty(2 * rest.shape[0], np.int64)
+            grown[:nrest] = rest[:nrest]
+            rest = grown
+        rest[nrest] = c
+        nrest += 1
+    # the rest: clusters 1, 2, ... per vertex, a linked list of references (rest indices)
+    rt = np.empty((nrest, 3), np.float32)
+    rw = np.empty(nrest, np.float32)
+    for j in range(nrest):
+        tx, ty, tz, w, ok = _unit(ct, rest[j])
+        rt[j, 0] = tx
+        rt[j, 1] = ty
+        rt[j, 2] = tz
+        rw[j] = w
+    head = np.full(nv if nrest else 0, -1, np.int64)
+    tail = np.empty(nv if nrest else 0, np.int64)
+    nxt = np.empty(nrest, np.int64)
+    ref_of = np.empty(nrest, np.int64)
+    most = 1
+    for j in range(nrest):
+        v = corner_vertex[rest[j]]
+        r = head[v]
+        k = 1                                      # the cluster a new one would be
+        found = -1
+        while r >= 0:
+            k += 1
+            if rw[r] == rw[j]:
+                dx = rt[j, 0] - rt[r, 0]
+                dy = rt[j, 1] - rt[r, 1]
+                dz = rt[j, 2] - rt[r, 2]
+                if (dx * dx + dy * dy) + dz * dz <= max_chord2:
+                    found = r
+                    break
+            r = nxt[r]
+        if found < 0:
+            nxt[j] = -1
+            if head[v] < 0:
+                head[v] = j
+            else:
+                nxt[tail[v]] = j
+            tail[v] = j
+            found = j
+            if most < k + 1:
+                most = k + 1
+        ref_of[j] = found
+    count = np.zeros(most + 2, np.int64)            # clusters made in round k (k >= 1)
+    for v in range(head.shape[0]):
+        r = head[v]
+        k = 1
+        while r >= 0:
+            count[k] += 1
+            r = nxt[r]
+            k += 1
+    start = np.zeros(most + 2, np.int64)
+    total = nv
+    for k in range(1, most + 1):
+        start[k] = total
+        total += count[k]
+    source = np.empty(total, np.int64)
+    ref_corner = np.empty(total, np.int64)
+    tangent = np.empty((total, 3), np.float32)
+    sign = np.empty(total, np.float32)
+    for v in range(nv):
+        source[v] = v
+        ref_corner[v] = first_ref[v]
+        tangent[v, 0] = t0[v, 0]
+        tangent[v, 1] = t0[v, 1]
+        tangent[v, 2] = t0[v, 2]
+        sign[v] = s0[v]
+    label_of = np.empty(nrest, np.int64)            # set at the rest's references only
+    for v in range(head.shape[0]):
+        r = head[v]
+        k = 1
+        while r >= 0:
+            lab = start[k]
+            start[k] += 1
+            source[lab] = v
+            ref_corner[lab] = rest[r]
+            tangent[lab, 0] = rt[r, 0]
+            tangent[lab, 1] = rt[r, 1]
+            tangent[lab, 2] = rt[r, 2]
+            sign[lab] = rw[r]
+            label_of[r] = lab
+            r = nxt[r]
+            k += 1
+    labels = np.empty(C, np.uint32)
+    for c in range(C):
+        labels[c] = corner_vertex[c]
+    for j in range(nrest):
+        labels[rest[j]] = label_of[ref_of[j]]
+    return OK, labels, source, ref_corner, tangent, sign

@@ -345,8 +345,9 @@ def _split_vertices(mesh: TriMesh, corner_tangents, angle_tol_deg, return_source
     first_ref = np.empty(nv, np.int64)
     out_tangent = np.empty((nv, 3), np.float32)
     out_sign = np.empty(nv, np.float32)
-    if k.one_cluster_per_vertex(ct, corner_vertex, nv, max_chord2, first_ref, out_tangent,
-                                out_sign) == k.OK:
+    status = k.one_cluster_per_vertex(ct, corner_vertex, nv, max_chord2, first_ref,
+                                      out_tangent, out_sign)
+    if status == k.OK:
         normals = _mesh_normals(mesh)
         if copy:
             positions, out_normals = mesh.positions.copy(), normals.copy()
@@ -361,6 +362,22 @@ def _split_vertices(mesh: TriMesh, corner_tangents, angle_tol_deg, return_source
         if return_source:
             return out, out_tangent, out_sign, np.arange(nv)
         return out, out_tangent, out_sign
+    if status == k.SPLIT:
+        # Some vertices split (seams): per-vertex arrays for the first cluster of each vertex,
+        # per-corner ones only for the corners that do not join it (``split_few``).
+        status, labels, source, ref_corner, out_tangent, out_sign = k.split_few(
+            ct, corner_vertex, nv, max_chord2)
+        if status == k.OK:
+            normals = _mesh_normals(mesh)
+            positions, out_normals = mesh.positions[source], normals[source]
+            uvs = None if mesh.uvs is None else mesh.uvs[source]
+            unused = np.flatnonzero(ref_corner < 0)
+            if unused.size:                              # vertices no face uses
+                out_tangent[unused] = _coordinate_tangent(out_normals[unused])
+            out = TriMesh._checked(positions, labels.reshape(-1, 3), uvs, out_normals)
+            if return_source:
+                return out, out_tangent, out_sign, source
+            return out, out_tangent, out_sign
     tangent = np.empty((n_corners, 3), np.float32)
     w = np.empty(n_corners, np.float32)
     if k.unit_tangents(ct, tangent, w) != k.OK:        # numpy's checks name the corner
