@@ -7,6 +7,7 @@ Usage::
     .venv/bin/python benchmarks/tangents_cli.py --repeats 3
     .venv/bin/python benchmarks/tangents_cli.py --split-only   # split_vertices, in-process
     .venv/bin/python benchmarks/tangents_cli.py --parse-only   # OBJ parse, one run vs threads
+    .venv/bin/python benchmarks/tangents_cli.py --before /tmp/before   # an older tree, same rounds
 
 The torus of ``benchmarks/tangents.py`` (seam-duplicated vertices, analytic normals) is
 written once as an OBJ (``v``/``vt``/``vn``, ``f a/a/a``, ``%.9g``, with an MTL whose
@@ -33,7 +34,10 @@ in a new process per round that reads the mesh and calls ``corner_tangents`` as 
 does: its first call (the fixed start included) and, once the compiled code is loaded, calls
 on new meshes (positions scaled: the same welds, not the cache's key). Printed ratios: wall /
 (new-mesh time + fixed start), the target's; wall / new-mesh time; and wall / the command's
-own tangents stage (the ratio printed before, for comparison).
+own tangents stage (the ratio printed before, for comparison). Each command gets a verdict
+(MET when wall <= 2x its first call). ``--before TREE`` (a source tree of an earlier version
+with its kernels built, e.g. ``git archive`` of main plus its ``mi_normalmap/_built``) runs
+that tree's commands in the same rounds, interleaved, and prints both side by side.
 
 Then, where the start-up goes (one more process per command, ``python -X importtime``):
 the import time by top-level package (self times summed), and, in a separate process,
