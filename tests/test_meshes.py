@@ -1023,3 +1023,23 @@ def test_read_ply_triangles_give_what_the_fan_path_gives(tmp_path, index_type, f
         got = read_ply(path).faces
         assert got.dtype == want.dtype == np.uint32
         np.testing.assert_array_equal(got, want)
+
+
+def test_write_ply_in_scratch_memory_writes_the_same_bytes(tmp_path):
+    """Records built in a caller's scratch array (the tangents file's corner tangents) give
+    the file written without it, byte for byte; a scratch too small or read-only is not
+    used (and not written to)."""
+    mesh = heightfield()
+    rng = np.random.default_rng(5)
+    t = rng.normal(size=(mesh.vertex_count, 3)).astype(np.float32)
+    s = np.where(rng.random(mesh.vertex_count) < 0.5, -1.0, 1.0).astype(np.float32)
+    plain = (write_ply(tmp_path / "a.ply", mesh, t, s)).read_bytes()
+    big = np.full((4 * mesh.face_count, 3, 4), 7.0, np.float32)
+    assert (write_ply(tmp_path / "b.ply", mesh, t, s, scratch=big)).read_bytes() == plain
+    assert not np.all(big == 7.0)                               # it was used
+    small = np.full(10, 7.0, np.float32)
+    frozen = np.full((4 * mesh.face_count, 3, 4), 7.0, np.float32)
+    frozen.flags.writeable = False
+    for scratch in (small, frozen):
+        assert (write_ply(tmp_path / "c.ply", mesh, t, s, scratch=scratch)).read_bytes() == plain
+        assert np.all(scratch == 7.0)

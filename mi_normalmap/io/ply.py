@@ -387,7 +387,7 @@ def read_ply_elements(path) -> tuple[PlyHeader, dict[str, dict[str, np.ndarray |
 # writer
 # ---------------------------------------------------------------------------------------
 def write_ply_arrays(path, vertex: Mapping[str, np.ndarray], faces: np.ndarray,
-                     comments: Sequence[str] = ()) -> Path:
+                     comments: Sequence[str] = (), *, scratch: np.ndarray | None = None) -> Path:
     """Write a binary little-endian PLY file of triangles; atomic.
 
     Args:
@@ -398,6 +398,10 @@ def write_ply_arrays(path, vertex: Mapping[str, np.ndarray], faces: np.ndarray,
             ``property list uchar uint vertex_indices`` (``int`` when they fit, as most tools
             expect).
         comments: ``comment`` lines for the header (one line each).
+        scratch: a writable C-contiguous array that is no longer needed (its bytes are
+            overwritten) to build the binary records in when it is large enough, instead
+            of new memory (in a new process every new page costs a fault; the tangents
+            file passes its corner tangents, done with after the split).
 
     Raises:
         ValueError: a property name is empty or has whitespace, property lengths differ,
@@ -432,10 +436,18 @@ def write_ply_arrays(path, vertex: Mapping[str, np.ndarray], faces: np.ndarray,
     head.append(f"element face {faces.shape[0]}")
     head.append(f"property list uchar {index_type} vertex_indices")
     head.append("end_header")
-    vrec = np.empty(count, np.dtype([(name, "<f4") for name in names]))
+    vdt = np.dtype([(name, "<f4") for name in names])
+    fdt = np.dtype([("n", "u1"), ("i", index_dtype, (3,))])
+    vbytes, fbytes = count * vdt.itemsize, faces.shape[0] * fdt.itemsize
+    if (scratch is not None and scratch.flags.c_contiguous and scratch.flags.writeable
+            and scratch.nbytes >= vbytes + fbytes):
+        raw = scratch.reshape(-1).view(np.uint8)
+        vrec = np.ndarray(count, vdt, buffer=raw, offset=0)
+        frec = np.ndarray(faces.shape[0], fdt, buffer=raw, offset=vbytes)
+    else:
+        vrec, frec = np.empty(count, vdt), np.empty(faces.shape[0], fdt)
     for name in names:
         vrec[name] = vertex[name]
-    frec = np.empty(faces.shape[0], np.dtype([("n", "u1"), ("i", index_dtype, (3,))]))
     frec["n"] = 3
     frec["i"] = faces
 

@@ -43,7 +43,7 @@ _UV_NAMES = (("u", "v"), ("texture_u", "texture_v"), ("s", "t"))
 _SUFFIXES = (("x", "y", "z", "w"), ("r", "g", "b", "a"), ("0", "1", "2", "3"), ("1", "2", "3", "4"))
 
 
-def write_ply(path, mesh: TriMesh, tangents=None, tsign=None) -> Path:
+def write_ply(path, mesh: TriMesh, tangents=None, tsign=None, *, scratch=None) -> Path:
     """Write ``mesh`` as a binary little-endian PLY file that Mitsuba's ``ply`` plugin loads.
 
     Vertex properties, all ``float``: ``x y z``, then ``nx ny nz`` (if normals), ``u v`` (if
@@ -51,6 +51,8 @@ def write_ply(path, mesh: TriMesh, tangents=None, tsign=None) -> Path:
     Mitsuba loads the last two groups as the attributes ``vertex_tangent`` (dim 3) and
     ``vertex_tsign`` (dim 1). UVs are written as held (load with the default
     ``flip_tex_coords=false``). Faces: ``property list uchar int vertex_indices``. Atomic.
+    ``scratch``: see :func:`mi_normalmap.io.ply.write_ply_arrays` (memory to build the
+    records in, overwritten).
 
     Raises:
         ValueError: ``tangents`` is not (V, 3) / ``tsign`` not (V,) with values +-1, or either
@@ -71,7 +73,7 @@ def write_ply(path, mesh: TriMesh, tangents=None, tsign=None) -> Path:
     if tsign is not None:
         props["tsign_x"] = tsign
     return plyio.write_ply_arrays(path, props, mesh.faces,
-                                  comments=("written by mi-normalmap",))
+                                  comments=("written by mi-normalmap",), scratch=scratch)
 
 
 def _group_attributes(vertex: dict, used: set[str]) -> dict[str, np.ndarray]:
@@ -380,6 +382,7 @@ def compute_tangents_file(in_path, out_path, method: str = "mikktspace", *,
         corner = np.asarray(_tangents.corner_tangents(mesh.positions, mesh.uvs, mesh.faces,
                                                       mesh.normals, method=method),
                             dtype=np.float32)
+    negative_w = int(np.count_nonzero(corner[..., 3] < 0))
     if out_ext == ".npz":
         with stage("write"):
             write_npz(out_path, mesh, corner)
@@ -387,8 +390,8 @@ def compute_tangents_file(in_path, out_path, method: str = "mikktspace", *,
     else:
         with stage("split"):                   # (no copies: the arrays are only written)
             split, t, s = _split_vertices(mesh, corner, angle_tol_deg, False, copy=False)
-        with stage("write"):
-            write_ply(out_path, split, t, s)
+        with stage("write"):                   # the records in the corners' memory, done with
+            write_ply(out_path, split, t, s, scratch=corner)
         count_out = split.vertex_count
     return TangentsFileResult(out_path, method, flip, mesh.face_count, mesh.vertex_count,
-                              count_out, int(np.count_nonzero(corner[..., 3] < 0)))
+                              count_out, negative_w)
