@@ -30,9 +30,53 @@ import sys
 import time
 from pathlib import Path
 
-from ._util import one_line as _one_line
-
 __all__ = ["main", "build_parser"]
+
+
+def _one_line(exc, **kwargs) -> str:
+    # imported on use: ``_util`` imports numpy, which must not be loaded before main() has
+    # chosen the BLAS threads (:func:`_one_blas_thread`)
+    from ._util import one_line
+
+    return one_line(exc, **kwargs)
+
+
+#: Commands that do no linear algebra on large matrices (their numpy work is element-wise).
+_NO_BLAS_COMMANDS = ("tangents", "convert")
+
+
+def _one_blas_thread(argv: list[str]) -> None:
+    """For ``tangents`` and ``convert``, start numpy's OpenBLAS with one thread.
+
+    OpenBLAS starts a thread per core when numpy is imported, and each one spins for about
+    0.1 s before it sleeps: on a 2-core machine that is a core taken from the command's
+    start (imports, the backend probe, the parse) for nothing, since these commands make no
+    BLAS call (measured: benchmarks/tangents_cli.py, docs/tangents.md). Only before numpy is
+    imported and only where the user has not chosen (``$OPENBLAS_NUM_THREADS`` set wins);
+    the backend probe's child process inherits it.
+    """
+    if "numpy" in sys.modules or not argv or argv[0] not in _NO_BLAS_COMMANDS:
+        return
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+        if var in os.environ:
+            return
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+
+
+def _probe_at_start(argv: list[str]) -> None:
+    """Start the backend probe (:func:`_probe_early`) as the first thing ``tangents`` and
+    ``convert`` of an OBJ (without a chosen variant) do, before the parser and its imports: the probe
+    is a child process of ~0.3 s that the tangents wait for, and with a PLY input the parse
+    ends before it does. The command's own :func:`_probe_early` then finds it running."""
+    if not argv or argv[0] not in _NO_BLAS_COMMANDS or {"-h", "--help"} & set(argv):
+        return
+    from .variant import ENV_VAR
+
+    if argv[0] == "convert" and (os.environ.get(ENV_VAR) or any(
+            a == "--variant" or a.startswith("--variant=") for a in argv)
+            or not any(a.lower().endswith(".obj") for a in argv[1:])):
+        return                     # (glTF: tangents only when the file has none)
+    _probe_early()
 
 EXIT_USAGE = 2
 
@@ -775,6 +819,9 @@ def main(argv: list[str] | None = None) -> int:
     A user's mistake is one line on stderr and status 2 (:data:`EXIT_USAGE`); Ctrl-C is one
     line and status 130 (outputs are written atomically, so nothing partial is left).
     """
+    args = sys.argv[1:] if argv is None else list(argv)
+    _one_blas_thread(args)
+    _probe_at_start(args)
     try:
         return _main(argv)
     except KeyboardInterrupt:
