@@ -33,7 +33,15 @@ for this machine's CPU, as the JIT compiles it). Then:
 
 The same Python source runs both ways, so the results are the same bit for bit (no
 ``fastmath``; tests run both). Array arguments should be typed ``A`` layout (``float32[:, :]``)
-so that any strides are accepted; an argument the extension cannot convert raises TypeError.
+so that any strides are accepted.
+
+An extension built by ``numba.pycc`` checks nothing: a float64 array or a list where float32
+is declared crashes the process (SIGSEGV), an array of the wrong dimension or a strided one
+where ``::1`` is declared is read as if it were right (measured). So every extension function
+is called through :func:`checked`, which compares the arguments with the ``aot`` types
+(numpy array, dtype with byte order, dimension, C-contiguity where ``::1`` is declared, a
+number for a scalar) and raises TypeError naming the function, the argument and both types;
+about a microsecond per argument. (Numba's JIT compiles a new specialisation instead.)
 
 Why ahead of time: in a new process Numba's import, compiler start and cache loads cost
 ~0.7 s before the first compiled loop runs (measured: docs/tangents.md); loading the
@@ -49,6 +57,7 @@ import hashlib
 import importlib.machinery
 import importlib.util
 import os
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -64,8 +73,8 @@ KERNEL_MODULES = (
 #: Default folder of the built extensions (``MI_NORMALMAP_AOT_DIR`` overrides it).
 DEFAULT_DIR = Path(__file__).with_name("_built")
 
-__all__ = ["AOTFallbackWarning", "DEFAULT_DIR", "FORMAT", "KERNEL_MODULES", "build",
-           "build_dir", "extension_path", "njit", "status"]
+__all__ = ["AOTFallbackWarning", "DEFAULT_DIR", "FORMAT", "KERNEL_MODULES", "arg_types",
+           "build", "build_dir", "checked", "extension_path", "njit", "status"]
 
 
 class AOTFallbackWarning(RuntimeWarning):
@@ -203,7 +212,7 @@ def njit(*, aot: str | None = None, **options):
         if ext:
             if aot is None:
                 return _Helper(func)
-            return getattr(ext, func.__name__)
+            return checked(getattr(ext, func.__name__), f"{module_name}.{func.__name__}", aot)
         import numba
 
         disp = numba.njit(**options)(func)
@@ -211,6 +220,78 @@ def njit(*, aot: str | None = None, **options):
             _ENTRIES.setdefault(module_name, {})[func.__name__] = (disp, aot)
         return disp
     return decorate
+
+
+#: Numba's scalar and dtype names in ``aot`` types -> numpy's.
+_NUMPY_NAMES = {"boolean": "bool", "bool_": "bool"}
+
+
+@functools.lru_cache(maxsize=None)
+def arg_types(aot: str) -> tuple[tuple[str, int, bool], ...]:
+    """``aot`` types as ``((numpy dtype name, ndim, C-contiguous), ...)``; ndim 0: a scalar.
+
+    >>> arg_types("float32[:, ::1], int64[:], int64")
+    (('float32', 2, True), ('int64', 1, False), ('int64', 0, False))
+    """
+    out = []
+    for item in re.findall(r"\w+(?:\[[^\]]*\])?", aot):
+        name, _, dims = item.partition("[")
+        parts = [d.strip() for d in dims.rstrip("]").split(",")] if dims else []
+        out.append((_NUMPY_NAMES.get(name, name), len(parts), bool(parts) and parts[-1] == "::1"))
+    return tuple(out)
+
+
+def _describe(value) -> str:
+    import numpy as np
+
+    if isinstance(value, np.ndarray):
+        layout = "" if value.flags.c_contiguous else ", strided"
+        return f"a {value.ndim}-D {value.dtype.str} ({value.dtype}) array{layout}"
+    return f"{type(value).__name__} {value!r}"[:80]
+
+
+def _scalar_ok(kind: str, value) -> bool:
+    import numpy as np
+
+    if kind == "bool":
+        return isinstance(value, (bool, np.bool_, int, np.integer))
+    if kind.startswith(("int", "uint")):
+        return isinstance(value, (int, np.integer))            # bool is an int
+    return isinstance(value, (int, float, np.integer, np.floating))
+
+
+def checked(fn, where: str, aot: str):
+    """``fn`` (an extension function compiled for the types ``aot``) behind a check of its
+    arguments: TypeError, naming ``where``, the argument and the types, instead of the crash
+    or the wrong reads of a mismatched call (module docstring). ``__wrapped__`` is ``fn``."""
+    import numpy as np
+
+    types = arg_types(aot)
+    dtypes = [np.dtype(name) if ndim else None for name, ndim, _ in types]
+
+    def call(*args):
+        if len(args) != len(types):
+            raise TypeError(f"{where}() takes {len(types)} arguments ({aot}); got {len(args)}")
+        for i, (value, (name, ndim, contiguous), dtype) in enumerate(zip(args, types, dtypes)):
+            if ndim:
+                if (isinstance(value, np.ndarray) and value.dtype == dtype and value.ndim == ndim
+                        and (not contiguous or value.flags.c_contiguous)):
+                    continue
+                want = f"a {ndim}-D {dtype.str} ({name}) array" + (
+                    ", C-contiguous" if contiguous else "")
+            elif _scalar_ok(name, value):
+                continue
+            else:
+                want = f"a {name} number"
+            raise TypeError(f"{where}: argument {i} must be {want} (aot types: {aot}); "
+                            f"got {_describe(value)}")
+        return fn(*args)
+
+    call.__name__ = getattr(fn, "__name__", where.rsplit(".", 1)[-1])
+    call.__qualname__ = call.__name__
+    call.__doc__ = getattr(fn, "__doc__", None)
+    call.__wrapped__ = fn
+    return call
 
 
 def status(module_name: str) -> str:

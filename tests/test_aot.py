@@ -74,7 +74,8 @@ def test_entry_points_are_the_extensions_functions(pair):
         assert names, name
         for fn in names:
             a, j = getattr(aot, fn), getattr(jit, fn)
-            assert type(a).__name__ == "builtin_function_or_method", (name, fn, type(a))
+            # the extension's function, behind the argument check (_aot.checked)
+            assert type(a.__wrapped__).__name__ == "builtin_function_or_method", (name, fn)
             assert type(j).__name__ == "CPUDispatcher", (name, fn, type(j))
 
 
@@ -374,3 +375,59 @@ def test_a_helper_called_from_python_runs_on_the_jit_with_a_warning(pair):
     with pytest.warns(_aot.AOTFallbackWarning, match="no aot= argument types"):
         got = [int(helper(w)) for w in words]
     assert got == [int(jit._key_word(w)) for w in words] == [0, 7, 0]
+
+
+# ---------------------------------------------------------------------------------------
+# Arguments the extension was not built for
+# ---------------------------------------------------------------------------------------
+_WRONG = {
+    "float64 array": lambda a: a.astype(np.float64),
+    "big-endian array": lambda a: a.astype(a.dtype.newbyteorder(">")),
+    "one dimension too many": lambda a: a[..., None],
+    "strided": lambda a: np.repeat(a, 2, axis=-1)[..., ::2] if a.ndim else a,
+    "list": lambda a: a.tolist(),
+}
+
+
+@pytest.mark.parametrize("wrong", sorted(_WRONG))
+def test_a_mismatched_argument_raises_type_error_not_a_crash(pair, wrong):
+    """pycc's extensions check no argument: a float64 array or a list where float32 is
+    declared killed the process with SIGSEGV, and a strided or higher-dimensional array was
+    read as if it were right. Every entry point now raises TypeError first, naming itself,
+    the argument and the declared types. Run in a child process, so a crash fails the test
+    instead of the whole session."""
+    code = f"""
+import numpy as np, sys
+sys.path.insert(0, {str(REPO)!r})
+from tests.test_aot import _WRONG
+from mi_normalmap.meshes import _split_kernels as K
+ct = np.zeros((10, 4), np.float32); t = np.zeros((10, 3), np.float32); w = np.zeros(10, np.float32)
+try:
+    K.unit_tangents(_WRONG[{wrong!r}](ct), t, w)
+except TypeError as e:
+    print("TypeError:", e)
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, (proc.returncode, proc.stderr[-2000:])
+    assert proc.stdout.startswith("TypeError: mi_normalmap.meshes._split_kernels.unit_tangents:"
+                                  " argument 0 must be a 2-D <f4 (float32) array, C-contiguous"), \
+        proc.stdout
+
+
+def test_scalar_arguments_are_checked_and_matching_calls_pass(pair):
+    aot, _ = pair["mi_normalmap.tangents.topology_kernels"]
+    N = np.ones((10, 3), np.float32)
+    out = np.zeros((10, 3), np.float32)
+    with pytest.raises(TypeError, match=r"unit_normals: argument 2 must be a int64 number"):
+        aot.unit_normals(N, out, 0.5, 10)
+    with pytest.raises(TypeError, match=r"takes 4 arguments"):
+        aot.unit_normals(N, out, 0)
+    aot.unit_normals(N, out, np.int64(0), 10)          # numpy integers are numbers
+    np.testing.assert_allclose(out, 1 / np.sqrt(3), rtol=1e-6)
+
+
+def test_arg_types_parse_numba_signatures():
+    assert _aot.arg_types("float32[:, ::1], int64[:], uint32, boolean[::1], float32") == (
+        ("float32", 2, True), ("int64", 1, False), ("uint32", 0, False), ("bool", 1, True),
+        ("float32", 0, False))
