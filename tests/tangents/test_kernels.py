@@ -283,12 +283,14 @@ def test_bad_values_are_reported(entry, bad):
 def test_packed_vertex_rows_give_the_split_arrays_bits(fixture, variant):
     """``corner_tangents`` gathers position, unit normal and UV from one packed row per
     vertex; ``corner_tangents_dr`` from the separate arrays. Both give the same bits (on
-    fixtures with GWA, degenerate and mirrored triangles) for the same normals. With the
-    normals generated inside (by scatter-adds), one clean-clone run of the whole suite saw
-    the cached call differ from the caller-held one on ``zero_area_uv`` (by how much was not
-    recorded); 300
-    repetitions alone did not reproduce it and its cause is not known yet, so those are
-    compared to :data:`TOL.f32` (a flipped sign ``w`` or a wrong frame still fails)."""
+    fixtures with GWA, degenerate and mirrored triangles) for the same normals. Normals
+    generated inside are not the same bits from call to call: they are float atomic
+    scatter-adds (``kernels._vertex_normals_dr``), and Dr.Jit splits even a 64-face kernel
+    over its 2 threads, so the order of the additions into a shared vertex varies. Measured
+    (the lead, session 4): 1-2 calls in 300 give a different last bit on these fixtures
+    with a busy thread beside them, none with ``dr.set_thread_count(1)``; Mitsuba's own
+    generated normals are the same kind of sum. So those are compared to :data:`TOL.f32` (a
+    flipped sign ``w`` or a wrong frame still fails)."""
     from drjit.llvm.ad import Float, UInt32
 
     from tests.support import DATA
