@@ -368,16 +368,8 @@ def _split_vertices(mesh: TriMesh, corner_tangents, angle_tol_deg, return_source
         status, labels, source, ref_corner, out_tangent, out_sign = k.split_few(
             ct, corner_vertex, nv, max_chord2)
         if status == k.OK:
-            normals = _mesh_normals(mesh)
-            positions, out_normals = mesh.positions[source], normals[source]
-            uvs = None if mesh.uvs is None else mesh.uvs[source]
-            unused = np.flatnonzero(ref_corner < 0)
-            if unused.size:                              # vertices no face uses
-                out_tangent[unused] = _coordinate_tangent(out_normals[unused])
-            out = TriMesh._checked(positions, labels.reshape(-1, 3), uvs, out_normals)
-            if return_source:
-                return out, out_tangent, out_sign, source
-            return out, out_tangent, out_sign
+            return _split_mesh(mesh, _mesh_normals(mesh), labels, source, ref_corner,
+                               out_tangent, out_sign, return_source, same=False)
     tangent = np.empty((n_corners, 3), np.float32)
     w = np.empty(n_corners, np.float32)
     if k.unit_tangents(ct, tangent, w) != k.OK:        # numpy's checks name the corner
@@ -387,10 +379,19 @@ def _split_vertices(mesh: TriMesh, corner_tangents, angle_tol_deg, return_source
     next_ref = np.empty(n_corners, np.int64)
     most = k.cluster_corners(corner_vertex, tangent, w, nv, max_chord2, ref_of_corner,
                              first_ref, next_ref, np.empty(nv, np.int64))
-    normals = _mesh_normals(mesh)
     labels, source, ref_corner, out_tangent, out_sign = k.number_clusters(
         corner_vertex, tangent, w, nv, most, ref_of_corner, first_ref, next_ref)
-    if most <= 1:                   # no vertex splits: the same vertices, faces and order
+    # most <= 1: no vertex splits, so the same vertices, faces and order (copied)
+    return _split_mesh(mesh, _mesh_normals(mesh), labels, source, ref_corner, out_tangent,
+                       out_sign, return_source, same=most <= 1)
+
+
+def _split_mesh(mesh, normals, labels, source, ref_corner, out_tangent, out_sign,
+                return_source, *, same):
+    """The split mesh from the compiled kernels' outputs (output vertex ``i`` is input vertex
+    ``source[i]``; ``same``: the identity, so the arrays are copied instead of gathered);
+    vertices no face uses get a tangent from their normal."""
+    if same:
         positions, out_normals = mesh.positions.copy(), normals.copy()
         uvs = None if mesh.uvs is None else mesh.uvs.copy()
     else:
