@@ -316,3 +316,18 @@ def assert_bsdf_outputs_finite(bsdf, si, wo, u) -> None:
         assert dr.all(dr.isfinite(x)), x
     for x in (value, pdf, weight, bs.pdf):
         assert dr.all(x >= 0), x
+
+
+def default_sigint() -> None:
+    """``preexec_fn`` for a child a test interrupts with SIGINT: its SIGINT back to the default.
+
+    A process started in the background by a non-interactive shell (``cmd &`` in a script, as
+    CI runners and ``nohup ... &`` do) inherits SIGINT *ignored*, its children too, and Python
+    then installs no KeyboardInterrupt handler: the child would never see the test's Ctrl-C
+    (seen: a suite run launched that way failed the two Ctrl-C tests, passing otherwise).
+    Our commands keep an inherited ignore on purpose (a background job is not meant to get
+    the terminal's Ctrl-C), so the tests set the disposition of the terminal's foreground job.
+    """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

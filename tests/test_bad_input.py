@@ -40,6 +40,7 @@ from hypothesis import strategies as st
 
 from mi_normalmap import cli
 from tests import bad_files as bf
+from tests.support import default_sigint
 
 #: Address-space limit of a child: a render of the 16x16 test scenes needs well under 1 GiB;
 #: an unchecked 20000x20000 film or 100000^2 texture needs tens of GiB and fails fast.
@@ -53,6 +54,7 @@ CONCURRENCY = 3
 def _limits() -> None:  # runs in the child, before exec
     resource.setrlimit(resource.RLIMIT_AS, (CHILD_MEMORY, CHILD_MEMORY))
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+    default_sigint()          # Ctrl-C reaches the child however the suite was started
 
 
 def run_cli(args, cwd: Path, variant: str = "scalar_rgb", timeout: float = CHILD_TIMEOUT_S):

@@ -20,6 +20,7 @@ from mi_normalmap.batch import local, writer
 from mi_normalmap.batch.manifest import FolderLock
 from mi_normalmap.io import exr
 from tests.batch.helpers import leftovers, manifest_lines, write_scene
+from tests.support import default_sigint
 
 JOBS = [{"light.intensity.value": float(k)} for k in range(1, 6)]
 NAMES = [f"frame_{k:04d}" for k in range(len(JOBS))]
@@ -186,7 +187,8 @@ def _start(tmp_path, sleep: float, **popen):
     script = textwrap.dedent(SCRIPT.format(scene=str(scene), out=str(out)))
     env = {**os.environ, writer.FAULT_ENV: f"sleep:{sleep}"}  # the writes lag behind
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, **popen)
+                            stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=default_sigint, **popen)
     return proc, script, out
 
 
