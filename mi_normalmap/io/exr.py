@@ -146,7 +146,11 @@ def encode_exr(image, metadata: Mapping[str, str | int | float] | None = None,
     """The bytes of the OpenEXR file :func:`write_exr` writes for these arguments, encoded
     in memory: a read-only ``memoryview``. The same checks and errors as :func:`write_exr`
     (their messages name it)."""
-    exr, _ = _exr_file(image, metadata, channels, compression, "encode_exr")
+    return _encoded(_exr_file(image, metadata, channels, compression, "encode_exr")[0])
+
+
+def _encoded(exr) -> memoryview:
+    """The bytes of ``exr`` (an ``OpenEXR.File``), written into memory; read-only."""
     data = io.BytesIO()
     exr.write(data)
     return data.getbuffer().toreadonly()
@@ -178,9 +182,8 @@ def write_exr(path, image, metadata: Mapping[str, str | int | float] | None = No
     exr, size = _exr_file(image, metadata, channels, compression, "write_exr")
     if size > IN_MEMORY_BYTES:
         return atomic_write(Path(path), exr.write)
-    data = io.BytesIO()
-    exr.write(data)
-    return atomic_write(Path(path), lambda f: f.write(data.getbuffer()))
+    data = _encoded(exr)
+    return atomic_write(Path(path), lambda f: f.write(data))
 
 
 @contextlib.contextmanager
