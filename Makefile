@@ -18,7 +18,11 @@ $(STAMP): pyproject.toml scripts/setup.sh
 # The LLVM probe runs every time (about a second): the machine may have changed under us.
 # So does the check of the kernels built ahead of time (rebuilt when their sources changed;
 # a failed build leaves Numba's JIT in use, with a warning: see mi_normalmap/_aot.py).
+# The bytecode too: an editable install never gets it from pip, and with
+# $PYTHONDONTWRITEBYTECODE set every command would compile the package's sources again
+# (~0.1 s a process; docs/tangents.md "The command line").
 setup: $(STAMP)
+	$(PY) -m compileall -q mi_normalmap
 	bash scripts/ensure_llvm.sh "$(PY)"
 	$(PY) scripts/build_kernels.py || echo "mi-normalmap setup: kernels not built ahead of time; Numba's JIT will be used" >&2
 

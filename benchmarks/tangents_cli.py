@@ -148,6 +148,18 @@ def run(args: list[str], root: Path = ROOT) -> tuple[float, dict, str]:
     return wall, stages, res.stdout
 
 
+def compile_bytecode(root: Path) -> None:
+    """Compile ``root``'s package to bytecode (``python -m compileall``), as ``pip install``
+    and ``make setup`` do. Without it an editable install under ``$PYTHONDONTWRITEBYTECODE``
+    (set on the machines these figures come from) compiles every module of the package from
+    source in every process: ~0.1 s a command that no installed copy pays."""
+    subprocess.run([sys.executable, "-m", "compileall", "-q", "mi_normalmap"], cwd=root,
+                   check=True, stdout=subprocess.DEVNULL)
+    print(f"bytecode of {root}/mi_normalmap compiled (python -m compileall; "
+          f"PYTHONDONTWRITEBYTECODE={os.environ.get('PYTHONDONTWRITEBYTECODE', '')!r})",
+          flush=True)
+
+
 def import_times(args: list[str]) -> dict[str, float]:
     """Seconds of import by top-level package (self times of ``-X importtime``) for one run
     of the command, and the process's wall time."""
@@ -329,6 +341,9 @@ def main(argv=None) -> int:
     }
     mesh_of = {"tangents Blender OBJ": blender}      # (the others: the torus of the PLY)
     load = os.getloadavg()[0]
+    for tree in (ROOT, args.before):
+        if tree is not None:
+            compile_bytecode(tree)
     run(commands["tangents PLY -> PLY"])          # warm: Numba and Dr.Jit caches on disk
     results = {name: [] for name in commands}
     earlier = {name: [] for name in commands}

@@ -279,11 +279,14 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _probe_early() -> None:
-    """Start the backend probe (a child process that loads Dr.Jit, ~1 s) on a thread, so that
-    it runs while the command imports and reads its input instead of before its tangents."""
+    """Start the backend probe (a child process that loads Dr.Jit, ~0.2 s) on a thread, so
+    that it runs while the command imports and reads its input instead of before its
+    tangents. With the verdict kept on disk (``disk_cache``: a "works" verdict of an earlier
+    run, checked against the libLLVM this process loads; mi_normalmap.variant) no child runs:
+    the thread loads Dr.Jit here instead, which the tangents need anyway."""
     from .variant import probe_in_background
 
-    probe_in_background()
+    probe_in_background(disk_cache=True)
 
 
 def _cmd_tangents(args: argparse.Namespace) -> int:
@@ -565,7 +568,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_doctor(args: argparse.Namespace) -> int:
     from .variant import probe_backends
 
-    status = probe_backends()
+    # always a child (a diagnosis), whose "works" verdict is kept for the commands
+    # (``make setup`` runs `doctor --check`)
+    status = probe_backends(refresh=True, disk_cache=True)
     ver = ".".join(map(str, status.llvm_version)) if status.llvm_version else "none"
     print(f"libLLVM: {ver}; llvm backend: {'ok' if status.llvm_ok else 'BROKEN'}; "
           f"cuda: {'ok' if status.cuda_ok else 'unavailable'}")

@@ -16,6 +16,14 @@ if os.environ.get("CI"):
     settings.load_profile("ci")
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _own_probe_cache(tmp_path_factory):
+    """The command line keeps the backend probe's verdict in the user's cache folder
+    (mi_normalmap.variant.probe_cache_dir): the tests, and the processes they start, use a
+    folder of their own."""
+    os.environ["MI_NORMALMAP_CACHE_DIR"] = str(tmp_path_factory.mktemp("probe-cache"))
+
+
 @pytest.fixture(params=VARIANTS)
 def variant(request) -> str:
     """Each of :data:`VARIANTS` in turn, activated, with our plugins registered."""

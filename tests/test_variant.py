@@ -181,7 +181,7 @@ def test_background_probe_is_shared_with_later_calls(monkeypatch):
         return subprocess.CompletedProcess(args, 0, stdout=out + "\n", stderr="")
 
     monkeypatch.setattr(V, "_cached", None)
-    monkeypatch.setattr(V.subprocess, "run", fake_run)
+    monkeypatch.setattr(subprocess, "run", fake_run)
     thread = V.probe_in_background()
     while not calls:
         time.sleep(0.001)
@@ -190,3 +190,251 @@ def test_background_probe_is_shared_with_later_calls(monkeypatch):
     thread.join(5)
     assert len(calls) == 1 and status.llvm_ok and status.llvm_version == (19, 1, 7)
     assert V.probe_backends() is status
+
+
+# ---------------------------------------------------------------------------------------
+# The verdict kept on disk (probe_backends(disk_cache=True), the command line's call)
+# ---------------------------------------------------------------------------------------
+_KEPT_TWICE = (
+    "import json, resource, sys\n"
+    "from mi_normalmap import variant as V\n"
+    "s = V.probe_backends(disk_cache=True)\n"
+    "r = resource.getrusage(resource.RUSAGE_CHILDREN)\n"
+    "print(json.dumps([s.llvm_ok, s.llvm_version, s.cuda_ok, s.message,\n"
+    "                  r.ru_utime + r.ru_stime > 0, 'subprocess' in sys.modules]))\n"
+)
+
+
+def _kept_files(folder) -> list:
+    return sorted(p.name for p in folder.glob("backend-probe-*.json"))
+
+
+def test_kept_verdict_is_used_by_the_next_process(tmp_path):
+    """A working backend's verdict is written by the first process and read by the next,
+    which then starts no child and gets the same answer."""
+    import json
+
+    env = {V.CACHE_DIR_VAR: str(tmp_path)}
+    if not V.probe_backends().llvm_ok:
+        pytest.skip("the LLVM backend does not work here (nothing is kept)")
+    first = json.loads(_lines_in_child(env, _KEPT_TWICE)[0])
+    assert first[0] is True and first[4] is True          # probed in a child ...
+    assert len(_kept_files(tmp_path)) == 1                # ... and kept
+    second = json.loads(_lines_in_child(env, _KEPT_TWICE)[0])
+    assert second[:4] == first[:4]
+    assert second[4] is False and second[5] is False      # no child, not even subprocess
+
+
+def _fake_child(monkeypatch, llvm_ok=True, returncode=0, library="from the process"):
+    """subprocess.run replaced by a child that reports ``llvm_ok``; returns its call list.
+    ``library``: the libLLVM it says it loaded (default: the one this process has mapped)."""
+    import json
+
+    calls = []
+    if library == "from the process":
+        import drjit as dr
+
+        dr.has_backend(dr.JitBackend.LLVM)
+        library = V._loaded_llvm()
+        version = list(dr.detail.llvm_version())
+    else:
+        version = [19, 1, 7]
+
+    def fake_run(*args, **kwargs):
+        calls.append(args)
+        out = json.dumps({"llvm_ok": llvm_ok, "llvm_version": version, "cuda_ok": False,
+                          "llvm_library": library})
+        return subprocess.CompletedProcess(args, returncode, stdout=out + "\n", stderr="")
+
+    monkeypatch.setattr(V, "_cached", None)
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    return calls
+
+
+@pytest.fixture
+def cache_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv(V.CACHE_DIR_VAR, str(tmp_path))
+    return tmp_path
+
+
+def test_kept_verdict_round_trip_and_corrupt_file(cache_dir, monkeypatch):
+    """Kept "works" verdict: the next probe needs no child. A corrupt, truncated or foreign
+    file: the child runs again, as without the file, and the file is written anew."""
+    calls = _fake_child(monkeypatch)
+    if V._loaded_llvm() is None:
+        pytest.skip("no libLLVM mapped in this process")
+    status = V.probe_backends(disk_cache=True)
+    assert status.llvm_ok and len(calls) == 1
+    (kept,) = cache_dir.glob("backend-probe-*.json")
+    good = kept.read_text()
+    monkeypatch.setattr(V, "_cached", None)
+    assert V.probe_backends(disk_cache=True) == status and len(calls) == 1
+    for bad in ("", "{", "[1, 2]", '{"key": 1}', good.replace('"llvm_ok": true', '"llvm_ok": 1'),
+                good.replace('"llvm_version": [', '"llvm_version": [0, ')):
+        kept.write_text(bad)
+        monkeypatch.setattr(V, "_cached", None)
+        before = len(calls)
+        assert V.probe_backends(disk_cache=True) == status
+        assert len(calls) == before + 1, bad
+        assert kept.read_text() == good                    # rewritten by the child's verdict
+    # without disk_cache (the library's own calls) the file is not read
+    monkeypatch.setattr(V, "_cached", None)
+    V.probe_backends()
+    assert len(calls) == before + 2
+
+
+def test_failed_or_crashed_verdict_is_never_kept(cache_dir, monkeypatch):
+    """A broken backend, or a child that died (even one that printed "ok" first), leaves
+    no file: the next process probes again."""
+    for llvm_ok, rc in ((False, 0), (True, -6), (False, -9)):
+        calls = _fake_child(monkeypatch, llvm_ok=llvm_ok, returncode=rc)
+        status = V.probe_backends(disk_cache=True)
+        assert not status.llvm_ok and len(calls) == 1
+        assert _kept_files(cache_dir) == []
+
+
+def test_kept_verdict_for_another_library_is_not_trusted(cache_dir, monkeypatch):
+    """The file says the child loaded another libLLVM than the one this process maps (the
+    key missed a change): not trusted, the child runs."""
+    calls = _fake_child(monkeypatch)
+    if V._loaded_llvm() is None:
+        pytest.skip("no libLLVM mapped in this process")
+    V.probe_backends(disk_cache=True)
+    (kept,) = cache_dir.glob("backend-probe-*.json")
+    import json
+
+    entry = json.loads(kept.read_text())
+    other = next((p for p in LLVM15 if V._file_id(p) != entry["llvm_library_id"]), None)
+    if other is None:
+        other = str(cache_dir / "libLLVM-99.so.1")
+        with open(other, "wb") as f:
+            f.write(b"not a library")
+    entry["llvm_library"], entry["llvm_library_id"] = other, V._file_id(other)
+    kept.write_text(json.dumps(entry))
+    monkeypatch.setattr(V, "_cached", None)
+    assert V.probe_backends(disk_cache=True).llvm_ok and len(calls) == 2
+    # a library file changed since it was kept (size / mtime): not trusted either
+    entry = json.loads(kept.read_text())
+    entry["llvm_library_id"][1] += 1
+    kept.write_text(json.dumps(entry))
+    monkeypatch.setattr(V, "_cached", None)
+    V.probe_backends(disk_cache=True)
+    assert len(calls) == 3
+
+
+def test_probe_key_changes_with_each_input(tmp_path, monkeypatch):
+    """Each thing that decides the verdict changes the key (so the file name)."""
+    import os
+    import types
+
+    for var in (V.LLVM_PATH_VAR, "LD_LIBRARY_PATH", "LD_PRELOAD", "CUDA_VISIBLE_DEVICES"):
+        monkeypatch.delenv(var, raising=False)
+    libdir = tmp_path / "lib"
+    libdir.mkdir()
+    fake_drjit = tmp_path / "drjit"
+    fake_drjit.mkdir()
+    (fake_drjit / "libdrjit-core.so").write_bytes(b"x" * 10)
+    (fake_drjit / "__init__.py").write_text("__version__ = '1.5.0'\n")
+    spec = types.SimpleNamespace(submodule_search_locations=[str(fake_drjit)])
+    import importlib.util
+
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: spec)
+    seen = [V._probe_key()]
+    assert seen[0] == V._probe_key()                      # deterministic
+
+    def changed(what):
+        key = V._probe_key()
+        assert key not in seen, what
+        seen.append(key)
+
+    (fake_drjit / "libdrjit-core.so").write_bytes(b"x" * 11)
+    changed("Dr.Jit's library rebuilt")
+    (fake_drjit / "__init__.py").write_text("__version__ = '1.6.0'\n")
+    changed("Dr.Jit's version")
+    monkeypatch.setenv("LD_LIBRARY_PATH", str(libdir))
+    changed("LD_LIBRARY_PATH")
+    (libdir / "libLLVM-20.so.1").write_bytes(b"llvm")
+    changed("a libLLVM installed where dlopen looks")
+    os.utime(libdir / "libLLVM-20.so.1", ns=(1, 1))
+    changed("that libLLVM replaced (mtime)")
+    (libdir / "libcuda.so.1").write_bytes(b"cuda")
+    changed("a CUDA driver installed")
+    monkeypatch.setattr(V, "_LIB_DIRS", (*V._LIB_DIRS, str(tmp_path / "sys")))
+    (tmp_path / "sys").mkdir()
+    (tmp_path / "sys" / "libLLVM.so.21.1").write_bytes(b"llvm")
+    changed("a libLLVM in a folder Dr.Jit globs")
+    monkeypatch.setenv(V.LLVM_PATH_VAR, str(libdir / "libLLVM-20.so.1"))
+    changed("DRJIT_LIBLLVM_PATH")
+    (libdir / "libLLVM-20.so.1").write_bytes(b"llvm 20.1.1")
+    changed("the forced library's contents")
+    monkeypatch.setenv("LD_PRELOAD", "/x/libfoo.so")
+    changed("LD_PRELOAD")
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "1")
+    changed("CUDA_VISIBLE_DEVICES")
+    monkeypatch.setattr(V.sys, "executable", str(tmp_path / "python"))
+    changed("another Python")
+    monkeypatch.setattr(V.os, "uname", lambda: ("Linux", "other-host", "6", "#1", "x86_64"))
+    changed("another machine")
+    assert len({V._cache_file(k) for k in seen}) == len(seen)
+
+
+def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
+    """$MI_NORMALMAP_CACHE_DIR, else $XDG_CACHE_HOME/mi-normalmap, else ~/.cache; set empty:
+    no file at all (always a child)."""
+    monkeypatch.setenv(V.CACHE_DIR_VAR, str(tmp_path / "c"))
+    assert V.probe_cache_dir() == str(tmp_path / "c")
+    monkeypatch.delenv(V.CACHE_DIR_VAR)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert V.probe_cache_dir() == str(tmp_path / "xdg" / "mi-normalmap")
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative")              # not absolute: ignored
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert V.probe_cache_dir() == str(tmp_path / "home" / ".cache" / "mi-normalmap")
+    monkeypatch.setenv(V.CACHE_DIR_VAR, "")
+    assert V.probe_cache_dir() is None
+    calls = _fake_child(monkeypatch, library=None)
+    V.probe_backends(disk_cache=True)
+    monkeypatch.setattr(V, "_cached", None)
+    V.probe_backends(disk_cache=True)
+    assert len(calls) == 2
+
+
+@pytest.mark.skipif(not LLVM15, reason="libLLVM 15 is not installed here")
+def test_command_with_a_kept_verdict_never_touches_a_broken_llvm(tmp_path):
+    """A "works" verdict kept for this machine, then $DRJIT_LIBLLVM_PATH points Dr.Jit at
+    libLLVM 15; and a "works" verdict forged under that very key naming libLLVM 19: the
+    command still probes (another key / the mapped library differs), finds it broken, uses
+    numpy and exits 0 (an abort would be status -6)."""
+    import json
+    import os
+
+    import numpy as np
+
+    if not V.probe_backends().llvm_ok:
+        pytest.skip("the LLVM backend does not work here")
+    env = dict(os.environ, **{V.CACHE_DIR_VAR: str(tmp_path)})
+    env.pop(V.ENV_VAR, None)
+    subprocess.run([sys.executable, "-m", "mi_normalmap.cli", "doctor", "--check"], env=env,
+                   check=True, capture_output=True)
+    (good,) = tmp_path.glob("backend-probe-*.json")
+    entry = json.loads(good.read_text())
+    forged = dict(entry)
+    env[V.LLVM_PATH_VAR] = LLVM15[0]
+    forged["key"] = json.loads(subprocess.run(
+        [sys.executable, "-c", "import json; from mi_normalmap import variant as V; "
+                               "print(json.dumps(V._probe_key()))"],
+        env=env, check=True, capture_output=True, text=True).stdout)
+    name = subprocess.run([sys.executable, "-c", "from mi_normalmap import variant as V; "
+                                                 "print(V._cache_file(V._probe_key()))"],
+                          env=env, check=True, capture_output=True, text=True).stdout.strip()
+    with open(name, "w") as f:
+        json.dump(forged, f)
+    mesh = tmp_path / "quad.obj"
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+                    "f 1/1 2/2 3/3\nf 1/1 3/3 4/4\n")
+    proc = subprocess.run([sys.executable, "-m", "mi_normalmap.cli", "tangents", str(mesh),
+                           "-o", str(tmp_path / "quad.npz")], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    t = np.load(tmp_path / "quad.npz")["tangents"]
+    np.testing.assert_allclose(t[..., :3], np.broadcast_to([1, 0, 0], (2, 3, 3)), atol=1e-6)
+    assert json.loads(open(name).read()) == forged        # the failure did not overwrite it
