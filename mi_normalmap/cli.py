@@ -612,10 +612,29 @@ def _tangent_methods() -> tuple[str, ...]:
     return METHODS
 
 
-def _exr_compressions() -> tuple[str, ...]:
-    from .io.exr import COMPRESSIONS
+class _ExrCompressions:
+    """``--exr-compression``'s choices, read from :mod:`mi_normalmap.io.exr` when argparse
+    checks a value or lists them in the help (the option has a ``metavar``, so adding it
+    does not list them): building the parser then does not import the EXR module (and its
+    imports) for commands that write no EXR."""
 
-    return COMPRESSIONS
+    def _names(self) -> tuple[str, ...]:
+        from .io.exr import COMPRESSIONS
+
+        return COMPRESSIONS
+
+    def __contains__(self, value) -> bool:
+        return value in self._names()
+
+    def __iter__(self):
+        return iter(self._names())
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+
+def _exr_compressions() -> _ExrCompressions:
+    return _ExrCompressions()
 
 
 class _Parser(argparse.ArgumentParser):
@@ -682,9 +701,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--preview", action="store_true",
                    help="also write an 8-bit sRGB PNG preview per job (costs CPU time)")
     w.add_argument("--exr-compression", dest="exr_compression", default="none",
-                   choices=_exr_compressions(),
-                   help="lossless EXR compression (default: none, the fastest; zip: ~35%% "
-                        "smaller, ~3x the CPU time)")
+                   choices=_exr_compressions(), metavar="NAME",
+                   help="lossless EXR compression: %(choices)s (default: none, the fastest; "
+                        "zip: ~35%% smaller, ~3x the CPU time)")
     w.add_argument("--writer", default="auto", choices=("auto", "process", "thread"),
                    help="who encodes and writes the files while the next jobs render, "
                         "locally: a writer process or a thread (auto: a process in cuda variants "
