@@ -205,6 +205,13 @@ def read_model(path, *, split_objects: bool = False) -> Model:
         ValueError: a malformed OBJ or MTL (the message names file:line), a ``usemtl`` that no
             ``mtllib`` defines, or a material with a normal map on faces without UVs.
     """
+    return _read_model(path, split_objects)[0]
+
+
+def _read_model(path, split_objects: bool) -> tuple[Model, np.ndarray | None]:
+    """:func:`read_model`, and the corner tangents (F, 3, 4) the parts were made from (or
+    ``None``): no part holds them (the split gives new arrays), so a caller that only writes
+    the parts may build the PLY records in their memory (``write_ply(scratch=)``)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(2, f"no such OBJ file: {path}", str(path))
@@ -228,18 +235,21 @@ def read_model(path, *, split_objects: bool = False) -> Model:
             corner = _tangents.corner_tangents(positions, uvs, faces, normals, method="mikktspace")
 
     # Part of each face: (group, material) pairs numbered in order of first appearance.
-    material = data.face_material.astype(np.int64) + 1                 # (F,), 0 = none
+    face_material = data.face_material                                 # (F,), -1 = none
     if split_objects:
         # Groups in sorted order of their names, as np.unique numbers them.
         face_group, groups = data.groups_per_face()
         names, rank = np.unique(np.asarray(groups), return_inverse=True)
         group = rank.reshape(-1)[face_group]                            # (F,)
     else:
-        names, group = None, np.zeros(len(faces), np.int64)
-    key = group * (len(data.materials) + 1) + material
-    if key.min() == key.max():                      # one part (no sort needed)
+        names, group = None, None
+    if group is None and face_material.min() == face_material.max():
+        # one part (no key, no sort: the common case of one material)
         first, part_of_face = np.zeros(1, np.int64), None
     else:
+        key = face_material.astype(np.int64) + 1
+        if group is not None:
+            key += group * (len(data.materials) + 1)
         _, first, part_of_face = np.unique(key, return_index=True, return_inverse=True)
         part_of_face = part_of_face.reshape(-1)
 
@@ -248,7 +258,8 @@ def read_model(path, *, split_objects: bool = False) -> Model:
     for label in np.argsort(first, kind="stable"):
         mask = slice(None) if part_of_face is None else part_of_face == label
         f0 = int(first[label])
-        mat = materials[data.materials[material[f0] - 1]] if material[f0] > 0 else None
+        m0 = int(face_material[f0])
+        mat = materials[data.materials[m0]] if m0 >= 0 else None
         grp = None if names is None else str(names[group[f0]])
         mat_name = mat.name if mat is not None else DEFAULT_MATERIAL
         name = _identifier(mat_name if grp is None else f"{grp}_{mat_name}", taken)
@@ -261,7 +272,7 @@ def read_model(path, *, split_objects: bool = False) -> Model:
                                                         copy=False)
         parts.append(ModelPart(name, mat, mesh, tangents, tsign, grp))
     bounds = np.stack([positions.min(axis=0), positions.max(axis=0)]).astype(np.float64)
-    return Model(path, tuple(parts), bounds)
+    return Model(path, tuple(parts), bounds), corner
 
 
 # ---------------------------------------------------------------------------------------
@@ -522,14 +533,15 @@ def write_scene_xml(obj_path, xml_path, *, split_objects: bool = False,
         if not folder.is_dir():
             raise FileNotFoundError(2, f"write_scene_xml: the folder of {what} does not "
                                        f"exist: {folder}", str(folder))
-    model = read_model(obj_path, split_objects=split_objects)
+    model, corner = _read_model(obj_path, split_objects)
     _check_textures(model)
     plys = []
     for part in model.parts:
         ply = mesh_dir / f"{xml_path.stem}_{part.name}.ply"
-        with stage("write"):
-            write_ply(ply, part.mesh, part.tangents, part.tsign)
+        with stage("write"):        # the records in the corner tangents' memory, done with
+            write_ply(ply, part.mesh, part.tangents, part.tsign, scratch=corner)
         plys.append(ply)
+    del corner
     scene = _plain_scene(model, view or default_view(model.bounds), plys, xml_dir,
                          int(width), int(height), int(spp))
     write_xml(xml_path, scene, comment=(

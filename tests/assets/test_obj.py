@@ -610,3 +610,23 @@ def test_submesh_renumbers_like_np_unique(nv, nf, seed):
         np.testing.assert_array_equal(mesh.normals, N.astype(np.float32)[used])
         if uvs is not None:
             np.testing.assert_array_equal(mesh.uvs, UV.astype(np.float32)[used])
+
+
+@pytest.mark.parametrize("split_objects", [False, True])
+def test_convert_parts_built_in_the_tangents_memory_are_the_parts_written_alone(
+        strip, tmp_path, split_objects):
+    """write_scene_xml builds every part's PLY records in the memory of the model's corner
+    tangents, one part after the other (two normal-mapped parts with split_objects): each
+    file is byte for byte the part written on its own, from fresh memory."""
+    from mi_normalmap.meshes import write_ply
+
+    out = tmp_path / "out"
+    out.mkdir()
+    result = models.write_scene_xml(strip, out / "s.xml", split_objects=split_objects)
+    model = models.read_model(strip, split_objects=split_objects)
+    assert sum(p.tangents is not None for p in model.parts) == (2 if split_objects else 1)
+    assert len(result.ply_paths) == len(model.parts)
+    for ply, part in zip(result.ply_paths, model.parts):
+        alone = write_ply(tmp_path / f"alone_{part.name}.ply", part.mesh, part.tangents,
+                          part.tsign)
+        assert ply.read_bytes() == alone.read_bytes(), part.name
