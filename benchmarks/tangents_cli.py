@@ -39,6 +39,12 @@ own tangents stage (the ratio printed before, for comparison). Each command gets
 with its kernels built, e.g. ``git archive`` of main plus its ``mi_normalmap/_built``) runs
 that tree's commands in the same rounds, interleaved, and prints both side by side.
 
+Before the rounds, the package's bytecode is compiled in each tree (``python -m compileall``, as
+``pip install`` and ``make setup`` do: an editable install under ``$PYTHONDONTWRITEBYTECODE``
+would compile every module from source in every process, ~0.1 s), and a line says whether
+the commands read the backend probe's verdict from disk (``mi_normalmap.variant``, "A
+verdict kept on disk"; the first warm-up run writes it) or start its child each time.
+
 Then, where the start-up goes (one more process per command, ``python -X importtime``):
 the import time by top-level package (self times summed), and, in a separate process,
 Numba's start: ``import numba`` and the first call of a cached kernel (its compiler
@@ -148,6 +154,19 @@ def run(args: list[str], root: Path = ROOT) -> tuple[float, dict, str]:
     return wall, stages, res.stdout
 
 
+def kept_verdict() -> None:
+    """Say whether the commands read the backend probe's verdict from disk (no child
+    process per command; mi_normalmap.variant), as after ``make setup`` or a first run."""
+    from mi_normalmap.variant import probe_cache_dir
+
+    folder = probe_cache_dir()
+    kept = sorted(Path(folder).glob("backend-probe-*.json")) if folder else []
+    print("backend probe: " + (f"verdict kept in {folder} ({len(kept)} file(s)): the "
+                               "commands start no probe child" if kept else
+                               "no verdict kept on disk: each command probes in a child"),
+          flush=True)
+
+
 def compile_bytecode(root: Path) -> None:
     """Compile ``root``'s package to bytecode (``python -m compileall``), as ``pip install``
     and ``make setup`` do. Without it an editable install under ``$PYTHONDONTWRITEBYTECODE``
@@ -164,8 +183,11 @@ def import_times(args: list[str]) -> dict[str, float]:
     """Seconds of import by top-level package (self times of ``-X importtime``) for one run
     of the command, and the process's wall time."""
     t0 = time.perf_counter()
+    # Without the probe's kept verdict: with it the probe thread imports Dr.Jit while the
+    # main thread imports the rest, and -X importtime's self times are not kept per thread.
+    env = dict(os.environ, MI_NORMALMAP_CACHE_DIR="")
     res = subprocess.run([sys.executable, "-X", "importtime", "-c", CLI, *map(str, args)],
-                         capture_output=True, text=True, cwd=ROOT)
+                         capture_output=True, text=True, cwd=ROOT, env=env)
     wall = time.perf_counter() - t0
     if res.returncode != 0:
         raise SystemExit(f"{' '.join(map(str, args))} failed:\n{res.stderr}")
@@ -345,6 +367,7 @@ def main(argv=None) -> int:
         if tree is not None:
             compile_bytecode(tree)
     run(commands["tangents PLY -> PLY"])          # warm: Numba and Dr.Jit caches on disk
+    kept_verdict()
     results = {name: [] for name in commands}
     earlier = {name: [] for name in commands}
     if args.before is not None:
@@ -417,7 +440,7 @@ def main(argv=None) -> int:
         f"{budget:.2f} s)" for name, (r, w, budget) in verdicts.items()))
 
     print("\n== start-up: import seconds by top-level package (-X importtime self times, "
-          "one run each) ==")
+          "one run each, the backend probe's verdict not read from disk) ==")
     roots = ["numpy", "drjit", "numba", "llvmlite", "mitsuba", "mi_normalmap"]
     imports = {name: import_times(cmd) for name, cmd in commands.items()}
     print(f"{'command':<22} " + " ".join(f"{r:>12}" for r in roots)
