@@ -612,29 +612,25 @@ def _tangent_methods() -> tuple[str, ...]:
     return METHODS
 
 
-class _ExrCompressions:
-    """``--exr-compression``'s choices, read from :mod:`mi_normalmap.io.exr` when argparse
-    checks a value or lists them in the help (the option has a ``metavar``, so adding it
-    does not list them): building the parser then does not import the EXR module (and its
-    imports) for commands that write no EXR."""
+def _exr_compressions() -> tuple[str, ...]:
+    from .io.exr import COMPRESSIONS
 
-    def _names(self) -> tuple[str, ...]:
-        from .io.exr import COMPRESSIONS
+    return COMPRESSIONS
 
-        return COMPRESSIONS
+
+class _LazyChoices:
+    """An option's choices, from ``load()`` when argparse checks a value or lists them in the
+    help (give the option a ``metavar``, else adding it lists them): building the parser
+    then imports no format module (``--exr-compression``: the EXR module)."""
+
+    def __init__(self, load):
+        self._load = load
 
     def __contains__(self, value) -> bool:
-        return value in self._names()
+        return value in self._load()
 
     def __iter__(self):
-        return iter(self._names())
-
-    def __len__(self) -> int:
-        return len(self._names())
-
-
-def _exr_compressions() -> _ExrCompressions:
-    return _ExrCompressions()
+        return iter(self._load())
 
 
 class _Parser(argparse.ArgumentParser):
@@ -701,7 +697,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--preview", action="store_true",
                    help="also write an 8-bit sRGB PNG preview per job (costs CPU time)")
     w.add_argument("--exr-compression", dest="exr_compression", default="none",
-                   choices=_exr_compressions(), metavar="NAME",
+                   choices=_LazyChoices(_exr_compressions), metavar="NAME",
                    help="lossless EXR compression: %(choices)s (default: none, the fastest; "
                         "zip: ~35%% smaller, ~3x the CPU time)")
     w.add_argument("--writer", default="auto", choices=("auto", "process", "thread"),

@@ -336,3 +336,15 @@ def test_convert_without_a_variant_writes_what_a_variant_writes(tmp_path):
         assert f"mitsuba imported: {name == 'llvm'}" in res.stdout
         outs[name] = {p.name: p.read_bytes() for p in sorted(folder.glob("*.ply"))}
     assert outs["plain"] and outs["plain"] == outs["llvm"]
+
+
+def test_building_the_parser_imports_no_format_module():
+    """`tangents` and `convert` write no EXR: building the parser does not import the EXR
+    module (--exr-compression's choices are read on use), and the choices still work."""
+    code = ("import sys; from mi_normalmap.cli import build_parser; p = build_parser(); "
+            "print('mi_normalmap.io.exr' in sys.modules); "
+            "a = p.parse_args(['sweep', 's.xml', '-o', 'd', '--param', 'x', '--values', '1', "
+            "'--exr-compression', 'piz']); print(a.exr_compression)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["False", "piz"]
