@@ -1043,3 +1043,39 @@ def test_write_ply_in_scratch_memory_writes_the_same_bytes(tmp_path):
     for scratch in (small, frozen):
         assert (write_ply(tmp_path / "c.ply", mesh, t, s, scratch=scratch)).read_bytes() == plain
         assert np.all(scratch == 7.0)
+
+
+@pytest.mark.parametrize("endian, fmt", [("<", "binary_little_endian"), (">", "binary_big_endian")])
+def test_ply_columns_without_copies_are_the_same_values(tmp_path, endian, fmt):
+    """read_ply_elements(copy=False) (read_ply's call) gives the values of the default
+    call; the default's columns stay writable copies in the machine's byte order; the mesh
+    read_ply returns owns writable arrays (never a view into the file's bytes), also where
+    the file is big-endian."""
+    rng = np.random.default_rng(3)
+    nv = 50
+    rec = np.zeros(nv, [("x", endian + "f4"), ("y", endian + "f4"), ("z", endian + "f4"),
+                        ("nx", endian + "f4"), ("ny", endian + "f4"), ("nz", endian + "f4"),
+                        ("u", endian + "f4"), ("v", endian + "f4"), ("q", endian + "f8")])
+    for name in rec.dtype.names:
+        rec[name] = rng.random(nv)
+    faces = rng.integers(0, nv, (40, 3))
+    frec = np.zeros(40, [("n", "u1"), ("i", endian + "i4", (3,))])
+    frec["n"], frec["i"] = 3, faces
+    props = "".join(f"property {'double' if n == 'q' else 'float'} {n}\n" for n in rec.dtype.names)
+    head = (f"ply\nformat {fmt} 1.0\nelement vertex {nv}\n{props}element face 40\n"
+            "property list uchar int vertex_indices\nend_header\n").encode()
+    path = tmp_path / "m.ply"
+    path.write_bytes(head + rec.tobytes() + frec.tobytes())
+    _, copied = plyio.read_ply_elements(path)
+    _, viewed = plyio.read_ply_elements(path, copy=False)
+    for name in rec.dtype.names:
+        np.testing.assert_array_equal(viewed["vertex"][name], copied["vertex"][name])
+        col = copied["vertex"][name]
+        assert col.flags.writeable and col.flags.c_contiguous and col.dtype.isnative
+    mesh = read_mesh(path)
+    for arr in (mesh.positions, mesh.normals, mesh.uvs, mesh.faces):
+        assert arr.flags.writeable and arr.dtype.isnative     # (a view of the bytes is not)
+    np.testing.assert_array_equal(mesh.positions[:, 0], rec["x"].astype(np.float32))
+    np.testing.assert_array_equal(mesh.uvs[:, 1], rec["v"].astype(np.float32))
+    np.testing.assert_array_equal(mesh.faces, faces)
+    mesh.positions[0, 0] = 7.0                      # writable: not the file's bytes

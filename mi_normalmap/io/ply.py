@@ -184,10 +184,12 @@ def parse_ply_header(data: bytes, source: str = "<bytes>") -> PlyHeader:
 # ---------------------------------------------------------------------------------------
 # element bodies
 # ---------------------------------------------------------------------------------------
-def _binary_fast(data: bytes, pos: int, el: PlyElement, endian: str):
+def _binary_fast(data: bytes, pos: int, el: PlyElement, endian: str, copy: bool = True):
     """All records at once, assuming every list is as long as in the first record.
 
-    Returns ``(columns, new_pos)``, or ``None`` when the lists vary in length.
+    Returns ``(columns, new_pos)``, or ``None`` when the lists vary in length. ``copy=False``:
+    a scalar column already in the machine's byte order is the records' own (strided,
+    read-only) view instead of a copy.
     """
     fields, off, lengths = [], pos, {}
     for p in el.properties:
@@ -214,7 +216,9 @@ def _binary_fast(data: bytes, pos: int, el: PlyElement, endian: str):
                 return None
             columns[p.name] = PlyList(counts, rec[p.name].astype(p.dtype).reshape(-1))
         else:
-            columns[p.name] = rec[p.name].astype(p.dtype)
+            col = rec[p.name]
+            columns[p.name] = (col if not copy and col.dtype == np.dtype(p.dtype)
+                               else col.astype(p.dtype))
     return columns, pos + dtype.itemsize * el.count
 
 
@@ -348,11 +352,16 @@ def _ascii_element(tokens: list[bytes], pos: int, el: PlyElement, source: str):
     return _collected_columns(el, scalars, lists), pos
 
 
-def read_ply_elements(path) -> tuple[PlyHeader, dict[str, dict[str, np.ndarray | PlyList]]]:
+def read_ply_elements(path, *, copy: bool = True
+                      ) -> tuple[PlyHeader, dict[str, dict[str, np.ndarray | PlyList]]]:
     """Read every element of a PLY file.
 
     Args:
         path: the ``.ply`` file.
+        copy: ``False``: a scalar property of a binary file in the machine's byte order may
+            come as a read-only, strided view into the file's bytes (one copy fewer, for a
+            caller that copies the columns anyway, such as
+            :func:`mi_normalmap.meshes.read_ply`, which stacks them).
 
     Returns:
         ``(header, elements)``: ``elements[element_name][property_name]`` is an (N,) numpy
@@ -376,7 +385,7 @@ def read_ply_elements(path) -> tuple[PlyHeader, dict[str, dict[str, np.ndarray |
     endian = _FORMATS[header.format]
     pos = header.data_offset
     for el in header.elements:
-        fast = _binary_fast(data, pos, el, endian)
+        fast = _binary_fast(data, pos, el, endian, copy)
         if fast is None:
             fast = _binary_slow(data, pos, el, endian, source)
         elements[el.name], pos = fast

@@ -119,7 +119,9 @@ def read_ply(path, *, flip_v: bool = False, return_attributes: bool = False):
         ValueError: malformed file, no ``vertex``/``face`` element, missing ``x y z`` or
             face indices, a polygon with fewer than 3 corners, or invalid mesh data.
     """
-    _, elements = plyio.read_ply_elements(path)
+    # (copy=False: the vertex columns may be views of the file's records; each is copied
+    # once below, by np.stack or astype, never kept or written as it is)
+    _, elements = plyio.read_ply_elements(path, copy=False)
     for el in ("vertex", "face"):
         if el not in elements:
             raise ValueError(f"{path}: PLY file has no '{el}' element")
@@ -136,7 +138,7 @@ def read_ply(path, *, flip_v: bool = False, return_attributes: bool = False):
         used |= {"nx", "ny", "nz"}
     for un, vn in _UV_NAMES:
         if un in vertex and vn in vertex:
-            uvs = np.stack([vertex[un], vertex[vn]], axis=1).astype(np.float32)
+            uvs = np.stack([vertex[un], vertex[vn]], axis=1).astype(np.float32, copy=False)
             if flip_v:                          # in float32, as Mitsuba's loader
                 uvs[:, 1] = np.float32(1.0) - uvs[:, 1]
             used |= {un, vn}
