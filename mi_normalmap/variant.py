@@ -176,7 +176,7 @@ def probe_backends(refresh: bool = False, timeout: float = 120.0, *,
 def probe_cache_dir() -> str | None:
     """The folder of the probe's verdict file: ``$MI_NORMALMAP_CACHE_DIR`` (set empty: none),
     else ``$XDG_CACHE_HOME/mi-normalmap``, else ``~/.cache/mi-normalmap``; ``None`` when no
-    folder can be named (no home). Never inside the repository."""
+    folder can be named (no home). By default never inside the repository."""
     forced = os.environ.get(CACHE_DIR_VAR)
     if forced is not None:
         return forced or None
