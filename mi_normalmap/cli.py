@@ -279,11 +279,14 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _probe_early() -> None:
-    """Start the backend probe (a child process that loads Dr.Jit, ~1 s) on a thread, so that
-    it runs while the command imports and reads its input instead of before its tangents."""
+    """Start the backend probe (a child process that loads Dr.Jit, ~0.2 s) on a thread, so
+    that it runs while the command imports and reads its input instead of before its
+    tangents. With the verdict kept on disk (``disk_cache``: a "works" verdict of an earlier
+    run, checked against the libLLVM this process loads; mi_normalmap.variant) no child runs:
+    the thread loads Dr.Jit here instead, which the tangents need anyway."""
     from .variant import probe_in_background
 
-    probe_in_background()
+    probe_in_background(disk_cache=True)
 
 
 def _cmd_tangents(args: argparse.Namespace) -> int:
@@ -565,7 +568,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_doctor(args: argparse.Namespace) -> int:
     from .variant import probe_backends
 
-    status = probe_backends()
+    # always a child (a diagnosis), whose "works" verdict is kept for the commands
+    # (``make setup`` runs `doctor --check`)
+    status = probe_backends(refresh=True, disk_cache=True)
     ver = ".".join(map(str, status.llvm_version)) if status.llvm_version else "none"
     print(f"libLLVM: {ver}; llvm backend: {'ok' if status.llvm_ok else 'BROKEN'}; "
           f"cuda: {'ok' if status.cuda_ok else 'unavailable'}")
@@ -611,6 +616,21 @@ def _exr_compressions() -> tuple[str, ...]:
     from .io.exr import COMPRESSIONS
 
     return COMPRESSIONS
+
+
+class _LazyChoices:
+    """An option's choices, from ``load()`` when argparse checks a value or lists them in the
+    help (give the option a ``metavar``, else adding it lists them): building the parser
+    then imports no format module (``--exr-compression``: the EXR module)."""
+
+    def __init__(self, load):
+        self._load = load
+
+    def __contains__(self, value) -> bool:
+        return value in self._load()
+
+    def __iter__(self):
+        return iter(self._load())
 
 
 class _Parser(argparse.ArgumentParser):
@@ -677,9 +697,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--preview", action="store_true",
                    help="also write an 8-bit sRGB PNG preview per job (costs CPU time)")
     w.add_argument("--exr-compression", dest="exr_compression", default="none",
-                   choices=_exr_compressions(),
-                   help="lossless EXR compression (default: none, the fastest; zip: ~35%% "
-                        "smaller, ~3x the CPU time)")
+                   choices=_LazyChoices(_exr_compressions), metavar="NAME",
+                   help="lossless EXR compression: %(choices)s (default: none, the fastest; "
+                        "zip: ~35%% smaller, ~3x the CPU time)")
     w.add_argument("--writer", default="auto", choices=("auto", "process", "thread"),
                    help="who encodes and writes the files while the next jobs render, "
                         "locally: a writer process or a thread (auto: a process in cuda variants "
