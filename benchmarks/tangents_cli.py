@@ -34,7 +34,10 @@ in a new process per round that reads the mesh and calls ``corner_tangents`` as 
 does: its first call (the fixed start included) and, once the compiled code is loaded, calls
 on new meshes (positions scaled: the same welds, not the cache's key). Printed ratios: wall /
 (new-mesh time + fixed start), the target's; wall / new-mesh time; and wall / the command's
-own tangents stage (the ratio printed before, for comparison). Each command gets a verdict
+own tangents stage (the ratio printed before, for comparison). The first call reads the
+backend probe's verdict from disk where one is kept, as the commands do (the tangent calls'
+backend choice reads it); ``/probed`` is the ratio to the first call with a probe child, the
+denominator before the verdict was kept, printed for comparison. Each command gets a verdict
 (MET when wall <= 2x its first call). ``--before TREE`` (a source tree of an earlier version
 with its kernels built, e.g. ``git archive`` of main plus its ``mi_normalmap/_built``) runs
 that tree's commands in the same rounds, interleaved, and prints both side by side.
@@ -238,12 +241,15 @@ print(first, warm[1], int(compiled_before))
 """
 
 
-def tangent_time(mesh: Path) -> tuple[float, float, bool]:
+def tangent_time(mesh: Path, kept: bool = True) -> tuple[float, float, bool]:
     """In a new process that reads ``mesh`` as the command does: (the first
     ``corner_tangents`` call, as the command makes it; the median of three calls on new
-    meshes once the compiled code is loaded; whether reading the mesh had loaded it)."""
+    meshes once the compiled code is loaded; whether reading the mesh had loaded it).
+    ``kept``: the backend probe's verdict read from disk where one is kept, as the commands
+    do (False: ``MI_NORMALMAP_CACHE_DIR`` empty, a probe child in the call, as before)."""
+    env = None if kept else dict(os.environ, MI_NORMALMAP_CACHE_DIR="")
     res = subprocess.run([sys.executable, "-c", _TANGENT_TIME, str(mesh)], capture_output=True,
-                         text=True, cwd=ROOT, check=True)
+                         text=True, cwd=ROOT, check=True, env=env)
     first, warm, before = res.stdout.split()
     return float(first), float(warm), before == "1"
 
@@ -373,6 +379,7 @@ def main(argv=None) -> int:
     if args.before is not None:
         run(commands["tangents PLY -> PLY"], args.before)
     times = {ply: [], blender: []}
+    probed = []                                    # first call with a probe child (as before)
     for _ in range(args.repeats):                  # interleaved rounds
         for name, cmd in commands.items():
             results[name].append(run(cmd)[:2])
@@ -380,9 +387,11 @@ def main(argv=None) -> int:
                 earlier[name].append(run(cmd, args.before)[:2])
         for mesh in times:
             times[mesh].append(tangent_time(mesh))
+        probed.append(tangent_time(ply, kept=False))
     tt = {m: (statistics.median(t[0] for t in v), statistics.median(t[1] for t in v))
           for m, v in times.items()}
     start = tt[ply][0] - tt[ply][1]                # the tangents' fixed start (first - warm)
+    first_probed = statistics.median(t[0] for t in probed)
     print(f"\n== mi-normalmap on a {tris:,}-triangle torus ({obj.stat().st_size / 1e6:.0f} MB "
           f"OBJ, {ply.stat().st_size / 1e6:.0f} MB PLY, Blender-style quad OBJ "
           f"{blender.stat().st_size / 1e6:.0f} MB), median of {args.repeats} runs, one "
@@ -391,10 +400,13 @@ def main(argv=None) -> int:
           f"corner_tangents call {tt[ply][0]:.3f} s = new mesh with the compiled code loaded "
           f"{tt[ply][1]:.3f} s + fixed start {start:.3f} s (Numba's import and cache load, "
           f"Dr.Jit's first kernels); Blender-style mesh: new mesh {tt[blender][1]:.3f} s")
+    print(f"  (the backend probe's verdict read from disk where kept, as the commands read it; "
+          f"the same first call with a probe child, as before the verdict was kept: "
+          f"{first_probed:.3f} s; the ratios below use the first, the last column the second)")
     keys = ["parse", "tangents", "split", "write", "other"]
     head = (f"{'command':<22} {'wall s':>7} " + " ".join(f"{k:>9}" for k in keys)
             + f" {'startup':>8} {'cpu s':>7} {'/first call':>12} {'/new mesh':>10}"
-            + f" {'/stage':>7}  verdict (wall <= 2x first call)")
+            + f" {'/stage':>7} {'/probed':>8}  verdict (wall <= 2x first call)")
     print(head)
     print("-" * len(head))
     verdicts = {}
@@ -409,7 +421,8 @@ def main(argv=None) -> int:
         verdicts[name] = (ratio, wall, 2.0 * (warm + start))
         print(f"{name:<22} {wall:>7.2f} " + " ".join(f"{med[k]:>9.3f}" for k in keys)
               + f" {startup:>8.2f} {med['cpu']:>7.2f} {ratio:>11.2f}x"
-              + f" {wall / warm:>9.2f}x {stage:>6.2f}x  {'MET' if ratio <= 2.0 else 'NOT met'}")
+              + f" {wall / warm:>9.2f}x {stage:>6.2f}x {wall / first_probed:>7.2f}x"
+              + f"  {'MET' if ratio <= 2.0 else 'NOT met'}")
     print("stages in seconds (the command's --timings); startup = wall - the command's own "
           "time (interpreter, imports); cpu s = CPU time of the process and its children, "
           "all threads (less sensitive to a loaded machine than wall times).\n"
@@ -419,7 +432,9 @@ def main(argv=None) -> int:
           "fixed start), i.e. the first corner_tangents call of a new process (the target's "
           "ratio); /new mesh = wall / the new-mesh time alone (the fixed start counted as "
           "overhead); /stage = wall / the command's own tangents stage (the old ratio: it "
-          "depends on which stage paid the start).")
+          "depends on which stage paid the start); /probed = wall / the first call with a "
+          "probe child (the denominator before the verdict was kept, for comparison only: the "
+          "commands themselves read the kept verdict).")
     print(f"target: whole command <= 2x the tangent time; load average {load:.2f} before / "
           f"{os.getloadavg()[0]:.2f} after, {os.cpu_count()} CPUs (shared machine)")
     if args.before is not None:

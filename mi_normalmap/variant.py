@@ -39,8 +39,11 @@ of :func:`probe_cache_dir` and trusts it in a later process only when all of thi
 
 A stale "works" would abort the process, so anything that does not match, a file that cannot
 be read or parsed, a system without ``/proc/self/maps``, or ``$MI_NORMALMAP_CACHE_DIR`` set
-empty means: probe in a child as without the file. The library's own calls
-(``probe_backends()``, the tangent backend's choice, :func:`set_variant`) do not read it.
+empty means: probe in a child as without the file. The tangent backend's choice
+(:func:`mi_normalmap.tangents.corner_tangents` and the other tangent calls) reads it too, as
+the command line does, so the first tangent call of a new process is as fast in a user's
+script as in the command; ``probe_backends()`` without ``disk_cache`` and :func:`set_variant`
+(which picks a Mitsuba variant, CUDA included) do not.
 
 Selection order of :func:`set_variant` with no name: ``$MI_NORMALMAP_VARIANT`` if set,
 else ``cuda_ad_rgb`` when a CUDA device works, else ``llvm_ad_rgb`` when the LLVM backend

@@ -283,6 +283,22 @@ def test_kept_verdict_round_trip_and_corrupt_file(cache_dir, monkeypatch):
     assert len(calls) == before + 2
 
 
+def test_tangent_backend_choice_reads_the_kept_verdict(cache_dir, monkeypatch):
+    """The tangent calls' backend choice (``resolve_backend``) uses a kept "works" verdict as
+    the command line does: a new process's first tangent call starts no child; without a
+    kept verdict it probes in a child, and keeps what it found."""
+    from mi_normalmap.tangents.backend import resolve_backend
+
+    calls = _fake_child(monkeypatch)
+    if V._loaded_llvm() is None:
+        pytest.skip("no libLLVM mapped in this process")
+    monkeypatch.setattr(V, "_cached", None)
+    assert resolve_backend(None) == "llvm" and len(calls) == 1      # no file yet: a child
+    assert len(_kept_files(cache_dir)) == 1
+    monkeypatch.setattr(V, "_cached", None)                         # a new process
+    assert resolve_backend(None) == "llvm" and len(calls) == 1      # the kept verdict
+
+
 def test_failed_or_crashed_verdict_is_never_kept(cache_dir, monkeypatch):
     """A broken backend, or a child that died (even one that printed "ok" first), leaves
     no file: the next process probes again."""

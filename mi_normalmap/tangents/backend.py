@@ -35,9 +35,13 @@ def _llvm_works() -> bool:
 
     ``dr.has_backend`` is not enough: with Debian 12's libLLVM 15 the backend loads and then
     aborts on the first ``dr.minimum``. :func:`mi_normalmap.variant.probe_backends` tries it in
-    a child process (once per process, cached); it is the one place that knows.
+    a child process (once per process, cached); it is the one place that knows. A "works"
+    verdict kept on disk by an earlier process is used when it still holds for this process
+    (``disk_cache=True``, as the command line asks: the module doc of
+    :mod:`mi_normalmap.variant`, "A verdict kept on disk"), so a new process's first
+    tangent call does not wait ~0.2 s for a child.
     """
-    return probe_backends().llvm_ok
+    return probe_backends(disk_cache=True).llvm_ok
 
 
 def resolve_backend(backend: str | None = None, *arrays) -> str:
@@ -72,7 +76,7 @@ def resolve_backend(backend: str | None = None, *arrays) -> str:
             backend = "numpy"
     elif backend == "llvm" and found is None and not _llvm_works():
 
-        raise ValueError(f"backend='llvm': {probe_backends().message}")
+        raise ValueError(f"backend='llvm': {probe_backends(disk_cache=True).message}")
     if backend != "numpy":
         jb = dr.JitBackend.LLVM if backend == "llvm" else dr.JitBackend.CUDA
         if not dr.has_backend(jb):
