@@ -170,7 +170,8 @@ def probe_backends(refresh: bool = False, timeout: float = 120.0, *,
         disk_cache: use the verdict file of :func:`probe_cache_dir` (module docstring, "A
             verdict kept on disk"): trust a matching "works" verdict (checked against the
             libLLVM this process then loads), and keep a child's "works" verdict for later
-            processes. The command line's choice; off for library calls.
+            processes. The command line's and the tangent backend choice's; off by default
+            (:func:`set_variant`, direct calls).
     """
     with _probe_lock:
         return _probe(refresh, timeout, disk_cache)
