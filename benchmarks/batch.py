@@ -12,9 +12,12 @@
    Mitsuba value, ``params.update()``, ``mi.render``, the image as numpy; no files), the
    hand loop again (the control: an A/A comparison), and one
    :func:`mi_normalmap.batch.render_sweep` per arm into a new folder: "default" as a user
-   calls it (EXR without compression + manifest row per job, writer thread on CPU
-   variants), "no files" (the writing of its files taken out); with ``--options`` also a
-   writer process, ZIP / RLE, the PNG preview, preview + ZIP and the default without
+   calls it (EXR without compression + manifest row per job; on LLVM variants the inline
+   writer: frame ``k``'s files written while frame ``k + 1``'s kernels run, the EXRs fsynced as
+   a group at the manifest's sync), "no files" (the writing of its files taken out),
+   "before" (the default before that change: a writer thread, each EXR fsynced before its
+   rename); with ``--options`` also the writer thread with the group sync, a
+   writer process, ZIP / RLE, the PNG preview, preview + ZIP and the default without any
    ``fsync``. Arms in a shuffled order per round. Per arm: the median over rounds of the
    ratio to the round's hand loops (the control to the first, a sweep to the mean of both)
    with a distribution-free 95 % interval, in wall time (the target) and in process CPU
@@ -129,18 +132,24 @@ def _restore(session) -> None:
 
 
 #: The arms of the overhead comparison: name -> keywords of render_sweep; ``None`` = the
-#: same sweep with the writing of its files taken out. "default", "no files" always run;
-#: the others with ``--options``.
+#: same sweep with the writing of its files taken out. :data:`ALWAYS` always run; the others
+#: with ``--options``.
 OPTIONS = {
     "default": {},
     "no files": None,
+    # the sweep's default before the group sync: a writer thread, each EXR fsynced before its
+    # rename (local.SYNC_EACH_FRAME)
+    "before": {"writer": "thread", "_frame_fsync": True},
+    "thread": {"writer": "thread"},
     "process": {"writer": "process"},
     "zip": {"compression": "zip"},
     "rle": {"compression": "rle"},
     "preview": {"preview": True},
     "preview+zip": {"preview": True, "compression": "zip"},
-    "no fsync": {"_no_fsync": True, "writer": "thread"},  # the patch reaches this process only
+    "no fsync": {"_no_fsync": True},  # the patch reaches this process only
 }
+#: Arms that always run (the others with ``--options``).
+ALWAYS = ("default", "no files", "before")
 #: The control arm: the hand loop run a second time in the same round (an A/A comparison:
 #: its ratio to the first must be 1 within the interval, else the run cannot resolve 5 %).
 CONTROL = "bare again"
@@ -160,13 +169,13 @@ def _timed_sweep(option, jobs, folder, args, session):
     from mi_normalmap.batch import frames, local
 
     kw = dict(OPTIONS[option] or {})
-    real_write, real_fsync = local.write_frame, _util.os.fsync
-    if OPTIONS[option] is None:  # updates, keys, manifest rows only
+    real_write, real_fsync, real_each = local.write_frame, _util.os.fsync, local.SYNC_EACH_FRAME
+    if OPTIONS[option] is None:  # updates, keys, manifest rows only (the default's writer)
         local.write_frame = lambda out_dir, job, key, ctx, *rest, **kw: frames._row(
             job, "rendered", key, ctx)
-        kw["writer"] = "thread"
     if kw.pop("_no_fsync", False):
         _util.os.fsync = lambda fd: None
+    local.SYNC_EACH_FRAME = kw.pop("_frame_fsync", False)
     shutil.rmtree(folder, ignore_errors=True)  # a user's sweep into a new folder
     try:
         start, cpu0 = time.perf_counter(), _cpu()
@@ -175,6 +184,7 @@ def _timed_sweep(option, jobs, folder, args, session):
         wall, used = time.perf_counter() - start, _cpu() - cpu0
     finally:
         local.write_frame, _util.os.fsync = real_write, real_fsync
+        local.SYNC_EACH_FRAME = real_each
     assert manifest.ok and manifest.count("rendered") == len(jobs)
     size = sum(p.stat().st_size for p in folder.iterdir() if p.suffix in (".exr", ".png"))
     return wall / len(jobs), used / len(jobs), size / len(jobs)
@@ -251,7 +261,11 @@ def overhead(kind, jobs, args, session, options):
         rows[o] = {"ms": statistics.median(wall[o]) * 1e3,
                    "cpu_ms": statistics.median(cpu[o]) * 1e3, "wall": rw, "cpu": rc,
                    "bytes": sizes.get(o, 0.0), "fps": 1 / statistics.median(wall[o])}
+    # the change against the way before, paired per round (default / before - 1)
+    vs_before = (_ci([a / b - 1 for a, b in zip(wall["default"], wall["before"])])
+                 if "default" in wall and "before" in wall else None)
     return {"kind": kind, "bare_ms": statistics.median(wall["bare"]) * 1e3, "options": rows,
+            "vs_before": vs_before,
             "bare_cpu_ms": statistics.median(cpu["bare"]) * 1e3, "block": block,
             "rounds": args.rounds, "image_diff": diff,
             "compiled": sum(not k["cache_hit"] for k in history),
@@ -590,8 +604,8 @@ def main(argv=None) -> int:
         print(f"\n1. {n} frames of rotating.xml at {args.res}x{args.res}, {args.spp} spp, "
               "llvm_ad_rgb")
         session = batch.SceneSession(SCENE, params)
-        options = ["default", "no files"] + (
-            [o for o in OPTIONS if o not in ("default", "no files")] if args.options else [])
+        options = list(ALWAYS) + (
+            [o for o in OPTIONS if o not in ALWAYS] if args.options else [])
         results = [overhead("light", light_jobs(n), args, session, options),
                    overhead("rotation", rotation_jobs(n, ROTATION_AXIS), args, session,
                             options)]
@@ -602,7 +616,10 @@ def main(argv=None) -> int:
               f"('{CONTROL}', the control), and one render_sweep of those {block} jobs per "
               "arm into a new folder, in a shuffled order. default = render_sweep as a user "
               "calls it (EXR without compression + manifest row per job, no PNG preview, "
-              "writer thread); no files = the same with the files' writing taken out.")
+              "inline writer: frame k written while frame k+1's kernels run, EXRs fsynced as "
+              "a group at the manifest's sync); no files = the same with the files' writing "
+              "taken out; before = the default before that change (writer thread, fsync per "
+              "EXR before its rename).")
         print("overhead = median over rounds of (arm / hand loop of the same round) - 1 (a "
               "sweep: over the mean of the round's two hand loops), "
               "[distribution-free 95 % interval of that median]; wall time (the target) and "
@@ -647,10 +664,13 @@ def main(argv=None) -> int:
         for r in results:
             d, c = r["options"]["default"], r["options"][CONTROL]
             nf = r["options"]["no files"]
+            b = r["options"].get("before")
+            before = (f"; before (writer thread, fsync per EXR) {pct(b['wall'])}, default vs "
+                      f"before {pct(r['vs_before'])}" if b else "")
             print(f"HEADLINE {r['kind']} sweep (EXR + manifest row per frame) vs the hand loop: "
                   f"overhead {pct(d['wall'])} wall, {pct(d['cpu'])} CPU ({r['rounds']} paired "
                   f"blocks of {r['block']} frames); control {pct(c['wall'])}; no files "
-                  f"{pct(nf['wall'])}; target <= 5 %: {verdict(r)}")
+                  f"{pct(nf['wall'])}{before}; target <= 5 %: {verdict(r)}")
         reload_s = reload_per_frame(args, args.reload_frames)
         rot = results[1]["options"]["default"]["ms"] / 1e3
         print(f"old way, XML reloaded per frame ($angle, {args.reload_frames} frames): "

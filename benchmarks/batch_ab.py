@@ -1,17 +1,24 @@
 """Where the sweep's file overhead goes: one light sweep, paired blocks, several file arms.
 
-    python benchmarks/batch_ab.py [--rounds 70] [--block 10]      # ~4.5 min quiet at 70
+    python benchmarks/batch_ab.py [--rounds 70] [--block 10] [--arms a,b,...]   # ~7 min quiet at 70
 
 The same paired-block method as ``benchmarks/batch.py`` (its ``overhead``: per round the
 next ``--block`` jobs as the hand loop, the hand loop again (the A/A control) and one
 ``render_sweep`` per arm into a new folder, in a shuffled order; medians of the per-round
 ratios - 1 with distribution-free 95 % intervals), with these arms:
 
-* ``default``: ``render_sweep`` as a user calls it (EXR, fsync per EXR, writer thread);
-* ``switch``: the same with Python's GIL switch interval at 0.5 ms (``sys.setswitchinterval``)
+* ``default``: ``render_sweep`` as a user calls it (LLVM: the inline writer, frame ``k``'s
+  files written by the sweep's thread while frame ``k + 1``'s kernels run; the EXRs fsynced
+  as a group at the manifest's sync);
+* ``before``: the default before that change (a writer thread, an fsync per EXR before its
+  rename);
+* ``thread``: the writer thread with the group sync (the fsync change alone);
+* ``inline fsync``: the inline writer with an fsync per EXR (the writer change alone);
+* ``switch``: ``before`` with Python's GIL switch interval at 0.5 ms (``sys.setswitchinterval``)
   for the sweep's duration (the writer thread hands the GIL back to the render sooner);
-* ``process``: the writer process (its start, ~0.23 s, is paid in every block here);
-* ``no fsync``: the EXRs renamed into place without an fsync.
+* ``no files``: the default without its files (updates, keys, rows);
+* ``no fsync``: the default without any fsync;
+* ``process`` (``--process``): the writer process (its start, ~0.23 s, is paid in every block).
 
 It prints one line per arm (wall and CPU overhead); docs/batch.md, "Measured", has a run.
 """
@@ -25,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 import batch as B  # noqa: E402  (benchmarks/batch.py)
 
-ARMS = ["default", "switch", "process", "no fsync"]
+ARMS = ["default", "before", "thread", "inline fsync", "switch", "no files", "no fsync"]
 
 
 def main(argv=None) -> int:
@@ -35,6 +42,8 @@ def main(argv=None) -> int:
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--out", default="out/bench_batch_ab")
+    ap.add_argument("--arms", default=",".join(ARMS),
+                    help=f"comma-separated arms (default: {','.join(ARMS)}; also: process)")
     args = ap.parse_args(argv)
     args.frames = 100
 
@@ -43,7 +52,8 @@ def main(argv=None) -> int:
 
     mi_normalmap.set_variant("llvm_ad_rgb")
     mi_normalmap.register()
-    B.OPTIONS["switch"] = {}
+    B.OPTIONS["switch"] = B.OPTIONS["before"]
+    B.OPTIONS["inline fsync"] = {"writer": "inline", "_frame_fsync": True}
     timed = B._timed_sweep
 
     def timed_with_switch(option, *a, **k):
@@ -52,20 +62,28 @@ def main(argv=None) -> int:
         old = sys.getswitchinterval()
         sys.setswitchinterval(0.0005)
         try:
-            return timed("default", *a, **k)
+            return timed("switch", *a, **k)
         finally:
             sys.setswitchinterval(old)
 
     B._timed_sweep = timed_with_switch
     print(B.load_line())
     session = batch.SceneSession(B.SCENE, {"width": args.res, "height": args.res, "angle": 0})
-    r = B.overhead("light", B.light_jobs(args.frames), args, session, ARMS)
+    arms = [a.strip() for a in args.arms.split(",") if a.strip()]
+    unknown = [a for a in arms if a not in B.OPTIONS]
+    if unknown:
+        ap.error(f"unknown arms {unknown}; known: {', '.join(B.OPTIONS)}")
+    r = B.overhead("light", B.light_jobs(args.frames), args, session, arms)
     print(f"light sweep, {args.rounds} paired blocks of {r['block']} frames; hand loop "
           f"{r['bare_ms']:.1f} ms per frame ({r['bare_cpu_ms']:.1f} CPU ms)")
     for name, v in r["options"].items():
         (w, wl, wh), (c, cl, ch) = v["wall"], v["cpu"]
         print(f"  {name:11s} wall {100 * w:+5.1f} % [{100 * wl:+5.1f}, {100 * wh:+5.1f}]   "
               f"CPU {100 * c:+5.1f} % [{100 * cl:+5.1f}, {100 * ch:+5.1f}]")
+    if r["vs_before"] is not None:
+        m, lo, hi = r["vs_before"]
+        print(f"  default vs before, paired per round: wall {100 * m:+5.1f} % "
+              f"[{100 * lo:+5.1f}, {100 * hi:+5.1f}]")
     print(B.load_line())
     return 0
 

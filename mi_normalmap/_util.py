@@ -191,7 +191,8 @@ def check_writable(path, what: str = "output") -> Path:
     return p
 
 
-def atomic_write(path, write: Callable[[object], None], *, clean_stale: bool = True) -> Path:
+def atomic_write(path, write: Callable[[object], None], *, clean_stale: bool = True,
+                 sync: bool = True) -> Path:
     """Call ``write(fileobj)`` on a fresh temporary file beside ``path``, ``fsync`` it, then
     rename it over ``path``.
 
@@ -204,7 +205,10 @@ def atomic_write(path, write: Callable[[object], None], *, clean_stale: bool = T
     ``clean_stale=False``: for a caller that cleans the whole folder itself
     (:func:`clean_stale_temporaries_in`, once for many files). The rename is not followed by
     an ``fsync`` of the directory: a caller that needs the new name itself to survive a power
-    loss fsyncs the directory afterwards (once for many files).
+    loss fsyncs the directory afterwards (once for many files). ``sync=False`` skips the
+    file's own ``fsync`` too: for a caller that fsyncs many files as a group later (a sweep's
+    frames, :class:`mi_normalmap.batch.manifest.ManifestWriter`); the rename alone is atomic
+    against a killed process, not against a power loss.
     """
     path = Path(path)
     directory = path.parent
@@ -220,7 +224,8 @@ def atomic_write(path, write: Callable[[object], None], *, clean_stale: bool = T
         with os.fdopen(fd, "wb") as fileobj:
             write(fileobj)
             fileobj.flush()
-            os.fsync(fileobj.fileno())
+            if sync:
+                os.fsync(fileobj.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

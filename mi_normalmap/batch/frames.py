@@ -9,9 +9,12 @@ Files of a job ``NAME`` (each atomic: a hidden temporary file renamed into place
    header records the job (see :data:`HEADER_FIELDS`), the SHA-256 of its PNG preview
    (``""`` when written without one) and the job's resume key.
 
-A job is *complete* when its EXR reads and its ``job_key`` equals the job's key (the job's
+A job is *complete* when its EXR reads, its ``job_key`` equals the job's key (the job's
 updates with keys sorted, spp, seed, variant, the scene's content hash, the XML parameters;
-:func:`mi_normalmap.batch.jobs.job_key`). A kill between the PNG step and the EXR rename
+:func:`mi_normalmap.batch.jobs.job_key`) and its pixels match the header's ``pixels_crc32``
+(:func:`pixels_crc32`; files written before that field existed are not checked): an EXR
+renamed into place but not yet synced when the machine lost power can come back empty, cut
+short or with a zeroed tail, and renders again. A kill between the PNG step and the EXR rename
 leaves a new (or no) PNG beside an old (or no) EXR: the EXR does not match the job, so the
 job renders again. For a skipped job, a PNG that does not hash to the EXR's ``png_sha256``
 is not that EXR's preview: with ``preview=True`` it is remade from the EXR (also when the EXR
@@ -26,6 +29,7 @@ import json
 import os
 import socket
 import time
+import zlib
 from pathlib import Path
 from typing import Mapping
 
@@ -33,17 +37,17 @@ import numpy as np
 
 from .._util import atomic_write
 from ..images import write_png_preview
-from ..io.exr import encode_exr, read_exr
+from ..io.exr import encode_exr, read_exr, uncompressed_parts, write_parts
 from .jobs import SweepJob
 from .session import SceneSession
 
 __all__ = ["DEFAULT_COMPRESSION", "HEADER_FIELDS", "frame_header", "is_complete",
-           "render_frame", "render_job", "scene_label", "write_frame", "write_frame_files"]
+           "pixels_crc32", "render_frame", "render_job", "scene_label", "write_frame", "write_frame_files"]
 
 #: EXR header attributes a sweep writes.
 HEADER_FIELDS = ("job", "params", "xml_params", "spp", "seed", "variant", "scene",
-                 "scene_hash", "job_key", "png_sha256", "render_time_s", "mitsuba_version",
-                 "drjit_version", "mi_normalmap_version")
+                 "scene_hash", "job_key", "png_sha256", "pixels_crc32", "render_time_s",
+                 "mitsuba_version", "drjit_version", "mi_normalmap_version")
 
 #: zlib level of the previews: fast (the sweep's files are written while the next job renders,
 #: on the same CPUs).
@@ -127,16 +131,23 @@ def frame_header(job: SweepJob, key: str, ctx: Mapping, seconds: float) -> dict:
 
 
 def write_frame_files(out_dir, name: str, image, meta: Mapping, *, preview: bool = False,
-                      compression: str = DEFAULT_COMPRESSION) -> dict:
+                      compression: str = DEFAULT_COMPRESSION, sync: bool = True) -> dict:
     """Write job ``name``'s PNG (with ``preview``; else remove a left-over one), then its EXR
     with header ``meta`` (module docstring); return the header written. Numpy and OpenEXR
     only (no Mitsuba): the writer process (:mod:`~mi_normalmap.batch.writer`) runs it.
 
-    The EXR is encoded in memory (:func:`~mi_normalmap.io.exr.encode_exr`), written to its
-    temporary file with one system call, ``fsync``-ed and renamed into place. The folder is
+    The EXR is encoded in memory (without compression laid out with numpy:
+    :func:`~mi_normalmap.io.exr.uncompressed_parts`, the same bytes as OpenEXR's; else
+    :func:`~mi_normalmap.io.exr.encode_exr`), written to its temporary file with one or two
+    system calls, ``fsync``-ed (unless ``sync=False``) and renamed into place. The folder is
     not scanned for stale temporaries per file (``clean_stale=False``): the sweep that owns
     the folder removes them once, before its first job and after its last
-    (:func:`mi_normalmap._util.clean_stale_temporaries_in`)."""
+    (:func:`mi_normalmap._util.clean_stale_temporaries_in`).
+
+    ``sync=False``: the EXR is not ``fsync``-ed before its rename; the caller syncs it later
+    with others (a local sweep: its :class:`~mi_normalmap.batch.manifest.ManifestWriter`,
+    before the rows that name them). The optional PNG is always synced (it is written rarely,
+    and a torn one is remade from its EXR anyway)."""
     out = Path(out_dir)
     png = out / f"{name}.png"
     if preview:
@@ -144,16 +155,29 @@ def write_frame_files(out_dir, name: str, image, meta: Mapping, *, preview: bool
     else:
         png.unlink(missing_ok=True)  # an old render's preview must not outlive its EXR
         png_hash = ""
-    meta = {**meta, "png_sha256": png_hash}
-    data = encode_exr(image, metadata=meta, compression=compression)
-    atomic_write(out / f"{name}.exr", lambda f: f.write(data), clean_stale=False)
+    meta = {**meta, "png_sha256": png_hash, "pixels_crc32": pixels_crc32(image)}
+    parts = uncompressed_parts(image, meta) if compression == "none" else None
+    if parts is None:
+        parts = (encode_exr(image, metadata=meta, compression=compression),)
+    atomic_write(out / f"{name}.exr", lambda f: write_parts(f, parts), clean_stale=False,
+                 sync=sync)
     return meta
+
+
+def pixels_crc32(image) -> str:
+    """CRC-32 of an image's float32 pixels in C order, as 8 hex digits (the EXR header's
+    ``pixels_crc32``: a resume checks the pixels it reads against it, so a file whose bytes
+    did not all reach the disk before a power loss is rendered again, even one whose size is
+    right and whose lost tail reads as zeros; ~0.2 ms per 256 x 256 RGB frame)."""
+    arr = np.ascontiguousarray(image, dtype=np.float32)
+    return f"{zlib.crc32(memoryview(arr).cast('B')):08x}"
 
 
 def write_frame(out_dir, job: SweepJob, key: str, ctx: Mapping, image, seconds: float,
                 error, *, preview: bool = False,
-                compression: str = DEFAULT_COMPRESSION, writer=None) -> dict:
-    """Write ``job``'s files (:func:`write_frame_files`); return its manifest row.
+                compression: str = DEFAULT_COMPRESSION, writer=None, sync: bool = True) -> dict:
+    """Write ``job``'s files (:func:`write_frame_files`, ``sync`` there); return its
+    manifest row.
 
     ``ctx``: ``variant``, ``scene``, ``scene_hash``; ``compression``: as
     :func:`mi_normalmap.io.exr.write_exr`; ``writer``: a started
@@ -164,7 +188,7 @@ def write_frame(out_dir, job: SweepJob, key: str, ctx: Mapping, image, seconds: 
     if writer is None or not writer.try_write(out_dir, job.name, image, meta,
                                               preview=preview, compression=compression):
         write_frame_files(out_dir, job.name, image, meta, preview=preview,
-                          compression=compression)
+                          compression=compression, sync=sync)
     return _row(job, "rendered", key, ctx, seconds=float(seconds), error=error,
                 worker=f"{socket.gethostname()}:{os.getpid()}")
 
@@ -196,6 +220,8 @@ def is_complete(out_dir, name: str, key: str, *, preview: bool = False) -> dict 
         return None
     if meta.get("job_key") != key:
         return None
+    if "pixels_crc32" in meta and meta["pixels_crc32"] != pixels_crc32(image):
+        return None  # torn: its bytes did not all reach the disk (a power loss)
     png = exr.with_suffix(".png")
     own = png.is_file() and bool(meta.get("png_sha256")) and \
         _sha256(png) == meta.get("png_sha256")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Iterable, Mapping
 
@@ -83,11 +84,13 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
             ``out_dir`` on storage every host sees) or ``"client"`` (the workers return the
             pixels and this process writes them: clusters without shared storage).
         writer: locally, who encodes and writes the files while the next jobs render:
+            ``"inline"`` (this thread, while the next job's kernels run),
             ``"process"`` (a child process, :mod:`~mi_normalmap.batch.writer`: the EXR
             encoding then never holds this process's GIL, which the render loop needs),
             ``"thread"`` (a thread of this process), ``"auto"`` (the default: a process in
             GPU variants for :data:`~mi_normalmap.batch.writer.MIN_JOBS` jobs to render or
-            more, else a thread: :func:`~mi_normalmap.batch.writer.auto_uses_process`).
+            more, inline in LLVM variants, else a thread:
+            :func:`~mi_normalmap.batch.writer.auto_writer`).
             Not used with an executor (the workers write, or this process with
             ``outputs="client"``).
 
@@ -179,7 +182,10 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                                          writer)
                 for row in finished:
                     rows[row["index"]] = row
-                    rows_out.append(row)
+                    # a local sweep's EXRs are renamed into place unsynced: the manifest
+                    # syncs them as a group before their rows (ManifestWriter)
+                    rows_out.append(row, unsynced=(out / row["file"],) if not remote and
+                                    row["status"] == "rendered" else ())
                     bar.update(1)
             finally:
                 bar.close()
@@ -194,21 +200,22 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
 
 
 #: Jobs whose files may wait to be written while later jobs render (bounds the memory: one
-#: image each). More than one lets a slow write (a disk's fsync) overlap several renders.
+#: image each). More than one lets a slow write overlap several renders. (Writer thread and
+#: process only; the inline writer keeps one frame.)
 WRITE_QUEUE = 4
+#: ``fsync`` each EXR before its rename (the sweep's way before the group sync of
+#: :class:`~mi_normalmap.batch.manifest.ManifestWriter`; ``benchmarks/batch_ab.py`` sets it
+#: for its "before" arm). ``False``: the manifest's sync fsyncs them as a group.
+SYNC_EACH_FRAME = False
 
 
-def _start_writer(writer: str, n: int):
-    """The writer process for ``n`` jobs to render (``None``: write in a thread)."""
-    import mitsuba as mi
-
-    if writer == "thread" or (writer == "auto"
-                              and not _writer.auto_uses_process(mi.variant() or "", n)):
-        return None
+def _start_writer(requested: str):
+    """The writer process (``None``: write in this process's thread instead); ``requested``:
+    the sweep's ``writer=`` (``"process"``: fail rather than fall back to the thread)."""
     try:
-        return WriterProcess(wait_ready=writer == "process")
+        return WriterProcess(wait_ready=requested == "process")
     except (OSError, ValueError) as exc:  # no interpreter to run, no fd passing
-        if writer == "process":
+        if requested == "process":
             raise
         import warnings
 
@@ -220,15 +227,29 @@ def _start_writer(writer: str, n: int):
 def _run_here(session, todo, out, reference, keep_going, files, writer="thread"):
     """Yield the rows of ``todo`` rendered in this process, in order.
 
-    The files of rendered jobs are written by one background thread while the next jobs
-    render, at most :data:`WRITE_QUEUE` jobs pending; a job's row is yielded once its EXR is
-    in place. The thread writes them itself or hands them to a writer process (``writer``,
-    :mod:`~mi_normalmap.batch.writer`; started here, in the sweep's thread, so that its
-    parent-death signal follows this thread); Dr.Jit's kernels release the GIL, so do the
-    socket, ``fsync`` and file writes, OpenEXR's encoding does not.
+    ``writer`` (``"auto"``: :func:`~mi_normalmap.batch.writer.auto_writer`):
+
+    * ``"inline"``: this thread writes job ``k``'s files after it has launched job
+      ``k + 1``'s kernels, while they run (:meth:`SceneSession.launch`); no other thread.
+    * ``"thread"``: one background thread writes them while the next jobs render, at most
+      :data:`WRITE_QUEUE` jobs pending;
+    * ``"process"``: that thread hands them to a writer process
+      (:mod:`~mi_normalmap.batch.writer`; started here, in the sweep's thread, so that its
+      parent-death signal follows this thread).
+
+    A job's row is yielded once its EXR is in place (renamed; synced later by the manifest
+    unless :data:`SYNC_EACH_FRAME`). Dr.Jit's kernels release the GIL, so do the socket,
+    ``fsync`` and file writes; OpenEXR's encoding holds it in part.
     ``files``: ``preview`` and ``compression`` of :func:`write_frame`.
     """
-    proc = _start_writer(writer, len(todo))
+    import mitsuba as mi
+
+    chosen = _writer.auto_writer(mi.variant() or "", len(todo)) if writer == "auto" else writer
+    files = {**files, "sync": SYNC_EACH_FRAME}
+    if chosen == "inline":
+        yield from _render_inline(session, todo, out, reference, keep_going, files)
+        return
+    proc = _start_writer(writer) if chosen == "process" else None
     if proc is not None:
         files = {**files, "writer": proc}
     try:
@@ -236,6 +257,62 @@ def _run_here(session, todo, out, reference, keep_going, files, writer="thread")
     finally:
         if proc is not None:
             proc.close()
+
+
+def _render_inline(session, todo, out, reference, keep_going, files):
+    """The ``"inline"`` writer: per job, launch its render, write the previous job's files
+    (and yield its row) while the kernels run, then wait for the image."""
+    from .._util import one_line
+
+    held = None  # (job, key, ctx, image, seconds, error): rendered, files not yet written
+
+    def write_held():
+        job, key, ctx, image, seconds, error = held
+        try:
+            return write_frame(out, job, key, ctx, image, seconds, error, **files), None
+        except Exception as exc:
+            return _row(job, "failed", key, ctx, failure=one_line(exc, with_type=True)), exc
+
+    for job, key, ctx in todo:
+        start = time.perf_counter()
+        try:
+            finish, failure = launch_frame(session, job), None
+        except Exception as exc:
+            finish, failure = None, exc
+        writing = 0.0
+        if held is not None:
+            w0 = time.perf_counter()
+            row, err = write_held()
+            held = None
+            writing = time.perf_counter() - w0
+            yield row
+            if err is not None and not keep_going:
+                raise err
+        if failure is None:
+            try:
+                image = finish()
+                seconds = time.perf_counter() - start - writing
+                held = (job, key, ctx, image, seconds, _reference_error(reference, job, image))
+            except Exception as exc:
+                failure = exc
+        if failure is not None:
+            yield _row(job, "failed", key, ctx, failure=one_line(failure, with_type=True))
+            if not keep_going:
+                raise failure
+    if held is not None:
+        row, err = write_held()
+        yield row
+        if err is not None and not keep_going:
+            raise err
+
+
+def launch_frame(session: SceneSession, job):
+    """Start ``job``'s render (:meth:`SceneSession.launch`); a function returning its image.
+    (Module level so that tests can count or fail the renders of the inline writer.)"""
+    import drjit as dr
+
+    dr.sync_thread()
+    return session.launch(job)
 
 
 def _render_and_write(session, todo, out, reference, keep_going, files):

@@ -5,8 +5,8 @@
   holder. The kernel drops the lock when its process dies, so a killed sweep leaves no stale
   lock. (``flock`` is per host: on shared storage, one client per folder.)
 * ``<out_dir>/manifest.jsonl``: one JSON object per line, *appended* (never rewritten) after
-  a job's EXR is in place, so a row never exists without its file. A line cut short by a kill
-  is ignored on reading. Columns: :data:`ROW_FIELDS`.
+  a job's EXR is in place and synced (:class:`ManifestWriter`), so a row never exists without
+  its file. A line cut short by a kill is ignored on reading. Columns: :data:`ROW_FIELDS`.
 """
 from __future__ import annotations
 
@@ -85,14 +85,23 @@ def read_manifest(path) -> list[dict]:
 
 
 class ManifestWriter:
-    """Appends rows to a manifest: one write + flush per row, ``fsync`` at most every
-    ``sync_every_s`` seconds and on close (a killed *process* loses nothing flushed; a lost
-    machine loses at most the last seconds of rows, whose jobs the resume then skips by
-    their EXR headers and records again).
+    """Appends rows to a manifest, durably and in order with the files they name.
 
-    Each sync first ``fsync``-s the folder itself, then the manifest: the renames that put
-    the rows' EXRs in place (each EXR's bytes were ``fsync``-ed before its rename) are on
-    disk before the rows that name them, so a synced row never outlives its file's name.
+    Rows are kept in memory and written as a group at each *sync*: at most every
+    ``sync_every_s`` seconds (on the :meth:`append` that finds one due) and on
+    :meth:`close`. A sync, in this order:
+
+    1. ``fsync``-s every file given to :meth:`append` as ``unsynced`` since the last sync (a
+       local sweep renames its EXRs into place without an ``fsync`` each: one group here);
+    2. ``fsync``-s the folder (the renames that put those files in place);
+    3. writes the rows, flushes and ``fsync``-s the manifest.
+
+    So a row reaches the manifest file only after its file's bytes and name are on disk: no
+    row is ever durable, nor even in the page cache, before its EXR's bytes are durable. A
+    killed *process* loses the rows of its last seconds, a lost machine also their files'
+    bytes (a renamed, unsynced EXR can come back empty or cut short); a resume finds every
+    complete EXR by reading it and its key (:func:`~mi_normalmap.batch.frames.is_complete`),
+    records the lost rows again (``skipped``) and renders the torn ones again.
     """
 
     def __init__(self, path, sync_every_s: float = 2.0):
@@ -108,25 +117,43 @@ class ManifestWriter:
             self._dir = None
         self._sync_every = sync_every_s
         self._last_sync = time.monotonic()
+        self._rows: list[str] = []
+        self._unsynced: list[Path] = []
 
-    def append(self, row: dict) -> None:
-        self._f.write(json.dumps(row, sort_keys=False, separators=(",", ":")) + "\n")
-        self._f.flush()
+    def append(self, row: dict, unsynced: Iterable = ()) -> None:
+        """Add ``row``; ``unsynced``: files it names that are not ``fsync``-ed yet (synced
+        before the row is written)."""
+        self._rows.append(json.dumps(row, sort_keys=False, separators=(",", ":")) + "\n")
+        self._unsynced.extend(unsynced)
         if time.monotonic() - self._last_sync > self._sync_every:
             self._sync()
 
     def _sync(self) -> None:
+        for path in self._unsynced:
+            try:
+                fd = os.open(path, os.O_RDONLY)
+            except FileNotFoundError:  # removed since (not by a sweep)
+                continue
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        self._unsynced = []
         if self._dir is not None:
             try:
                 os.fsync(self._dir)
             except OSError:  # a file system that cannot sync a directory
                 pass
+        if self._rows:
+            self._f.write("".join(self._rows))
+            self._rows = []
+        self._f.flush()
         os.fsync(self._f.fileno())
         self._last_sync = time.monotonic()
 
     def close(self) -> None:
+        """Sync what is pending (files, folder, rows) and close the manifest."""
         if not self._f.closed:
-            self._f.flush()
             try:
                 self._sync()
             finally:

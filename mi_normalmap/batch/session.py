@@ -233,9 +233,37 @@ class SceneSession:
 
     def render(self, job: SweepJob) -> np.ndarray:
         """Apply ``job`` and render it: float32 (H, W, C) linear image."""
-        from ..render import render
+        self.apply(job)
+        return self._render_applied(job)
+
+    def launch(self, job: SweepJob):
+        """Apply ``job`` and start its render without waiting for it: a function that waits
+        and returns the image of :meth:`render` (the same bits).
+
+        In JIT variants the kernels are launched (``dr.eval``) and run on Dr.Jit's threads
+        (or the GPU) while this thread does other work (a sweep writes the previous frame's
+        files) until the function is called. A job that :meth:`render` would render in
+        several passes, the first job of each spp (its film memory is checked) and scalar
+        variants render here, before this returns."""
+        import drjit as dr
+
+        from ..render import _SEED_LIMIT, _pass_plan
 
         self.apply(job)
+        size = self.scene.sensors()[0].film().crop_size()
+        if (job.spp not in self._memory_checked or not dr.is_jit_v(self._mi.Float)
+                or job.seed + 1 > _SEED_LIMIT
+                or len(_pass_plan(job.spp, int(size[0]) * int(size[1]), None)) != 1):
+            image = self._render_applied(job)
+            return lambda: image
+        # one pass: exactly what render() does for it (mi_normalmap.render._render_passes)
+        img = self._mi.render(self.scene, sensor=0, spp=job.spp, seed=job.seed)
+        dr.eval(img)
+        return lambda: np.array(img, dtype=np.float32)
+
+    def _render_applied(self, job: SweepJob) -> np.ndarray:
+        from ..render import render
+
         first = job.spp not in self._memory_checked  # traverse cannot resize the film
         image = render(self.scene, spp=job.spp, seed=job.seed, progress=False,
                        check_memory=first)

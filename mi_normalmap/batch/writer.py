@@ -58,11 +58,12 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FAULT_ENV", "MIN_JOBS", "WRITERS", "WriterDied", "WriterProcess", "auto_uses_process"]
+__all__ = ["FAULT_ENV", "MIN_JOBS", "WRITERS", "WriterDied", "WriterProcess", "auto_uses_process",
+           "auto_writer"]
 
 #: ``writer=`` of :func:`mi_normalmap.batch.render_sweep`: ``"auto"`` (see
-#: :func:`auto_uses_process`), ``"process"``, ``"thread"``.
-WRITERS = ("auto", "process", "thread")
+#: :func:`auto_writer`), ``"inline"``, ``"process"``, ``"thread"``.
+WRITERS = ("auto", "inline", "process", "thread")
 #: Jobs to render from which ``writer="auto"`` starts a writer process. Its start costs ~0.3 s
 #: of CPU time; the GIL it frees is worth ~5-10 ms per frame in the rotation sweep of
 #: ``benchmarks/batch.py`` (47 ms frames): it pays off after some 30-60 frames.
@@ -81,6 +82,19 @@ def auto_uses_process(variant: str, jobs: int) -> bool:
     in-process encoder holds delays the next kernel launches: that is the case the process is
     for (reasoned, not measured here: no GPU was lent). ``writer="process"`` forces it."""
     return variant.startswith("cuda") and jobs >= MIN_JOBS
+
+
+def auto_writer(variant: str, jobs: int) -> str:
+    """Who writes the files of a local sweep of ``jobs`` frames in ``variant`` with
+    ``writer="auto"``: ``"process"`` where :func:`auto_uses_process`; ``"inline"`` in LLVM
+    variants (the sweep's own thread writes frame ``k`` while the kernels of frame ``k + 1``
+    run on Dr.Jit's threads: no second Python thread, so no GIL hand-over and no thread
+    wake-up on CPUs the render keeps busy; docs/batch.md, "Speed"); ``"thread"`` elsewhere
+    (scalar variants render in this thread, so only another thread overlaps the writes;
+    GPU variants below :data:`MIN_JOBS` keep the thread they had: not measured on a GPU)."""
+    if auto_uses_process(variant, jobs):
+        return "process"
+    return "inline" if variant.startswith("llvm") else "thread"
 #: The test seam (module docstring).
 FAULT_ENV = "MI_NORMALMAP_WRITER_FAULT"
 

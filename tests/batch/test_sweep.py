@@ -26,17 +26,20 @@ def sweep(scene, jobs, out, **kw):
 
 
 class Counter:
-    """Counts render_frame calls (monkeypatched into batch.local)."""
+    """Counts renders: render_frame calls (the writer thread and process) and launch_frame
+    calls (the inline writer of LLVM variants), monkeypatched into batch.local."""
 
     def __init__(self, monkeypatch, fail_at=None):
-        self.calls, self.fail_at, self.real = 0, fail_at, frames.render_frame
-        monkeypatch.setattr(local, "render_frame", self)
+        self.calls, self.fail_at = 0, fail_at
+        self.real = {"render": frames.render_frame, "launch": local.launch_frame}
+        monkeypatch.setattr(local, "render_frame", lambda *a, **k: self("render", *a, **k))
+        monkeypatch.setattr(local, "launch_frame", lambda *a, **k: self("launch", *a, **k))
 
-    def __call__(self, *args, **kwargs):
+    def __call__(self, which, *args, **kwargs):
         self.calls += 1
         if self.calls == self.fail_at:
             raise RuntimeError("simulated crash")
-        return self.real(*args, **kwargs)
+        return self.real[which](*args, **kwargs)
 
 
 def test_traverse_updates_equal_fresh_loads(scalar, tmp_path):
@@ -211,23 +214,21 @@ def test_unknown_parameter_is_refused_before_rendering(scalar, tmp_path):
 def test_interrupted_exr_write_leaves_no_partial_file(scalar, tmp_path, monkeypatch):
     """Ctrl-C while the EXR bytes are being written leaves no EXR, no temporary file and no
     manifest row; the PNG written before it is replaced when the rerun completes the job."""
-    import OpenEXR
-
     scene = write_scene(tmp_path)
     out = tmp_path / "out"
 
-    def half_then_interrupt(self, f):
+    def half_then_interrupt(f, parts):
         f.write(b"v/1\x01" + b"\0" * 64)
         f.flush()
         raise KeyboardInterrupt
 
-    real = OpenEXR.File.write
-    monkeypatch.setattr(OpenEXR.File, "write", half_then_interrupt)
+    real = frames.write_parts
+    monkeypatch.setattr(frames, "write_parts", half_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
         sweep(scene, [{"light.intensity.value": 2}], out, keep_going=True)
     assert not (out / "frame_0000.exr").exists() and leftovers(out) == []
     assert manifest_lines(out) == []
-    monkeypatch.setattr(OpenEXR.File, "write", real)
+    monkeypatch.setattr(frames, "write_parts", real)
     manifest = sweep(scene, [{"light.intensity.value": 2}], out)
     assert manifest.rows[0]["status"] == "rendered"
 
@@ -351,7 +352,7 @@ def test_values_are_bounded(tmp_path, monkeypatch):
         batch.normalize_jobs(itertools.repeat({}), spp=1)
 
 
-@pytest.mark.parametrize("writer", ["thread", "process"])
+@pytest.mark.parametrize("writer", ["thread", "process", "inline"])
 def test_killed_process_resumes(tmp_path, writer):
     """A sweep process killed with SIGKILL mid-run (no cleanup possible) leaves only complete
     outputs and no manifest row without its file; rerunning renders exactly the missing jobs.

@@ -98,7 +98,8 @@ def test_auto_starts_a_process_only_where_it_pays(scalar, tmp_path, monkeypatch)
 
 
 def test_bad_writer_is_refused(scalar, tmp_path):
-    with pytest.raises(ValueError, match=r"writer='fork'.*'auto', 'process', 'thread'"):
+    with pytest.raises(ValueError,
+                       match=r"writer='fork'.*'auto', 'inline', 'process', 'thread'"):
         sweep(write_scene(tmp_path), tmp_path / "out", writer="fork")
     assert not (tmp_path / "out").exists()
 
