@@ -383,8 +383,18 @@ def file_costs(session, job, args, reps: int = 20) -> list[dict]:
         rows.append({"file": f"EXR {c}",
                      **cost(lambda p: write_exr(p, image, compression=c), out / f"{c}.exr")})
     rows.append({"file": "EXR none, streamed (before)", **cost(streamed, out / "s.exr")})
-    rows.append({"file": "sweep frame (header, EXR)", **cost(
+    def openexr_frame(p):  # the sweep's frame before: OpenEXR's encoding, fsync per frame
+        data = exr._encoded(exr._exr_file(image, {**meta, "png_sha256": ""}, None, "none",
+                                          "t")[0])
+        _util.atomic_write(p, lambda f: f.write(data), clean_stale=False)
+
+    rows.append({"file": "sweep frame before (OpenEXR, fsync)", **cost(openexr_frame,
+                                                                         out / "o.exr")})
+    rows.append({"file": "sweep frame (header, EXR, fsync)", **cost(
         lambda p: frames.write_frame_files(p.parent, p.stem, image, meta), out / "w.exr")})
+    rows.append({"file": "sweep frame as swept (group sync)", **cost(
+        lambda p: frames.write_frame_files(p.parent, p.stem, image, meta, sync=False),
+        out / "g.exr")})
     real = _util.os.fsync
     _util.os.fsync = lambda fd: None
     try:

@@ -159,9 +159,23 @@ def write_frame_files(out_dir, name: str, image, meta: Mapping, *, preview: bool
     parts = uncompressed_parts(image, meta) if compression == "none" else None
     if parts is None:
         parts = (encode_exr(image, metadata=meta, compression=compression),)
-    atomic_write(out / f"{name}.exr", lambda f: write_parts(f, parts), clean_stale=False,
-                 sync=sync)
+    atomic_write(out / f"{name}.exr", lambda f: _write_exr_file(f, parts, sync),
+                 clean_stale=False, sync=sync)
     return meta
+
+
+def _write_exr_file(f, parts, sync: bool) -> None:
+    """The EXR's bytes into its temporary file ``f``; unsynced (``sync=False``), the kernel
+    is asked to start writing them to the disk now (``posix_fadvise(DONTNEED)`` starts the
+    write-back of the file's dirty pages without waiting; Linux), so that the group
+    ``fsync`` later finds them written and waits less."""
+    write_parts(f, parts)
+    if not sync and hasattr(os, "posix_fadvise"):
+        f.flush()
+        try:
+            os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
+        except OSError:  # a file system that does not take the advice
+            pass
 
 
 def pixels_crc32(image) -> str:

@@ -155,7 +155,7 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
             contexts.append({**ctx, "scene_hash": hashes[hkey]})
         rows: list = [None] * len(jobs)
         previous = rows_by_name(read_manifest(out / MANIFEST_NAME))
-        rows_out = ManifestWriter(out / MANIFEST_NAME)
+        rows_out = ManifestWriter(out / MANIFEST_NAME, background=True)
         todo = []
         try:
             for job, key, jctx in zip(jobs, keys, contexts):

@@ -88,8 +88,8 @@ class ManifestWriter:
     """Appends rows to a manifest, durably and in order with the files they name.
 
     Rows are kept in memory and written as a group at each *sync*: at most every
-    ``sync_every_s`` seconds (on the :meth:`append` that finds one due) and on
-    :meth:`close`. A sync, in this order:
+    ``sync_every_s`` seconds (due at an :meth:`append`) and on :meth:`close`. A sync, in this
+    order:
 
     1. ``fsync``-s every file given to :meth:`append` as ``unsynced`` since the last sync (a
        local sweep renames its EXRs into place without an ``fsync`` each: one group here);
@@ -99,12 +99,18 @@ class ManifestWriter:
     So a row reaches the manifest file only after its file's bytes and name are on disk: no
     row is ever durable, nor even in the page cache, before its EXR's bytes are durable. A
     killed *process* loses the rows of its last seconds, a lost machine also their files'
-    bytes (a renamed, unsynced EXR can come back empty or cut short); a resume finds every
-    complete EXR by reading it and its key (:func:`~mi_normalmap.batch.frames.is_complete`),
-    records the lost rows again (``skipped``) and renders the torn ones again.
+    bytes (a renamed, unsynced EXR can come back empty, cut short or with a zeroed tail); a
+    resume finds every complete EXR by reading it, its key and its pixels' CRC
+    (:func:`~mi_normalmap.batch.frames.is_complete`), records the lost rows again
+    (``skipped``) and renders the torn ones again.
+
+    With ``background=True`` (a sweep's) the syncs run on one helper thread, one after the
+    other in order, so the sweep's thread never waits for the disk (an ``fsync`` releases the
+    GIL and uses no CPU while it waits) except at :meth:`close`, which waits for them all. A
+    sync that fails raises at the next :meth:`append` or at :meth:`close`.
     """
 
-    def __init__(self, path, sync_every_s: float = 2.0):
+    def __init__(self, path, sync_every_s: float = 0.5, *, background: bool = False):
         self.path = Path(path)
         needs_newline = self.path.is_file() and self.path.stat().st_size > 0 and \
             self.path.read_bytes()[-1:] != b"\n"
@@ -119,17 +125,38 @@ class ManifestWriter:
         self._last_sync = time.monotonic()
         self._rows: list[str] = []
         self._unsynced: list[Path] = []
+        self._pool = None
+        self._syncs: list = []  # futures of the background syncs not yet checked
+        if background:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sweep-sync")
 
     def append(self, row: dict, unsynced: Iterable = ()) -> None:
         """Add ``row``; ``unsynced``: files it names that are not ``fsync``-ed yet (synced
         before the row is written)."""
+        self._check()
         self._rows.append(json.dumps(row, sort_keys=False, separators=(",", ":")) + "\n")
         self._unsynced.extend(unsynced)
         if time.monotonic() - self._last_sync > self._sync_every:
-            self._sync()
+            self._start_sync()
 
-    def _sync(self) -> None:
-        for path in self._unsynced:
+    def _check(self, wait: bool = False) -> None:
+        """Raise the error of a finished background sync (``wait``: wait for all first)."""
+        while self._syncs and (wait or self._syncs[0].done()):
+            self._syncs.pop(0).result()
+
+    def _start_sync(self) -> None:
+        rows, files = self._rows, self._unsynced
+        self._rows, self._unsynced = [], []
+        self._last_sync = time.monotonic()
+        if self._pool is None:
+            self._sync(rows, files)
+        else:
+            self._syncs.append(self._pool.submit(self._sync, rows, files))
+
+    def _sync(self, rows: list[str], files: list[Path]) -> None:
+        for path in files:
             try:
                 fd = os.open(path, os.O_RDONLY)
             except FileNotFoundError:  # removed since (not by a sweep)
@@ -138,29 +165,30 @@ class ManifestWriter:
                 os.fsync(fd)
             finally:
                 os.close(fd)
-        self._unsynced = []
         if self._dir is not None:
             try:
                 os.fsync(self._dir)
             except OSError:  # a file system that cannot sync a directory
                 pass
-        if self._rows:
-            self._f.write("".join(self._rows))
-            self._rows = []
+        if rows:
+            self._f.write("".join(rows))
         self._f.flush()
         os.fsync(self._f.fileno())
-        self._last_sync = time.monotonic()
 
     def close(self) -> None:
-        """Sync what is pending (files, folder, rows) and close the manifest."""
-        if not self._f.closed:
-            try:
-                self._sync()
-            finally:
-                self._f.close()
-                if self._dir is not None:
-                    os.close(self._dir)
-                    self._dir = None
+        """Sync what is pending (files, folder, rows), wait for the syncs, close."""
+        if self._f.closed:
+            return
+        try:
+            self._start_sync()
+            self._check(wait=True)
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+            self._f.close()
+            if self._dir is not None:
+                os.close(self._dir)
+                self._dir = None
 
 
 @dataclass(frozen=True)

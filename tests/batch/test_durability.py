@@ -67,6 +67,38 @@ def test_group_sync_writes_rows_only_after_their_files_and_folder_are_synced(tmp
 
 
 @needs_proc
+def test_background_syncs_keep_the_order_and_close_waits_for_them(tmp_path, monkeypatch):
+    """background=True: the syncs run on a helper thread, in order; close() returns only once
+    every row is written and synced after its files."""
+    log = FsyncLog(monkeypatch, tmp_path)
+    w = ManifestWriter(tmp_path / MANIFEST_NAME, sync_every_s=0.0, background=True)
+    for name in "abc":
+        (tmp_path / f"{name}.exr").write_bytes(b"x")
+        w.append({"name": name}, unsynced=[tmp_path / f"{name}.exr"])
+    w.close()
+    assert [r["name"] for r in manifest_lines(tmp_path)] == ["a", "b", "c"]
+    synced = [what for what, _ in log.events]
+    for name in "abc":
+        i = synced.index(f"{name}.exr")
+        assert name not in log.events[i][1]
+        assert synced[i + 1: i + 3] == ["dir", "manifest"]
+        assert name in log.events[i + 2][1]
+
+
+def test_a_failed_background_sync_is_raised(tmp_path, monkeypatch):
+    w = ManifestWriter(tmp_path / MANIFEST_NAME, sync_every_s=0.0, background=True)
+
+    def broken(fd):
+        raise OSError(5, "Input/output error (simulated)")
+
+    monkeypatch.setattr(os, "fsync", broken)
+    w.append({"name": "a"})
+    with pytest.raises(OSError, match="simulated"):
+        w.close()
+    assert w._f.closed
+
+
+@needs_proc
 @pytest.mark.parametrize("writer", ["inline", "thread"])
 def test_no_row_reaches_the_manifest_before_its_exr_is_synced(scalar, tmp_path, monkeypatch,
                                                               writer):
@@ -77,7 +109,8 @@ def test_no_row_reaches_the_manifest_before_its_exr_is_synced(scalar, tmp_path, 
     out = tmp_path / "out"
     real_init = ManifestWriter.__init__
     monkeypatch.setattr(ManifestWriter, "__init__",
-                        lambda self, path, sync_every_s=2.0: real_init(self, path, 0.0))
+                        lambda self, path, sync_every_s=0.5, **kw: real_init(self, path, 0.0,
+                                                                             **kw))
     log = FsyncLog(monkeypatch, out)
     m = sweep(scene, _jobs(4), out, writer=writer)
     assert m.count("rendered") == 4
