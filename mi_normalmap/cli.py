@@ -680,10 +680,11 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=_exr_compressions(),
                    help="lossless EXR compression (default: none, the fastest; zip: ~35%% "
                         "smaller, ~3x the CPU time)")
-    w.add_argument("--writer", default="auto", choices=("auto", "process", "thread"),
+    w.add_argument("--writer", default="auto", choices=("auto", "inline", "process", "thread"),
                    help="who encodes and writes the files while the next jobs render, "
-                        "locally: a writer process or a thread (auto: a process in cuda variants "
-                        "for 32 jobs or more, else a thread)")
+                        "locally: the sweep's thread while the next kernels run (inline), a "
+                        "writer process or a thread (auto: inline in llvm variants, a process "
+                        "in cuda variants for 32 jobs or more, else a thread)")
     w.add_argument("--force", action="store_true", help="re-render complete outputs too")
     w.add_argument("--keep-going", dest="keep_going", action="store_true",
                    help="record a failing job and continue")

@@ -285,12 +285,13 @@ def test_sweep_verb_writer(tmp_path, capsys):
     scene = write_scene(tmp_path)
     base = ["sweep", scene, "--param", "light.intensity.value", "--values", "1,2", "--spp", 2,
             "--variant", "scalar_rgb", "-q"]
-    for kind in ("process", "thread"):
+    for kind in ("process", "thread", "inline"):
         code, _, err = _run(base + ["-o", tmp_path / kind, "--writer", kind], capsys)
         assert code == 0, err
     for name in ("frame_0000", "frame_0001"):
-        np.testing.assert_array_equal(exr.read_exr(tmp_path / "process" / f"{name}.exr")[0],
-                                      exr.read_exr(tmp_path / "thread" / f"{name}.exr")[0])
+        for kind in ("process", "inline"):
+            np.testing.assert_array_equal(exr.read_exr(tmp_path / kind / f"{name}.exr")[0],
+                                          exr.read_exr(tmp_path / "thread" / f"{name}.exr")[0])
     with pytest.raises(SystemExit) as info:
         _run(base + ["-o", tmp_path / "c", "--writer", "fork"], capsys)
     _assert_user_error(info.value.code, capsys.readouterr().err, "fork", "thread")
