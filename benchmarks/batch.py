@@ -298,7 +298,9 @@ def fixed_costs(args, session, reps: int = 9) -> dict:
 
     image = np.zeros((args.res, args.res, 3), np.float32)
     real_render, real_write = local.render_frame, local.write_frame
+    real_launch = local.launch_frame
     local.render_frame = lambda session, job, reference=None: (image, 0.0, None)
+    local.launch_frame = lambda session, job: (lambda: image)  # the inline writer's render
     local.write_frame = lambda out_dir, job, key, ctx, *rest, **kw: frames._row(
         job, "rendered", key, ctx)
     from mi_normalmap import batch
@@ -318,6 +320,7 @@ def fixed_costs(args, session, reps: int = 9) -> dict:
             times[n] = statistics.median(t[1:])
     finally:
         local.render_frame, local.write_frame = real_render, real_write
+        local.launch_frame = real_launch
     per_job = (times[args.block] - times[1]) / max(args.block - 1, 1)
     return {"call_1": times[1], "call_block": times[args.block], "per_job": per_job,
             "fixed": times[1] - per_job}
@@ -543,8 +546,9 @@ def bookkeeping(args) -> dict:
     out = Path(args.out) / "noop"
     shutil.rmtree(out, ignore_errors=True)
     image = np.full((8, 8, 3), 0.5, np.float32)
-    real = local.render_frame
+    real, real_launch = local.render_frame, local.launch_frame
     local.render_frame = lambda session, job, reference=None: (image, 0.0, None)
+    local.launch_frame = lambda session, job: (lambda: image)  # the inline writer's render
     try:
         start = time.perf_counter()
         m = batch.render_sweep(SCENE, [{"light.position": [0, 0, float(k)]} for k in range(n)],
@@ -556,7 +560,7 @@ def bookkeeping(args) -> dict:
                                    params={"width": 8, "height": 8})
         resume_s = time.perf_counter() - start
     finally:
-        local.render_frame = real
+        local.render_frame, local.launch_frame = real, real_launch
     assert m.count("rendered") == n and again.count("skipped") == n
     writer = ManifestWriter(out / "appends.jsonl")
     start = time.perf_counter()
@@ -601,8 +605,8 @@ def main(argv=None) -> int:
         mi_normalmap.register()
         b = bookkeeping(args)
         print(f"\n4. bookkeeping, {b['jobs']} jobs with a no-op renderer (8 x 8 images): "
-              f"{b['per_job_ms']:.2f} ms per job (EXR written atomically with an "
-              f"fsync, + manifest row); resume of the finished sweep {b['resume_per_job_ms']:.2f}"
+              f"{b['per_job_ms']:.2f} ms per job (EXR renamed into place, synced as a group "
+              f"by the manifest, + manifest row); resume of the finished sweep {b['resume_per_job_ms']:.2f}"
               f" ms per job; a manifest append alone {b['append_us']:.1f} us")
         print(load_line())
         return 0
