@@ -579,7 +579,8 @@ def main(argv=None) -> int:
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--rounds", type=int, default=20,
                     help="paired blocks per sweep kind (default 20: on 2 shared cores its control "
-                         "is 10-13 %% wide; 200 with --block 10 resolves 1-2 %%, 19 min)")
+                         "is 10-13 %% wide; 200 with --block 10 resolves 1-2 %%: 19 min quiet "
+                         "with 4 arms, about 24 min with the 'before' arm)")
     ap.add_argument("--block", type=int, default=20,
                     help="jobs per block: each arm renders this many per round (default 20)")
     ap.add_argument("--options", action="store_true",
