@@ -5,8 +5,8 @@
   holder. The kernel drops the lock when its process dies, so a killed sweep leaves no stale
   lock. (``flock`` is per host: on shared storage, one client per folder.)
 * ``<out_dir>/manifest.jsonl``: one JSON object per line, *appended* (never rewritten) after
-  a job's EXR is in place, so a row never exists without its file. A line cut short by a kill
-  is ignored on reading. Columns: :data:`ROW_FIELDS`.
+  a job's EXR is in place and synced (:class:`ManifestWriter`), so a row never exists without
+  its file. A line cut short by a kill is ignored on reading. Columns: :data:`ROW_FIELDS`.
 """
 from __future__ import annotations
 
@@ -85,17 +85,32 @@ def read_manifest(path) -> list[dict]:
 
 
 class ManifestWriter:
-    """Appends rows to a manifest: one write + flush per row, ``fsync`` at most every
-    ``sync_every_s`` seconds and on close (a killed *process* loses nothing flushed; a lost
-    machine loses at most the last seconds of rows, whose jobs the resume then skips by
-    their EXR headers and records again).
+    """Appends rows to a manifest, durably and in order with the files they name.
 
-    Each sync first ``fsync``-s the folder itself, then the manifest: the renames that put
-    the rows' EXRs in place (each EXR's bytes were ``fsync``-ed before its rename) are on
-    disk before the rows that name them, so a synced row never outlives its file's name.
+    Rows are kept in memory and written as a group at each *sync*: at most every
+    ``sync_every_s`` seconds (due at an :meth:`append`) and on :meth:`close`. A sync, in this
+    order:
+
+    1. ``fsync``-s every file given to :meth:`append` as ``unsynced`` since the last sync (a
+       local sweep renames its EXRs into place without an ``fsync`` each: one group here);
+    2. ``fsync``-s the folder (the renames that put those files in place);
+    3. writes the rows, flushes and ``fsync``-s the manifest.
+
+    So a row reaches the manifest file only after its file's bytes and name are on disk: no
+    row is ever durable, nor even in the page cache, before its EXR's bytes are durable. A
+    killed *process* loses the rows of its last seconds, a lost machine also their files'
+    bytes (a renamed, unsynced EXR can come back empty, cut short or with a zeroed tail); a
+    resume finds every complete EXR by reading it, its key and its pixels' CRC
+    (:func:`~mi_normalmap.batch.frames.is_complete`), records the lost rows again
+    (``skipped``) and renders the torn ones again.
+
+    With ``background=True`` (a sweep's) the syncs run on one helper thread, one after the
+    other in order, so the sweep's thread never waits for the disk (an ``fsync`` releases the
+    GIL and uses no CPU while it waits) except at :meth:`close`, which waits for them all. A
+    sync that fails raises at the next :meth:`append` or at :meth:`close`.
     """
 
-    def __init__(self, path, sync_every_s: float = 2.0):
+    def __init__(self, path, sync_every_s: float = 0.5, *, background: bool = False):
         self.path = Path(path)
         needs_newline = self.path.is_file() and self.path.stat().st_size > 0 and \
             self.path.read_bytes()[-1:] != b"\n"
@@ -108,32 +123,72 @@ class ManifestWriter:
             self._dir = None
         self._sync_every = sync_every_s
         self._last_sync = time.monotonic()
+        self._rows: list[str] = []
+        self._unsynced: list[Path] = []
+        self._pool = None
+        self._syncs: list = []  # futures of the background syncs not yet checked
+        if background:
+            from concurrent.futures import ThreadPoolExecutor
 
-    def append(self, row: dict) -> None:
-        self._f.write(json.dumps(row, sort_keys=False, separators=(",", ":")) + "\n")
-        self._f.flush()
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sweep-sync")
+
+    def append(self, row: dict, unsynced: Iterable = ()) -> None:
+        """Add ``row``; ``unsynced``: files it names that are not ``fsync``-ed yet (synced
+        before the row is written)."""
+        self._check()
+        self._rows.append(json.dumps(row, sort_keys=False, separators=(",", ":")) + "\n")
+        self._unsynced.extend(unsynced)
         if time.monotonic() - self._last_sync > self._sync_every:
-            self._sync()
+            self._start_sync()
 
-    def _sync(self) -> None:
+    def _check(self, wait: bool = False) -> None:
+        """Raise the error of a finished background sync (``wait``: wait for all first)."""
+        while self._syncs and (wait or self._syncs[0].done()):
+            self._syncs.pop(0).result()
+
+    def _start_sync(self) -> None:
+        rows, files = self._rows, self._unsynced
+        self._rows, self._unsynced = [], []
+        self._last_sync = time.monotonic()
+        if self._pool is None:
+            self._sync(rows, files)
+        else:
+            self._syncs.append(self._pool.submit(self._sync, rows, files))
+
+    def _sync(self, rows: list[str], files: list[Path]) -> None:
+        for path in files:
+            try:
+                fd = os.open(path, os.O_RDONLY)
+            except FileNotFoundError:  # removed since (not by a sweep)
+                continue
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
         if self._dir is not None:
             try:
                 os.fsync(self._dir)
             except OSError:  # a file system that cannot sync a directory
                 pass
+        if rows:
+            self._f.write("".join(rows))
+        self._f.flush()
         os.fsync(self._f.fileno())
-        self._last_sync = time.monotonic()
 
     def close(self) -> None:
-        if not self._f.closed:
-            self._f.flush()
-            try:
-                self._sync()
-            finally:
-                self._f.close()
-                if self._dir is not None:
-                    os.close(self._dir)
-                    self._dir = None
+        """Sync what is pending (files, folder, rows), wait for the syncs, close."""
+        if self._f.closed:
+            return
+        try:
+            self._start_sync()
+            self._check(wait=True)
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+            self._f.close()
+            if self._dir is not None:
+                os.close(self._dir)
+                self._dir = None
 
 
 @dataclass(frozen=True)
