@@ -37,7 +37,7 @@ import numpy as np
 
 from .._util import atomic_write
 from ..images import write_png_preview
-from ..io.exr import encode_exr, read_exr, uncompressed_parts, write_parts
+from ..io.exr import encode_exr, read_exr
 from .jobs import SweepJob
 from .session import SceneSession
 
@@ -136,10 +136,8 @@ def write_frame_files(out_dir, name: str, image, meta: Mapping, *, preview: bool
     with header ``meta`` (module docstring); return the header written. Numpy and OpenEXR
     only (no Mitsuba): the writer process (:mod:`~mi_normalmap.batch.writer`) runs it.
 
-    The EXR is encoded in memory (without compression laid out with numpy:
-    :func:`~mi_normalmap.io.exr.uncompressed_parts`, the same bytes as OpenEXR's; else
-    :func:`~mi_normalmap.io.exr.encode_exr`), written to its temporary file with one or two
-    system calls, ``fsync``-ed (unless ``sync=False``) and renamed into place. The folder is
+    The EXR is encoded in memory by OpenEXR (:func:`~mi_normalmap.io.exr.encode_exr`),
+    written to its temporary file with one system call, ``fsync``-ed (unless ``sync=False``) and renamed into place. The folder is
     not scanned for stale temporaries per file (``clean_stale=False``): the sweep that owns
     the folder removes them once, before its first job and after its last
     (:func:`mi_normalmap._util.clean_stale_temporaries_in`).
@@ -156,20 +154,18 @@ def write_frame_files(out_dir, name: str, image, meta: Mapping, *, preview: bool
         png.unlink(missing_ok=True)  # an old render's preview must not outlive its EXR
         png_hash = ""
     meta = {**meta, "png_sha256": png_hash, "pixels_crc32": pixels_crc32(image)}
-    parts = uncompressed_parts(image, meta) if compression == "none" else None
-    if parts is None:
-        parts = (encode_exr(image, metadata=meta, compression=compression),)
-    atomic_write(out / f"{name}.exr", lambda f: _write_exr_file(f, parts, sync),
+    data = encode_exr(image, metadata=meta, compression=compression)
+    atomic_write(out / f"{name}.exr", lambda f: _write_exr_file(f, data, sync),
                  clean_stale=False, sync=sync)
     return meta
 
 
-def _write_exr_file(f, parts, sync: bool) -> None:
+def _write_exr_file(f, data, sync: bool) -> None:
     """The EXR's bytes into its temporary file ``f``; unsynced (``sync=False``), the kernel
     is asked to start writing them to the disk now (``posix_fadvise(DONTNEED)`` starts the
     write-back of the file's dirty pages without waiting; Linux), so that the group
     ``fsync`` later finds them written and waits less."""
-    write_parts(f, parts)
+    f.write(data)
     if not sync and hasattr(os, "posix_fadvise"):
         f.flush()
         try:

@@ -52,7 +52,7 @@ import numpy as np
 from .._util import as_image, atomic_write, channels3
 
 __all__ = ["COMPRESSIONS", "IN_MEMORY_BYTES", "encode_exr", "read_exr", "read_exr_named",
-           "uncompressed_parts", "write_exr", "write_parts"]
+           "write_exr"]
 
 #: Compression names accepted by :func:`write_exr` (all lossless for float32 pixels).
 COMPRESSIONS = ("zip", "piz", "zips", "rle", "none")
@@ -145,88 +145,8 @@ def encode_exr(image, metadata: Mapping[str, str | int | float] | None = None,
                ) -> memoryview:
     """The bytes of the OpenEXR file :func:`write_exr` writes for these arguments, encoded
     in memory: a read-only ``memoryview``. The same checks and errors as :func:`write_exr`
-    (their messages name it). Without compression the bytes are laid out here with numpy
-    (:func:`uncompressed_parts`: the same bytes as OpenEXR's, tested), else by OpenEXR."""
-    if compression == "none":
-        parts = uncompressed_parts(image, metadata, channels, func="encode_exr")
-        if parts is not None:
-            return memoryview(b"".join(parts)).toreadonly()
+    (their messages name it)."""
     return _encoded(_exr_file(image, metadata, channels, compression, "encode_exr")[0])
-
-
-#: The header attributes OpenEXR writes for a scanline image besides the metadata:
-#: name -> (type, value bytes) (dataWindow, displayWindow and channels depend on the image).
-_FIXED_ATTRIBUTES = {
-    "compression": (b"compression", b"\x00"),  # NO_COMPRESSION
-    "lineOrder": (b"lineOrder", b"\x00"),  # INCREASING_Y
-    "pixelAspectRatio": (b"float", np.float32(1.0).tobytes()),
-    "screenWindowCenter": (b"v2f", np.zeros(2, "<f4").tobytes()),
-    "screenWindowWidth": (b"float", np.float32(1.0).tobytes()),
-    "type": (b"string", b"scanlineimage"),
-}
-#: Longest attribute name (and type name) an EXR file without the "long names" flag holds.
-_SHORT_NAME = 31
-
-
-def uncompressed_parts(image, metadata: Mapping[str, str | int | float] | None = None,
-                       channels: Sequence[str] | None = None, *, func: str = "encode_exr"
-                       ) -> tuple[bytes, memoryview] | None:
-    """The bytes OpenEXR writes for ``image`` without compression, laid out with numpy, in
-    two parts to write one after the other: ``(header and line offsets, pixel chunks)``
-    (no copy of the pixels into one buffer: a fresh 0.8 MB buffer costs more in page faults
-    than the layout itself). ``None`` where this does not apply (a name too long for the
-    short-name format: OpenEXR encodes those). Same checks as :func:`write_exr`; ``func``
-    names the caller in their messages.
-
-    Layout (OpenEXR file format, single-part scanline, version 2): magic, version, the header
-    attributes sorted by name (``name\\0 type\\0 size value``; OpenEXR keeps them in a sorted
-    map), a zero byte, one uint64 offset per scanline, then per scanline ``y`` (int32), its
-    byte count (int32) and each channel's row of float32 (channels sorted by name). The
-    three-channel 256 x 256 frame costs ~0.15 ms here against ~0.9-1.5 ms through the
-    binding (whose stream calls back into Python per scanline, holding the GIL)."""
-    arr = channels3(as_image(image, "image", func))
-    names = _channel_names(channels, arr.shape[2])
-    attrs = {}
-    for key, value in (metadata or {}).items():
-        value = _metadata_attribute(key, value)
-        if isinstance(value, str):
-            attrs[key] = (b"string", value.encode("utf-8"))
-        elif isinstance(value, int):
-            attrs[key] = (b"int", int(value).to_bytes(4, "little", signed=True))
-        else:  # the 1-element float64 array of a double attribute
-            attrs[key] = (b"double", value.astype("<f8").tobytes())
-    h, w, c = arr.shape
-    if any(len(k.encode("utf-8")) > _SHORT_NAME for k in [*attrs, *names]):
-        return None
-    order = sorted(range(c), key=lambda i: names[i].encode("utf-8"))
-    chlist = b"".join(names[i].encode("utf-8") + b"\0" + (2).to_bytes(4, "little")  # FLOAT
-                      + b"\0\0\0\0" + (1).to_bytes(4, "little") * 2 for i in order) + b"\0"
-    window = np.array([0, 0, w - 1, h - 1], "<i4").tobytes()
-    attrs.update(_FIXED_ATTRIBUTES)
-    attrs.update({"channels": (b"chlist", chlist), "dataWindow": (b"box2i", window),
-                  "displayWindow": (b"box2i", window)})
-    header = bytearray(b"\x76\x2f\x31\x01" + (2).to_bytes(4, "little"))
-    for key in sorted(attrs, key=lambda k: k.encode("utf-8")):
-        typ, data = attrs[key]
-        header += key.encode("utf-8") + b"\0" + typ + b"\0" + len(data).to_bytes(4, "little")
-        header += data
-    header += b"\0"
-    line = 8 + 4 * c * w
-    start = len(header) + 8 * h
-    header += (start + line * np.arange(h, dtype="<u8")).astype("<u8").tobytes()
-    chunks = np.empty((h, 2 + c * w), "<f4")  # per line: y, byte count, then the channels
-    chunks.view("<i4")[:, 0] = np.arange(h, dtype=np.int32)
-    chunks.view("<i4")[:, 1] = 4 * c * w
-    planes = chunks[:, 2:].reshape(h, c, w)
-    for k, i in enumerate(order):  # cast to float32 like _exr_file's planes
-        planes[:, k, :] = arr[:, :, i]
-    return bytes(header), memoryview(chunks).cast("B").toreadonly()
-
-
-def write_parts(fileobj, parts) -> None:
-    """Write the parts of :func:`uncompressed_parts` (or one buffer) to ``fileobj``."""
-    for part in parts:
-        fileobj.write(part)
 
 
 def _encoded(exr) -> memoryview:
@@ -259,10 +179,6 @@ def write_exr(path, image, metadata: Mapping[str, str | int | float] | None = No
         ValueError: wrong image shape, bad channel names or metadata, unknown compression.
         FileNotFoundError: the destination directory does not exist.
     """
-    if compression == "none" and np.asarray(image).size * 4 <= IN_MEMORY_BYTES:
-        parts = uncompressed_parts(image, metadata, channels, func="write_exr")
-        if parts is not None:
-            return atomic_write(Path(path), lambda f: write_parts(f, parts))
     exr, size = _exr_file(image, metadata, channels, compression, "write_exr")
     if size > IN_MEMORY_BYTES:
         return atomic_write(Path(path), exr.write)

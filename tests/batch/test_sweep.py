@@ -217,18 +217,18 @@ def test_interrupted_exr_write_leaves_no_partial_file(scalar, tmp_path, monkeypa
     scene = write_scene(tmp_path)
     out = tmp_path / "out"
 
-    def half_then_interrupt(f, parts):
+    def half_then_interrupt(f, data, sync):
         f.write(b"v/1\x01" + b"\0" * 64)
         f.flush()
         raise KeyboardInterrupt
 
-    real = frames.write_parts
-    monkeypatch.setattr(frames, "write_parts", half_then_interrupt)
+    real = frames._write_exr_file
+    monkeypatch.setattr(frames, "_write_exr_file", half_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
         sweep(scene, [{"light.intensity.value": 2}], out, keep_going=True)
     assert not (out / "frame_0000.exr").exists() and leftovers(out) == []
     assert manifest_lines(out) == []
-    monkeypatch.setattr(frames, "write_parts", real)
+    monkeypatch.setattr(frames, "_write_exr_file", real)
     manifest = sweep(scene, [{"light.intensity.value": 2}], out)
     assert manifest.rows[0]["status"] == "rendered"
 

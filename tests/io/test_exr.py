@@ -512,34 +512,3 @@ def test_in_memory_and_streamed_writes_give_the_same_file(tmp_path, monkeypatch,
     with pytest.raises(OSError, match="simulated"):
         write_exr(tmp_path / "broken.exr", img)
     assert _dir_listing(tmp_path) == {"mem.exr", "stream.exr"}
-
-
-@pytest.mark.parametrize("shape, channels, meta", [
-    ((256, 256, 3), None, {"job": "frame_0000", "spp": 16, "render_time_s": 0.0512,
-                           "x" * 31: "\u00e9t\u00e9", "A_upper": "sorted before lower case"}),
-    ((5, 7), None, None),
-    ((4, 3, 4), None, {"n": -3, "big": 2 ** 31 - 1}),
-    ((3, 2, 2), ["Z", "A"], {}),
-    ((1, 1, 5), ["e", "d", "c", "b", "a"], {"t": -0.0}),
-], ids=["frame", "mono", "rgba", "named", "five"])
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_uncompressed_layout_is_openexrs_byte_for_byte(shape, channels, meta, dtype):
-    """Without compression the file is laid out with numpy (exr.uncompressed_parts): the
-    same bytes as OpenEXR's own encoding, NaN / inf / -0 pixels included; a name too long
-    for the short-name format is left to OpenEXR (None)."""
-    img = np.random.default_rng(5).standard_normal(shape).astype(dtype)
-    img.flat[:3] = [np.nan, np.inf, -0.0][: img.size]
-    parts = exr.uncompressed_parts(img, meta, channels)
-    theirs = bytes(exr._encoded(exr._exr_file(img, meta, channels, "none", "t")[0]))
-    assert b"".join(parts) == theirs
-    assert bytes(exr.encode_exr(img, meta, channels, compression="none")) == theirs
-    assert exr.uncompressed_parts(img, {"y" * 32: 1}, channels) is None
-
-
-def test_uncompressed_layout_checks_like_write_exr():
-    with pytest.raises(ValueError, match="reserved"):
-        exr.uncompressed_parts(np.zeros((2, 2, 3)), {"compression": "zip"})
-    with pytest.raises(TypeError, match="bool"):
-        exr.uncompressed_parts(np.zeros((2, 2, 3)), {"b": True}, func="write_exr")
-    with pytest.raises(ValueError, match="explicit channel"):
-        exr.uncompressed_parts(np.zeros((2, 2, 2)))
