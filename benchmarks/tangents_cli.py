@@ -7,6 +7,7 @@ Usage::
     .venv/bin/python benchmarks/tangents_cli.py --repeats 3
     .venv/bin/python benchmarks/tangents_cli.py --split-only   # split_vertices, in-process
     .venv/bin/python benchmarks/tangents_cli.py --parse-only   # OBJ parse, one run vs threads
+    .venv/bin/python benchmarks/tangents_cli.py --parse-only --before /tmp/before  # + new processes
     .venv/bin/python benchmarks/tangents_cli.py --before /tmp/before   # an older tree, same rounds
 
 The torus of ``benchmarks/tangents.py`` (seam-duplicated vertices, analytic normals) is
@@ -336,6 +337,58 @@ def parse_speed(files: list[Path], repeats: int) -> None:
             os.environ["MI_NORMALMAP_OBJ_THREADS"] = old
 
 
+_PARSE_CHILD = """
+import os, sys, time, resource
+from mi_normalmap.io import obj as objio
+def cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime, r.ru_stime
+path, runs, repeats = sys.argv[1], sys.argv[2], int(sys.argv[3])
+os.environ["MI_NORMALMAP_OBJ_THREADS"] = runs
+t0, (c0, s0) = time.perf_counter(), cpu()
+objio.parse_obj(path, flip_v=True)                 # the first parse of a new process
+first = (time.perf_counter() - t0, cpu()[0] - c0, cpu()[1] - s0)
+rows = []
+for _ in range(repeats):
+    t0, (c0, s0) = time.perf_counter(), cpu()
+    objio.parse_obj(path, flip_v=True)
+    c1, s1 = cpu()
+    rows.append((time.perf_counter() - t0, c1 - c0, s1 - s0))
+rows.sort()
+print(*first, *rows[len(rows) // 2])
+"""
+
+
+def parse_before_now(files: list[Path], before: Path, repeats: int) -> None:
+    """``parse_obj`` of ``before`` (an earlier tree) against this tree, in new processes
+    (one per tree, file and thread count, interleaved rounds): the first parse of the
+    process (as a command pays it) and the median of three more, wall / CPU / system
+    seconds."""
+    print(f"\n== OBJ parse, {before} (before) against this tree: new processes, interleaved, "
+          f"median of {repeats} rounds; first parse of the process, then warm (median of 3) ==")
+    print(f"{'file':<20} {'runs':>4}  {'first: wall before/now':>24} {'cpu before/now':>16} "
+          f"{'sys before/now':>16}  {'warm: wall before/now':>23} {'cpu before/now':>16}")
+    runs = max(2, min(os.cpu_count() or 1, 4))
+    for f in files:
+        for k in (1, runs):
+            got: dict[str, list] = {"before": [], "now": []}
+            for _ in range(repeats):
+                for name, root in (("before", before), ("now", ROOT)):
+                    env = dict(os.environ, PYTHONPATH=str(root))
+                    res = subprocess.run([sys.executable, "-c", _PARSE_CHILD, str(f), str(k),
+                                          "3"], capture_output=True, text=True, cwd=root,
+                                         env=env, check=True)
+                    got[name].append([float(x) for x in res.stdout.split()])
+            med = {n: [statistics.median(r[i] for r in v) for i in range(6)]
+                   for n, v in got.items()}
+            b, n = med["before"], med["now"]
+            print(f"{f.name:<20} {k:>4}  {b[0]:>11.3f}/{n[0]:<12.3f} {b[1]:>7.3f}/{n[1]:<8.3f} "
+                  f"{b[2]:>7.3f}/{n[2]:<8.3f}  {b[3]:>10.3f}/{n[3]:<12.3f} "
+                  f"{b[4]:>7.3f}/{n[4]:<8.3f}")
+    print(f"(load average {os.getloadavg()[0]:.2f}; {os.cpu_count()} CPUs, shared: the CPU "
+          "seconds are the steadier figure)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="10k triangles")
@@ -358,6 +411,8 @@ def main(argv=None) -> int:
         return 0
     if args.parse_only:
         parse_speed([obj, blender], args.repeats)
+        if args.before is not None:
+            parse_before_now([obj, blender], args.before, args.repeats)
         return 0
     out = obj.parent / "out"
     out.mkdir(exist_ok=True)
@@ -473,6 +528,8 @@ def main(argv=None) -> int:
     print("(mitsuba is imported only when a variant is asked for: convert --variant, "
           "$MI_NORMALMAP_VARIANT)")
     parse_speed([obj, blender], args.repeats)
+    if args.before is not None:
+        parse_before_now([obj, blender], args.before, args.repeats)
     split_speed(ply, args.repeats)
     return 0
 

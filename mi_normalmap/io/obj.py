@@ -302,8 +302,11 @@ def _unique_rows(corners: np.ndarray, compiled=None, top=None) -> tuple[np.ndarr
     column maxima when known (the compiled scan's)."""
     span = (corners.max(axis=0) if top is None else np.asarray(top)) + 2   # values -1 .. max
     if compiled is not None and float(span[1]) * float(span[2]) < 2.0**62:
-        first, inverse = compiled.weld(corners, int(span[0]) - 1, int(span[1]), int(span[2]))
-        return corners[first], inverse
+        source = np.empty(corners.shape, np.int64)      # (V <= C rows are written)
+        inverse = np.empty(len(corners), np.int64)
+        n = compiled.weld(np.ascontiguousarray(corners, np.int64), int(span[0]) - 1,
+                          int(span[1]), int(span[2]), source, inverse)
+        return source[:n], inverse
     if float(span[0]) * float(span[1]) * float(span[2]) < 2.0**62:
         key = ((corners[:, 0] + 1) * span[1] + corners[:, 1] + 1) * span[2] + corners[:, 2] + 1
         _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
@@ -343,7 +346,8 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
     face_group, groups = None, None              # the compiled scan leaves groups to later
     top = None                                   # column maxima of corners, when known
     if scanned is not None:
-        pools, corners, sizes, face_material, materials, mtllibs, skipped, top = scanned
+        (pools, corners, sizes, face_material, materials, mtllibs, skipped, top,
+         (no_vt, no_vn)) = scanned
         if "o" not in skipped and "g" not in skipped:
             face_group, groups = np.zeros(len(sizes), np.int32), ("default",)
     else:
@@ -359,17 +363,20 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
         face_material = np.asarray(scan.material, np.int32)
         materials, mtllibs, skipped = tuple(scan.materials), tuple(scan.mtllibs), scan.skipped
         face_group, groups = np.asarray(scan.group, np.int32), tuple(scan.groups) or ("default",)
+        no_vt, no_vn = int((corners[:, 1] < 0).sum()), int((corners[:, 2] < 0).sum())
 
-    has_vt, has_vn = corners[:, 1] >= 0, corners[:, 2] >= 0
-    if has_vt.any() and not has_vt.all():
-        warnings.warn(f"{path}: {int((~has_vt).sum())} of {len(corners)} face corners have no "
+    n_corners = len(corners)
+    if 0 < no_vt < n_corners:
+        warnings.warn(f"{path}: {no_vt} of {n_corners} face corners have no "
                       "texture coordinate; they get uv (0, 0)", UserWarning, stacklevel=2)
-    if has_vn.any() and not has_vn.all():
-        warnings.warn(f"{path}: {int((~has_vn).sum())} of {len(corners)} face corners have no "
+    if 0 < no_vn < n_corners:
+        warnings.warn(f"{path}: {no_vn} of {n_corners} face corners have no "
                       "normal; the file's normals are not used", UserWarning, stacklevel=2)
         corners[:, 2] = -1
-        has_vn[:] = False
+        no_vn = n_corners
         top = None
+    has_vt, has_vn = no_vt < n_corners, no_vn < n_corners
+    compiled = _compiled() if scanned is not None else None
 
     # Weld corners with equal (v, vt, vn). Vertices are numbered in lexicographic order of
     # their (v, vt, vn) triple: for files with shared indices (f a/a/a) that is the file's v
@@ -380,19 +387,57 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
         # triangles only: the corners are the faces already (no fan gather, no copy)
         faces = vertex_of_corner.reshape(-1, 3)
         polygon = np.arange(len(sizes), dtype=np.int64)
+    elif compiled is not None:
+        n_tri = int(sizes.sum()) - 2 * len(sizes)
+        faces, polygon = np.empty((n_tri, 3), np.int64), np.empty(n_tri, np.int64)
+        compiled.fan_faces(np.ascontiguousarray(sizes, np.int64), vertex_of_corner, faces,
+                           polygon)
     else:
         tri_corners, polygon = fan_triangulate(sizes)
         faces = vertex_of_corner[tri_corners]
 
+    arrays = None if compiled is None else _vertex_arrays(compiled, pools, source, has_vt,
+                                                          has_vn, flip_v)
+    if arrays is not None:
+        positions, uvs, normals = arrays
+    else:
+        positions, uvs, normals = _vertex_arrays_numpy(path, pools, source, has_vt, has_vn,
+                                                       flip_v)
+    return ObjData(positions=positions, faces=faces, uvs=uvs, normals=normals,
+                   face_material=face_material[polygon],
+                   materials=materials, mtllibs=mtllibs,
+                   vertex_source=source, polygon=polygon, skipped=dict(skipped),
+                   face_group=None if face_group is None else face_group[polygon],
+                   groups=groups, source_path=path)
+
+
+def _vertex_arrays(compiled, pools, source, has_vt, has_vn, flip_v):
+    """(positions, uvs, normals) of the welded vertices by the compiled
+    :func:`._obj_scan.vertex_arrays` (the numpy path's values, bit for bit), or None where a
+    value is bad (the numpy path then names it)."""
+    V = len(source)
+    positions = np.empty((V, 3), np.float32)
+    uvs = np.empty((V if has_vt else 0, 2), np.float32)
+    normals = np.empty((V if has_vn else 0, 3), np.float32)
+    bad = compiled.vertex_arrays(pools["v"], pools["vt"], pools["vn"], source, int(has_vt),
+                                 int(has_vn), int(flip_v), positions, uvs, normals)
+    if bad:
+        return None
+    return positions, (uvs if has_vt else None), (normals if has_vn else None)
+
+
+def _vertex_arrays_numpy(path, pools, source, has_vt, has_vn, flip_v):
+    """(positions, uvs, normals) of the welded vertices; raises for a bad normal or
+    position."""
     positions = pools["v"][source[:, 0]].astype(np.float32)
     uvs = normals = None
-    if has_vt.any():
+    if has_vt:
         uvs = np.zeros((len(source), 2), np.float32)
         ok = source[:, 1] >= 0
         uvs[ok] = pools["vt"][source[ok, 1]]
         if flip_v:                              # in float32, bit-identical to Mitsuba's loader
             uvs[:, 1] = np.float32(1.0) - uvs[:, 1]
-    if has_vn.any():
+    if has_vn:
         n = pools["vn"][source[:, 2]]
         length = np.linalg.norm(n, axis=1)
         bad = np.flatnonzero(~(length > 0) | ~np.isfinite(length))
@@ -404,12 +449,7 @@ def parse_obj(path, *, flip_v: bool = False) -> ObjData:
     if not np.all(np.isfinite(positions)):
         bad = int(np.flatnonzero(~np.all(np.isfinite(positions), axis=1))[0])
         raise ValueError(f"{path}: vertex position v {int(source[bad, 0]) + 1} is not finite")
-    return ObjData(positions=positions, faces=faces, uvs=uvs, normals=normals,
-                   face_material=face_material[polygon],
-                   materials=materials, mtllibs=mtllibs,
-                   vertex_source=source, polygon=polygon, skipped=dict(skipped),
-                   face_group=None if face_group is None else face_group[polygon],
-                   groups=groups, source_path=path)
+    return positions, uvs, normals
 
 
 def _compiled():
@@ -434,7 +474,8 @@ def _mapped(path: Path):
 
 def _compiled_scan(path: Path):
     """The compiled scanner's result for ``path`` (:mod:`._obj_scan`, when Numba imports),
-    as (pools, corners, sizes, face_material, materials, mtllibs, skipped, top); None where the
+    as (pools, corners, sizes, face_material, materials, mtllibs, skipped, top, missing);
+    None where the
     Python path decides (unusual syntax, any error: it writes the message)."""
     _obj_scan = _compiled()
     if _obj_scan is None:
@@ -442,7 +483,7 @@ def _compiled_scan(path: Path):
     res = _obj_scan.scan_obj(_mapped(path))
     if res is None:
         return None
-    v, vt, vn, corners, sizes, face_material, materials, mtllibs, skipped, top = res
+    v, vt, vn, corners, sizes, face_material, materials, mtllibs, skipped, top, missing = res
     pools = {"v": v, "vt": vt, "vn": vn}
     if not len(sizes):
         return None
@@ -450,7 +491,7 @@ def _compiled_scan(path: Path):
         if int(top[col]) >= len(pools[kind]):
             return None                       # out of range: the Python path names it
     return (pools, corners, sizes, face_material.astype(np.int32), materials,
-            tuple(mtllibs), skipped, top)
+            tuple(mtllibs), skipped, top, missing)
 
 
 def write_obj_arrays(path, positions: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None = None,
