@@ -6,15 +6,27 @@ One pass over the file's bytes parses ``v``/``vt``/``vn`` numbers and resolves `
 ``usemtl``/``mtllib`` names and skipped keywords are. It gives *exactly* what the Python
 path gives or gives up (status != 0), and the Python path, which also writes the error
 messages, takes over. It gives up on anything it does not know to reproduce bit for bit:
-bytes outside printable ASCII (other than tab, CR, LF, VT, FF), line continuations, numbers
-that are not plain decimals with at most 15 significant digits and a power of ten up to 22
-(so that ``m * 10**e`` or ``m / 10**-e`` is one correctly rounded operation, as ``strtod``),
-and every malformed statement.
+bytes outside printable ASCII (other than tab, CR, LF, VT, FF), line continuations and
+every malformed statement. Numbers that are plain decimals with at most 18 digits, a
+mantissa up to 2**53 and a power of ten up to 22 are ``m * 10**e`` or ``m / 10**-e``, one
+correctly rounded operation (as ``strtod``); other decimals are deferred to Python's
+``float``.
 
-:func:`scan` reads one run of whole lines; :func:`scan_obj` cuts a large file into runs
-(:func:`cut_lines`), scans them on threads and joins them. A pre-pass (:func:`line_count`,
-eight bytes per step) sizes the arrays and finds the bytes the scan does not reproduce.
-:func:`weld` numbers the corners' ``(v, vt, vn)`` rows.
+:func:`scan_into` reads one run of whole lines into arrays numpy made (big ones get
+transparent huge pages: a fresh process pays fewer page faults than for Numba's own
+allocations); :func:`scan_obj` cuts a large file into runs (:func:`cut_lines`) and scans
+them on threads. Two runs share one set of big arrays: the first writes its rows backwards
+from a common row, the second forwards from it, so their rows are adjacent and no join
+copies them (more runs: one concatenation per pair). A pre-pass (:func:`line_count`, eight
+bytes per step) sizes the arrays and finds the bytes the scan does not reproduce.
+
+The scan is one loop with no helper that takes an array (each such call costs Numba's
+reference counting: ~14 % of the old scanner's samples), integers for indices, numbers as
+an integer mantissa and a power of ten. (Digits eight bytes at a time, SWAR, measured
+slower than these byte loops: 0.30 against 0.25 s for the 116 MB torus.) :func:`weld`
+numbers the corners' ``(v, vt, vn)`` rows (an O(C) path for ``f a/a/a``); :func:`fan_faces`
+and :func:`vertex_arrays` do the rest of the parse's per-vertex and per-face work (what
+numpy did in several passes), bit for bit.
 """
 from __future__ import annotations
 

@@ -27,9 +27,12 @@ file's bytes and gives exactly what the Python path gives; files with anything i
 reproduce bit for bit (non-ASCII bytes, line continuations, any error) take the Python path.
 A file of 4 MiB or more is cut into runs of whole lines, one per CPU core (at most 4;
 ``$MI_NORMALMAP_OBJ_THREADS`` sets the count), scanned on threads (the compiled scan holds
-no GIL) and joined: relative indices, the ``usemtl`` in effect and the deferred numbers are
-carried across the cuts, so the arrays are those of one run. About 0.5 s of CPU for the 116 MB
-OBJ of a million triangles, against 10-35 s for the Python path. There, one Python pass sorts the statements; numbers are then parsed
+no GIL) into arrays shared by pairs of runs (no join copy for two): relative indices, the
+``usemtl`` in effect and the deferred numbers are carried across the cuts, so the arrays are
+those of one run. The welding, fan triangles and float32 vertex arrays are compiled too
+(same values as the numpy code kept for the Python path). About 0.25 s of CPU for the
+116 MB OBJ of a million triangles (0.5 s before; docs/tangents.md), against 10-35 s for the
+Python path. There, one Python pass sorts the statements; numbers are then parsed
 in bulk by numpy, and so are the face corners when every corner has the same format. Files
 that mix corner formats, or hold an invalid index, take the corner-by-corner path, which also
 produces the error messages.

@@ -282,3 +282,191 @@ def test_triangles_only_faces_are_the_welded_corners(tmp_path, monkeypatch, comp
     np.testing.assert_array_equal(t.faces, q.faces[:4])
     np.testing.assert_array_equal(t.vertex_source, q.vertex_source)
     np.testing.assert_array_equal(q.polygon, [0, 1, 2, 3, 4, 4])
+
+
+# --- the one-loop scanner, its runs sharing arrays, the compiled weld and vertex arrays ---
+
+def _with_cuts(monkeypatch, cuts):
+    """Make ``scan_obj`` cut its input at ``cuts`` (a list of offsets, 0 and len included)."""
+    from mi_normalmap.io import _obj_scan
+
+    monkeypatch.setattr(_obj_scan, "cut_lines", lambda data, runs: list(cuts))
+
+
+def _every_cut(data: bytes, monkeypatch, path, runs=2):
+    """``scan_obj`` with a cut after every line-end byte (2 runs) or every pair of them
+    (3 runs) equals one run, and parse_obj the Python path."""
+    from mi_normalmap.io import _obj_scan
+
+    one = _obj_scan.scan_obj(data, 1)
+    ends = [i + 1 for i, c in enumerate(data) if c in b"\r\n\v\f" and i + 1 < len(data)]
+    picks = ([[p] for p in ends] if runs == 2 else
+             [[p, q] for p in ends for q in ends if p < q][:200])
+    path.write_bytes(data)
+    for inner in picks:
+        _with_cuts(monkeypatch, [0, *inner, len(data)])
+        assert _same_scan(_obj_scan.scan_obj(data, runs), one), inner
+        assert_same(path)
+    monkeypatch.undo()
+
+
+@pytest.mark.filterwarnings("ignore:.*face corners have no:UserWarning")
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
+@pytest.mark.parametrize("runs", [2, 3])
+@pytest.mark.parametrize("text", [
+    "v 0 0 0\r\nv 1 0 0\r\nv 0 1 0\r\nvt 0 0\r\nf 1/1 2/1 3/1\r\nf -3/-1 -2/-1 -1/-1\r\n",
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl a\nf 1 2 3\nusemtl b\nv 1 1 0\nf -1 -2 -3\nf 4 1 2",
+    "f 1 2 3\nv 0 0 0\nv 1 0 0\nv 0 1 0\n",              # an f before the v it references
+    "v 0 0 0\nv 1 0 0\nf -1 -2 -3\nv 0 1 0\n",           # a relative index before any v: error
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nf 1//1 2//1 3//1\nf 1//-1 2//-1 3//-1\nvn 0 0 0\n"
+    "f 1//2 2//2 3//2\n",                                   # a zero-length normal: error
+    "v 0 0 0\nv 1e39 0 0\nv 0 1 0\nf 1 2 3\n",           # a position not finite in float32
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\nvt 1 1\nf 1/1 2/2 4/1 3/2\nf 1/2 3/1 4/2 2/1 1/1\n",
+])
+def test_every_cut_gives_one_runs_result(tmp_path, monkeypatch, text, runs):
+    """Runs cut anywhere at a line end (inside a CR LF too: the later run then starts with
+    a blank line) give the one run's arrays: relative indices and the usemtl in effect
+    carried across the cut, a forward reference accepted as the Python path accepts it, and
+    the errors (relative index before any element, bad normal or position) the Python
+    path's."""
+    _every_cut(text.encode(), monkeypatch, tmp_path / "c.obj", runs)
+
+
+@pytest.mark.parametrize("text", ["f 1 2 3", "v 0 0 0", "v 0 0 0\n", "\n", "# only\r\n", "f",
+                                  "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3"])
+def test_one_line_and_no_final_newline(tmp_path, text):
+    path = tmp_path / "one.obj"
+    path.write_bytes(text.encode())
+    assert_same(path)
+
+
+@pytest.mark.parametrize("runs", [1, 2, 3])
+def test_short_corners_retry_with_more_room(tmp_path, monkeypatch, runs):
+    """Corners shorter than the 4 bytes the first sizing assumes (``f 1 2 3``; relative
+    ``f -1 -2 -3`` fill ``neg`` too) make the scan retry with room for the bound; the
+    result is the Python path's."""
+    from mi_normalmap.io import _obj_scan
+
+    head = "v 0 0 0\nv 1 0 0\nv 0 1 0\n"
+    for body in ("f 1 2 3\n" * 500, "f -1 -2 -3\n" * 500, "f 1 2 3 1 2 3 1 2 3\n" * 200):
+        data = (head + body).encode()
+        calls = []
+        real = _obj_scan._scan_spans
+        monkeypatch.setattr(_obj_scan, "_scan_spans",
+                            lambda *a: calls.append(a[2]) or real(*a))
+        got = _obj_scan.scan_obj(data, runs)
+        monkeypatch.undo()
+        assert got is not None and len(got[3]) == body.count("\n") * len(body.split("\n")[0]
+                                                                          .split()[1:])
+        assert _same_scan(got, _obj_scan.scan_obj(data, 1))
+        assert 2 in calls or runs > 1 or body.startswith("f -")
+        monkeypatch.setenv("MI_NORMALMAP_OBJ_THREADS", str(runs))
+        (tmp_path / "s.obj").write_bytes(data)
+        assert_same(tmp_path / "s.obj")
+        monkeypatch.delenv("MI_NORMALMAP_OBJ_THREADS")
+
+
+@pytest.mark.parametrize("token", [
+    "9007199254740992", "9007199254740993", "900719925474099.3", "123456789012345678",
+    "1234567890123456789", "0.00000000000000001", "0.000000000000000000001", "1e22", "1e23",
+    "1e-22", "1e-23", "4.9e-324", "1.7976931348623157e308", "2e308", "-0.0", "+0",
+    "0e999", "00000000000000000000001.5", "1.00000000000000000000", "3.14159265358979323846",
+    "1E+05", "7.e-3", ".000001",
+])
+def test_numbers_are_python_floats(tmp_path, token):
+    """Each number is Python's ``float`` of its text, bit for bit: the quick path (mantissa
+    of at most 18 digits and <= 2**53, power of ten up to 22) or deferred to ``float``."""
+    from mi_normalmap.io import _obj_scan
+
+    data = f"v {token} 0 0\nvt {token}\nvn 0 {token} 1\nf 1/1/1 1/1/1 1/1/1\n".encode()
+    got = _obj_scan.scan_obj(data, 1)
+    want = float(token)
+    for value in (got[0][0, 0], got[1][0, 0], got[2][0, 1]):
+        assert np.float64(value).tobytes() == np.float64(want).tobytes()
+    assert got[1][0, 1] == 0.0
+
+
+def test_weld_paths_equal_np_unique():
+    """The three weld paths (every vt / vn equal to v or absent; one (vt, vn) per v; the
+    general buckets, small ones insertion-sorted, a big one argsorted) number the rows as
+    np.unique(axis=0) does."""
+    from mi_normalmap.io import _obj_scan
+    from mi_normalmap.io.obj import _unique_rows
+
+    rng = np.random.default_rng(11)
+    v = rng.integers(0, 40, 3000)
+    v[v == 7] = 8                                            # an unused v
+    cases = {
+        "a/a/a": np.stack([v, v, v], 1), "a//a": np.stack([v, -np.ones_like(v), v], 1),
+        "a": np.stack([v, -np.ones_like(v), -np.ones_like(v)], 1),
+        "a/a": np.stack([v, v, -np.ones_like(v)], 1),
+        "one per v": np.stack([v, (v * 7) % 13, (v * 3) % 5], 1),
+        "general": np.stack([v, rng.integers(-1, 4, v.size), rng.integers(-1, 3, v.size)], 1),
+        "big bucket": np.stack([np.r_[v, np.zeros(500, np.int64)],
+                                rng.integers(-1, 300, v.size + 500),
+                                rng.integers(-1, 2, v.size + 500)], 1),
+    }
+    for name, corners in cases.items():
+        corners = np.ascontiguousarray(corners, np.int64)
+        rows, inverse = np.unique(corners, axis=0, return_inverse=True)
+        got_rows, got_inverse = _unique_rows(corners, _obj_scan)
+        np.testing.assert_array_equal(got_rows, rows, err_msg=name)
+        np.testing.assert_array_equal(got_inverse, inverse.reshape(-1), err_msg=name)
+
+
+def test_vertex_arrays_equal_the_numpy_path():
+    """The compiled vertex arrays (float32 positions, flipped uvs, normals divided by
+    numpy's ``linalg.norm``) equal the numpy path's bit for bit, on random and awkward
+    values (tiny, huge, negative zero, rows without vt)."""
+    from pathlib import Path
+
+    from mi_normalmap.io import _obj_scan
+    from mi_normalmap.io import obj as o
+
+    rng = np.random.default_rng(2)
+    n = 5000
+    pools = {"v": rng.normal(size=(n, 3)) * 10.0 ** rng.integers(-30, 30, (n, 1)),
+             "vt": rng.random((n, 2)) * 3 - 1,
+             "vn": rng.normal(size=(n, 3)) * 10.0 ** rng.integers(-150, 150, (n, 1))}
+    pools["vt"][:5] = (-0.0, 1e-40)
+    source = np.stack([rng.integers(0, n, n), rng.integers(-1, n, n), rng.integers(0, n, n)],
+                      1).astype(np.int64)
+    for flip in (False, True):
+        for has_vt, has_vn in ((True, True), (False, True), (True, False)):
+            want = o._vertex_arrays_numpy(Path("x"), pools, source, has_vt, has_vn, flip)
+            got = o._vertex_arrays(_obj_scan, pools, source, has_vt, has_vn, flip)
+            for a, b in zip(got, want):
+                assert (a is None) == (b is None)
+                if a is not None:
+                    assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
+    pools["vn"][source[9, 2]] = 0.0
+    assert o._vertex_arrays(_obj_scan, pools, source, True, True, True) is None
+
+
+@pytest.mark.parametrize("runs", [1, 2])
+def test_indices_of_every_length_and_offset(tmp_path, monkeypatch, runs):
+    """Indices of 1 to 9 digits at every byte offset, with signs, blanks and line ends of
+    each kind, two runs cut anywhere among them, equal the Python path's."""
+    rng = np.random.default_rng(4)
+    n = 20000
+    lines = [f"v {i % 7} {i % 5}.5 -{i % 3}e-2" for i in range(n)] + ["vt 0.5 0.25"] * 3
+    for _ in range(4000):
+        refs = []
+        for _ in range(rng.integers(3, 6)):
+            k = int(rng.integers(1, n + 1)) if rng.random() < 0.9 else int(
+                rng.integers(1, 10)) * 10 ** int(rng.integers(0, 4))
+            k = min(k, n)
+            s = str(k) if rng.random() < 0.8 else (f"+{k}" if rng.random() < 0.5
+                                                   else str(k - n - 1))
+            refs.append(s + (f"/{int(rng.integers(1, 4))}" if rng.random() < 0.5 else "/-1"))
+        lines.append("f" + "".join(rng.choice([" ", "  ", "\t"]) + r for r in refs)
+                     + rng.choice(["", " ", " # c"]))
+    eols = rng.choice(["\n", "\r\n", "\r"], len(lines))
+    text = "".join(line + e for line, e in zip(lines, eols)) + "f 1/1 2/2 300000000/3"
+    path = tmp_path / "i.obj"
+    path.write_text(text)
+    monkeypatch.setenv("MI_NORMALMAP_OBJ_THREADS", str(runs))
+    assert_same(path)                                 # (an out-of-range index: the error)
+    path.write_text(text[:text.rindex("f 1/1")])
+    assert objio._compiled_scan(path) is not None
+    assert_same(path)
