@@ -647,7 +647,7 @@ def weld(corners, n_v, vt_span, vn_span, source, inverse):
 
     * every ``vt`` equal to its ``v`` (or every one absent), and the same for ``vn`` (``f
       a/a/a``, ``f a//a``, ``f a``: what most exporters write): the rows are the used ``v``
-      in order; one pass to check, one to mark the used ``v``, one for ``inverse``;
+      in order; one pass to check and mark the used ``v``, one for ``inverse``;
     * one ``(vt, vn)`` per ``v`` otherwise: one pass finds that (and the first corner of
       each ``v``);
     * else corners are bucketed by ``v`` (a stable counting sort) and each bucket's distinct
@@ -656,8 +656,10 @@ def weld(corners, n_v, vt_span, vn_span, source, inverse):
     """
     C = corners.shape[0]
     t_same = t_none = n_same = n_none = True
+    rank = np.zeros(n_v, np.int64)                 # (1: the v is used; then its row)
     for c in range(C):
         a, b, d = corners[c, 0], corners[c, 1], corners[c, 2]
+        rank[a] = 1
         t_same = t_same and b == a
         t_none = t_none and b == -1
         n_same = n_same and d == a
@@ -665,9 +667,6 @@ def weld(corners, n_v, vt_span, vn_span, source, inverse):
         if not (t_same or t_none) or not (n_same or n_none):
             break
     if (t_same or t_none) and (n_same or n_none):
-        rank = np.zeros(n_v, np.int64)
-        for c in range(C):
-            rank[corners[c, 0]] = 1
         n = 0
         for v in range(n_v):
             if rank[v]:
