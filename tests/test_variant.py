@@ -293,10 +293,12 @@ def test_tangent_backend_choice_reads_the_kept_verdict(cache_dir, monkeypatch):
     if V._loaded_llvm() is None:
         pytest.skip("no libLLVM mapped in this process")
     monkeypatch.setattr(V, "_cached", None)
-    assert resolve_backend(None) == "llvm" and len(calls) == 1      # no file yet: a child
+    # "llvm" asked for: the probe decides whether it may run (with no argument an active
+    # Mitsuba llvm variant would decide, as in the rest of the suite, without a probe)
+    assert resolve_backend("llvm") == "llvm" and len(calls) == 1    # no file yet: a child
     assert len(_kept_files(cache_dir)) == 1
     monkeypatch.setattr(V, "_cached", None)                         # a new process
-    assert resolve_backend(None) == "llvm" and len(calls) == 1      # the kept verdict
+    assert resolve_backend("llvm") == "llvm" and len(calls) == 1    # the kept verdict
 
 
 def test_failed_or_crashed_verdict_is_never_kept(cache_dir, monkeypatch):
