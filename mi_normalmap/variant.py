@@ -141,15 +141,29 @@ _cached: BackendStatus | None = None
 _probe_lock = threading.Lock()
 
 
-def probe_in_background(*, disk_cache: bool = False) -> threading.Thread:
+def probe_in_background(*, disk_cache: bool = False) -> threading.Thread | None:
     """Start :func:`probe_backends` (``disk_cache`` passed on) on a thread and return it
-    (already started).
+    (already started); ``None`` where a kept verdict makes the thread needless.
 
     The probe is a child process that waits for Dr.Jit to load (about a second); a command
     that will need it can start it first and read files meanwhile: the later
     :func:`probe_backends` call (from :func:`set_variant` or the tangent backend's choice)
     waits for this one instead of starting a second child.
+
+    With ``disk_cache`` and a kept "works" verdict for this process's key (the file's key and
+    library checked here, without Dr.Jit) no thread is started: the later call reads the
+    verdict and checks the mapped libLLVM on the caller's thread, where Dr.Jit is imported
+    anyway. (A thread that only imported Dr.Jit beside the command's own imports and parse
+    made both slower: the two threads hand the GIL back and forth at every file access of
+    an import, each hand-over up to the 5 ms switch interval; measured +0.2 s of start-up.)
     """
+    if disk_cache and _cached is None:
+        try:
+            key = _probe_key()
+        except Exception:
+            key = None
+        if key is not None and _kept_entry(key) is not None:
+            return None
     thread = threading.Thread(target=probe_backends, kwargs={"disk_cache": disk_cache},
                               name="mi_normalmap-probe", daemon=True)
     thread.start()
@@ -271,9 +285,9 @@ def _loaded_llvm() -> str | None:
     return None
 
 
-def _read_verdict(key: dict) -> BackendStatus | None:
-    """The kept verdict for ``key`` if there is one that may be trusted (module docstring);
-    loads Dr.Jit's LLVM backend in this process to check the library. ``None``: probe."""
+def _kept_entry(key: dict) -> dict | None:
+    """The kept "works" entry for ``key`` whose library file is still the one recorded, or
+    ``None`` (no file, unreadable, corrupt, foreign or stale). Does not import Dr.Jit."""
     try:
         path = _cache_file(key)
         if path is None:
@@ -287,6 +301,19 @@ def _read_verdict(key: dict) -> BackendStatus | None:
             return None
         if entry["llvm_library_id"] != _file_id(library):
             return None
+        return entry
+    except Exception:                    # unreadable, corrupt or foreign: probe as without it
+        return None
+
+
+def _read_verdict(key: dict) -> BackendStatus | None:
+    """The kept verdict for ``key`` if there is one that may be trusted (module docstring);
+    loads Dr.Jit's LLVM backend in this process to check the library. ``None``: probe."""
+    try:
+        entry = _kept_entry(key)
+        if entry is None:
+            return None
+        version = entry["llvm_version"]
         import drjit as dr
 
         if not dr.has_backend(dr.JitBackend.LLVM):
