@@ -120,6 +120,16 @@ OUT_SIZE = O_TOP + 3
 ROOM = 3
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _reverse_rows(a, lo, hi):
+    """Reverse rows ``lo`` .. ``hi`` (both included) of the 2-D array ``a`` in place (once per
+    scan, after its loop: the call's reference counting does not matter there)."""
+    for k in range((hi - lo + 1) // 2):
+        p, q = lo + k, hi - k
+        for j in range(a.shape[1]):
+            a[p, j], a[q, j] = a[q, j], a[p, j]
+
+
 @njit(cache=True, nogil=True,
       aot="uint8[::1], int64, int64, float64[::1], int64, float64[:, ::1], float64[:, ::1], "
           "float64[:, ::1], int64[:, ::1], int64[::1], int64[::1], int64[:, ::1], "
@@ -413,22 +423,10 @@ def scan_into(data, lo, hi, pow10, back, v, vt, vn, corners, sizes, poly_mtl, us
             i += 1                               # the rest of the line (a w, colours: ignored)
         i += 1
     if back and status == OK:                    # the rows, in file order, end the arrays
-        for a in range(nv // 2):
-            p, q = rv - nv + 1 + a, rv - a
-            for j in range(3):
-                v[p, j], v[q, j] = v[q, j], v[p, j]
-        for a in range(nvt // 2):
-            p, q = rvt - nvt + 1 + a, rvt - a
-            for j in range(2):
-                vt[p, j], vt[q, j] = vt[q, j], vt[p, j]
-        for a in range(nvn // 2):
-            p, q = rvn - nvn + 1 + a, rvn - a
-            for j in range(3):
-                vn[p, j], vn[q, j] = vn[q, j], vn[p, j]
-        for a in range(nc // 2):
-            p, q = rc - nc + 1 + a, rc - a
-            for j in range(3):
-                corners[p, j], corners[q, j] = corners[q, j], corners[p, j]
+        _reverse_rows(v, rv - nv + 1, rv)
+        _reverse_rows(vt, rvt - nvt + 1, rvt)
+        _reverse_rows(vn, rvn - nvn + 1, rvn)
+        _reverse_rows(corners, rc - nc + 1, rc)
         for a in range(nf // 2):
             p, q = rf - nf + 1 + a, rf - a
             sizes[p], sizes[q] = sizes[q], sizes[p]
