@@ -281,9 +281,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 def _probe_early() -> None:
     """Start the backend probe (a child process that loads Dr.Jit, ~0.2 s) on a thread, so
     that it runs while the command imports and reads its input instead of before its
-    tangents. With the verdict kept on disk (``disk_cache``: a "works" verdict of an earlier
-    run, checked against the libLLVM this process loads; mi_normalmap.variant) no child runs:
-    the thread loads Dr.Jit here instead, which the tangents need anyway."""
+    tangents. With a verdict kept on disk (``disk_cache``: a "works" verdict of an earlier
+    run, checked against the libLLVM this process loads; mi_normalmap.variant) neither a
+    child nor a thread runs: the tangents read it on this thread when they need it."""
     from .variant import probe_in_background
 
     probe_in_background(disk_cache=True)

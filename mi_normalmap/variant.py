@@ -338,17 +338,15 @@ def _store_verdict(key: dict, status: BackendStatus, library: str | None) -> Non
         return
     entry = {"key": key, "llvm_ok": True, "llvm_version": list(status.llvm_version),
              "cuda_ok": status.cuda_ok, "llvm_library": library, "llvm_library_id": library_id}
-    tmp = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
+    from pathlib import Path
+
+    from ._util import atomic_write
+
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(entry, f)
-        os.replace(tmp, path)
+        atomic_write(Path(path), lambda f: f.write(json.dumps(entry).encode("utf-8")))
     except OSError:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
+        pass
 
 
 def _probe(refresh: bool, timeout: float, disk_cache: bool = False) -> BackendStatus:
