@@ -504,17 +504,14 @@ def _scan_spans(buf: np.ndarray, spans: list[tuple[int, int]], room: int):
         big = (np.empty((L, 3)), np.empty((L, 2)), np.empty((L, 3)), np.empty((C, 3), np.int64),
                np.empty(L, np.int64), np.empty(L, np.int64))
         blocks.append((pair, big))
-        cut_l, cut_c = lines[pair[0]], ccap[pair[0]]
+        # the common row of a pair: the first run's line count (its corner capacity for corners)
+        cuts = [lines[pair[0]]] * 3 + [ccap[pair[0]]] + [lines[pair[0]]] * 2
         for side, j in enumerate(pair):
             back = int(len(pair) == 2 and side == 0)
             if len(pair) == 1:
                 views = big
-            elif back:
-                views = tuple(a[:cut_c] if a.dtype == np.int64 and a.ndim == 2 else a[:cut_l]
-                              for a in big)
             else:
-                views = tuple(a[cut_c:] if a.dtype == np.int64 and a.ndim == 2 else a[cut_l:]
-                              for a in big)
+                views = tuple(a[:c] if back else a[c:] for a, c in zip(big, cuts))
             lo, hi = spans[j]
             small = (np.empty((lines[j], 2), np.int64), np.empty((lines[j], 2), np.int64),
                      np.empty((lines[j], 2), np.int64), np.empty((3 * lines[j], 4), np.int64),
