@@ -224,17 +224,24 @@ def _tnm_scene(mi, integrator="direct"):
         "type": "tangentnormalmap",
         "normalmap": {"type": "bitmap", "data": mi.TensorXf(rgb), "raw": True},
         "bsdf": {"type": "blinnphong", "specular_reflectance": 0.3, "exponent": 20.0}}))
+    return _lit_scene(mi, {"patch": mesh}, integrator={
+        "type": integrator, **({"max_depth": 3} if integrator == "prb" else {})},
+        fov=45, origin=[0.3, -0.4, 3.0], size=(16, 16), light=[1.0, 1.2, 2.5])
+
+
+def _lit_scene(mi, shapes, *, integrator, fov, origin, size, light):
+    """``shapes`` seen by a perspective camera at ``origin`` looking at the origin (box filter,
+    4 spp, film ``size`` = (width, height)), lit by a point light at ``light`` and a dim sky."""
     return mi.load_dict({
-        "type": "scene",
-        "integrator": {"type": integrator, **({"max_depth": 3} if integrator == "prb" else {})},
-        "sensor": {"type": "perspective", "fov": 45,
-                   "to_world": mi.ScalarTransform4f().look_at(origin=[0.3, -0.4, 3.0],
-                                                              target=[0, 0, 0], up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 16, "height": 16,
+        "type": "scene", "integrator": integrator,
+        "sensor": {"type": "perspective", "fov": fov,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=origin, target=[0, 0, 0],
+                                                              up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": size[0], "height": size[1],
                             "rfilter": {"type": "box"}},
                    "sampler": {"type": "independent", "sample_count": 4}},
-        "patch": mesh,
-        "light": {"type": "point", "position": [1.0, 1.2, 2.5],
+        **shapes,
+        "light": {"type": "point", "position": light,
                   "intensity": {"type": "uniform", "value": 8.0}},
         "sky": {"type": "constant", "radiance": {"type": "uniform", "value": 0.2}}})
 
@@ -314,18 +321,8 @@ def test_two_meshes_each_read_from_their_own_table(llvm, monkeypatch):
         moved = meshes.TriMesh(split.positions + [dx, 0.0, 0.0], split.faces, split.uvs)
         shapes[name] = meshes.to_mitsuba(moved, t, w, name=name)
         shapes[name].set_bsdf(bsdf)
-    scene = mi.load_dict({
-        "type": "scene", "integrator": {"type": "direct"},
-        "sensor": {"type": "perspective", "fov": 60,
-                   "to_world": mi.ScalarTransform4f().look_at(origin=[0.0, -0.5, 2.6],
-                                                              target=[0, 0, 0], up=[0, 1, 0]),
-                   "film": {"type": "hdrfilm", "width": 32, "height": 16,
-                            "rfilter": {"type": "box"}},
-                   "sampler": {"type": "independent", "sample_count": 4}},
-        **shapes,
-        "light": {"type": "point", "position": [0.0, 1.0, 2.5],
-                  "intensity": {"type": "uniform", "value": 8.0}},
-        "sky": {"type": "constant", "radiance": {"type": "uniform", "value": 0.2}}})
+    scene = _lit_scene(mi, shapes, integrator={"type": "direct"}, fov=60,
+                       origin=[0.0, -0.5, 2.6], size=(32, 16), light=[0.0, 1.0, 2.5])
     table, counts = run(lambda: np.array(mi.render(scene, seed=2)), "table")
     pointer, _ = run(lambda: np.array(mi.render(scene, seed=2)), "pointer")
     assert counts["gathers"] == 0 and counts["table"] >= 4      # 2 calls x 2 meshes
