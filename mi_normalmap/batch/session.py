@@ -19,11 +19,8 @@ the current values of the JIT variables it was recorded with, so it follows a pa
 where the plugin keeps what it derives from it in JIT variables too; a value compiled into the
 kernel as a constant (a scalar transform, a host-side precomputation) would be replayed stale.
 So a frozen sweep may sweep only the parameters of :data:`FREEZE_SAFE`, each proven to replay
-like a traced render by ``tests/batch/test_frozen.py``. It is off by default: Dr.Jit
-1.5.0 aborted the whole process while recording (invalid LLVM IR, "use of undefined value
-'%mask'") in the one case found, a ``tangentnormalmap`` mesh with vertex tangents of another
-scene alive in the process (the session then renders traced: :meth:`SceneSession.frozen`),
-and a feature that can abort a process is not a default (docs/batch.md, "Frozen renders").
+like a traced render by ``tests/batch/test_frozen.py``. It is off by default (docs/batch.md,
+"Frozen renders").
 """
 from __future__ import annotations
 
@@ -373,27 +370,15 @@ class SceneSession:
 
     def _render_frozen(self, job: SweepJob):
         """``job``'s image tensor from the frozen render, or ``None`` when this scene cannot
-        be frozen, because
-
-        * a mesh of another scene alive in this process carries vertex tangents (checked
-          before every call: Dr.Jit may record at any call), which Dr.Jit 1.5.0 would
-          compile into invalid code and abort (module docstring), or
-        * Dr.Jit refuses to record: the function reads a variable it cannot reach from the
-          inputs (a plugin that is not fully traversable: in Mitsuba 3.9.1 the
-          ``orthographic`` sensor, for one).
+        be frozen because Dr.Jit refuses to record it: the function reads a variable it cannot
+        reach from the inputs (a plugin that is not fully traversable: in Mitsuba 3.9.1 the
+        ``orthographic`` sensor, for one).
 
         Freezing is then off for this loaded scene (:attr:`freeze_failure` says why, and a
         ``RuntimeWarning``) and the job renders traced."""
         import drjit as dr
 
         mi = self._mi
-        foreign = self._foreign_tangent_meshes()
-        if foreign:
-            return self._stop_freezing(
-                f"{foreign} mesh(es) of another scene alive in this process carry vertex "
-                "tangents: tangentnormalmap would trace their buffers into the recording, "
-                "which Dr.Jit 1.5.0 compiles into invalid code and aborts (docs/batch.md, "
-                "\"Frozen renders\")")
         if self._frozen is None:
             def render(scene, spp, seed):
                 return mi.render(scene, sensor=0, spp=spp, seed=seed)
@@ -417,21 +402,6 @@ class SceneSession:
         self._frozen, self.freeze_failure = None, why
         warnings.warn(f"render_sweep: freeze=True, but {why}; rendering traced",
                       RuntimeWarning, stacklevel=5)
-
-    def _foreign_tangent_meshes(self) -> int:
-        """How many meshes alive in this process, outside this scene, hold the vertex tangents
-        ``tangentnormalmap`` reads (:mod:`mi_normalmap.plugins.mesh_attributes`: the plugin
-        finds the meshes to read through the shape pointer, which reaches every shape
-        alive, not only this scene's)."""
-        from ..plugins.mesh_attributes import meshes_with
-        from ..plugins.tangentnormalmap import SIGN_ATTRIBUTE, TANGENT_ATTRIBUTE
-
-        shapes = self.scene.shapes()
-        if not shapes:
-            return 0
-        found = meshes_with(self.scene.shapes_dr(), (TANGENT_ATTRIBUTE, SIGN_ATTRIBUTE),
-                            len(shapes) + 2 ** 30)
-        return sum(not any(m is own for own in shapes) for m in found)
 
     def _render_applied(self, job: SweepJob) -> np.ndarray:
         from ..render import render

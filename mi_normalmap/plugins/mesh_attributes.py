@@ -7,7 +7,7 @@ render each (measured by ``benchmarks/normalmap_speed.py``), and each recomputes
 vertices and barycentric coordinates. For a mesh known when the BSDF is traced, the same values
 are gathers from the mesh's own buffers, with the face lookup and the barycentric coordinates
 shared by both attributes: :func:`interpolate_vertex_attributes`. :func:`meshes_with` lists the
-meshes a shape pointer can reach that hold given attributes.
+meshes a shape pointer can reach that hold given attributes (those of one BSDF, where given).
 
 Everything here is Dr.Jit arithmetic on the mesh's buffers as ``mi.traverse`` holds them
 (``vertex_positions``, ``faces``, ``<name>``), so derivatives flow to them, both ways, like
@@ -34,7 +34,8 @@ from __future__ import annotations
 
 from collections import OrderedDict
 
-__all__ = ["interpolate_vertex_attributes", "mesh_buffers", "meshes_with", "face_table",
+__all__ = ["interpolate_vertex_attributes", "mesh_buffers", "meshes_with", "bsdf_holds",
+           "face_table",
            "face_tables", "interpolate_face_table", "TABLE_MAX_FACES", "TABLES_KEPT"]
 
 #: Meshes with more triangles get no :func:`face_table` (it holds 20 floats a triangle for a
@@ -95,16 +96,37 @@ def mesh_buffers(mesh, names):
         out = {"faces": mesh.faces_buffer(), "vertex_positions": mesh.vertex_positions_buffer()}
         out.update((name, mesh.attribute_buffer(name)) for name in names)
         return out
-    import mitsuba as mi
-
-    params = mi.traverse(mesh)
+    params = _traverse(mesh)
     return {name: params[name] for name in ("faces", "vertex_positions", *names)}
 
 
-def meshes_with(shape_ptr, attributes, limit):
+def _traverse(obj):
+    """``mi.traverse(obj)``, taken on a thread of its own when called while Dr.Jit traces
+    symbolic code (a BSDF method called by Mitsuba) or records a ``dr.freeze`` function.
+
+    Traversing a plugin-loaded mesh there (it reaches the mesh's BSDF and textures) leaves
+    something behind that the next ``dr.freeze`` recording, of any scene, compiles with a
+    reference to the traced call's mask: Dr.Jit 1.5.0 then aborts the whole process (``use
+    of undefined value '%mask'``; docs/batch.md, "Frozen renders"). A thread has its own
+    Dr.Jit state, outside the trace; the parameters it returns hold the same buffers."""
+    import drjit as dr
+    import mitsuba as mi
+
+    if dr.flag(dr.JitFlag.SymbolicScope) or dr.flag(dr.JitFlag.FreezingScope):
+        return _outside_the_trace(lambda: mi.traverse(obj), evaluate=False)
+    return mi.traverse(obj)
+
+
+def meshes_with(shape_ptr, attributes, limit, bsdf=None):
     """The meshes reachable through ``shape_ptr`` (a JIT ``mi.ShapePtr``: every shape alive
     in the process, as Dr.Jit traces a call through it) that hold every attribute named in
     ``attributes``, or ``None`` if there are more than ``limit`` of them.
+
+    With ``bsdf`` given, only the meshes whose BSDF is ``bsdf`` or holds it (a wrapper such as
+    ``twosided``, ``mask`` or ``blendbsdf`` around it: :func:`bsdf_holds`): the only meshes on
+    which Mitsuba calls ``bsdf``. Without it the list includes the meshes of every other scene
+    alive, whose buffers a caller would then trace into its kernels (and ``dr.freeze`` into
+    its recording: Dr.Jit 1.5.0 compiles that into invalid code and aborts the process).
 
     Found while tracing, by a ``dr.dispatch`` that records nothing: it only visits the
     instances Dr.Jit would call.
@@ -115,11 +137,23 @@ def meshes_with(shape_ptr, attributes, limit):
 
     def visit(shape, *_):
         if (shape is not None and shape.is_mesh()
-                and all(shape.has_attribute(name) for name in attributes)):
+                and all(shape.has_attribute(name) for name in attributes)
+                and (bsdf is None or bsdf_holds(shape.bsdf(), bsdf))):
             found.append(shape)
 
     dr.dispatch(shape_ptr, visit)
     return found if len(found) <= limit else None
+
+
+def bsdf_holds(root, bsdf) -> bool:
+    """``root`` (a shape's BSDF, or ``None``) is ``bsdf`` or holds it at any depth of its
+    child objects (``mi.traverse``'s object hierarchy: nested BSDFs of ``twosided``,
+    ``blendbsdf``, ``mask``, ``normalmap``, ...)."""
+    if root is None:
+        return False
+    if root is bsdf:
+        return True
+    return any(node is bsdf for node in _traverse(root).hierarchy)
 
 
 def face_table(mesh, names_dims):
@@ -154,17 +188,27 @@ def face_table(mesh, names_dims):
     return _face_table(mesh, names_dims)[0]
 
 
-def face_tables(meshes, names_dims):
-    """``[face_table(mesh, names_dims) for mesh in meshes]``, and the cache keeps, of the
-    tables for ``names_dims``, only these: a caller passing every mesh it can reach (as
-    ``tangentnormalmap`` does with :func:`meshes_with`'s list: every mesh alive holding the
-    attributes) frees the tables, and the buffers they hold, of meshes deleted or updated
-    since."""
+def face_tables(meshes, names_dims, owner=None):
+    """``[face_table(mesh, names_dims) for mesh in meshes]``, and the cache forgets the tables
+    for ``names_dims`` that ``owner`` asked for before and no longer does: a caller passing
+    every mesh it reads (as ``tangentnormalmap`` does with :func:`meshes_with`'s list of the
+    meshes under it, ``owner`` itself) frees the tables, and the buffers they hold, of its
+    meshes deleted or updated since, and keeps those other owners (another scene's BSDF)
+    still use. A table no owner uses any more is dropped. With ``owner=None``, every table
+    for ``names_dims`` not in ``meshes`` is dropped, whoever asked for it.
+    """
     names_dims = tuple(names_dims)
     found = [_face_table(mesh, names_dims) for mesh in meshes]
-    keep = {key for _, key in found}
+    keep = {key for _, key in found if key is not None}
+    me = None if owner is None else id(owner)
+    for key in keep:
+        _TABLES[key][2].add(me)
     for key in [k for k in _TABLES if k[0] == names_dims and k not in keep]:
-        del _TABLES[key]
+        owners = _TABLES[key][2]
+        if me is not None:
+            owners.discard(me)
+        if me is None or not owners:
+            del _TABLES[key]
     return [table for table, _ in found]
 
 
@@ -189,8 +233,8 @@ def _face_table(mesh, names_dims):
         return hit[1], key
     table = _build_face_table(*sources, [dim for _, dim in names_dims])
     # The entry holds the source buffers, so that their variable indices (the key) stay
-    # theirs while it lives.
-    _TABLES[key] = (sources, table)
+    # theirs while it lives, and the ids of the owners using it (see face_tables).
+    _TABLES[key] = (sources, table, set())
     while len(_TABLES) > TABLES_KEPT:
         _TABLES.popitem(last=False)
     return table, key
@@ -241,8 +285,9 @@ def _array_x(float_type):
     return importlib.import_module(float_type.__module__).ArrayXf
 
 
-def _outside_the_trace(fn):
-    """``fn()`` evaluated on a new thread, which waits for its kernels.
+def _outside_the_trace(fn, evaluate=True):
+    """``fn()`` evaluated (unless ``evaluate`` is false) on a new thread, which waits for its
+    kernels.
 
     Mitsuba traces a BSDF inside a symbolic call, where Dr.Jit launches no kernel and adds the
     call's mask to every gather; a thread has its own Dr.Jit state, outside that scope, so
@@ -257,8 +302,9 @@ def _outside_the_trace(fn):
     def run():
         try:
             value = fn()
-            dr.eval(value)
-            dr.sync_thread()
+            if evaluate:
+                dr.eval(value)
+                dr.sync_thread()
             out.append((True, value))
         except BaseException as error:          # re-raised on the calling thread
             out.append((False, error))

@@ -85,10 +85,8 @@ _FRESH = "MI_NORMALMAP_TEST_FRESH_PROCESS"
 
 def _in_a_fresh_process(name: str) -> bool:
     """Run test ``name`` of this file in a new pytest process and check it passed; ``False``
-    in that process (the test's body then runs there). A frozen session refuses to record
-    while a mesh with vertex tangents of another scene is alive in the process
-    (test_a_tangent_mesh_of_another_scene_keeps_the_sweep_traced), and earlier tests of a
-    suite leave some alive: the tests that must record run where no other scene was made."""
+    in that process (the test's body then runs there): for a test whose failure would be an
+    abort of the process (a Dr.Jit bug), which would end the whole suite."""
     if os.environ.get(_FRESH) == "1":
         return False
     done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
@@ -110,8 +108,6 @@ def test_every_freeze_safe_parameter_replays_like_a_traced_render(llvm):
     values then back (a job that leaves it out): the frozen render equals mi.render each
     time (replays, not only recordings), and the list is exactly what this scene
     exercises."""
-    if _in_a_fresh_process("test_every_freeze_safe_parameter_replays_like_a_traced_render"):
-        return
     s = SceneSession(_scene(), freeze=True)
     keys = [k for k in s.params.keys() if session_mod.freeze_safe(s.params, k)]
     exercised = set()
@@ -141,8 +137,6 @@ def test_every_freeze_safe_parameter_replays_like_a_traced_render(llvm):
 def test_the_comparison_sees_a_parameter_the_replay_does_not_follow(llvm, monkeypatch):
     """Negative control: a scalar parameter (a bitmap's to_uv, compiled into the kernel)
     wrongly declared safe is replayed with its recorded value, far outside the tolerance."""
-    if _in_a_fresh_process("test_the_comparison_sees_a_parameter_the_replay_does_not_follow"):
-        return
     monkeypatch.setattr(session_mod, "FREEZE_SAFE",
                         FREEZE_SAFE | {("BitmapTextureImpl", "to_uv")})
     s = SceneSession(_scene(), freeze=True)
@@ -170,8 +164,6 @@ def test_a_frozen_sweep_refuses_other_parameters_before_rendering(llvm, tmp_path
 def test_a_scene_dr_jit_cannot_record_renders_traced_with_a_warning(llvm, tmp_path):
     """Mitsuba 3.9.1's orthographic sensor is not fully traversable: Dr.Jit refuses to
     record; the sweep warns, renders traced, and its images are mi.render's."""
-    if _in_a_fresh_process("test_a_scene_dr_jit_cannot_record_renders_traced_with_a_warning"):
-        return
     s = SceneSession(_scene("orthographic"), freeze=True)
     jobs = batch.normalize_jobs([{"pt.position": [0.2, 0.5, 1.5]},
                                  {"pt.position": [-0.3, 0.5, 1.2]}], spp=SPP)
@@ -183,8 +175,6 @@ def test_a_scene_dr_jit_cannot_record_renders_traced_with_a_warning(llvm, tmp_pa
     np.testing.assert_array_equal(s.render(jobs[1]), _plain(s))
 
 
-# a frozen sweep beside an earlier test's tangent mesh renders traced, with this warning
-@pytest.mark.filterwarnings("ignore:render_sweep. freeze=True, but:RuntimeWarning")
 def test_freezing_is_off_unless_asked(llvm, tmp_path):
     s = SceneSession(SCENE_FILES["rotating"], {"width": 8, "height": 8})
     s.prepare({"light.position"})
@@ -201,8 +191,6 @@ def test_freezing_is_off_unless_asked(llvm, tmp_path):
 def test_a_frozen_sweep_writes_the_traced_sweeps_images(llvm, tmp_path):
     """rotating.xml, a rotation and a light sweep, frozen and not: the same images
     (TOL.f32), every job from the third on replayed."""
-    if _in_a_fresh_process("test_a_frozen_sweep_writes_the_traced_sweeps_images"):
-        return
     from mi_normalmap.io.exr import read_exr
 
     jobs = ([{"quad.rotate": [0, 0, 1, float(a)]} for a in (10, 130, 250)]
@@ -226,22 +214,32 @@ def test_a_scalar_variant_ignores_freeze(scalar, tmp_path):
     assert not s.frozen()
 
 
-def test_a_tangent_mesh_of_another_scene_keeps_the_sweep_traced(llvm):
-    """The one abort found: tangentnormalmap on a mesh with vertex tangents rendered in this
-    process, its scene still alive, then a frozen render of another scene with
-    tangentnormalmap: the plugin finds that mesh through the shape pointer and Dr.Jit 1.5.0
-    compiles the recording into invalid LLVM IR and aborts the process. The session sees
-    the mesh and renders traced, with a warning (in this process: no abort)."""
+def test_a_tangent_mesh_of_another_scene_alive_the_sweep_records_and_replays(llvm, tmp_path):
+    """Regression (the Dr.Jit 1.5.0 abort of session 6): a scene with tangentnormalmap on a
+    PLY mesh with vertex tangents rendered and kept alive, then frozen sweeps of other scenes
+    (rotating.xml: a rectangle; torus.xml: its own tangent mesh): they record, replay, and
+    write the traced sweeps' images (TOL.f32). In a new process: a regression aborts it."""
+    if _in_a_fresh_process(
+            "test_a_tangent_mesh_of_another_scene_alive_the_sweep_records_and_replays"):
+        return
     import mitsuba as mi
+
+    from mi_normalmap.io.exr import read_exr
 
     other = mi.load_file(str(SCENE_FILES["sphere"]), width="8", height="8")
     np.array(mi.render(other, spp=1))
-    s = SceneSession(SCENE_FILES["rotating"], {"width": 16, "height": 16}, freeze=True)
-    jobs = batch.normalize_jobs([{"quad.rotate": [0, 0, 1, float(a)]} for a in (10, 20, 30)],
-                                spp=SPP)
-    s.prepare({"quad.rotate"})
-    with pytest.warns(RuntimeWarning, match="another scene"):
-        images = [s.render(j) for j in jobs]
-    np.testing.assert_array_equal(images[-1], _plain(s, jobs[-1].seed))
-    assert "another scene" in s.freeze_failure and s._frozen is None
+    params = {"width": 16, "height": 16}
+    for name, jobs in (
+            ("rotating", [{"quad.rotate": [0, 0, 1, float(a)]} for a in (10, 20, 30)]),
+            ("torus", [{"light.position": [2.0 * np.cos(a), 2.0 * np.sin(a), 3.0],
+                        "mesh.bsdf.strength": k} for a, k in ((1, 0.5), (2, 1.0), (3, 1.5))])):
+        s = SceneSession(SCENE_FILES[name], params)
+        frozen = batch.render_sweep(SCENE_FILES[name], jobs, tmp_path / f"{name}_f", spp=SPP,
+                                    session=s, freeze=True, progress=False)
+        assert s.freeze_failure is None and s._frozen.n_recordings <= 2, name
+        traced = batch.render_sweep(SCENE_FILES[name], jobs, tmp_path / f"{name}_t", spp=SPP,
+                                    params=params, freeze=False, progress=False)
+        for p, q in zip(frozen.paths, traced.paths):
+            np.testing.assert_allclose(read_exr(p)[0], read_exr(q)[0], rtol=0, atol=TOL.f32,
+                                       err_msg=name)
     del other

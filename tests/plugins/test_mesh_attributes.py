@@ -212,6 +212,121 @@ def test_meshes_with_lists_meshes_holding_the_attributes_and_respects_the_limit(
     assert mesh_attributes.meshes_with(si.shape, names, len(found)) is not None
 
 
+def _tnm(mi, **extra):
+    """A ``tangentnormalmap`` over a flat (0.5, 0.5, 1) map and a diffuse BSDF."""
+    rgb = np.full((4, 4, 3), [0.5, 0.5, 1.0], dtype=np.float32)
+    return mi.load_dict({"type": "tangentnormalmap",
+                         "normalmap": {"type": "bitmap", "data": mi.TensorXf(rgb), "raw": True},
+                         "bsdf": {"type": "diffuse"}, **extra})
+
+
+def test_meshes_with_a_bsdf_keeps_only_the_meshes_it_shades(llvm):
+    """With a BSDF given, meshes_with keeps the meshes whose BSDF is it or holds it (inside
+    twosided), and neither a mesh of another BSDF in the same scene nor one of another scene
+    alive in the process; bsdf_holds walks the object hierarchy."""
+    import mitsuba as mi
+
+    from mi_normalmap.plugins import mesh_attributes
+
+    split, t, w = _patch(3)
+    own, wrapped, theirs = _tnm(mi), _tnm(mi), _tnm(mi)
+    twosided = mi.load_dict({"type": "twosided", "inner": wrapped})
+
+    def mesh(name, bsdf):
+        m = meshes.to_mitsuba(split, t, w, name=name)
+        m.set_bsdf(bsdf)
+        return m
+
+    scene = mi.load_dict({"type": "scene", "a": mesh("a", own), "b": mesh("b", twosided),
+                          "c": meshes.to_mitsuba(split, t, w, name="c")})
+    other = mi.load_dict({"type": "scene", "d": mesh("d", theirs)})
+    si, _ = _hits(mi, scene, n=16)
+    names = [name for name, _ in ATTRS]
+
+    def ids(bsdf):
+        return sorted(m.id() for m in mesh_attributes.meshes_with(si.shape, names, 10 ** 6,
+                                                                   bsdf))
+    assert ids(own) == ["a"] and ids(wrapped) == ["b"] and ids(theirs) == ["d"]
+    assert ids(twosided) == ["b"]
+    assert {"a", "b", "c", "d"} <= set(ids(None))
+    assert mesh_attributes.bsdf_holds(twosided, wrapped)
+    assert not mesh_attributes.bsdf_holds(twosided, own)
+    assert not mesh_attributes.bsdf_holds(None, own)
+    # the limit counts the BSDF's own meshes only
+    assert mesh_attributes.meshes_with(si.shape, names, 1, own) is not None
+    del other
+
+
+def test_face_tables_forget_only_their_owners_tables(llvm, monkeypatch):
+    """Two owners (two scenes' BSDFs): one asking for fewer meshes drops its own old table,
+    not the other owner's; a table two owners share stays until neither asks for it."""
+    import mitsuba as mi
+
+    from mi_normalmap.plugins import mesh_attributes
+
+    built = []
+    original = mesh_attributes._build_face_table
+    monkeypatch.setattr(mesh_attributes, "_build_face_table",
+                        lambda *a: built.append(1) or original(*a))
+    split, t, w = _patch(3)
+    scenes = [mi.load_dict({"type": "scene", n: meshes.to_mitsuba(split, t, w, name=n)})
+              for n in ("m1", "m2")]
+    m1, m2 = (sc.shapes()[0] for sc in scenes)
+    first, second = object(), object()
+    mesh_attributes.face_tables([m1], ATTRS, first)
+    mesh_attributes.face_tables([m1, m2], ATTRS, second)
+    assert len(built) == 2
+    mesh_attributes.face_tables([], ATTRS, first)        # m1 still used by `second`
+    mesh_attributes.face_tables([m2], ATTRS, second)     # m1 used by nobody now: dropped
+    assert len(built) == 2
+    mesh_attributes.face_tables([m2], ATTRS, first)      # cached (second's)
+    assert len(built) == 2
+    mesh_attributes.face_tables([m1], ATTRS, first)      # dropped above: built again
+    assert len(built) == 3
+
+
+_FOREIGN_MESH_THEN_FREEZE = """
+import numpy as np
+import mi_normalmap
+mi_normalmap.set_variant("llvm_ad_rgb")
+mi_normalmap.register()
+import drjit as dr
+import mitsuba as mi
+other = mi.load_file({sphere!r}, width=16, height=16)
+np.array(mi.render(other, spp=2))       # reads the PLY's tangents inside a traced call
+scene = mi.load_file({rotating!r}, width=16, height=16)
+params = mi.traverse(scene)
+frozen = dr.freeze(lambda sc, seed: mi.render(sc, spp=2, seed=seed))
+for angle in (10.0, 20.0, 30.0):
+    params["quad.to_world"] = mi.ScalarTransform4f().rotate([0, 0, 1], angle)
+    params.update()
+    seed = mi.UInt32(0)
+    dr.make_opaque(seed)
+    image = np.array(frozen(scene, seed))
+    assert np.array_equal(image, np.array(mi.render(scene, spp=2, seed=0)))
+print("recorded and replayed")
+"""
+
+
+def test_a_tangent_mesh_read_in_a_traced_call_leaves_frozen_recordings_working(llvm):
+    """Regression (Dr.Jit 1.5.0 abort): mi.traverse of a plugin-loaded mesh inside a traced
+    BSDF call left variables holding that call's mask; a later dr.freeze recording of any
+    scene evaluated them and aborted the process ("use of undefined value '%mask'").
+    mesh_buffers now traverses on a thread of its own there. In a new process, since a
+    regression aborts it."""
+    import subprocess
+    import sys
+
+    from mi_normalmap.scenes.chapter import SCENE_FILES
+
+    code = _FOREIGN_MESH_THEN_FREEZE.format(sphere=str(SCENE_FILES["sphere"]),
+                                            rotating=str(SCENE_FILES["rotating"]))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "recorded and replayed" in done.stdout
+
+
 def _tnm_scene(mi, integrator="direct"):
     from mi_normalmap.textures import height_to_normal
 
