@@ -7,7 +7,7 @@ render each (measured by ``benchmarks/normalmap_speed.py``), and each recomputes
 vertices and barycentric coordinates. For a mesh known when the BSDF is traced, the same values
 are gathers from the mesh's own buffers, with the face lookup and the barycentric coordinates
 shared by both attributes: :func:`interpolate_vertex_attributes`. :func:`meshes_with` lists the
-meshes a shape pointer can reach that hold given attributes (those of one BSDF, where given).
+meshes a shape pointer can reach that hold given attributes.
 
 Everything here is Dr.Jit arithmetic on the mesh's buffers as ``mi.traverse`` holds them
 (``vertex_positions``, ``faces``, ``<name>``), so derivatives flow to them, both ways, like
@@ -34,8 +34,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 
-__all__ = ["interpolate_vertex_attributes", "mesh_buffers", "meshes_with", "bsdf_holds",
-           "face_table",
+__all__ = ["interpolate_vertex_attributes", "mesh_buffers", "meshes_with", "face_table",
            "face_tables", "interpolate_face_table", "TABLE_MAX_FACES", "TABLES_KEPT"]
 
 #: Meshes with more triangles get no :func:`face_table` (it holds 20 floats a triangle for a
@@ -117,16 +116,10 @@ def _traverse(obj):
     return mi.traverse(obj)
 
 
-def meshes_with(shape_ptr, attributes, limit, bsdf=None):
+def meshes_with(shape_ptr, attributes, limit):
     """The meshes reachable through ``shape_ptr`` (a JIT ``mi.ShapePtr``: every shape alive
     in the process, as Dr.Jit traces a call through it) that hold every attribute named in
     ``attributes``, or ``None`` if there are more than ``limit`` of them.
-
-    With ``bsdf`` given, only the meshes whose BSDF is ``bsdf`` or holds it (a wrapper such as
-    ``twosided``, ``mask`` or ``blendbsdf`` around it: :func:`bsdf_holds`): the only meshes on
-    which Mitsuba calls ``bsdf``. Without it the list includes the meshes of every other scene
-    alive, whose buffers a caller would then trace into its kernels (and ``dr.freeze`` into
-    its recording: Dr.Jit 1.5.0 compiles that into invalid code and aborts the process).
 
     Found while tracing, by a ``dr.dispatch`` that records nothing: it only visits the
     instances Dr.Jit would call.
@@ -137,23 +130,11 @@ def meshes_with(shape_ptr, attributes, limit, bsdf=None):
 
     def visit(shape, *_):
         if (shape is not None and shape.is_mesh()
-                and all(shape.has_attribute(name) for name in attributes)
-                and (bsdf is None or bsdf_holds(shape.bsdf(), bsdf))):
+                and all(shape.has_attribute(name) for name in attributes)):
             found.append(shape)
 
     dr.dispatch(shape_ptr, visit)
     return found if len(found) <= limit else None
-
-
-def bsdf_holds(root, bsdf) -> bool:
-    """``root`` (a shape's BSDF, or ``None``) is ``bsdf`` or holds it at any depth of its
-    child objects (``mi.traverse``'s object hierarchy: nested BSDFs of ``twosided``,
-    ``blendbsdf``, ``mask``, ``normalmap``, ...)."""
-    if root is None:
-        return False
-    if root is bsdf:
-        return True
-    return any(node is bsdf for node in _traverse(root).hierarchy)
 
 
 def face_table(mesh, names_dims):
@@ -188,27 +169,17 @@ def face_table(mesh, names_dims):
     return _face_table(mesh, names_dims)[0]
 
 
-def face_tables(meshes, names_dims, owner=None):
-    """``[face_table(mesh, names_dims) for mesh in meshes]``, and the cache forgets the tables
-    for ``names_dims`` that ``owner`` asked for before and no longer does: a caller passing
-    every mesh it reads (as ``tangentnormalmap`` does with :func:`meshes_with`'s list of the
-    meshes under it, ``owner`` itself) frees the tables, and the buffers they hold, of its
-    meshes deleted or updated since, and keeps those other owners (another scene's BSDF)
-    still use. A table no owner uses any more is dropped. With ``owner=None``, every table
-    for ``names_dims`` not in ``meshes`` is dropped, whoever asked for it.
-    """
+def face_tables(meshes, names_dims):
+    """``[face_table(mesh, names_dims) for mesh in meshes]``, and the cache keeps, of the
+    tables for ``names_dims``, only these: a caller passing every mesh it can reach (as
+    ``tangentnormalmap`` does with :func:`meshes_with`'s list: every mesh alive holding the
+    attributes) frees the tables, and the buffers they hold, of meshes deleted or updated
+    since."""
     names_dims = tuple(names_dims)
     found = [_face_table(mesh, names_dims) for mesh in meshes]
-    keep = {key for _, key in found if key is not None}
-    me = None if owner is None else id(owner)
-    for key in keep:
-        _TABLES[key][2].add(me)
+    keep = {key for _, key in found}
     for key in [k for k in _TABLES if k[0] == names_dims and k not in keep]:
-        owners = _TABLES[key][2]
-        if me is not None:
-            owners.discard(me)
-        if me is None or not owners:
-            del _TABLES[key]
+        del _TABLES[key]
     return [table for table, _ in found]
 
 
@@ -233,8 +204,8 @@ def _face_table(mesh, names_dims):
         return hit[1], key
     table = _build_face_table(*sources, [dim for _, dim in names_dims])
     # The entry holds the source buffers, so that their variable indices (the key) stay
-    # theirs while it lives, and the ids of the owners using it (see face_tables).
-    _TABLES[key] = (sources, table, set())
+    # theirs while it lives.
+    _TABLES[key] = (sources, table)
     while len(_TABLES) > TABLES_KEPT:
         _TABLES.popitem(last=False)
     return table, key

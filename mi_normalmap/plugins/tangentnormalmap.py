@@ -57,9 +57,8 @@ file, so ``+dp/dv`` points *down* the picture: an ``"opengl"`` map's ``y`` is ta
   Gram-Schmidt-orthogonalised against the shading normal, and ``w = sign(vertex_tsign)``
   (``bitangent = tsign * cross(normal, tangent)``, MikkTSpace's sign, relative to the UVs as
   Mitsuba holds them). A tangent that is zero or (within 6e-4 degrees) parallel to the normal
-  falls back to the per-face frame. In JIT variants, where at most 4 of the meshes this
-  BSDF shades (its own, or those of a wrapper holding it) hold both attributes, they are read
-  from those meshes' buffers, with no call
+  falls back to the per-face frame. In JIT variants, where at most 4 meshes alive in the
+  process hold both attributes, they are read from those meshes' buffers, with no call
   through the shape pointer: in ``llvm_*`` variants from a per-triangle table built from the
   buffers the first time a render sees them (20 floats, 80 bytes, a triangle, kept while the
   mesh lives: the first corner and the attributes' values and gradients over the triangle,
@@ -168,9 +167,9 @@ TANGENT_ATTRIBUTE = "vertex_tangent"
 SIGN_ATTRIBUTE = "vertex_tsign"
 _ATTRIBUTES = (TANGENT_ATTRIBUTE, SIGN_ATTRIBUTE)
 _NAMES_DIMS = ((TANGENT_ATTRIBUTE, 3), (SIGN_ATTRIBUTE, 1))
-#: JIT variants read the tangent attributes by direct gathers where at most this many of the
-#: meshes this BSDF shades (:func:`mesh_attributes.meshes_with`) hold them (each adds its
-#: gathers to every call); with more, through the shape pointer's attribute calls.
+#: JIT variants read the tangent attributes by direct gathers where at most this many meshes
+#: reachable through ``si.shape`` hold them (each adds its gathers to every call); with more,
+#: through the shape pointer's attribute calls.
 _DIRECT_MESHES = 4
 #: ``llvm_*`` variants read the attributes of such a mesh from its per-triangle affine table
 #: (:func:`mesh_attributes.face_table`) where no buffer it is built from is being
@@ -311,18 +310,17 @@ def _build(mi, dr):
             shape = si.shape
             if not jit and shape is None:
                 return h, None
-            meshes = (mesh_attributes.meshes_with(shape, _ATTRIBUTES, _DIRECT_MESHES, self)
+            meshes = (mesh_attributes.meshes_with(shape, _ATTRIBUTES, _DIRECT_MESHES)
                       if jit else None)
             if meshes is not None:
-                # Every mesh this BSDF shades (its BSDF is this one or holds it; no other
-                # scene's) that holds both attributes, read without a call through the
-                # pointer: from its face table (llvm, no buffer being
+                # Every mesh the pointer can reach that holds both attributes, read without a
+                # call through the pointer: from its face table (llvm, no buffer being
                 # differentiated) or by gathers (one face and barycentric lookup for both
                 # attributes); lanes on any other shape keep the per-face frame.
                 if not meshes:
                     return h, None
                 tangent = tsign = has = None
-                tables = (mesh_attributes.face_tables(meshes, _NAMES_DIMS, self)
+                tables = (mesh_attributes.face_tables(meshes, _NAMES_DIMS)
                           if llvm and _FACE_TABLES else [None] * len(meshes))
                 for mesh, table in zip(meshes, tables):
                     lanes = active & (shape == mi.ShapePtr(mesh))
