@@ -15,8 +15,10 @@
    calls it (EXR without compression + manifest row per job; on LLVM variants the inline
    writer: frame ``k``'s files written while frame ``k + 1``'s kernels run, the EXRs fsynced as
    a group at the manifest's sync), "no files" (the writing of its files taken out),
-   "frozen" (the default with ``freeze=True``: Dr.Jit's frozen render, recorded on the
-   session once and replayed in every later block); with ``--options`` also "before" (the
+   "traced" (the default with ``freeze=False``: no frozen render, the default before session
+   7; the default, ``freeze="auto"``, renders these sweeps frozen: recorded on the session
+   once and replayed in every later block); with ``--options`` also "frozen"
+   (``freeze=True``, which renders these sweeps as the default does), "before" (the
    default before session 5: a writer thread, each EXR fsynced before its rename), the writer
    thread with the group sync, a writer process, ZIP / RLE, the PNG preview, preview + ZIP and
    the default without any ``fsync``. Arms in a shuffled order per round. Per arm: the median over rounds of the
@@ -138,7 +140,8 @@ def _restore(session) -> None:
 OPTIONS = {
     "default": {},
     "no files": None,
-    "frozen": {"freeze": True},
+    "traced": {"freeze": False},  # the default before session 7: never frozen
+    "frozen": {"freeze": True},  # these sweeps render frozen by default (freeze="auto") too
     # the sweep's default before the group sync: a writer thread, each EXR fsynced before its
     # rename (local.SYNC_EACH_FRAME)
     "before": {"writer": "thread", "_frame_fsync": True},
@@ -153,7 +156,7 @@ OPTIONS = {
     "no fadvise": {"_no_fadvise": True},  # no early write-back request per EXR (same)
 }
 #: Arms that always run (the others with ``--options``).
-ALWAYS = ("default", "no files", "frozen")
+ALWAYS = ("default", "no files", "traced")
 #: The control arm: the hand loop run a second time in the same round (an A/A comparison:
 #: its ratio to the first must be 1 within the interval, else the run cannot resolve 5 %).
 CONTROL = "bare again"
@@ -259,7 +262,7 @@ def overhead(kind, jobs, args, session, options):
     from mi_normalmap.io.exr import read_exr
 
     diff = {o: float(np.max(np.abs(read_exr(out / o / "frame_0000.exr")[0] - check[0])))
-            for o in ("default", "frozen") if o in options}
+            for o in ("default", "traced", "frozen") if o in options}
     rows = {}
     # the control against the first hand loop; the sweeps against the mean of the round's two
     # hand loops (half the variance of one)
@@ -281,7 +284,7 @@ def overhead(kind, jobs, args, session, options):
             "rounds": args.rounds, "image_diff": diff,
             "kernels": {o: {"compiled": sum(not k["cache_hit"] for k in h),
                             "new": len({k["hash"] for k in h} - first), "launches": len(h)}
-                        for o, h in history.items() if o in ("default", "frozen")}}
+                        for o, h in history.items() if o in ("default", "traced", "frozen")}}
 
 
 def verdict(r, target=0.05) -> str:
@@ -435,7 +438,7 @@ def reload_per_frame(args, n) -> float:
 # ---------------------------------------------------------------------------------------
 # 2. Frames per second
 # ---------------------------------------------------------------------------------------
-def fresh_local(args, jobs, freeze=False) -> float:
+def fresh_local(args, jobs, freeze="auto") -> float:
     from mi_normalmap import batch
 
     out = Path(args.out) / "fresh"
@@ -624,7 +627,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=20,
                     help="paired blocks per sweep kind (default 20: on 2 shared cores its control "
                          "is 10-13 %% wide; 200 with --block 10 resolves 1-2 %%: 19 min quiet "
-                         "with 5 arms (the hand loop twice, default, no files, frozen), about "
+                         "with 5 arms (the hand loop twice, default, no files, traced), about "
                          "24 min")
     ap.add_argument("--block", type=int, default=20,
                     help="jobs per block: each arm renders this many per round (default 20)")
@@ -678,8 +681,10 @@ def main(argv=None) -> int:
               "calls it (EXR without compression + manifest row per job, no PNG preview, "
               "inline writer: frame k written while frame k+1's kernels run, EXRs fsynced as "
               "a group at the manifest's sync); no files = the same with the files' writing "
-              "taken out; frozen = the default with freeze=True (Dr.Jit's frozen render, "
-              "recorded on the session once, replayed in the later blocks); before (with "
+              "taken out; the default renders these sweeps frozen (freeze='auto': Dr.Jit's "
+              "frozen render, recorded on the session once, replayed in the later blocks); "
+              "traced = the default with freeze=False (the default before session 7); "
+              "frozen (with --options) = freeze=True; before (with "
               "--options) = the default before session 5 (writer thread, fsync per EXR before "
               "its rename).")
         print("overhead = median over rounds of (arm / hand loop of the same round) - 1 (a "
@@ -731,8 +736,8 @@ def main(argv=None) -> int:
             b = r["options"].get("before")
             before = (f"; before (writer thread, fsync per EXR) {pct(b['wall'])}, default vs "
                       f"before {pct(r['vs_before'])}" if b else "")
-            z = r["options"].get("frozen")
-            before += f"; frozen (freeze=True) {pct(z['wall'])}" if z else ""
+            z = r["options"].get("traced")
+            before += f"; traced (freeze=False) {pct(z['wall'])}" if z else ""
             print(f"HEADLINE {r['kind']} sweep (EXR + manifest row per frame) vs the hand loop: "
                   f"overhead {pct(d['wall'])} wall, {pct(d['cpu'])} CPU ({r['rounds']} paired "
                   f"blocks of {r['block']} frames); control {pct(c['wall'])}; no files "
@@ -749,9 +754,9 @@ def main(argv=None) -> int:
               f"call): {fp['sweep_fps']:7.2f} frames/s; a hand loop that loads the XML itself: "
               f"{fp['hand_fps']:7.2f} frames/s; per-frame overhead of the sweep, setup in "
               f"both, median of {fp['reps']} alternating pairs: {100 * fp['overhead']:+.1f} %")
-        fresh = fresh_local(args, light_jobs(n), freeze=True)
-        print(f"local, fresh sweep, freeze=True (its recordings included): {fresh:7.2f} "
-              "frames/s")
+        fresh = fresh_local(args, light_jobs(n), freeze=False)
+        print(f"local, fresh sweep, freeze=False (traced, the default before session 7): "
+              f"{fresh:7.2f} frames/s")
         warm = results[0]["options"]["default"]["fps"]
         print(f"local, warm (1. above):                       {warm:7.2f} frames/s")
         if args.dask:

@@ -229,7 +229,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                                       reference=args.reference, progress=not args.quiet,
                                       preview=args.preview, compression=args.exr_compression,
                                       outputs=args.outputs, writer=args.writer,
-                                      freeze=args.freeze)
+                                      freeze="auto" if args.freeze is None else args.freeze)
     except KeyError as exc:  # an unknown traverse name
         raise UserError(exc.args[0] if exc.args else str(exc)) from None
     if not args.quiet:
@@ -706,10 +706,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "locally: the sweep's thread while the next kernels run (inline), a "
                         "writer process or a thread (auto: inline in llvm variants, a process "
                         "in cuda variants for 32 jobs or more, else a thread)")
-    w.add_argument("--freeze", action="store_true",
-                   help="render frozen (Dr.Jit's dr.freeze: ~5%% faster per frame here; only "
-                        "for the parameters of batch.session.FREEZE_SAFE; off by default, "
-                        "docs/batch.md 'Frozen renders')")
+    w.add_argument("--freeze", action=argparse.BooleanOptionalAction, default=None,
+                   help="--freeze: render frozen (Dr.Jit's dr.freeze: ~5%% faster per frame "
+                        "here), refusing a parameter outside batch.session.FREEZE_SAFE; "
+                        "--no-freeze: never; default: frozen where every swept parameter is "
+                        "in FREEZE_SAFE, else traced (docs/batch.md 'Frozen renders')")
     w.add_argument("--force", action="store_true", help="re-render complete outputs too")
     w.add_argument("--keep-going", dest="keep_going", action="store_true",
                    help="record a failing job and continue")

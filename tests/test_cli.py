@@ -299,28 +299,28 @@ def test_sweep_verb_writer(tmp_path, capsys):
 
 
 def test_sweep_verb_freeze(tmp_path, capsys):
-    """--freeze: a frozen light sweep (llvm, its own process: no other scene's tangent mesh
-    alive, so it records, no warning) writes the traced sweep's images (TOL.f32); a
-    parameter a frozen render may not follow is a one-line error naming it, exit 2."""
+    """The default (frozen where safe), --freeze and --no-freeze write the same images of a
+    light sweep (TOL.f32); a parameter a frozen render may not follow renders traced by
+    default and is a one-line error naming it with --freeze, exit 2."""
     from mi_normalmap.scenes.chapter import SCENE_FILES
 
     scene = SCENE_FILES["rotating"]
     base = ["sweep", scene, "--param", "light.position", "--values", "0 1 1,0.5 1 1,1 0 1",
             "--spp", 2, "-D", "width=8", "-D", "height=8", "--variant", "llvm_ad_rgb", "-q"]
-    proc = subprocess.run([sys.executable, "-m", "mi_normalmap.cli", *map(str, base), "-o",
-                           str(tmp_path / "frozen"), "--freeze"], capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == 0 and "Warning" not in proc.stderr, proc.stderr
-    code, _, err = _run(base + ["-o", tmp_path / "traced"], capsys)
-    assert code == 0, err
+    for flags, out in (([], "auto"), (["--freeze"], "frozen"), (["--no-freeze"], "traced")):
+        code, _, err = _run(base + flags + ["-o", tmp_path / out], capsys)
+        assert code == 0 and "Warning" not in err, err
     for k in range(3):
         name = f"frame_{k:04d}.exr"
-        np.testing.assert_allclose(exr.read_exr(tmp_path / "frozen" / name)[0],
-                                   exr.read_exr(tmp_path / "traced" / name)[0], rtol=0,
-                                   atol=TOL.f32)
-    code, _, err = _run(["sweep", scene, "--param", "camera.x_fov", "--values", "40,50",
-                         "--spp", 2, "-D", "width=8", "-D", "height=8", "--variant",
-                         "llvm_ad_rgb", "-q", "--freeze", "-o", tmp_path / "fov"], capsys)
+        traced = exr.read_exr(tmp_path / "traced" / name)[0]
+        for out in ("auto", "frozen"):
+            np.testing.assert_allclose(exr.read_exr(tmp_path / out / name)[0], traced,
+                                       rtol=0, atol=TOL.f32, err_msg=out)
+    fov = ["sweep", scene, "--param", "camera.x_fov", "--values", "40,50", "--spp", 2,
+           "-D", "width=8", "-D", "height=8", "--variant", "llvm_ad_rgb", "-q"]
+    code, _, err = _run(fov + ["-o", tmp_path / "fov"], capsys)
+    assert code == 0, err
+    code, _, err = _run(fov + ["--freeze", "-o", tmp_path / "fov_frozen"], capsys)
     _assert_user_error(code, err, "camera.x_fov", "FREEZE_SAFE")
 
 

@@ -58,7 +58,7 @@ def _session(scene: str, load_params: Mapping, variant: str, scene_hash: str) ->
 
 def render_task(scene: str, load_params: Mapping, variant: str, scene_hash: str, job: dict,
                 key: str, out_dir: str | None, ctx: Mapping, reference=None, swept=(),
-                files: Mapping | None = None, freeze: bool = False):
+                files: Mapping | None = None, freeze: bool | str = "auto"):
     """One job in a worker process (the cached scene, loaded on first use).
 
     With ``out_dir`` the worker writes the job's files there and returns its manifest row;
@@ -112,7 +112,7 @@ def _client(executor):
 
 def run_on_dask(executor, scene: Path, load_params: Mapping, variant: str, todo, out_dir,
                 reference, keep_going: bool, files: Mapping | None = None,
-                outputs: str = "shared", freeze: bool = False):
+                outputs: str = "shared", freeze: bool | str = "auto"):
     """Yield the rows of ``todo`` (``(SweepJob, key, context)``) as the cluster finishes them
     (``outputs``: one of :data:`OUTPUTS`, module docstring; ``freeze``: the workers'
     sessions' frozen renders, :class:`~mi_normalmap.batch.session.SceneSession`)."""

@@ -49,7 +49,7 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                  force: bool = False, keep_going: bool = False,
                  session: SceneSession | None = None, preview: bool = False,
                  compression: str = DEFAULT_COMPRESSION, outputs: str = "shared",
-                 writer: str = "auto", freeze: bool = False) -> Manifest:
+                 writer: str = "auto", freeze: bool | str = "auto") -> Manifest:
     """Render one image per job of ``scene`` into ``out_dir``; resumable. See docs/batch.md.
 
     Args:
@@ -93,14 +93,14 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
             :func:`~mi_normalmap.batch.writer.auto_writer`).
             Not used with an executor (the workers write, or this process with
             ``outputs="client"``).
-        freeze: render frozen (Dr.Jit's ``dr.freeze``: the kernels recorded once, replayed
-            without tracing; ~5 % faster per frame here) in JIT variants. Off by default:
-            Dr.Jit 1.5.0 can abort the process while recording after some other scenes (see
-            docs/batch.md, "Frozen renders"). A frozen sweep may sweep only the parameters of
-            :data:`~mi_normalmap.batch.session.FREEZE_SAFE` (else ``ValueError`` before
-            anything renders); a scene Dr.Jit refuses to record renders traced, with a
-            ``RuntimeWarning``.
-            With ``session``, set on it for this sweep.
+        freeze: render one-pass jobs frozen in JIT variants (Dr.Jit's ``dr.freeze``: the
+            kernels recorded once, replayed without tracing; ~5 % faster per frame here;
+            docs/batch.md, "Frozen renders"). Only the parameters of
+            :data:`~mi_normalmap.batch.session.FREEZE_SAFE` are known to replay exactly:
+            ``"auto"`` (default) freezes a sweep of those only and renders any other sweep
+            traced; ``True`` refuses any other (``ValueError`` before anything renders);
+            ``False`` never freezes. A scene Dr.Jit refuses to record renders traced (with
+            a ``RuntimeWarning`` for ``True``). With ``session``, set on it for this sweep.
 
     Returns:
         :class:`Manifest`, rows in job order.
@@ -144,10 +144,11 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
         if session is None:
             session = SceneSession(scene, load_params)
         given_freeze, session.freeze = session.freeze, freeze
+        session.drop_recording()  # a change made by hand since the last sweep is seen
         variant = mi.variant()
         try:
             session.prepare({k for j in jobs for k in j.updates})
-            session.frozen()  # with freeze: refuse a parameter a replay may not follow, up front
+            session.frozen()  # freeze=True: refuse a parameter a replay may not follow, up front
         except BaseException:
             session.freeze = given_freeze  # a caller's session keeps its own setting
             raise

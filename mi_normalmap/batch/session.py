@@ -11,16 +11,17 @@ XML ``$parameters`` (what traverse cannot reach: film size, sample count, plugin
 file names of meshes, ...) reload the scene, only when a job's set of them differs from the
 scene currently loaded.
 
-Frozen renders (``freeze=True``, off by default): in JIT variants a one-pass job can be
+Frozen renders (``freeze``: ``"auto"`` by default): in JIT variants a one-pass job can be
 rendered by a frozen ``mi.render`` (Dr.Jit's :func:`drjit.freeze`): the first call records the
 kernel launches, every later call replays them without tracing the scene's Python and C++
 code again (~3 ms of one thread per 256 x 256 frame here, ~5 % of the frame). A replay reads
 the current values of the JIT variables it was recorded with, so it follows a parameter only
 where the plugin keeps what it derives from it in JIT variables too; a value compiled into the
 kernel as a constant (a scalar transform, a host-side precomputation) would be replayed stale.
-So a frozen sweep may sweep only the parameters of :data:`FREEZE_SAFE`, each proven to replay
-like a traced render by ``tests/batch/test_frozen.py``. It is off by default (docs/batch.md,
-"Frozen renders").
+So only sweeps of the parameters of :data:`FREEZE_SAFE`, each proven to replay like a traced
+render by ``tests/batch/test_frozen.py``, render frozen: with ``"auto"`` a sweep of any other
+parameter renders traced, with ``True`` it is refused, and ``False`` never freezes
+(docs/batch.md, "Frozen renders").
 """
 from __future__ import annotations
 
@@ -34,7 +35,8 @@ import numpy as np
 from ..variant import require_variant
 from .jobs import ALIASES, SweepJob
 
-__all__ = ["FREEZE_SAFE", "SceneSession", "check_freeze", "freeze_safe", "target_key"]
+__all__ = ["FREEZE_MODES", "FREEZE_SAFE", "SceneSession", "check_freeze", "freeze_safe",
+           "target_key"]
 
 #: Parameters a frozen render follows exactly like a traced one, as ``(plugin, name)``:
 #: the plugin's class name (``Object.class_name()``, e.g. ``PointLight``, or the Python class
@@ -63,10 +65,16 @@ def target_key(key: str) -> str:
     return f"{prefix}.{ALIASES[leaf]}" if leaf in ALIASES else key
 
 
+#: The values of ``freeze``: ``"auto"`` (the default: frozen where every swept parameter is
+#: in :data:`FREEZE_SAFE`, else traced), ``True`` (frozen; a swept parameter outside it is an
+#: error), ``False`` (never frozen).
+FREEZE_MODES = ("auto", True, False)
+
+
 def check_freeze(mode) -> None:
-    """Raise ``TypeError`` unless ``mode`` is ``True`` or ``False``."""
-    if not isinstance(mode, bool):
-        raise TypeError(f"render_sweep: freeze={mode!r}; accepted: True or False")
+    """Raise ``TypeError`` unless ``mode`` is one of :data:`FREEZE_MODES`."""
+    if not (isinstance(mode, bool) or (isinstance(mode, str) and mode == "auto")):
+        raise TypeError(f"render_sweep: freeze={mode!r}; accepted: 'auto', True or False")
 
 
 def freeze_safe(params, target: str) -> bool:
@@ -97,19 +105,20 @@ class SceneSession:
         scene: an XML path, a scene dict (``mi.load_dict``) or a loaded ``mi.Scene`` (then
             used, and changed, in place; jobs with XML parameters are refused).
         load_params: XML ``$parameters`` the scene is loaded with (XML path only).
-        freeze: render one-pass jobs frozen (module docstring, "Frozen renders"); default
-            ``False``.
+        freeze: render one-pass jobs frozen (module docstring, "Frozen renders"): ``"auto"``
+            (default) where every swept parameter is in :data:`FREEZE_SAFE`, ``True``
+            (refusing any other), ``False`` (never).
 
     Raises:
         RuntimeError: no Mitsuba variant is active.
-        TypeError: ``freeze`` is not a bool.
+        TypeError: ``freeze`` is not one of :data:`FREEZE_MODES`.
         mi_normalmap.render.SceneError: the scene does not load.
     """
 
     def __init__(self, scene, load_params: Mapping[str, str] | None = None,
-                 freeze: bool = False):
+                 freeze: bool | str = "auto"):
         mi = require_variant("render_sweep")
-        self._freeze = False
+        self._freeze = "auto"
         self.freeze = freeze
         self.source = scene
         self.load_params = {k: str(v) for k, v in (load_params or {}).items()}
@@ -126,14 +135,16 @@ class SceneSession:
 
     @property
     def freeze(self):
-        """Whether one-pass jobs render frozen where they can (module docstring, "Frozen
-        renders"); settable between jobs (a sweep sets its own ``freeze=`` for its
-        duration)."""
+        """``"auto"``, ``True`` or ``False``: whether one-pass jobs render frozen where they
+        can (module docstring, "Frozen renders"); settable between jobs (a sweep sets its own
+        ``freeze=`` for its duration)."""
         return self._freeze
 
     @freeze.setter
     def freeze(self, mode) -> None:
         check_freeze(mode)
+        if mode != self._freeze:
+            self._swept_checked = False  # True refuses what "auto" renders traced
         self._freeze = mode
 
     # -- loading --------------------------------------------------------------------
@@ -160,7 +171,10 @@ class SceneSession:
         #: Why this loaded scene renders traced although ``freeze`` is on (Dr.Jit's refusal
         #: to record it, one line); ``None`` otherwise.
         self.freeze_failure: str | None = None
-        self._swept_checked = False  # every swept target found in FREEZE_SAFE
+        self._swept_checked = False  # the swept targets checked against FREEZE_SAFE
+        #: Swept targets outside :data:`FREEZE_SAFE` (with ``freeze="auto"`` the jobs then
+        #: render traced).
+        self.unsafe: list[str] = []
         self.prepare(self._swept)
 
     def prepare(self, keys: Iterable[str]) -> None:
@@ -341,32 +355,42 @@ class SceneSession:
         return lambda: np.array(img, dtype=np.float32)
 
     def frozen(self) -> bool:
-        """Whether one-pass jobs render frozen: ``freeze`` is on, the variant is a JIT one and
-        Dr.Jit has not refused to record this scene (:attr:`freeze_failure`).
+        """Whether one-pass jobs render frozen: ``freeze`` is not ``False``, the variant is a
+        JIT one, every swept parameter is in :data:`FREEZE_SAFE` (else ``"auto"`` renders
+        traced: :attr:`unsafe` lists them) and Dr.Jit has not refused to record this scene
+        (:attr:`freeze_failure`).
 
         Raises:
-            ValueError: ``freeze`` is on and a swept parameter is not one of
+            ValueError: ``freeze`` is ``True`` and a swept parameter is not one of
                 :data:`FREEZE_SAFE` (a replay might keep its recorded value); also where
                 this scene already renders traced, so that a sweep is refused alike whatever
                 the session rendered before.
         """
         import drjit as dr
 
-        if not self._freeze or not dr.is_jit_v(self._mi.Float):
+        if self._freeze is False or not dr.is_jit_v(self._mi.Float):
             return False
         if not self._swept_checked:
             targets = sorted({target_key(k) for k in self._swept})
-            unsafe = [t for t in targets if not freeze_safe(self.params, t)]
-            if unsafe:
+            self.unsafe = [t for t in targets if not freeze_safe(self.params, t)]
+            if self.unsafe and self._freeze is True:
+                unsafe = self.unsafe
                 raise ValueError(
                     f"render_sweep: freeze=True, but {', '.join(unsafe)} "
                     f"{'is' if len(unsafe) == 1 else 'are'} not known to replay exactly in a "
                     "frozen render; frozen sweeps take the parameters of "
                     "mi_normalmap.batch.session.FREEZE_SAFE (plugin, name): "
                     f"{', '.join(f'{c}.{n}' for c, n in sorted(FREEZE_SAFE))}; or use "
-                    "freeze=False")
+                    "freeze='auto' (such sweeps render traced) or False")
             self._swept_checked = True
-        return self.freeze_failure is None
+        return not self.unsafe and self.freeze_failure is None
+
+    def drop_recording(self) -> None:
+        """Forget the frozen render recorded so far: the next frozen job records again.
+        :func:`~mi_normalmap.batch.render_sweep` calls it when it starts, so that a change
+        made to the scene outside the session between two sweeps (a parameter set by hand
+        through ``mi.traverse``) is seen: a replay would keep a recorded constant."""
+        self._frozen = None
 
     def _render_frozen(self, job: SweepJob):
         """``job``'s image tensor from the frozen render, or ``None`` when this scene cannot
@@ -374,8 +398,8 @@ class SceneSession:
         reach from the inputs (a plugin that is not fully traversable: in Mitsuba 3.9.1 the
         ``orthographic`` sensor, for one).
 
-        Freezing is then off for this loaded scene (:attr:`freeze_failure` says why, and a
-        ``RuntimeWarning``) and the job renders traced."""
+        Freezing is then off for this loaded scene (:attr:`freeze_failure` says why; with
+        ``freeze=True`` a ``RuntimeWarning`` too) and the job renders traced."""
         import drjit as dr
 
         mi = self._mi
@@ -396,12 +420,13 @@ class SceneSession:
 
     def _stop_freezing(self, why: str) -> None:
         """Freezing off for this loaded scene, for reason ``why`` (:attr:`freeze_failure`);
-        a ``RuntimeWarning`` says so."""
+        with ``freeze=True`` (asked for, not ``"auto"``) a ``RuntimeWarning`` says so."""
         import warnings
 
         self._frozen, self.freeze_failure = None, why
-        warnings.warn(f"render_sweep: freeze=True, but {why}; rendering traced",
-                      RuntimeWarning, stacklevel=5)
+        if self._freeze is True:
+            warnings.warn(f"render_sweep: freeze=True, but {why}; rendering traced",
+                          RuntimeWarning, stacklevel=5)
 
     def _render_applied(self, job: SweepJob) -> np.ndarray:
         from ..render import render

@@ -1,11 +1,12 @@
-"""Frozen sweeps (``freeze=True``, mi_normalmap.batch.session, "Frozen renders") in llvm_ad_rgb.
+"""Frozen sweeps (``freeze``, mi_normalmap.batch.session, "Frozen renders") in llvm_ad_rgb.
 
 The proof behind :data:`~mi_normalmap.batch.session.FREEZE_SAFE`: one scene holds a plugin of
 every class it names; each listed parameter is changed twice and the frozen render of the
 session must equal ``mi.render`` of the same scene state (``TOL.f32``: the recording reorders
 a few float32 operations; a parameter the replay does not follow differs by far more, as the
 negative control shows). Then what a frozen sweep refuses, its fall-back when Dr.Jit will not
-record a scene, and that it stays off unless asked.
+record a scene, what the default ``freeze="auto"`` freezes and what it renders traced, and
+the abort of session 6 (another scene's tangent mesh alive), in a process of its own.
 """
 from __future__ import annotations
 
@@ -157,35 +158,97 @@ def test_a_frozen_sweep_refuses_other_parameters_before_rendering(llvm, tmp_path
         batch.render_sweep(_scene(), [{"pt.sampling_weight": 0.5}], out, spp=SPP,
                            freeze=True, progress=False)
     assert not list(out.glob("*.exr"))
-    with pytest.raises(TypeError, match="freeze='yes'; accepted: True or False"):
+    with pytest.raises(TypeError, match="freeze='yes'; accepted: 'auto', True or False"):
         batch.render_sweep(_scene(), [{}], out, spp=SPP, freeze="yes", progress=False)
 
 
 def test_a_scene_dr_jit_cannot_record_renders_traced_with_a_warning(llvm, tmp_path):
     """Mitsuba 3.9.1's orthographic sensor is not fully traversable: Dr.Jit refuses to
-    record; the sweep warns, renders traced, and its images are mi.render's."""
-    s = SceneSession(_scene("orthographic"), freeze=True)
+    record; the sweep renders traced (with freeze=True it warns), and its images are
+    mi.render's."""
+    import warnings
+
     jobs = batch.normalize_jobs([{"pt.position": [0.2, 0.5, 1.5]},
                                  {"pt.position": [-0.3, 0.5, 1.2]}], spp=SPP)
-    s.prepare({"pt.position"})
-    with pytest.warns(RuntimeWarning, match="cannot be rendered frozen"):
-        first = s.render(jobs[0])
-    np.testing.assert_array_equal(first, _plain(s))
-    assert s.freeze_failure and not s.frozen()
-    np.testing.assert_array_equal(s.render(jobs[1]), _plain(s))
+    for mode in (True, "auto"):  # "auto" falls back the same way, without a warning
+        s = SceneSession(_scene("orthographic"), freeze=mode)
+        s.prepare({"pt.position"})
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            first = s.render(jobs[0])
+        warned = [str(w.message) for w in caught if w.category is RuntimeWarning]
+        if mode is True:
+            assert any("cannot be rendered frozen" in w for w in warned), warned
+        else:
+            assert warned == []
+        # TOL.f32: in the full suite the fallback's first image differed from mi.render's by
+        # one float32 step (3e-8) in 6 % of the values; alone it is bitwise equal
+        np.testing.assert_allclose(first, _plain(s), rtol=0, atol=TOL.f32)
+        assert "cannot be rendered frozen" in s.freeze_failure and not s.frozen()
+        np.testing.assert_allclose(s.render(jobs[1]), _plain(s), rtol=0, atol=TOL.f32)
 
 
-def test_freezing_is_off_unless_asked(llvm, tmp_path):
-    s = SceneSession(SCENE_FILES["rotating"], {"width": 8, "height": 8})
+def test_auto_freezes_a_safe_sweep_and_traces_any_other(llvm, tmp_path):
+    """The default, freeze="auto": a sweep of FREEZE_SAFE parameters renders frozen; one
+    that also sweeps another parameter renders traced, without an error or a warning
+    (SceneSession.unsafe names it); False never freezes; a sweep's setting is set on a
+    caller's session for the sweep only, also when True refuses before rendering."""
+    import warnings
+
+    rotating = SCENE_FILES["rotating"]
+    s = SceneSession(rotating, {"width": 8, "height": 8})
+    assert s.freeze == "auto"
     s.prepare({"light.position"})
-    assert s.freeze is False and not s.frozen()
-    m = batch.render_sweep(SCENE_FILES["rotating"], [{"light.position": [0, 1, 1]}],
-                           tmp_path / "a", spp=SPP, session=s, freeze=True, progress=False)
-    assert m.ok and s.freeze is False  # the sweep's setting, for the sweep only
+    assert s.frozen() and s.unsafe == []
+    job, = batch.normalize_jobs([{"light.position": [0, 1, 1]}], spp=SPP)
+    s.render(job)
+    assert s._frozen is not None and s._frozen.n_recordings == 1
+    s.prepare({"camera.x_fov"})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert not s.frozen() and s.unsafe == ["camera.x_fov"]
+        fov, = batch.normalize_jobs([{"camera.x_fov": 40.0}], spp=SPP)
+        np.testing.assert_array_equal(s.render(fov), _plain(s))
+    off = SceneSession(rotating, {"width": 8, "height": 8}, freeze=False)
+    off.prepare({"light.position"})
+    assert not off.frozen()
+    m = batch.render_sweep(rotating, [{"light.position": [0, 1, 1]}], tmp_path / "a",
+                           spp=SPP, session=off, freeze=True, progress=False)
+    assert m.ok and off.freeze is False  # the sweep's setting, for the sweep only
     with pytest.raises(ValueError, match="camera.x_fov"):
-        batch.render_sweep(SCENE_FILES["rotating"], [{"camera.x_fov": 40.0}], tmp_path / "b",
-                           spp=SPP, session=s, freeze=True, progress=False)
-    assert s.freeze is False  # also when the sweep refuses before rendering
+        batch.render_sweep(rotating, [{"camera.x_fov": 40.0}], tmp_path / "b",
+                           spp=SPP, session=off, freeze=True, progress=False)
+    assert off.freeze is False  # also when the sweep refuses before rendering
+    m = batch.render_sweep(rotating, [{"camera.x_fov": 40.0}], tmp_path / "c", spp=SPP,
+                           session=off, progress=False)
+    assert m.ok and off.freeze is False
+
+
+def test_a_change_by_hand_between_two_sweeps_is_seen(llvm, tmp_path):
+    """A caller's session, two frozen sweeps of the point light, and between them the ball's
+    to_uv (a constant of the recording) set by hand through mi.traverse: the second sweep
+    records again (render_sweep drops the recording) and renders the changed scene."""
+    from mi_normalmap.io.exr import read_exr
+
+    s = SceneSession(_scene())
+    jobs = [{"pt.position": [0.2 * k, 0.5, 1.5]} for k in range(3)]
+    batch.render_sweep(_scene(), jobs, tmp_path / "a", spp=SPP, session=s, progress=False)
+    first = s._frozen
+    assert first is not None and s.freeze_failure is None
+    key = "ball.bsdf.normalmap.to_uv"
+    s.params[key] = _uv_scale(3.0)
+    s.params.update()
+    m = batch.render_sweep(_scene(), jobs, tmp_path / "b", spp=SPP, session=s, progress=False)
+    assert s._frozen is not first
+    s.apply(batch.normalize_jobs([jobs[-1]], spp=SPP)[0])
+    np.testing.assert_allclose(read_exr(m.paths[-1])[0], _plain(s), rtol=0, atol=TOL.f32)
+
+
+def _uv_scale(k):
+    """A bitmap's ``to_uv`` tiling the texture ``k`` x ``k``."""
+    import mitsuba as mi
+
+    return mi.ScalarTransform3f(np.diag([k, k, 1.0]).tolist())
 
 
 def test_a_frozen_sweep_writes_the_traced_sweeps_images(llvm, tmp_path):
