@@ -257,36 +257,74 @@ def _array_x(float_type):
 
 
 def _outside_the_trace(fn, evaluate=True):
-    """``fn()`` evaluated (unless ``evaluate`` is false) on a new thread, which waits for its
-    kernels.
+    """``fn()`` evaluated (unless ``evaluate`` is false) on this module's helper thread,
+    which waits for its kernels.
 
     Mitsuba traces a BSDF inside a symbolic call, where Dr.Jit launches no kernel and adds the
     call's mask to every gather; a thread has its own Dr.Jit state, outside that scope, so
-    there the table's kernel runs as at top level. Exceptions are re-raised here.
+    there the table's kernel runs as at top level. One daemon thread serves every call (a new
+    thread per call cost ~2 ms each in a traced render here, mostly the Dr.Jit state a new
+    thread sets up; a handoff to the running one costs ~0.03 ms), started on first use and
+    again in a forked child. Exceptions are re-raised here.
     """
-    import threading
-
     import drjit as dr
 
-    out = []
-
     def run():
-        try:
-            value = fn()
-            if evaluate:
-                dr.eval(value)
-                dr.sync_thread()
-            out.append((True, value))
-        except BaseException as error:          # re-raised on the calling thread
-            out.append((False, error))
+        value = fn()
+        if evaluate:
+            dr.eval(value)
+            dr.sync_thread()
+        return value
 
-    worker = threading.Thread(target=run, name="mi_normalmap face table")
-    worker.start()
-    worker.join()
-    ok, value = out[0]
-    if not ok:
-        raise value
-    return value
+    return _HELPER.call(run)
+
+
+class _HelperThread:
+    """A daemon thread that runs the functions handed to :meth:`call`, one at a time."""
+
+    NAME = "mi_normalmap outside the trace"
+
+    def __init__(self):
+        import threading
+
+        self._lock = threading.Lock()
+        self._queue = None
+        self._pid = None
+
+    def call(self, fn):
+        """``fn()`` on the helper thread; its result, or its exception re-raised here."""
+        import os
+        import queue
+        import threading
+
+        if threading.current_thread().name == self.NAME and self._pid == os.getpid():
+            return fn()  # called from the helper itself: it is outside any trace already
+        with self._lock:
+            if self._queue is None or self._pid != os.getpid():  # none yet, or forked
+                self._queue, self._pid = queue.SimpleQueue(), os.getpid()
+                threading.Thread(target=self._serve, args=(self._queue,), daemon=True,
+                                 name=self.NAME).start()
+            jobs = self._queue
+        done, out = threading.Event(), []
+        jobs.put((fn, out, done))
+        done.wait()
+        ok, value = out[0]
+        if not ok:
+            raise value
+        return value
+
+    @staticmethod
+    def _serve(jobs):
+        while True:
+            fn, out, done = jobs.get()
+            try:
+                out.append((True, fn()))
+            except BaseException as error:      # re-raised on the calling thread
+                out.append((False, error))
+            done.set()
+
+
+_HELPER = _HelperThread()
 
 
 def interpolate_face_table(table, names_dims, si, active):

@@ -212,6 +212,24 @@ def test_meshes_with_lists_meshes_holding_the_attributes_and_respects_the_limit(
     assert mesh_attributes.meshes_with(si.shape, names, len(found)) is not None
 
 
+def test_the_helper_thread_returns_raises_and_serves_itself(llvm):
+    """_outside_the_trace: one thread for every call, its result or its exception back on
+    the caller, and a call made from the helper itself runs there (no deadlock)."""
+    import threading
+
+    from mi_normalmap.plugins import mesh_attributes
+
+    names = {mesh_attributes._outside_the_trace(lambda: threading.current_thread().name,
+                                                evaluate=False) for _ in range(3)}
+    assert names == {mesh_attributes._HelperThread.NAME}
+    with pytest.raises(ZeroDivisionError):
+        mesh_attributes._outside_the_trace(lambda: 1 / 0, evaluate=False)
+    nested = mesh_attributes._outside_the_trace(
+        lambda: mesh_attributes._outside_the_trace(lambda: 42, evaluate=False),
+        evaluate=False)
+    assert nested == 42
+
+
 _FOREIGN_MESH_THEN_FREEZE = """
 import numpy as np
 import mi_normalmap
