@@ -265,11 +265,19 @@ def _outside_the_trace(fn, evaluate=True):
     there the table's kernel runs as at top level. One daemon thread serves every call (a new
     thread per call cost ~2 ms each in a traced render here, mostly the Dr.Jit state a new
     thread sets up; a handoff to the running one costs ~0.03 ms), started on first use and
-    again in a forked child. Exceptions are re-raised here.
+    again in a forked child; each call starts a new Dr.Jit scope there. For JIT variants
+    only. Exceptions are re-raised here.
     """
     import drjit as dr
+    import mitsuba as mi
+
+    backend = dr.backend_v(mi.Float)
 
     def run():
+        # A basic block of its own, after everything the caller made so far: Dr.Jit orders
+        # variables across threads by scope ID, and this thread's would otherwise stay the
+        # one it got when it started ("the scope ID of predecessors must be lower").
+        dr.detail.new_scope(backend)
         value = fn()
         if evaluate:
             dr.eval(value)
