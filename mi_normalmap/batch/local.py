@@ -43,6 +43,14 @@ def _bar(total: int, initial: int, progress: bool):
                 dynamic_ncols=True, disable=not (progress and callable(isatty) and isatty()))
 
 
+#: With ``freeze="auto"``, a local sweep with fewer jobs than this to render renders traced:
+#: recording costs about one traced frame more (twice: the first job, and again at Dr.Jit's
+#: auto_opaque), which fewer jobs do not win back (session 7, scratch short_sweeps.py,
+#: sphere.xml at 128 x 128: 1 job +25 %, 2 jobs +8 %, 3 jobs -3 %, 20 jobs -10 % per frame;
+#: rotating.xml at 256 x 256: +2 %, -1 %, -5 %, -7 %).
+AUTO_FREEZE_MIN_JOBS = 3
+
+
 def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int = 0,
                  reference=None, executor=None, progress: bool = True,
                  params: Mapping[str, str] | None = None, variant: str | None = None,
@@ -97,7 +105,8 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
             kernels recorded once, replayed without tracing; ~5 % faster per frame here;
             docs/batch.md, "Frozen renders"). Only the parameters of
             :data:`~mi_normalmap.batch.session.FREEZE_SAFE` are known to replay exactly:
-            ``"auto"`` (default) freezes a sweep of those only and renders any other sweep
+            ``"auto"`` (default) freezes a sweep of those only, from
+            :data:`AUTO_FREEZE_MIN_JOBS` jobs to render on, and renders any other sweep
             traced; ``True`` refuses any other (``ValueError`` before anything renders);
             ``False`` never freezes. A scene Dr.Jit refuses to record renders traced (with
             a ``RuntimeWarning`` for ``True``). With ``session``, set on it for this sweep.
@@ -194,6 +203,8 @@ def render_sweep(scene, jobs: Iterable[Mapping], out_dir, *, spp: int, seed: int
                     finished = run_on_dask(executor, scene, load_params, variant, todo, out,
                                            reference, keep_going, writing, outputs, freeze)
                 elif todo:
+                    if freeze == "auto" and len(todo) < AUTO_FREEZE_MIN_JOBS:
+                        session.freeze = False  # a recording would not pay for itself
                     finished = _run_here(session, todo, out, reference, keep_going, writing,
                                          writer)
                 for row in finished:

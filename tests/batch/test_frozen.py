@@ -192,7 +192,8 @@ def test_auto_freezes_a_safe_sweep_and_traces_any_other(llvm, tmp_path):
     """The default, freeze="auto": a sweep of FREEZE_SAFE parameters renders frozen; one
     that also sweeps another parameter renders traced, without an error or a warning
     (SceneSession.unsafe names it); False never freezes; a sweep's setting is set on a
-    caller's session for the sweep only, also when True refuses before rendering."""
+    caller's session for the sweep only, also when True refuses before rendering; a sweep
+    with fewer than AUTO_FREEZE_MIN_JOBS jobs to render records nothing."""
     import warnings
 
     rotating = SCENE_FILES["rotating"]
@@ -222,6 +223,16 @@ def test_auto_freezes_a_safe_sweep_and_traces_any_other(llvm, tmp_path):
     m = batch.render_sweep(rotating, [{"camera.x_fov": 40.0}], tmp_path / "c", spp=SPP,
                            session=off, progress=False)
     assert m.ok and off.freeze is False
+    # "auto" records only for AUTO_FREEZE_MIN_JOBS jobs to render or more
+    from mi_normalmap.batch.local import AUTO_FREEZE_MIN_JOBS
+
+    light = [{"light.position": [0.3 * k, 1, 1]} for k in range(AUTO_FREEZE_MIN_JOBS)]
+    few = SceneSession(rotating, {"width": 8, "height": 8})
+    batch.render_sweep(rotating, light[:-1], tmp_path / "d", spp=SPP, session=few,
+                       progress=False)
+    assert few._frozen is None and few.freeze == "auto"
+    batch.render_sweep(rotating, light, tmp_path / "e", spp=SPP, session=few, progress=False)
+    assert few._frozen is not None
 
 
 def test_a_change_by_hand_between_two_sweeps_is_seen(llvm, tmp_path):
