@@ -75,17 +75,18 @@ def rotation_jobs(n, axis):
 # 1. Overhead and kernels
 # ---------------------------------------------------------------------------------------
 def hand_loop(session, jobs, spp):
-    """What a user writes for the same images without the sweep: per job, the same update as
-    a Mitsuba value (``mi.Point3f`` for a light position; for a rotation the rotation times
-    the loaded ``to_world``), ``params.update()``, ``mi.render`` with the sweep's seed (0), and
-    the image as a numpy array. Returns ``step(job) -> image``."""
-    import mitsuba as mi
+    """What a user writes for the same images without the sweep, on the session's loaded
+    scene: :func:`hand_step` with the session's loaded transforms. Returns
+    ``step(job) -> image``."""
+    return hand_step(session.params, session.scene, spp, loaded_transforms(session.originals))
 
-    params, scene = session.params, session.scene
-    loaded = {}
-    for k, v in session.originals.items():
-        if k.endswith(".to_world"):  # a transform: its loaded matrix
-            loaded[k] = mi.ScalarTransform4f(np.array(v.matrix, dtype=np.float64).reshape(4, 4))
+
+def hand_step(params, scene, spp, loaded):
+    """``step(job) -> image``, the loop body a user writes: per job the same update as a
+    Mitsuba value (``mi.Point3f`` for a light position; for ``SHAPE.rotate`` the rotation
+    times ``loaded[SHAPE.to_world]``, the loaded transform), ``params.update()``,
+    ``mi.render`` with the sweep's seed (0), and the image as a numpy array."""
+    import mitsuba as mi
 
     def step(job):
         for key, value in job.items():
@@ -99,6 +100,15 @@ def hand_loop(session, jobs, spp):
         return np.array(mi.render(scene, spp=spp, seed=0))
 
     return step
+
+
+def loaded_transforms(values) -> dict:
+    """``{name: mi.ScalarTransform4f}`` of the ``.to_world`` entries of ``values`` (traverse
+    name -> loaded value), as :func:`hand_step` composes rotations with them."""
+    import mitsuba as mi
+
+    return {k: mi.ScalarTransform4f(np.array(v.matrix, dtype=np.float64).reshape(4, 4))
+            for k, v in values.items() if k.endswith(".to_world")}
 
 
 def _mitsuba_values(session, jobs):
@@ -451,19 +461,17 @@ def fresh_local(args, jobs, freeze="auto") -> float:
 
 def fresh_hand(args, jobs) -> float:
     """Frames per second of a hand loop written from scratch: the XML loaded (the same
-    parameters as :func:`fresh_local`), ``mi.traverse``, then per job the update,
-    ``params.update()`` and ``np.array(mi.render(...))``; the scene load included."""
+    parameters as :func:`fresh_local`), ``mi.traverse``, then :func:`hand_step` per job
+    (light jobs); the scene load included."""
     import mitsuba as mi
 
     from mi_normalmap.render import load_scene
 
     start = time.perf_counter()
     scene = load_scene(SCENE, {"width": args.res, "height": args.res, "angle": 0})
-    params = mi.traverse(scene)
+    step = hand_step(mi.traverse(scene), scene, args.spp, {})
     for job in jobs:
-        params["light.position"] = mi.Point3f(*job["light.position"])
-        params.update()
-        np.array(mi.render(scene, spp=args.spp, seed=0))
+        step(job)
     return len(jobs) / (time.perf_counter() - start)
 
 

@@ -12,11 +12,12 @@ cache, the frames, and for the sweeps their files):
   as a user calls it, the default settings (``freeze="auto"``: these sweeps render frozen);
 * ``traced``: the same with ``freeze=False`` (the default before session 7);
 * ``hand``: the loop a user writes instead, in the same process kind: ``load_scene`` of the
-  same XML and parameters, ``mi.traverse``, and per job the update as a Mitsuba value,
-  ``params.update()``, ``np.array(mi.render(scene, spp=..., seed=0))``; nothing written.
+  same XML and parameters, ``mi.traverse``, and per job ``batch.hand_step`` (the update as a
+  Mitsuba value, ``params.update()``, ``np.array(mi.render(scene, spp=..., seed=0))``);
+  nothing written.
 
-The jobs are those of ``benchmarks/batch.py`` (``--kind light``: the light on a circle;
-``rotation``: the quad about the scene's axis). Prints, per arm, the median process time
+The jobs are those of ``benchmarks/batch.py`` (``light_jobs``: the light on a circle;
+``rotation_jobs``: the quad about the scene's axis). Prints, per arm, the median process time
 and per sweep arm the median over rounds of ``arm / hand - 1`` with a distribution-free 95 %
 interval (``_harness.median_ci``; 8 rounds give a 93-97 % interval from the 2nd smallest to
 the 2nd largest), and the same for the time the child measures itself after its imports
@@ -41,23 +42,12 @@ from pathlib import Path
 import _harness
 
 REPO = Path(__file__).resolve().parent.parent
-SCENE = REPO / "scenes" / "rotating.xml"
 ARMS = ("sweep", "traced", "hand")
-
-
-def _jobs(kind: str, n: int, axis) -> list[dict]:
-    import numpy as np
-
-    if kind == "light":
-        t = np.linspace(0, 2 * np.pi, n, endpoint=False)
-        return [{"light.position": [float(0.8 * np.cos(a)), float(0.8 * np.sin(a)), 1.2]}
-                for a in t]
-    return [{"quad.rotate": [*axis, float(a)]} for a in np.linspace(0, 360, n, endpoint=False)]
 
 
 def child(arm: str, kind: str, frames: int, res: int, spp: int, out: str) -> dict:
     """One arm in this (new) process; returns the seconds after the imports."""
-    import numpy as np
+    import batch as B  # benchmarks/batch.py: the jobs and the hand loop's body
 
     import mi_normalmap
 
@@ -69,27 +59,22 @@ def child(arm: str, kind: str, frames: int, res: int, spp: int, out: str) -> dic
     from mi_normalmap.render import load_scene
     from mi_normalmap.scenes.chapter import ROTATION_AXIS
 
-    jobs = _jobs(kind, frames, ROTATION_AXIS)
+    jobs = (B.light_jobs(frames) if kind == "light"
+            else B.rotation_jobs(frames, ROTATION_AXIS))
     params = {"width": res, "height": res}
     start = time.perf_counter()
     if arm in ("sweep", "traced"):
         extra = {} if arm == "sweep" else {"freeze": False}
-        m = batch.render_sweep(SCENE, jobs, out, spp=spp, params=params, progress=False,
+        m = batch.render_sweep(B.SCENE, jobs, out, spp=spp, params=params, progress=False,
                                **extra)
         assert m.ok
     else:
-        scene = load_scene(SCENE, params)
+        scene = load_scene(B.SCENE, params)
         p = mi.traverse(scene)
-        loaded = mi.ScalarTransform4f(np.array(p["quad.to_world"].matrix,
-                                               dtype=np.float64).reshape(4, 4))
+        step = B.hand_step(p, scene, spp, B.loaded_transforms({"quad.to_world":
+                                                               p["quad.to_world"]}))
         for job in jobs:
-            if kind == "light":
-                p["light.position"] = mi.Point3f(*job["light.position"])
-            else:
-                *axis, angle = job["quad.rotate"]
-                p["quad.to_world"] = mi.ScalarTransform4f().rotate(axis, angle) @ loaded
-            p.update()
-            np.array(mi.render(scene, spp=spp, seed=0))
+            step(job)
     return {"work_s": time.perf_counter() - start}
 
 
