@@ -100,8 +100,9 @@ def mesh_buffers(mesh, names):
 
 
 def _traverse(obj):
-    """``mi.traverse(obj)``, taken on a thread of its own when called while Dr.Jit traces
-    symbolic code (a BSDF method called by Mitsuba) or records a ``dr.freeze`` function.
+    """``mi.traverse(obj)``, taken on the helper thread (:func:`_outside_the_trace`) when
+    called while Dr.Jit traces symbolic code (a BSDF method called by Mitsuba) or records a
+    ``dr.freeze`` function.
 
     Traversing a plugin-loaded mesh there (it reaches the mesh's BSDF and textures) leaves
     something behind that the next ``dr.freeze`` recording, of any scene, compiles with a
@@ -296,8 +297,7 @@ class _HelperThread:
         import threading
 
         self._lock = threading.Lock()
-        self._queue = None
-        self._pid = None
+        self._queue = self._thread = self._pid = None
 
     def call(self, fn):
         """``fn()`` on the helper thread; its result, or its exception re-raised here."""
@@ -305,13 +305,14 @@ class _HelperThread:
         import queue
         import threading
 
-        if threading.current_thread().name == self.NAME and self._pid == os.getpid():
+        if threading.current_thread() is self._thread:
             return fn()  # called from the helper itself: it is outside any trace already
         with self._lock:
             if self._queue is None or self._pid != os.getpid():  # none yet, or forked
                 self._queue, self._pid = queue.SimpleQueue(), os.getpid()
-                threading.Thread(target=self._serve, args=(self._queue,), daemon=True,
-                                 name=self.NAME).start()
+                self._thread = threading.Thread(target=self._serve, args=(self._queue,),
+                                                daemon=True, name=self.NAME)
+                self._thread.start()
             jobs = self._queue
         done, out = threading.Event(), []
         jobs.put((fn, out, done))

@@ -255,9 +255,9 @@ print("recorded and replayed")
 
 def test_a_tangent_mesh_read_in_a_traced_call_leaves_frozen_recordings_working(llvm):
     """Regression (Dr.Jit 1.5.0 abort): mi.traverse of a plugin-loaded mesh inside a traced
-    BSDF call left variables holding that call's mask; a later dr.freeze recording of any
-    scene evaluated them and aborted the process ("use of undefined value '%mask'").
-    mesh_buffers now traverses on a thread of its own there. In a new process, since a
+    BSDF call left something behind that a later dr.freeze recording of any scene compiled
+    with the call's mask undefined, aborting the process ("use of undefined value '%mask'").
+    mesh_buffers now traverses on the helper thread there. In a new process, since a
     regression aborts it."""
     import subprocess
     import sys
